@@ -1,0 +1,1 @@
+"""idcmm.calibration: kinematic model, calibration and session files, simulator, solvers."""

@@ -1,0 +1,208 @@
+"""The calibration file (``idcmm-calibration/1``): schema, validation, atomic write.
+
+A calibration file decides every coordinate the instrument reports, so it is
+validated strictly on load (pydantic, unknown fields refused, non-finite
+numbers refused) and written atomically (temporary file in the same folder,
+fsync, rename, fsync of the folder): a crash leaves the old or the new file,
+never half of one. A bad file is refused with :class:`FileFormatError`, whose
+message names the file, the field path and what was expected.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+if TYPE_CHECKING:
+    from .model import KinematicModel
+
+CALIBRATION_FORMAT = "idcmm-calibration/1"
+
+
+class FileFormatError(ValueError):
+    """A file that idcmm refuses to use, with where and why.
+
+    ``problems`` is a list of ``(field_path, reason)``; ``line`` is set for
+    line-oriented files (sessions).
+    """
+
+    def __init__(
+        self, path: str | Path, problems: list[tuple[str, str]], *, line: int | None = None
+    ) -> None:
+        self.path = str(path)
+        self.problems = problems
+        self.line = line
+        where = f"{self.path}:{line}" if line is not None else self.path
+        text = "; ".join(f"{field}: {reason}" if field else reason for field, reason in problems)
+        super().__init__(f"{where}: {text}")
+
+
+def _field_path(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out
+
+
+def problems_from(error: ValidationError) -> list[tuple[str, str]]:
+    """Turn a pydantic error into ``(field path, reason)`` pairs a user can act on."""
+    out = []
+    for e in error.errors(include_url=False):
+        loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and p.startswith("function-")))
+        reason = e["msg"]
+        if "input" in e and e["type"] not in ("missing", "json_invalid"):
+            shown = repr(e["input"])
+            reason += f" (got {shown if len(shown) <= 60 else shown[:57] + '...'})"
+        out.append((_field_path(loc), reason))
+    return out
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+class JointDoc(_Strict):
+    """One joint: DH constants of Eq. 1 and the reading correction of Eq. 11."""
+
+    a_mm: float
+    alpha_deg: float
+    d_mm: float
+    offset_deg: float = Field(0.0, description="e_i of Eq. 11, degrees")
+    scale: float = Field(1.0, gt=0.0, description="f_i of Eq. 11, dimensionless")
+    beta_deg: float = Field(0.0, description="rotation about the joint's y axis after Eq. 1")
+
+
+class FixtureDoc(_Strict):
+    hole_distance_mm: float = Field(gt=0.0, description="D, distance between the two holes")
+
+
+class ArmDoc(BaseModel):
+    """Who the calibration belongs to; extra identity strings are kept."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+    product: str | None = None
+    model: str | None = None
+    serial: str | None = None
+
+
+class CalibrationDoc(_Strict):
+    format: Literal["idcmm-calibration/1"]
+    joints: list[JointDoc] = Field(min_length=5, max_length=5)
+    tip_mm: list[float] = Field(min_length=3, max_length=3)
+    fixture: FixtureDoc
+    arm: ArmDoc | None = None
+    provenance: dict[str, Any] | None = None
+
+    @field_validator("provenance")
+    @classmethod
+    def _json_only(cls, v: dict[str, Any] | None) -> dict[str, Any] | None:
+        if v is not None:
+            json.dumps(v, allow_nan=False)
+        return v
+
+
+def calibration_document(model: KinematicModel) -> dict[str, Any]:
+    """The JSON document of a model, in the file's field order."""
+    doc: dict[str, Any] = {
+        "format": CALIBRATION_FORMAT,
+        "joints": [],
+        "tip_mm": list(model.tip_mm),
+        "fixture": {"hole_distance_mm": model.hole_distance_mm},
+    }
+    for j in model.joints:
+        jd = {
+            "a_mm": j.a_mm,
+            "alpha_deg": j.alpha_deg,
+            "d_mm": j.d_mm,
+            "offset_deg": j.offset_deg,
+            "scale": j.scale,
+        }
+        if j.beta_deg != 0.0:
+            jd["beta_deg"] = j.beta_deg
+        doc["joints"].append(jd)
+    if model.arm:
+        doc["arm"] = dict(model.arm)
+    if model.provenance:
+        doc["provenance"] = model.provenance
+    return doc
+
+
+def model_from_document(doc: CalibrationDoc) -> KinematicModel:
+    from .model import Joint, KinematicModel
+
+    return KinematicModel(
+        joints=tuple(Joint(**j.model_dump()) for j in doc.joints),
+        tip_mm=(doc.tip_mm[0], doc.tip_mm[1], doc.tip_mm[2]),
+        hole_distance_mm=doc.fixture.hole_distance_mm,
+        arm=doc.arm.model_dump(exclude_none=True) if doc.arm else None,
+        provenance=doc.provenance,
+    )
+
+
+def parse_calibration(text: str | bytes, source: str | Path = "<calibration>") -> KinematicModel:
+    """Validate a calibration document given as JSON text."""
+    try:
+        doc = CalibrationDoc.model_validate_json(text)
+    except ValidationError as exc:
+        raise FileFormatError(source, problems_from(exc)) from None
+    except ValueError as exc:  # provenance that is not plain JSON
+        raise FileFormatError(source, [("provenance", str(exc))]) from None
+    return model_from_document(doc)
+
+
+def read_calibration(path: str | Path) -> KinematicModel:
+    """Read and validate an ``idcmm-calibration/1`` file."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise FileFormatError(path, [("", f"cannot read: {exc.strerror or exc}")]) from exc
+    return parse_calibration(data, path)
+
+
+def write_calibration(model: KinematicModel, path: str | Path) -> None:
+    """Write ``model`` to ``path`` atomically; the document is validated first."""
+    doc = calibration_document(model)
+    text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
+    parse_calibration(text, path)  # never write a file we would refuse to read
+    atomic_write_text(path, text)
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Replace ``path`` by ``text`` so that a crash leaves either the old or the new file."""
+    target = Path(path)
+    folder = target.parent if str(target.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    fsync_directory(folder)
+
+
+def fsync_directory(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (no-op where directories cannot be opened)."""
+    try:
+        dfd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dfd)
+    except OSError:
+        pass
+    finally:
+        os.close(dfd)

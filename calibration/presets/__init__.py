@@ -1,0 +1,1 @@
+"""Calibration files shipped with idcmm (the paper's Table 1 and Table 2)."""

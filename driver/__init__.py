@@ -1,0 +1,1 @@
+"""idcmm.driver: the Immersion HCI protocol, the arm session and the emulator."""
