@@ -347,9 +347,7 @@ class SessionWriter:
         return record
 
     def undo(self, *, kind: Literal["insertion", "repeat"], location: int, hole: int) -> None:
-        self.append(
-            UndoRecord(kind="undo", undo=kind, location=location, hole=hole, t=now())
-        )
+        self.append(UndoRecord(kind="undo", undo=kind, location=location, hole=hole, t=now()))
 
     def close(self) -> None:
         if self._fd >= 0:
