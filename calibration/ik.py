@@ -1,0 +1,185 @@
+"""Inverse kinematics of the arm model: poses to joint angles to sensor readings.
+
+The simulator needs the opposite of :mod:`.model`: given where the stylus tip
+is and which way the stylus points, find the true joint angles γ (IK), and
+given γ, find the sensor readings θ a real arm would report (the inverse of
+Eq. 11, γ = f·θ + e, with θ in [0, 360) as an encoder count gives it).
+
+The IK is a batched damped Newton iteration (Levenberg–Marquardt with a
+fixed small damping) on five residuals: the tip error (3) and the stylus
+axis's deviation from the wanted axis in a tangent basis of the wanted axis
+(2). Its Jacobian is central finite differences of the vectorised model, so
+one iteration for N targets is eleven model calls on (N, 5) arrays and never a
+Python loop over targets.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .model import N_JOINTS, KinematicModel
+
+#: A converged IK answer puts the tip within this of the target (mm) and the
+#: axis within this of the wanted axis (as a vector difference, so radians).
+IK_TOLERANCE = 1e-9
+
+#: Residual weight of the axis terms: 1 rad of axis error counts as this many mm.
+_AXIS_WEIGHT_MM = 100.0
+_FD_STEP_DEG = 1e-6
+
+
+def joint_corrections(model: KinematicModel) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The Eq. 11 offsets e (deg) and scales f of the model's joints, each (5,)."""
+    e = np.array([j.offset_deg for j in model.joints], dtype=np.float64)
+    f = np.array([j.scale for j in model.joints], dtype=np.float64)
+    return e, f
+
+
+def readings_from_gamma(model: KinematicModel, gamma_deg: ArrayLike) -> NDArray[np.float64]:
+    """Sensor readings θ in [0, 360) with f·θ + e ≡ γ (mod 360), shape (N, 5).
+
+    A joint whose scale f is below 1 covers only 360·f degrees of γ with
+    readings in [0, 360): a γ in the remaining gap (just below e, modulo 360)
+    has no reading, and asking for one raises ``ValueError`` naming the rows
+    and joints, because a real arm there would report a reading the model maps
+    to a different angle. Where f > 1 two readings may fit; the smaller is
+    returned.
+    """
+    g = np.asarray(gamma_deg, dtype=np.float64)
+    if g.ndim == 1:
+        g = g[np.newaxis, :]
+    if g.ndim != 2 or g.shape[1] != N_JOINTS:
+        raise ValueError(f"`gamma_deg` must have shape (N, {N_JOINTS}) or ({N_JOINTS},)")
+    e, f = joint_corrections(model)
+    y = np.mod(g - e, 360.0)
+    theta = y / f
+    gap = theta >= 360.0
+    if gap.any():
+        rows, cols = np.nonzero(gap)
+        shown = ", ".join(f"row {r} joint {c + 1}" for r, c in zip(rows[:8], cols[:8], strict=True))
+        raise ValueError(
+            f"no sensor reading in [0, 360) gives these joint angles ({shown}"
+            f"{', ...' if rows.size > 8 else ''}): a joint with scale f < 1 cannot "
+            "reach the last 360·(1 − f) degrees below its offset e"
+        )
+    return theta
+
+
+def reading_from_gamma_one(
+    offsets: Sequence[float], scales: Sequence[float], gamma_deg: Sequence[float]
+) -> tuple[float, ...]:
+    """Plain-Python :func:`readings_from_gamma` for one pose, clamping instead of raising.
+
+    Joint sources call this for every sample; a γ in the gap of a joint with
+    f < 1 gets the nearer end of [0, 360), as an encoder wrapping there would.
+    """
+    out = []
+    for g, e, f in zip(gamma_deg, offsets, scales, strict=True):
+        theta = ((g - e) % 360.0) / f
+        if theta >= 360.0:
+            theta = 0.0 if theta - 360.0 < (360.0 / f - theta) else math.nextafter(360.0, 0.0)
+        out.append(theta)
+    return tuple(out)
+
+
+def gamma_from_readings(model: KinematicModel, theta_deg: ArrayLike) -> NDArray[np.float64]:
+    """Eq. 11 itself, γ = f·θ + e, for readings (N, 5) or (5,)."""
+    e, f = joint_corrections(model)
+    t = np.asarray(theta_deg, dtype=np.float64)
+    return np.atleast_2d(t * f + e)
+
+
+def tangent_basis(axes: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Two unit vectors (N, 3) each, perpendicular to each unit axis and to each other."""
+    helper = np.where(
+        (np.abs(axes[:, 0]) < 0.9)[:, np.newaxis], np.array([1.0, 0.0, 0.0]), [0.0, 1.0, 0.0]
+    )
+    u = np.cross(axes, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(axes, u)
+    return u, v
+
+
+def _pose_of_gamma(
+    model: KinematicModel, gamma_deg: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Tip and axis for true joint angles γ (bypassing Eq. 11 by undoing it exactly)."""
+    e, f = joint_corrections(model)
+    return model.tip_and_axis((gamma_deg - e) / f)
+
+
+def _residuals(
+    model: KinematicModel,
+    gamma_deg: NDArray[np.float64],
+    points: NDArray[np.float64],
+    u: NDArray[np.float64],
+    v: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    tip, z = _pose_of_gamma(model, gamma_deg)
+    return np.concatenate(
+        (
+            tip - points,
+            _AXIS_WEIGHT_MM * np.einsum("ij,ij->i", z, u)[:, np.newaxis],
+            _AXIS_WEIGHT_MM * np.einsum("ij,ij->i", z, v)[:, np.newaxis],
+        ),
+        axis=1,
+    )
+
+
+def solve_pose(
+    model: KinematicModel,
+    points_mm: ArrayLike,
+    axes: ArrayLike,
+    seed_gamma_deg: ArrayLike,
+    *,
+    max_iter: int = 60,
+    damping: float = 1e-9,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Batched damped Newton: true joint angles γ (N, 5) putting tip and axis on target.
+
+    Returns ``(gamma_deg, error)`` where ``error`` (N,) is the final tip error
+    in mm plus the axis error (the norm of the vector difference, dimensionless),
+    so a caller can decide per row what converged. The axis's sign matters: a
+    stylus pointing the other way leaves a residual near 2.
+    """
+    p = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+    a = np.atleast_2d(np.asarray(axes, dtype=np.float64))
+    g = np.atleast_2d(np.asarray(seed_gamma_deg, dtype=np.float64)).copy()
+    n = p.shape[0]
+    a = np.broadcast_to(a, (n, 3))
+    g = np.broadcast_to(g, (n, N_JOINTS)).copy()
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    u, v = tangent_basis(a)
+    active = np.ones(n, dtype=bool)
+    h = _FD_STEP_DEG
+    for _ in range(max_iter):
+        idx = np.nonzero(active)[0]
+        if idx.size == 0:
+            break
+        gi, pi, ui, vi = g[idx], p[idx], u[idx], v[idx]
+        r = _residuals(model, gi, pi, ui, vi)
+        # Central differences, one joint at a time, all rows at once: (m, 5 res, 5 joints).
+        jac = np.empty((idx.size, N_JOINTS, N_JOINTS))
+        for k in range(N_JOINTS):
+            step = np.zeros(N_JOINTS)
+            step[k] = h
+            jac[:, :, k] = (
+                _residuals(model, gi + step, pi, ui, vi) - _residuals(model, gi - step, pi, ui, vi)
+            ) / (2 * h)
+        jt = np.transpose(jac, (0, 2, 1))
+        lhs = jt @ jac + damping * np.eye(N_JOINTS)
+        rhs = -(jt @ r[:, :, np.newaxis])
+        delta = np.linalg.solve(lhs, rhs)[:, :, 0]
+        # Limit each step so that a far seed walks instead of jumping branches.
+        big = np.max(np.abs(delta), axis=1, keepdims=True)
+        delta *= np.minimum(1.0, 10.0 / np.maximum(big, 1e-300))
+        g[idx] = gi + delta
+        done = np.max(np.abs(delta), axis=1) < 1e-11
+        active[idx[done]] = False
+    tip, z = _pose_of_gamma(model, g)
+    err = np.linalg.norm(tip - p, axis=1) + np.linalg.norm(z - a, axis=1)
+    return g, err
