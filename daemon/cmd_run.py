@@ -1,0 +1,200 @@
+"""``idcmmd run``: the measurement daemon.
+
+Settings come from the TOML file, flags override them; the function only
+resolves them and wires the parts (arm connector, Zenoh channels, service
+loop, signals). Exit status: 0 after SIGTERM/SIGINT, 2 on a configuration
+error (with one clear line on stderr); device faults never end it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import signal
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from idcmm.calibration.files import FileFormatError
+
+from .config import (
+    DEFAULT_CONFIG_PATH,
+    EMULATE_CALIBRATION,
+    ConfigError,
+    Settings,
+    add_zenoh_arguments,
+    load_settings,
+    open_session,
+    zenoh_overrides,
+)
+from .publish import Channels
+from .sdnotify import Notifier
+from .service import Calibration, Service, arm_connector, load_calibration
+
+log = logging.getLogger(__name__)
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="stream the arm, apply the calibration, publish tips over Zenoh",
+        description="The measurement daemon: publishes idcmm/<arm>/{tip,point,status,calibration}.",
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help=f"TOML settings (default {DEFAULT_CONFIG_PATH})",
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--port", metavar="URL", help="serial port or pyserial URL of the arm")
+    src.add_argument(
+        "--emulate",
+        action="store_true",
+        default=None,
+        help="serve an emulated arm (the paper's) on a pseudo-terminal in this process",
+    )
+    p.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="calibration file, 'preset:NAME', or 'arm' (the arm's own nominal EEPROM model)",
+    )
+    p.add_argument("--arm", metavar="NAME", help="the arm's name in the key expressions")
+    p.add_argument("--baud", type=int, dest="baudrate", metavar="B", help="serial baud rate")
+    p.add_argument("--seed", type=int, help="seed of the emulated arm (with --emulate)")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=run_command)
+
+
+def settings_from(args: argparse.Namespace) -> Settings:
+    """Settings for ``args``: file, then flags. Raises ConfigError."""
+    overrides: dict[str, Any] = {
+        k: v
+        for k in ("port", "emulate", "calibration", "arm", "baudrate")
+        if (v := getattr(args, k, None)) is not None
+    }
+    if overrides.get("port"):
+        overrides["emulate"] = False
+    overrides.update(zenoh_overrides(args))
+    settings, _ = load_settings(args.config, overrides)
+    return settings
+
+
+def resolve_calibration(settings: Settings) -> Calibration | None:
+    """The calibration to start with (None: taken from the arm at connection)."""
+    spec = settings.calibration
+    if spec is None:
+        if not settings.emulate:
+            raise ConfigError(
+                "no calibration: set `calibration` in idcmmd.toml or pass --calibration FILE "
+                "(or 'arm' to measure with the arm's own uncalibrated nominal model)"
+            )
+        spec = EMULATE_CALIBRATION
+    if spec == "arm":
+        return None
+    try:
+        return load_calibration(spec)
+    except FileFormatError as exc:
+        raise ConfigError(f"calibration refused: {exc}") from None
+
+
+@contextlib.contextmanager
+def emulated_arm(settings: Settings, seed: int | None) -> Iterator[str]:
+    """The paper's arm on a pseudo-terminal: nominal Table 1 in EEPROM, true Table 2 joints."""
+    from idcmm.calibration.model import load_preset
+    from idcmm.calibration.sdk import dh05_from_model
+    from idcmm.calibration.simulate import DemoArm
+    from idcmm.driver.emulator import Emulator
+    from idcmm.driver.params import DH05Block
+
+    alpha, a, d, beta = dh05_from_model(load_preset("paper-nominal"))
+    emu = Emulator(
+        DemoArm(load_preset("paper-true"), seed=seed),
+        dh05=DH05Block(tuple(alpha), tuple(a), tuple(d), beta),
+        baudrate=settings.baudrate,
+        seed=seed,
+    )
+    try:
+        path = emu.serve_pty()
+        log.info("emulated arm on %s", path)
+        yield path
+    finally:
+        emu.stop()
+
+
+@contextlib.contextmanager
+def signals_to(service: Service) -> Iterator[None]:
+    """SIGTERM/SIGINT stop the loop, SIGHUP reloads the calibration; restored afterwards."""
+    handlers = {
+        signal.SIGTERM: lambda *_: service.request_stop(),
+        signal.SIGINT: lambda *_: service.request_stop(),
+        signal.SIGHUP: lambda *_: service.request_reload(),
+    }
+    old = {sig: signal.signal(sig, h) for sig, h in handlers.items()}
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def zenoh_logs_to_stderr() -> None:
+    """Zenoh's Rust logger writes to stdout; the daemon has no use for stdout, so point
+    it at stderr, where the service's own log (and the journal) is."""
+    import zenoh
+
+    sys.stdout.flush()
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
+    zenoh.init_log_from_env_or("error")
+
+
+def serve(settings: Settings, calibration: Calibration | None, url: str) -> int:
+    notifier = Notifier()
+    session = open_session(settings.zenoh)
+    try:
+        channels = Channels(session, settings.arm)
+        try:
+            service = Service(
+                settings,
+                arm_connector(settings, url),
+                channels,
+                calibration=calibration,
+                port_label=url,
+                notifier=notifier,
+            )
+            log.info(
+                "idcmmd %s publishing on idcmm/%s/ (zenoh %s, listen %s, connect %s)",
+                settings.arm,
+                settings.arm,
+                settings.zenoh.mode,
+                settings.zenoh.listen,
+                settings.zenoh.connect,
+            )
+            with signals_to(service):
+                service.run()
+        finally:
+            channels.close()
+    finally:
+        session.close()
+        notifier.close()
+    log.info("stopped")
+    return 0
+
+
+def run_command(args: argparse.Namespace) -> int:
+    try:
+        settings = settings_from(args)
+        calibration = resolve_calibration(settings)
+        if not settings.emulate and not settings.port:
+            raise ConfigError("no arm: set `port` in idcmmd.toml, or pass --port URL or --emulate")
+        zenoh_logs_to_stderr()
+        if settings.emulate:
+            with emulated_arm(settings, args.seed) as path:
+                return serve(settings, calibration, path)
+        return serve(settings, calibration, settings.port or "")
+    except ConfigError as exc:
+        print(f"idcmmd run: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,132 @@
+"""``idcmmd watch``: the first thing to run to see the daemon work.
+
+Subscribes to ``idcmm/<arm>/tip``, ``point`` and ``status`` (every arm with
+``--arm '*'``, the default) and prints, twice a second, one line per arm: the
+latest tip, the tip rate seen here, the daemon's state; every digitised
+point gets a line of its own as it arrives. ``--points`` prints only points.
+Zenoh callbacks only store the newest message; this thread prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+from .config import (
+    DEFAULT_ENDPOINT,
+    ConfigError,
+    ZenohSettings,
+    add_zenoh_arguments,
+    open_session,
+    zenoh_settings_from,
+)
+from .messages import key
+
+REFRESH_S = 0.5
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "watch",
+        help="show live tips, points and status of running daemons",
+        description=f"Subscribe to idcmm/<arm>/... (connects to {DEFAULT_ENDPOINT} by default).",
+    )
+    p.add_argument("--arm", default="*", metavar="NAME", help="arm name, or * for all (default)")
+    p.add_argument("--points", action="store_true", help="print digitised points only")
+    p.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=watch_command)
+
+
+class _Board:
+    """Newest tip and status per arm, tip counts for the rate; filled on Zenoh's thread."""
+
+    def __init__(self) -> None:
+        self.tips: dict[str, dict[str, Any]] = {}
+        self.counts: dict[str, int] = {}
+        self.status: dict[str, dict[str, Any]] = {}
+        self.points: queue.SimpleQueue[tuple[str, dict[str, Any]]] = queue.SimpleQueue()
+
+    def on_sample(self, sample: Any) -> None:
+        parts = str(sample.key_expr).split("/")
+        if len(parts) != 3:
+            return
+        _, arm, leaf = parts
+        try:
+            msg = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        if leaf == "tip":
+            self.tips[arm] = msg
+            self.counts[arm] = self.counts.get(arm, 0) + 1
+        elif leaf == "status":
+            self.status[arm] = msg
+        elif leaf == "point":
+            self.points.put((arm, msg))
+
+
+def _fmt3(v: Any) -> str:
+    return "(" + ", ".join(f"{x:9.3f}" for x in v) + ")" if v else "(no data)"
+
+
+def watch_command(args: argparse.Namespace) -> int:
+    try:
+        defaults = ZenohSettings(mode="peer", listen=[], connect=[DEFAULT_ENDPOINT])
+        settings = zenoh_settings_from(args, defaults)
+        session = open_session(settings)
+    except ConfigError as exc:
+        print(f"idcmmd watch: {exc}", file=sys.stderr)
+        return 2
+    board = _Board()
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    leaves = ("point",) if args.points else ("tip", "point", "status")
+    subs = []
+    try:
+        subs = [session.declare_subscriber(key(args.arm, leaf), board.on_sample) for leaf in leaves]
+        if not args.points:
+            for reply in session.get(key(args.arm, "status"), timeout=2.0):
+                if reply.ok is not None:
+                    board.on_sample(reply.ok)
+        print(f"watching {key(args.arm, '*')} via {', '.join(settings.connect)}", flush=True)
+        deadline = time.monotonic() + args.seconds if args.seconds else None
+        last_counts: dict[str, int] = {}
+        last_t = time.monotonic()
+        while not stop.wait(REFRESH_S):
+            now = time.monotonic()
+            while not board.points.empty():
+                arm, p = board.points.get()
+                print(
+                    f"{arm} POINT #{p['seq']} {p['pedal']:5s} {_fmt3(p['tip_mm'])} mm "
+                    f"± {_fmt3(p['std_mm'])} n={p['n']}",
+                    flush=True,
+                )
+            if not args.points:
+                for arm in sorted(set(board.tips) | set(board.status)):
+                    n = board.counts.get(arm, 0)
+                    rate = (n - last_counts.get(arm, 0)) / (now - last_t)
+                    last_counts[arm] = n
+                    st = board.status.get(arm, {})
+                    tip = board.tips.get(arm, {})
+                    cal = (st.get("calibration") or {}).get("digest", tip.get("calibration", "?"))
+                    print(
+                        f"{arm} {st.get('state', '?'):12s} tip {_fmt3(tip.get('tip_mm'))} mm "
+                        f"{rate:6.1f} Hz  points {st.get('points', 0)}  cal {cal}",
+                        flush=True,
+                    )
+            last_t = now
+            if deadline is not None and now >= deadline:
+                break
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        for s, h in old.items():
+            signal.signal(s, h)
+        session.close()
+    return 0
