@@ -2,8 +2,10 @@
 
 Settings come from the TOML file, flags override them; the function only
 resolves them and wires the parts (arm connector, Zenoh channels, service
-loop, signals). Exit status: 0 after SIGTERM/SIGINT, 2 on a configuration
-error (with one clear line on stderr); device faults never end it.
+loop, signals). The parts are imported when the command runs, not when the
+parser is built, so ``idcmmd --help`` stays fast. Exit status: 0 after
+SIGTERM/SIGINT, 2 on a configuration error (with one clear line on stderr);
+device faults never end it.
 """
 
 from __future__ import annotations
@@ -16,9 +18,7 @@ import signal
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
-
-from idcmm.calibration.files import FileFormatError
+from typing import TYPE_CHECKING, Any
 
 from .config import (
     DEFAULT_CONFIG_PATH,
@@ -30,9 +30,9 @@ from .config import (
     open_session,
     zenoh_overrides,
 )
-from .publish import Channels
-from .sdnotify import Notifier
-from .service import Calibration, Service, arm_connector, load_calibration
+
+if TYPE_CHECKING:
+    from .service import Calibration, Service
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +95,10 @@ def resolve_calibration(settings: Settings) -> Calibration | None:
         spec = EMULATE_CALIBRATION
     if spec == "arm":
         return None
+    from idcmm.calibration.files import FileFormatError
+
+    from .service import load_calibration
+
     try:
         return load_calibration(spec)
     except FileFormatError as exc:
@@ -152,6 +156,10 @@ def zenoh_logs_to_stderr() -> None:
 
 
 def serve(settings: Settings, calibration: Calibration | None, url: str) -> int:
+    from .publish import Channels
+    from .sdnotify import Notifier
+    from .service import Service, arm_connector
+
     notifier = Notifier()
     session = open_session(settings.zenoh)
     try:

@@ -1,0 +1,38 @@
+"""``idcmmd router``: clients behind it reach each other; it stops cleanly on SIGTERM."""
+
+from __future__ import annotations
+
+import time
+
+from daemon_helpers import endpoint, free_port, idcmmd, session, wait_for
+
+
+def test_router_forwards_between_clients_and_stops_on_sigterm():
+    port = free_port()
+    proc = idcmmd("router", "--listen", endpoint(port))
+    try:
+        proc.wait_stderr(endpoint(port))
+        got: list[bytes] = []
+        with (
+            session(connect=[endpoint(port)], mode="client") as a,
+            session(connect=[endpoint(port)], mode="client") as b,
+        ):
+            sub = b.declare_subscriber("idcmm/test/**", lambda s: got.append(s.payload.to_bytes()))
+            pub = a.declare_publisher("idcmm/test/x")
+            wait_for(lambda: pub.matching_status, what="the subscriber to be seen via the router")
+            for i in range(10):
+                pub.put(b"%d" % i)
+            wait_for(lambda: len(got) == 10, what="ten samples through the router")
+            assert got == [b"%d" % i for i in range(10)]
+            sub.undeclare()
+    finally:
+        t0 = time.monotonic()
+        rc = proc.stop()
+    assert rc == 0, proc.stderr
+    assert time.monotonic() - t0 < 2.0
+
+
+def test_router_refuses_a_bad_endpoint():
+    proc = idcmmd("router", "--listen", "tcp/not-an-address")
+    assert proc.wait() == 2
+    assert "idcmmd router:" in proc.stderr and "Traceback" not in proc.stderr
