@@ -183,3 +183,106 @@ def solve_pose(
     tip, z = _pose_of_gamma(model, g)
     err = np.linalg.norm(tip - p, axis=1) + np.linalg.norm(z - a, axis=1)
     return g, err
+
+
+def wrap180(x: ArrayLike) -> NDArray[np.float64]:
+    """Angles (deg) wrapped into [-180, 180)."""
+    return (np.asarray(x, dtype=np.float64) + 180.0) % 360.0 - 180.0
+
+
+def seed_pose(
+    model: KinematicModel,
+    points_mm: ArrayLike,
+    axes: ArrayLike,
+    *,
+    wrist_flipped: ArrayLike | bool = False,
+) -> NDArray[np.float64]:
+    """A starting γ (N, 5) for :func:`solve_pose` on the elbow-up branch.
+
+    Treats the arm as planar (joint 1 turns a plane holding the upper arm
+    ``a2`` and the forearm ``d4``; the small offsets are left to Newton): the
+    wrist centre lies a stylus length behind the tip, the shoulder–elbow–wrist
+    triangle gives γ2 and γ3 with the elbow above the shoulder–wrist line, and
+    γ5 bends the stylus from the forearm onto the wanted axis. The wrist is
+    flipped by turning joint 4 half a turn and bending joint 5 the other way.
+    """
+    p = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+    a = np.broadcast_to(np.atleast_2d(np.asarray(axes, dtype=np.float64)), p.shape)
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    flip = np.broadcast_to(np.asarray(wrist_flipped, dtype=bool), (p.shape[0],))
+    j = model.joints
+    stylus = float(np.hypot(model.tip_mm[2] + j[4].d_mm, j[4].a_mm))
+    wrist = p - stylus * a
+    g1 = np.arctan2(wrist[:, 1], wrist[:, 0])
+    r = np.hypot(wrist[:, 0], wrist[:, 1]) - j[0].a_mm
+    z = wrist[:, 2] - j[0].d_mm
+    l1 = j[1].a_mm
+    l2 = float(np.hypot(j[3].d_mm, j[2].a_mm))
+    dist = np.hypot(r, z)
+    cos_b = np.clip((l1**2 + dist**2 - l2**2) / (2 * l1 * np.maximum(dist, 1e-9)), -1.0, 1.0)
+    g2 = np.arctan2(z, r) + np.arccos(cos_b)
+    psi = np.arctan2(z - l1 * np.sin(g2), r - l1 * np.cos(g2))  # forearm direction in the plane
+    g3 = psi - g2 + np.pi / 2
+    radial = a[:, 0] * np.cos(g1) + a[:, 1] * np.sin(g1)
+    sigma = np.arctan2(a[:, 2], radial)  # wanted stylus direction in the plane
+    g5 = wrap180(np.rad2deg(sigma - psi) - 180.0)
+    g4 = np.where(flip, 180.0, 0.0)
+    g5 = np.where(flip, -g5, g5)
+    return np.stack((np.rad2deg(g1), np.rad2deg(g2), np.rad2deg(g3), g4, g5), axis=1)
+
+
+def wrap_clearance(model: KinematicModel, gamma_deg: ArrayLike) -> NDArray[np.float64]:
+    """How far (deg) each pose's readings θ stay from the wrap at 0/360, (N,); < 0 in a gap.
+
+    Noise that carries a reading across the wrap changes its γ by 360·(f − 1),
+    a gross error no real arm makes inside its range, so the simulator plans
+    poses whose readings keep clear of it.
+    """
+    g = np.atleast_2d(np.asarray(gamma_deg, dtype=np.float64))
+    e, f = joint_corrections(model)
+    theta = np.mod(g - e, 360.0) / f
+    return np.min(np.minimum(theta, 360.0 - theta), axis=1)
+
+
+def branch_of(gamma_deg: ArrayLike) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """(elbow up, wrist flipped) of true joint angles γ (N, 5).
+
+    Elbow up: the forearm turns down from the upper arm, |γ3| < 90° (wrapped).
+    Wrist flipped: joint 4 turned over, |γ4| > 90° (wrapped); unflipped it is near 0.
+    """
+    g = np.atleast_2d(np.asarray(gamma_deg, dtype=np.float64))
+    return np.abs(wrap180(g[:, 2])) < 90.0, np.abs(wrap180(g[:, 3])) > 90.0
+
+
+def solve_branch(
+    model: KinematicModel,
+    points: NDArray[np.float64],
+    axes: NDArray[np.float64],
+    flipped: NDArray[np.bool_],
+    seed_gamma_deg: ArrayLike | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], list[str]]:
+    """IK from the geometric seed (or ``seed_gamma_deg``) plus its checks, for N targets.
+
+    Returns ``(gamma, ok, reasons)``: γ (N, 5) wrapped to [-180, 180), whether
+    each row converged (:data:`IK_TOLERANCE`) with the elbow up and the wanted
+    wrist posture, and a short reason for each row that did not.
+    """
+    seed = (
+        seed_pose(model, points, axes, wrist_flipped=flipped)
+        if seed_gamma_deg is None
+        else np.broadcast_to(
+            np.atleast_2d(np.asarray(seed_gamma_deg, float)), (points.shape[0], N_JOINTS)
+        )
+    )
+    gamma, err = solve_pose(model, points, axes, seed)
+    gamma = wrap180(gamma)
+    elbow_up, wrist = branch_of(gamma)
+    converged = err < IK_TOLERANCE
+    ok = converged & elbow_up & (wrist == flipped)
+    reasons = [
+        ""
+        if o
+        else ("no convergence" if not c else "elbow down" if not e else "other wrist branch")
+        for o, c, e in zip(ok, converged, elbow_up, strict=True)
+    ]
+    return gamma, ok, reasons
