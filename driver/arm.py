@@ -1,0 +1,673 @@
+"""The arm session: sign-on, identity, parameters, single samples and streaming.
+
+:class:`Arm` sits on the sans-I/O codec (:mod:`.protocol`) and one serial
+transport (:mod:`.transport`); it owns every clock and every timeout. The
+sequence follows the facts sheet (``shared/protocol/HCI.md`` §1–4):
+
+1. sign-on: ``C5 IMMC`` repeated every 15 ms until the echo (3 s at most),
+   flush, ``BEGIN``, product id checked against ``MSCR``;
+2. identity strings, GET_MAXES (counts per revolution), GET_PARAMS (DH0.5)
+   and, when the comment says "Beta", GET_EXT_PARAMS;
+3. samples (``0x23``: timer and six encoder fields) or REPORT_MOTION streams.
+
+Faults come out typed (:mod:`.errors`). When a request goes unanswered the
+driver probes once: a device that answers ``IMMC`` again has been power-cycled
+(:class:`ArmResetError`), one that stays silent has stopped answering
+(:class:`ArmTimeoutError`). :meth:`Arm.reconnect` closes, reopens with backoff
+and resumes a stream that was running.
+
+Lifetime after python-can: a context manager, :meth:`Arm.close` idempotent,
+``__del__`` warns about an arm that was opened and never closed. One thread
+owns an ``Arm``; it is not thread-safe.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+import warnings
+from collections import deque
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+from . import protocol as P
+from .errors import (
+    ArmConnectionError,
+    ArmError,
+    ArmProtocolError,
+    ArmResetError,
+    ArmTimeoutError,
+    SignOnError,
+)
+from .events import (
+    Echo,
+    Event,
+    ExtParams,
+    MarkerEcho,
+    Maxes,
+    MotionStarted,
+    ParamBlock,
+    ProductId,
+    ReplyError,
+    SignOnEcho,
+    StandardPacket,
+    StringReply,
+)
+from .params import DH05_BLOCK_SIZE, DH05Block
+from .transport import SerialTransport
+
+log = logging.getLogger(__name__)
+
+PRODUCT_ID = "MSCR"
+DH05_FORMAT = "Format DH0.5"
+SIGNON_PAUSE = 0.015
+END_PAUSE = 0.015
+SIGNON_TIMEOUT = 3.0
+#: How long a reset probe keeps trying to sign on before calling the device dead.
+PROBE_TIMEOUT = 0.4
+#: The sample command: timer and six encoder fields (a 5-DOF arm reports six).
+SAMPLE_COMMAND = 0x23
+STREAM_COMMAND_TIMER = 0x23
+STREAM_COMMAND = 0x03
+#: Identity strings, in the order they are asked for.
+IDENTITY_COMMANDS = (
+    ("product_name", P.GET_PROD_NAME),
+    ("product_id", P.GET_PROD_ID),
+    ("model_name", P.GET_MODEL_NAME),
+    ("serial", P.GET_SERNUM),
+    ("comment", P.GET_COMMENT),
+    ("param_format", P.GET_PRM_FORMAT),
+    ("version", P.GET_VERSION),
+)
+
+
+@dataclass(frozen=True, slots=True)
+class JointReading:
+    """One decoded packet: what the encoders said and when it arrived."""
+
+    seq: int  # host-side sequence number, +1 per decoded packet
+    t: float  # time.monotonic() when the packet's last byte was read
+    t_device: int | None  # 14-bit device timer ticks when requested, else None
+    counts: tuple[int, ...]  # raw encoder counts as received (6 fields on a 5-DOF arm)
+    joint_deg: tuple[float, float, float, float, float]  # (count & max)·360/cpr
+    buttons: int  # bit 0 right/single pedal, bit 1 left pedal
+
+
+@dataclass(frozen=True, slots=True)
+class ButtonEvent:
+    """A pedal pressed or released, emitted before the reading that carried it."""
+
+    seq: int
+    t: float
+    button: int  # bit index (0 = right/single pedal, 1 = left)
+    pressed: bool
+    buttons: int  # the new full bitmask
+
+
+@dataclass(frozen=True)
+class ArmInfo:
+    """Everything sign-on and the info queries learned about the arm."""
+
+    product_id: str
+    product_name: str
+    model_name: str
+    serial: str
+    comment: str
+    param_format: str
+    version: str
+    counts_per_rev: tuple[int, ...]
+    supported_buttons: int
+    dh05: DH05Block | None
+
+    def identity(self) -> dict[str, str]:
+        """The identity strings, e.g. for a calibration file's ``arm`` section."""
+        return {"product": self.product_name, "model": self.model_name, "serial": self.serial}
+
+
+@dataclass(slots=True)
+class ArmStats:
+    """Counters since the ``Arm`` was made (they survive reconnects)."""
+
+    packets: int = 0
+    decode_errors: int = 0
+    bytes_in: int = 0
+    reconnects: int = 0
+
+
+class Arm:
+    """A MicroScribe-style arm on a serial line named by URL.
+
+    ``timeout`` bounds every reply; sign-on has its own bound
+    (``signon_timeout``, 3 s as in the SDK).
+    """
+
+    _is_shutdown = True  # flips in open(); __del__ looks at it
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        baudrate: int = 115200,
+        timeout: float = 1.0,
+        signon_timeout: float = SIGNON_TIMEOUT,
+    ) -> None:
+        if baudrate not in P.AUTOBAUD_RATES:
+            raise ValueError(f"baudrate must be one of {P.AUTOBAUD_RATES}, got {baudrate}")
+        if timeout <= 0 or signon_timeout <= 0:
+            raise ValueError("timeout and signon_timeout must be positive")
+        self.url = url
+        self.baudrate = baudrate
+        self.timeout = timeout
+        self.signon_timeout = signon_timeout
+        self.info: ArmInfo | None = None
+        self.stats = ArmStats()
+        self._transport: SerialTransport | None = None
+        self._conn = P.HostConnection()
+        self._errors_before = 0  # decode errors of earlier connections
+        self._pending: deque[JointReading | ButtonEvent] = deque()
+        self._stream: dict[str, Any] | None = None
+        self._stream_fixed_rate = True
+        self._last_packet = 0.0
+        self._rx_time = 0.0
+        self._buttons = 0
+        self._seq = 0
+        self._marker = 0
+        self._angle = ((0, 0.0),) * 5
+
+    # ------------------------------------------------------------------ lifetime
+    def __enter__(self) -> Arm:
+        if self._transport is None:
+            self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if not self._is_shutdown:
+            warnings.warn(f"{self!r} was not properly closed", ResourceWarning, stacklevel=1)
+            self.close()
+
+    def __repr__(self) -> str:
+        return f"Arm({self.url!r}, baudrate={self.baudrate})"
+
+    @property
+    def streaming(self) -> bool:
+        return self._stream is not None
+
+    def open(self) -> ArmInfo:
+        """Open the port, sign on and read the arm's identity and parameters."""
+        if self._transport is not None:
+            raise ArmError(f"{self!r} is already open")
+        self._is_shutdown = False
+        try:
+            return self._open_session()
+        except BaseException:
+            self._close_port()
+            self._is_shutdown = True
+            raise
+
+    def _open_session(self) -> ArmInfo:
+        self._errors_before += self._conn.decode_errors
+        self._conn = P.HostConnection()
+        self._transport = SerialTransport(self.url, baudrate=self.baudrate)
+        self._transport.open()
+        self._signon()
+        info = self._read_info()
+        if self.info is not None and info.serial != self.info.serial:
+            log.warning("%s: serial changed from %s to %s", self.url, self.info.serial, info.serial)
+        self.info = info
+        cpr = info.counts_per_rev
+        self._angle = tuple(
+            (cpr[i] - 1, 360.0 / cpr[i]) if i < len(cpr) and cpr[i] else (0, 0.0) for i in range(5)
+        )
+        log.info(
+            "%s: %s %s serial %s (%s), counts/rev %s",
+            self.url,
+            info.product_name,
+            info.model_name,
+            info.serial,
+            info.version,
+            list(cpr),
+        )
+        return info
+
+    def close(self) -> None:
+        """Stop streaming, END_SESSION, close the port; idempotent, never raises."""
+        if self._transport is not None and self._transport.is_open:
+            try:
+                self._transport.write(self._conn.send(P.command_request(P.END_SESSION)))
+                time.sleep(END_PAUSE)
+            except ArmError as exc:
+                log.debug("%s: END_SESSION not sent: %s", self.url, exc)
+        self._close_port()
+        self._stream = None
+        self._is_shutdown = True
+
+    def _close_port(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        self._pending.clear()
+
+    def reconnect(
+        self, *, max_wait: float | None = None, backoff: tuple[float, float] = (0.1, 2.0)
+    ) -> ArmInfo:
+        """Close, reopen and sign on again, with exponential backoff; resume a stream.
+
+        Retries until a session opens or ``max_wait`` seconds pass (``None``:
+        forever), then re-raises the last error.
+        """
+        stream = self._stream
+        if self._transport is not None and self._transport.is_open:
+            with contextlib.suppress(ArmError):
+                self._transport.write(self._conn.send(P.command_request(P.END_SESSION)))
+        self._close_port()
+        self._stream = None
+        self._is_shutdown = False
+        deadline = None if max_wait is None else time.monotonic() + max_wait
+        delay = backoff[0]
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                info = self._open_session()
+                break
+            except ArmError as exc:
+                self._close_port()
+                now = time.monotonic()
+                if deadline is not None and now + delay > deadline:
+                    raise
+                log.warning("%s: reconnect attempt %d failed: %s", self.url, attempt, exc)
+                time.sleep(delay)
+                delay = min(delay * 2.0, backoff[1])
+        self.stats.reconnects += 1
+        if stream is not None:
+            self.start_stream(**stream)
+        return info
+
+    # ------------------------------------------------------------------ sign-on
+    def _signon(self) -> None:
+        tr, conn = self._require(), self._conn
+        conn.start_signon()
+        tr.flush_input()
+        start = time.monotonic()
+        deadline = start + self.signon_timeout
+        attempts = 0
+        seen = bytearray()
+        while True:
+            tr.write(conn.send(P.signon_request()))
+            attempts += 1
+            end = time.monotonic() + SIGNON_PAUSE
+            found = False
+            while not found:
+                data = tr.read(max(0.0, end - time.monotonic()))
+                if data:
+                    self.stats.bytes_in += len(data)
+                    seen += data[: max(0, 64 - len(seen))]
+                    conn.receive_data(data)
+                    found = isinstance(conn.next_event(), SignOnEcho)
+                if time.monotonic() >= end:
+                    break
+            if found:
+                break
+            if time.monotonic() >= deadline:
+                got = seen.hex(" ") if seen else "nothing"
+                raise SignOnError(
+                    f"{self.url}: no IMMC echo at {self.baudrate} baud after {attempts} "
+                    f"attempts in {self.signon_timeout:.1f} s; expected 49 4d 4d 43, received {got}"
+                )
+        log.debug("%s: IMMC echo after %d attempts", self.url, attempts)
+        time.sleep(SIGNON_PAUSE)
+        tr.flush_input()
+        conn.clear()
+        tr.write(conn.send(P.begin_request()))
+        try:
+            ev = self._await((ProductId,), "the product id after BEGIN", probe=False)
+        except ArmTimeoutError as exc:
+            raise SignOnError(
+                f"{self.url}: no product id within {self.timeout} s after BEGIN; "
+                f"expected {PRODUCT_ID!r} and a NUL"
+            ) from exc
+        except ArmProtocolError as exc:
+            raise SignOnError(f"{self.url}: {exc}; expected {PRODUCT_ID!r}") from exc
+        assert isinstance(ev, ProductId)
+        if ev.text != PRODUCT_ID:
+            raise SignOnError(
+                f"{self.url}: expected product id {PRODUCT_ID!r}, got {ev.text!r} "
+                "(another Immersion product?)"
+            )
+
+    def _read_info(self) -> ArmInfo:
+        strings: dict[str, str] = {}
+        for name, cmd in IDENTITY_COMMANDS:
+            ev = self._request(P.command_request(cmd), StringReply, f"the reply to 0x{cmd:02X}")
+            strings[name] = ev.text
+        maxes = self._request(P.command_request(P.GET_MAXES), Maxes, "the GET_MAXES reply")
+        cpr = tuple(m + 1 if m else 0 for m in maxes.encoder_max)
+        dh05 = None
+        if strings["param_format"] == DH05_FORMAT:
+            block = self._request(P.command_request(P.GET_PARAMS), ParamBlock, "GET_PARAMS")
+            if len(block.data) != DH05_BLOCK_SIZE:
+                raise ArmProtocolError(
+                    f"{self.url}: GET_PARAMS returned {len(block.data)} bytes; "
+                    f"{DH05_FORMAT!r} has {DH05_BLOCK_SIZE}"
+                )
+            beta = None
+            if "Beta" in strings["comment"]:
+                ext = self._request(
+                    P.command_request(P.GET_EXT_PARAMS), ExtParams, "GET_EXT_PARAMS"
+                )
+                if len(ext.data) != 2:
+                    raise ArmProtocolError(
+                        f"{self.url}: GET_EXT_PARAMS returned {len(ext.data)} bytes, expected 2"
+                    )
+                beta = ext.data
+            dh05 = DH05Block.from_bytes(block.data, beta)
+        else:
+            log.warning(
+                "%s: parameter format %r is not %r; no DH parameters read",
+                self.url,
+                strings["param_format"],
+                DH05_FORMAT,
+            )
+        return ArmInfo(
+            counts_per_rev=cpr, supported_buttons=maxes.buttons_mask, dh05=dh05, **strings
+        )
+
+    # ------------------------------------------------------------------ requests
+    def _require(self) -> SerialTransport:
+        if self._transport is None:
+            raise ArmConnectionError(f"{self!r} is not open")
+        return self._transport
+
+    def _feed(self, max_wait: float) -> bool:
+        """Read once (up to ``max_wait`` s) into the codec; True if bytes arrived."""
+        data = self._require().read(max_wait)
+        if not data:
+            return False
+        self._rx_time = time.monotonic()
+        self.stats.bytes_in += len(data)
+        self._conn.receive_data(data)
+        self.stats.decode_errors = self._errors_before + self._conn.decode_errors
+        return True
+
+    def _sync_errors(self) -> None:
+        self.stats.decode_errors = self._errors_before + self._conn.decode_errors
+
+    def _await(self, kinds: tuple[type[Event], ...], what: str, *, probe: bool = True) -> Event:
+        """The next event of one of ``kinds``; stray packets are dropped, errors raised."""
+        conn = self._conn
+        deadline = time.monotonic() + self.timeout
+        while True:
+            ev = conn.next_event()
+            if ev is P.NEED_DATA:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    conn.abandon()
+                    self._sync_errors()
+                    raise self._silence_error(what, probe)
+                self._feed(left)
+                continue
+            if isinstance(ev, kinds):
+                self._sync_errors()
+                return ev
+            if isinstance(ev, ReplyError):
+                self._sync_errors()
+                raise ArmProtocolError(
+                    f"{self.url}: {what} is malformed: {ev.reason} (bytes {ev.data.hex(' ')})"
+                )
+            if isinstance(ev, StandardPacket):
+                self._note_buttons(ev.buttons)
+
+    def _request(self, data: bytes, kind: type[Any], what: str) -> Any:
+        self._require().write(self._conn.send(data))
+        return self._await((kind,), what)
+
+    def _silence_error(self, what: str, probe: bool) -> ArmError:
+        """Why the device did not answer: power-cycled, or just silent."""
+        msg = f"{self.url}: no {what} within {self.timeout} s"
+        if probe:
+            try:
+                if self._in_signon_state():
+                    return ArmResetError(
+                        f"{msg}; the device answers IMMC again: it was reset (power-cycled)"
+                    )
+            except ArmConnectionError as exc:
+                return exc
+        return ArmTimeoutError(f"{msg}; the device stopped answering")
+
+    def _in_signon_state(self) -> bool:
+        """Probe after a silence: does the device answer GET_PROD_ID, or a sign-on?"""
+        tr, conn = self._require(), self._conn
+        self._stream = None
+        tr.write(conn.send(P.command_request(P.GET_PROD_ID)))
+        end = time.monotonic() + min(self.timeout, PROBE_TIMEOUT)
+        while time.monotonic() < end:
+            ev = conn.next_event()
+            if isinstance(ev, StringReply):
+                return False
+            if ev is P.NEED_DATA:
+                self._feed(end - time.monotonic())
+        conn.start_signon()
+        end = time.monotonic() + PROBE_TIMEOUT
+        while time.monotonic() < end:
+            tr.write(conn.send(P.signon_request()))
+            stop = time.monotonic() + SIGNON_PAUSE
+            while time.monotonic() < stop:
+                if self._feed(stop - time.monotonic()) and isinstance(
+                    conn.next_event(), SignOnEcho
+                ):
+                    return True
+        return False
+
+    # ------------------------------------------------------------------ commands
+    def home(self) -> None:
+        """HOME_POS: reload the home counts. Only while the arm sits in its home pose."""
+        self._not_streaming("home()")
+        self._request(P.command_request(P.HOME_POS), Echo, "the HOME_POS echo")
+
+    def change_baud(self, baudrate: int) -> None:
+        """SET_BAUD: the device echoes at the old rate, then both ends switch."""
+        self._not_streaming("change_baud()")
+        request = P.set_baud_request(baudrate)
+        self._request(request, Echo, "the SET_BAUD echo")
+        time.sleep(END_PAUSE)
+        self._require().set_baudrate(baudrate)
+        self.baudrate = baudrate
+
+    def insert_marker(self, marker: int) -> None:
+        """INSERT_MARKER: a round trip that proves the line is alive (ends a stream)."""
+        self._stream = None
+        self._request(P.insert_marker_request(marker), MarkerEcho, f"the echo of marker {marker}")
+
+    def _not_streaming(self, what: str) -> None:
+        if self._stream is not None:
+            raise ArmError(f"{what} while streaming; call stop_stream() first")
+
+    def read(self, timeout: float | None = None) -> JointReading:
+        """One sample (timer and six encoder fields)."""
+        self._not_streaming("read()")
+        tr, conn = self._require(), self._conn
+        tr.write(conn.send(P.command_request(SAMPLE_COMMAND)))
+        header = SAMPLE_COMMAND | P.PACKET_MARKER
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while True:
+            ev = conn.next_event()
+            if ev is P.NEED_DATA:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    conn.abandon()
+                    self._sync_errors()
+                    raise self._silence_error("sample packet", True)
+                self._feed(left)
+                continue
+            if isinstance(ev, StandardPacket) and ev.command == header:
+                self._sync_errors()
+                reading = self._reading(ev)
+                self._note_buttons(ev.buttons)
+                return reading
+
+    # ----------------------------------------------------------------- streaming
+    def start_stream(
+        self,
+        *,
+        delay_ms: int = 0,
+        timer: bool = True,
+        min_change_counts: int = 0,
+        button_mask: int = 0x03,
+    ) -> None:
+        """REPORT_MOTION: packets at a fixed rate, or on change.
+
+        With ``min_change_counts`` 0 the device streams at a fixed rate (one
+        packet per ``delay_ms``, or as fast as the line allows when 0) and the
+        button mask is not sent, because any non-zero trigger byte turns
+        fixed-rate mode off; every packet carries the buttons anyway. With
+        ``min_change_counts`` > 0 a packet follows a change of that many counts
+        on any of the five joints, or a click of a button in ``button_mask``.
+        """
+        if not 0 <= min_change_counts <= 0xFFFF:
+            raise ValueError(f"min_change_counts must be 0…65535, got {min_change_counts}")
+        if self._stream is not None:
+            self.stop_stream()
+        command = STREAM_COMMAND_TIMER if timer else STREAM_COMMAND
+        fixed = min_change_counts == 0
+        request = P.report_motion_request(
+            delay=delay_ms,
+            command=command,
+            button_mask=0 if fixed else button_mask,
+            encoder_thresholds=(min_change_counts,) * 5 + (0,),
+        )
+        self._request(request, MotionStarted, "the REPORT_MOTION echo")
+        self._stream = {
+            "delay_ms": delay_ms,
+            "timer": timer,
+            "min_change_counts": min_change_counts,
+            "button_mask": button_mask,
+        }
+        self._stream_fixed_rate = fixed
+        self._last_packet = time.monotonic()
+
+    def stop_stream(self) -> None:
+        """Cancel streaming the SDK's way (a 0x00 request) and drop packets in flight."""
+        if self._stream is None:
+            return
+        self._stream = None
+        self._pending.clear()
+        tr, conn = self._require(), self._conn
+        tr.write(conn.send(P.command_request(0x00)))
+        deadline = time.monotonic() + self.timeout
+        while True:
+            ev = conn.next_event()
+            if ev is P.NEED_DATA:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    conn.abandon()
+                    self._sync_errors()
+                    raise self._silence_error("reply to the stream cancel (0x00)", True)
+                self._feed(left)
+            elif isinstance(ev, StandardPacket) and ev.command == P.PACKET_MARKER:
+                self._sync_errors()
+                return
+
+    def next_event(self, timeout: float | None) -> JointReading | ButtonEvent | None:
+        """The next reading or pedal event of the stream; ``None`` after ``timeout`` s.
+
+        A fixed-rate stream that stays silent for the arm's ``timeout`` raises
+        (:class:`ArmTimeoutError` or :class:`ArmResetError`); a change-triggered
+        stream is silent by design, so after twice that the driver checks the
+        line with a marker round trip and restarts the stream.
+        """
+        pending = self._pending
+        if pending:
+            return pending.popleft()
+        if self._stream is None:
+            raise ArmError("next_event() without start_stream()")
+        conn = self._conn
+        header = (
+            STREAM_COMMAND_TIMER if self._stream["timer"] else STREAM_COMMAND
+        ) | P.PACKET_MARKER
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            ev = conn.next_event()
+            if ev is P.NEED_DATA:
+                now = time.monotonic()
+                silent = now - self._last_packet
+                limit = self.timeout if self._stream_fixed_rate else 2.0 * self.timeout
+                if silent > limit:
+                    self._stream_silent()
+                    continue
+                wait = limit - silent
+                if deadline is not None:
+                    left = deadline - now
+                    if left <= 0:
+                        self._sync_errors()
+                        return None
+                    wait = min(wait, left)
+                self._feed(wait)
+                continue
+            if type(ev) is StandardPacket and ev.command == header:
+                self._last_packet = self._rx_time
+                reading = self._reading(ev)
+                if ev.buttons != self._buttons:
+                    events = self._button_events(reading)
+                    pending.extend(events[1:])
+                    pending.append(reading)
+                    return events[0]
+                return reading
+
+    def _stream_silent(self) -> None:
+        if self._stream_fixed_rate:
+            self._sync_errors()
+            raise self._silence_error("stream packet", True)
+        stream = self._stream
+        assert stream is not None
+        self._marker = (self._marker + 1) & 0x7F
+        self.insert_marker(self._marker)  # raises when the device is gone
+        self.start_stream(**stream)
+
+    # ------------------------------------------------------------------ readings
+    def _reading(self, ev: StandardPacket) -> JointReading:
+        self._seq += 1
+        self.stats.packets += 1
+        c = ev.encoders
+        (m0, s0), (m1, s1), (m2, s2), (m3, s3), (m4, s4) = self._angle
+        if len(c) < 5:
+            raise ArmProtocolError(f"{self.url}: packet has {len(c)} encoder fields, expected 6")
+        return JointReading(
+            self._seq,
+            self._rx_time,
+            ev.timer,
+            c,
+            (
+                (c[0] & m0) * s0,
+                (c[1] & m1) * s1,
+                (c[2] & m2) * s2,
+                (c[3] & m3) * s3,
+                (c[4] & m4) * s4,
+            ),
+            ev.buttons,
+        )
+
+    def _button_events(self, reading: JointReading) -> list[ButtonEvent]:
+        old, new = self._buttons, reading.buttons
+        self._buttons = new
+        changed = old ^ new
+        return [
+            ButtonEvent(reading.seq, reading.t, bit, bool(new >> bit & 1), new)
+            for bit in range(7)
+            if changed >> bit & 1
+        ]
+
+    def _note_buttons(self, buttons: int) -> None:
+        self._buttons = buttons
+
+
+__all__ = ["Arm", "ArmInfo", "ArmStats", "ButtonEvent", "JointReading"]
