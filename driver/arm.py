@@ -447,7 +447,6 @@ class Arm:
     def _in_signon_state(self) -> bool:
         """Probe after a silence: does the device answer GET_PROD_ID, or a sign-on?"""
         tr, conn = self._require(), self._conn
-        self._stream = None
         tr.write(conn.send(P.command_request(P.GET_PROD_ID)))
         end = time.monotonic() + min(self.timeout, PROBE_TIMEOUT)
         while time.monotonic() < end:
