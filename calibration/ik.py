@@ -5,8 +5,8 @@ is and which way the stylus points, find the true joint angles γ (IK), and
 given γ, find the sensor readings θ a real arm would report (the inverse of
 Eq. 11, γ = f·θ + e, with θ in [0, 360) as an encoder count gives it).
 
-The IK is a batched damped Newton iteration (Levenberg–Marquardt with a
-fixed small damping) on five residuals: the tip error (3) and the stylus
+The IK is a batched Levenberg–Marquardt iteration (per-row adaptive
+damping) on five residuals: the tip error (3) and the stylus
 axis's deviation from the wanted axis in a tangent basis of the wanted axis
 (2). Its Jacobian is central finite differences of the vectorised model, so
 one iteration for N targets is eleven model calls on (N, 5) arrays and never a
@@ -136,26 +136,31 @@ def solve_pose(
     axes: ArrayLike,
     seed_gamma_deg: ArrayLike,
     *,
-    max_iter: int = 60,
-    damping: float = 1e-9,
+    max_iter: int = 100,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Batched damped Newton: true joint angles γ (N, 5) putting tip and axis on target.
+    """Batched Levenberg–Marquardt: true joint angles γ (N, 5) putting tip and axis on target.
 
-    Returns ``(gamma_deg, error)`` where ``error`` (N,) is the final tip error
-    in mm plus the axis error (the norm of the vector difference, dimensionless),
-    so a caller can decide per row what converged. The axis's sign matters: a
+    Every row keeps its own damping: a step that lowers the row's residual is
+    taken and the damping shrinks towards a plain Newton step; one that does
+    not is refused and the damping grows, so rows near the wrist singularity
+    walk where Newton alone would jump to another branch or diverge. Returns
+    ``(gamma_deg, error)`` where ``error`` (N,) is the final tip error in mm
+    plus the axis error (the norm of the vector difference, dimensionless), so
+    a caller can decide per row what converged. The axis's sign matters: a
     stylus pointing the other way leaves a residual near 2.
     """
     p = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
-    a = np.atleast_2d(np.asarray(axes, dtype=np.float64))
-    g = np.atleast_2d(np.asarray(seed_gamma_deg, dtype=np.float64)).copy()
     n = p.shape[0]
-    a = np.broadcast_to(a, (n, 3))
-    g = np.broadcast_to(g, (n, N_JOINTS)).copy()
+    a = np.broadcast_to(np.atleast_2d(np.asarray(axes, dtype=np.float64)), (n, 3))
+    g = np.broadcast_to(np.atleast_2d(np.asarray(seed_gamma_deg, dtype=np.float64)), (n, 5))
+    g = g.copy()
     a = a / np.linalg.norm(a, axis=1, keepdims=True)
     u, v = tangent_basis(a)
-    active = np.ones(n, dtype=bool)
+    lam = np.full(n, 1e-6)
+    cost = np.sum(_residuals(model, g, p, u, v) ** 2, axis=1)
+    active = cost > (0.01 * IK_TOLERANCE) ** 2
     h = _FD_STEP_DEG
+    eye = np.eye(N_JOINTS)
     for _ in range(max_iter):
         idx = np.nonzero(active)[0]
         if idx.size == 0:
@@ -165,20 +170,26 @@ def solve_pose(
         # Central differences, one joint at a time, all rows at once: (m, 5 res, 5 joints).
         jac = np.empty((idx.size, N_JOINTS, N_JOINTS))
         for k in range(N_JOINTS):
-            step = np.zeros(N_JOINTS)
-            step[k] = h
+            step = h * eye[k]
             jac[:, :, k] = (
                 _residuals(model, gi + step, pi, ui, vi) - _residuals(model, gi - step, pi, ui, vi)
             ) / (2 * h)
         jt = np.transpose(jac, (0, 2, 1))
-        lhs = jt @ jac + damping * np.eye(N_JOINTS)
-        rhs = -(jt @ r[:, :, np.newaxis])
-        delta = np.linalg.solve(lhs, rhs)[:, :, 0]
-        # Limit each step so that a far seed walks instead of jumping branches.
+        jtj = jt @ jac
+        diag = np.einsum("mii->mi", jtj)
+        lhs = jtj + (lam[idx, None] * diag + 1e-12)[:, :, None] * eye
+        delta = np.linalg.solve(lhs, -(jt @ r[:, :, None]))[:, :, 0]
+        # Never more than 10 degrees a step: a far seed walks instead of jumping branches.
         big = np.max(np.abs(delta), axis=1, keepdims=True)
         delta *= np.minimum(1.0, 10.0 / np.maximum(big, 1e-300))
-        g[idx] = gi + delta
-        done = np.max(np.abs(delta), axis=1) < 1e-11
+        trial = gi + delta
+        new_cost = np.sum(_residuals(model, trial, pi, ui, vi) ** 2, axis=1)
+        better = new_cost < cost[idx]
+        g[idx[better]] = trial[better]
+        cost[idx[better]] = new_cost[better]
+        lam[idx] = np.where(better, np.maximum(lam[idx] / 10.0, 1e-12), lam[idx] * 10.0)
+        small = np.max(np.abs(delta), axis=1) < 1e-12
+        done = (cost[idx] <= (0.01 * IK_TOLERANCE) ** 2) | (small & better) | (lam[idx] > 1e12)
         active[idx[done]] = False
     tip, z = _pose_of_gamma(model, g)
     err = np.linalg.norm(tip - p, axis=1) + np.linalg.norm(z - a, axis=1)
@@ -279,6 +290,20 @@ def solve_branch(
     elbow_up, wrist = branch_of(gamma)
     converged = err < IK_TOLERANCE
     ok = converged & elbow_up & (wrist == flipped)
+    if seed_gamma_deg is None and not ok.all():
+        # A stylus tilted out of the arm's plane needs joint 4 turned, which the
+        # planar seed leaves at 0 or 180: search the wrist for those rows, again.
+        redo = np.nonzero(~ok)[0]
+        seed2 = wrist_seed(model, seed[redo], axes[redo], flipped[redo])
+        g2, e2 = solve_pose(model, points[redo], axes[redo], seed2)
+        g2 = wrap180(g2)
+        up2, wr2 = branch_of(g2)
+        ok2 = (e2 < IK_TOLERANCE) & up2 & (wr2 == flipped[redo])
+        gamma[redo[ok2]] = g2[ok2]
+        err[redo[ok2]] = e2[ok2]
+        elbow_up[redo[ok2]] = True
+        converged[redo[ok2]] = True
+        ok[redo[ok2]] = True
     reasons = [
         ""
         if o
@@ -286,3 +311,30 @@ def solve_branch(
         for o, c, e in zip(ok, converged, elbow_up, strict=True)
     ]
     return gamma, ok, reasons
+
+
+def wrist_seed(
+    model: KinematicModel,
+    seed_gamma_deg: NDArray[np.float64],
+    axes: NDArray[np.float64],
+    flipped: NDArray[np.bool_],
+    step_deg: float = 15.0,
+) -> NDArray[np.float64]:
+    """``seed_gamma_deg`` with γ4, γ5 replaced by the grid point whose stylus axis fits best.
+
+    γ1…γ3 stay as given; the grid spans joint 4 over the requested wrist
+    posture (|γ4| < 90° or > 90°) and joint 5 over a full turn.
+    """
+    m = seed_gamma_deg.shape[0]
+    g4, g5 = np.meshgrid(
+        np.arange(-90.0 + step_deg / 2, 90.0, step_deg), np.arange(-180.0, 180.0, step_deg)
+    )
+    grid = np.stack((g4.ravel(), g5.ravel()), axis=1)  # (K, 2), the unflipped half
+    k = grid.shape[0]
+    cand = np.repeat(seed_gamma_deg, k, axis=0)
+    cand[:, 3:] = np.tile(grid, (m, 1))
+    cand[:, 3] += np.repeat(np.where(flipped, 180.0, 0.0), k)
+    _, z = _pose_of_gamma(model, cand)
+    miss = np.linalg.norm(z - np.repeat(axes, k, axis=0), axis=1).reshape(m, k)
+    best = np.argmin(miss, axis=1)
+    return cand.reshape(m, k, N_JOINTS)[np.arange(m), best]

@@ -16,11 +16,17 @@ origin with the stylus pointing straight down (z6 runs from the wrist to the
 tip, so a stylus entering a hole from above has z6 = (0, 0, −1)). On the
 paper's arm every such target from 100 to 500 mm out converges; the stylus
 lines up with the forearm (a wrist singularity, where joint 4 is undefined)
-about 200 mm out at 30 mm height and 120 mm out at 80 mm, so the plate spans
-:data:`RADIUS_RANGE_MM` (the stylus at least ~9° off the forearm, clear of full
-stretch) and :data:`AZIMUTH_RANGE_DEG` in front of the arm. A placement whose
-readings come within :data:`WRAP_MARGIN_DEG` of a reading's wrap at 0/360 is
-redrawn (see :func:`.ik.wrap_clearance`).
+about 200 mm out at 30 mm height and 120 mm out at 80 mm, and the arm is
+nearly stretched beyond 450 mm, so the holes lie :data:`RADIUS_RANGE_MM` from
+the base axis (at 30 mm the stylus then bends 5–40° off the forearm) and
+within :data:`AZIMUTH_RANGE_DEG` in front of the arm. There the nominal model
+misses the hole distance by about 0.2 mm, as the paper's notes lead one to
+expect.
+
+Readings wrap at 0/360, and with f ≠ 1 a reading that crosses the wrap
+changes γ by 360·(f − 1): the planner redraws a placement whose readings come
+within :data:`WRAP_MARGIN_DEG` of a wrap (see :func:`.ik.wrap_clearance`) or
+whose two holes lie on different sides of one.
 """
 
 from __future__ import annotations
@@ -111,6 +117,12 @@ def _flip_plan(n: int, wrist_flip: bool | Literal["alternate"]) -> NDArray[np.bo
     raise ValueError(f"`wrist_flip` must be True, False or 'alternate', got {wrist_flip!r}")
 
 
+def _half_span(yaw_deg: NDArray[np.float64], hole_distance_mm: float) -> NDArray[np.float64]:
+    """Vectors (N, 3) from the cuboid's centre to hole 1 (hole 0 lies opposite)."""
+    y = np.deg2rad(yaw_deg)
+    return 0.5 * hole_distance_mm * np.stack((np.cos(y), np.sin(y), np.zeros_like(y)), axis=1)
+
+
 def plan_placements(
     n: int,
     rng: np.random.Generator,
@@ -155,23 +167,16 @@ def plan_placements(
         az = np.deg2rad(rng.uniform(*azimuth_deg, m))
         yw = rng.uniform(0.0, 360.0, m)
         c = np.stack((r * np.cos(az), r * np.sin(az), height[todo]), axis=1)
-        half = (
-            0.5
-            * hole_distance_mm
-            * np.stack((np.cos(np.deg2rad(yw)), np.sin(np.deg2rad(yw)), np.zeros(m)), axis=1)
-        )
+        half = _half_span(yw, hole_distance_mm)
         points = np.concatenate((c - half, c + half))
         fl = np.concatenate((flips[todo], flips[todo]))
         gamma, ok, _ = solve_branch(model, points, np.broadcast_to(DOWN, points.shape), fl)
         ok &= wrap_clearance(model, gamma) > WRAP_MARGIN_DEG
         # Both holes on one side of every reading's wrap: a pair that straddles
         # it would differ by 360·(f − 1) in γ, not by the fixture.
-        theta = readings_from_gamma(model, gamma[ok]) if ok.all() else None
-        good = ok[:m] & ok[m:]
-        if theta is None:
-            theta = np.full(gamma.shape, np.nan)
-            theta[ok] = readings_from_gamma(model, gamma[ok])
-        good &= np.all(np.abs(theta[:m] - theta[m:]) < 180.0, axis=1)
+        theta = np.full(gamma.shape, np.nan)
+        theta[ok] = readings_from_gamma(model, gamma[ok])
+        good = ok[:m] & ok[m:] & np.all(np.abs(theta[:m] - theta[m:]) < 180.0, axis=1)
         centres[todo[good]] = c[good]
         yaw[todo[good]] = yw[good]
         todo = todo[~good]
@@ -180,14 +185,10 @@ def plan_placements(
             f"could not place the cuboid reachably for placements {todo.tolist()[:10]}: "
             "check `radius_mm`, `azimuth_deg` and `heights_mm` against the arm"
         )
+    half = _half_span(yaw, hole_distance_mm)
     out = []
     for i in range(n):
-        d = (
-            0.5
-            * hole_distance_mm
-            * np.array([np.cos(np.deg2rad(yaw[i])), np.sin(np.deg2rad(yaw[i])), 0.0])
-        )
-        holes = np.stack((centres[i] - d, centres[i] + d))
+        holes = np.stack((centres[i] - half[i], centres[i] + half[i]))
         holes.setflags(write=False)
         axis = DOWN.copy()
         axis.setflags(write=False)
@@ -297,7 +298,8 @@ class VirtualArm:
         and the operator swings the arm around it. The stylus axis takes ``n``
         directions spread over a cone of half-angle ``max_tilt_deg`` about the
         vertical (pointing down, golden-angle spiral), alternately with the
-        wrist flipped if asked, so the poses differ in every joint.
+        wrist flipped if asked (where a direction has no pose in the asked
+        posture it takes the other), so the poses differ in every joint.
         """
         if n < 1:
             raise ValueError(f"`n` must be at least 1, got {n}")
@@ -308,13 +310,29 @@ class VirtualArm:
         tilt = np.deg2rad(max_tilt_deg) * np.sqrt((k + 0.5) / n)
         turn = k * np.pi * (3.0 - np.sqrt(5.0))
         u, v = tangent_basis(DOWN[np.newaxis, :])
-        axes = np.cos(tilt)[:, None] * DOWN + np.sin(tilt)[:, None] * (
-            np.cos(turn)[:, None] * u + np.sin(turn)[:, None] * v
+        points = np.broadcast_to(p, (n, 3))
+        flips = _flip_plan(n, wrist_flip)
+        gamma = np.zeros((n, N_JOINTS))
+        todo = k
+        for _ in range(8):
+            c, s = np.cos(turn[todo])[:, None], np.sin(turn[todo])[:, None]
+            axes = np.cos(tilt[todo])[:, None] * DOWN + np.sin(tilt[todo])[:, None] * (
+                c * u + s * v
+            )
+            g, ok, reasons = solve_branch(self.model, points[todo], axes, flips[todo])
+            # Tilted sideways, joint 4 sits near ±90° and the two wrist postures
+            # are hard to tell apart: a converged pose in the other serves as well.
+            ok |= np.array([r == "other wrist branch" for r in reasons], dtype=bool)
+            ok &= wrap_clearance(self.model, g) > WRAP_MARGIN_DEG
+            gamma[todo[ok]] = g[ok]
+            todo = todo[~ok]
+            if todo.size == 0:
+                return self.readings(gamma, noise=noise)
+            turn[todo] += 0.3  # try a direction a little further round the cone
+        raise ValueError(
+            f"cannot articulate about {p.tolist()} mm within {max_tilt_deg}° of vertical "
+            f"(poses {todo.tolist()[:10]} unreachable or at a reading's wrap)"
         )
-        gamma = self.solve_ik(
-            np.broadcast_to(p, (n, 3)), axes, wrist_flipped=_flip_plan(n, wrist_flip)
-        )
-        return self.readings(gamma, noise=noise)
 
 
 def hole_distance_errors(
