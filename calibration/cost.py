@@ -275,9 +275,16 @@ class FixtureCost:
         )
 
     def residuals_and_jacobian(
-        self, x: ArrayLike
+        self, x: ArrayLike, *, structural: bool = False
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Weighted residuals (5 M,) and their Jacobian (5 M, 29) per unit of each parameter."""
+        """Weighted residuals (5 M,) and their Jacobian (5 M, 29) per unit of each parameter.
+
+        ``structural=True`` gives the Jacobian of the model's structure instead:
+        the direction terms differentiated as if the two axes coincided (their
+        mean), i.e. at a perfect fit. A rotation of the base frame then has an
+        exactly zero column, as it should; at a real fit it would only rotate
+        the small residual cross products, which is no information about the arm.
+        """
         v = self._check_x(x)
         m = self.n_locations
         p, z, dp, dz = kinematics(v, np.vstack((self.q0, self.q1)), self.beta_deg)
@@ -289,12 +296,18 @@ class FixtureCost:
         unit = u / np.linalg.norm(u, axis=1, keepdims=True)
         jac[:, 0, :] = -np.einsum("mk,mkj->mj", unit, dp[:m] - dp[m:])
         jac[:, 0, INDEX_D] = 1.0
-        jac[:, 1, :] = -(
-            np.einsum("mkj,mk->mj", dz[:m], z1) + np.einsum("mk,mkj->mj", z0, dz[m:])
-        )
-        jac[:, 2:, :] = np.cross(dz[:m], z1[:, :, None], axis=1) + np.cross(
-            z0[:, :, None], dz[m:], axis=1
-        )
+        if structural:
+            mean = z0 + z1
+            mean /= np.linalg.norm(mean, axis=1, keepdims=True)
+            jac[:, 1, :] = 0.0  # second order at a perfect fit
+            jac[:, 2:, :] = np.cross(dz[:m] - dz[m:], mean[:, :, None], axis=1)
+        else:
+            jac[:, 1, :] = -(
+                np.einsum("mkj,mk->mj", dz[:m], z1) + np.einsum("mk,mkj->mj", z0, dz[m:])
+            )
+            jac[:, 2:, :] = np.cross(dz[:m], z1[:, :, None], axis=1) + np.cross(
+                z0[:, :, None], dz[m:], axis=1
+            )
         sw = np.sqrt(self.weights)
         return (t * sw).ravel(), (jac * sw[None, :, None]).reshape(m * N_TERMS, N_PARAMETERS)
 
