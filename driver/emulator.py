@@ -328,6 +328,7 @@ class Emulator:
         seed: int | None = None,
         journal: Callable[[PacketRecord], None] | None = None,
         autobaud_attempts: int = AUTOBAUD_ATTEMPTS,
+        tap: Callable[[str, bytes], None] | None = None,
     ) -> None:
         if len(counts_per_rev) != 5 or any(c <= 0 or c > 16384 for c in counts_per_rev):
             raise ValueError(f"counts_per_rev must be 5 values in 1…16384, got {counts_per_rev}")
@@ -348,6 +349,8 @@ class Emulator:
         self.default_baudrate = baudrate
         self.baudrate = baudrate
         self.journal = journal
+        #: Sees every byte on the line: ``tap(">", host bytes)``, ``tap("<", device bytes)``.
+        self.tap = tap
         self.autobaud_attempts = autobaud_attempts
         self.faults = FaultInjector(self)
         self.packets_sent = 0
@@ -359,6 +362,7 @@ class Emulator:
         self._stream: ReportMotion | None = None
         self._next_due = 0.0
         self._last_sent = 0.0
+        self._last_start = 0.0
         self._last_counts: tuple[int, ...] = ()
         self._last_buttons = 0
         self._t0 = time.monotonic()
@@ -523,6 +527,8 @@ class Emulator:
             data = bytes(out)
         if self._line is not None and data:
             self._line.write(data)
+            if self.tap is not None:
+                self.tap("<", data)
 
     def _counts(self, joint_deg: Sequence[float], n_enc: int) -> list[int]:
         counts = [
@@ -543,6 +549,7 @@ class Emulator:
         data = P.build_packet(command, buttons, counts, timer=timer)
         self._send(data)
         self.packets_sent += 1
+        self._last_start = t
         self._last_sent = time.monotonic()
         self._last_counts = tuple(counts)
         self._last_buttons = buttons
@@ -569,7 +576,7 @@ class Emulator:
         delay = rm.delay / 1000.0
         if rm.fixed_rate:
             self._packet(rm.command)
-            self._next_due = max(self._line_free, self._last_sent + delay)
+            self._next_due = max(self._line_free, self._last_start + delay)
             return
         sample = self.source.sample(now)
         counts = self._counts(sample[0], 5)
@@ -583,12 +590,14 @@ class Emulator:
                         break
         if changed:
             self._packet(rm.command, sample)
-            self._next_due = max(self._line_free, self._last_sent + delay)
+            self._next_due = max(self._line_free, self._last_start + delay)
         else:
             self._next_due = now + max(CHANGE_POLL, 0.0)
 
     # -------------------------------------------------------------------- input
     def _on_input(self, data: bytes) -> None:
+        if self.tap is not None:
+            self.tap(">", data)
         if self._stalled():
             return
         conn = self._conn
