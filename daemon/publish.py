@@ -9,13 +9,15 @@ Quality of service, chosen per stream:
 * ``point`` and ``status`` — BLOCK, higher priority: rare messages a user
   must not lose.
 
-The queryables answer from bytes prepared by the service (swapped whole, so
-a reply on Zenoh's thread never sees half an update).
+The calibration queryable answers from bytes the service swaps whole, the
+status queryable from a fresh status the service builds (it only reads), so
+a reply on Zenoh's thread never sees half an update.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -37,6 +39,8 @@ class Channels:
         self._status_bytes = b"{}"
         self._calibration_bytes = b"{}"
         self._entities: list[Any] = []
+        #: Builds a fresh status for a query (set by the service); else the last published one.
+        self.status_provider: Callable[[], bytes] | None = None
         self.tip = self._keep(
             session.declare_publisher(
                 key(arm, "tip"),
@@ -88,7 +92,9 @@ class Channels:
 
     # ------------------------------------------------------------ Zenoh's thread
     def _reply_status(self, query: zenoh.Query) -> None:
-        query.reply(self._status_key, self._status_bytes, encoding=JSON)
+        provider = self.status_provider
+        payload = provider() if provider is not None else self._status_bytes
+        query.reply(self._status_key, payload, encoding=JSON)
 
     def _reply_calibration(self, query: zenoh.Query) -> None:
         query.reply(self._calibration_key, self._calibration_bytes, encoding=JSON)

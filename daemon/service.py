@@ -30,7 +30,7 @@ from typing import Any, Protocol
 from idcmm.calibration.files import FileFormatError, parse_calibration
 from idcmm.calibration.model import KinematicModel, preset_path
 from idcmm.driver.arm import ButtonEvent, JointReading
-from idcmm.driver.errors import ArmError, ArmTimeoutError
+from idcmm.driver.errors import ArmError
 
 from . import __version__
 from .config import Settings
@@ -42,8 +42,6 @@ log = logging.getLogger(__name__)
 HOUSEKEEPING_S = 0.1
 FILE_POLL_S = 1.0
 EVENT_TIMEOUT_S = 0.2
-#: A fixed-rate stream that stays silent this long is treated as a hung device.
-STALL_S = 2.0
 
 
 class ArmLike(Protocol):
@@ -63,6 +61,7 @@ class Publisher(Protocol):
 
     tip: Any
     point: Any
+    status_provider: Callable[[], bytes] | None
 
     def publish_status(self, payload: bytes) -> None: ...
 
@@ -118,8 +117,7 @@ def calibration_from_arm(info: Any) -> Calibration:
     dh = info.dh05
     if dh is None:
         raise FileFormatError("arm", [("dh05", "the arm sent no DH0.5 parameter block")])
-    identity = {"product": info.product_name, "model": info.model_name, "serial": info.serial}
-    model = model_from_dh05(dh.alpha, dh.a_mils, dh.d_mils, dh.beta_raw, arm=identity)
+    model = model_from_dh05(dh.alpha_raw, dh.a_mils, dh.d_mils, dh.beta_raw, arm=info.identity())
     doc = json.dumps(model.to_document(), indent=2).encode()
     return Calibration(model, "arm", doc, time.time_ns())
 
@@ -174,6 +172,7 @@ class Service:
         self._clock_offset = time.time() - time.monotonic()
         if calibration:
             channels.set_calibration(calibration.document)
+        channels.status_provider = self.status_bytes
 
     # --------------------------------------------------------------- control
     def request_stop(self) -> None:
@@ -207,7 +206,7 @@ class Service:
                 self._on_connected(arm)
                 backoff = self.settings.reconnect.backoff_min_s
                 self._stream(arm)
-            except (ArmError, OSError) as exc:
+            except (ArmError, OSError, FileFormatError) as exc:  # the last: an arm without DH0.5
                 self._fault(exc)
             finally:
                 self._arm = None
@@ -262,11 +261,9 @@ class Service:
         put = self._channels.tip.put
         points = self._points
         period = self._tip_period
-        fixed_rate = self.settings.stream.min_change_counts == 0
         next_tip = 0.0
         n = self._packets
         due = 0.0
-        t = time.monotonic()
         model = self._cal.model  # type: ignore[union-attr]
         encode = self._encoder.encode  # type: ignore[union-attr]
         offset = self._clock_offset
@@ -306,8 +303,6 @@ class Service:
             self._packets = n
             if self._stop.is_set():
                 return
-            if fixed_rate and now - t > STALL_S:
-                raise ArmTimeoutError(f"no reading for {now - t:.1f} s while streaming")
             if self._housekeeping(now):
                 model = self._cal.model  # type: ignore[union-attr]
                 encode = self._encoder.encode  # type: ignore[union-attr]
@@ -430,11 +425,8 @@ class Service:
             self._publish_status()
 
     def status(self, now: float | None = None) -> dict[str, Any]:
+        """The status message as a dict; reads only, so Zenoh's thread may call it."""
         now = time.monotonic() if now is None else now
-        t_mark, n_mark = self._rate_mark
-        if now - t_mark >= 0.5:
-            self._rate = (self._packets - n_mark) / (now - t_mark)
-            self._rate_mark = (now, self._packets)
         cal = self._cal
         arm = self._arm
         return {
@@ -465,8 +457,15 @@ class Service:
             "t_ns": time.time_ns(),
         }
 
+    def status_bytes(self) -> bytes:
+        return json.dumps(self.status()).encode()
+
     def _publish_status(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
+        t_mark, n_mark = self._rate_mark
+        if now - t_mark >= 0.5:
+            self._rate = (self._packets - n_mark) / (now - t_mark)
+            self._rate_mark = (now, self._packets)
         self._status_due = now + self.settings.status_interval_s
         self._channels.publish_status(json.dumps(self.status(now)).encode())
 

@@ -14,7 +14,6 @@ import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-import pytest
 import zenoh
 
 
@@ -141,11 +140,10 @@ def idcmmd(*args: str, env: dict[str, str] | None = None) -> Child:
     return Child(args, env)
 
 
-@pytest.fixture
-def calib_file(tmp_path: Path) -> Path:
-    """A writable copy of the paper's calibrated preset."""
+def copy_calibration(folder: Path, preset: str = "paper-true") -> Path:
+    """A writable copy of a shipped calibration (the paper's calibrated one by default)."""
     from idcmm.calibration.model import preset_path
 
-    path = tmp_path / "calibration.json"
-    path.write_bytes(preset_path("paper-true").read_bytes())
+    path = folder / "calibration.json"
+    path.write_bytes(preset_path(preset).read_bytes())
     return path

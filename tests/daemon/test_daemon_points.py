@@ -59,7 +59,7 @@ def test_a_twitch_is_left_out():
 
 def test_a_moving_arm_gives_no_point():
     det = PointDetector(window_s=0.25, still_mm=0.25, min_samples=5)
-    # 100 mm/s: within ±0.25 s the tip covers 50 mm, only ~5 samples lie within 0.25 mm of the median
+    # 1 mm apart at 100 Hz: only the median sample lies within 0.25 mm of the median
     samples = [(i / 100, (i * 1.0, 0.0, 0.0)) for i in range(200)]
     det.press(1.0, 0)
     (p,) = _feed(det, samples)
