@@ -49,7 +49,7 @@ PARAMETER_SCALES: NDArray[np.float64] = np.array(
 
 #: Relative singular value below which a direction is unidentifiable (exact
 #: invariances sit at ~1e-13; the weakest physical directions far above).
-NULL_TOL = 1e-10
+NULL_TOL = 1e-12
 #: Relative singular value below which an identifiable direction is "weak".
 WEAK_TOL = 1e-3
 
@@ -105,8 +105,10 @@ class Identifiability:
         }
 
 
-def name_direction(vector: NDArray[np.float64], names: Sequence[str], *, floor: float = 0.05) -> str:
-    """``'e1'`` or ``'d2 − 0.98·d3'``: the parameters that carry a direction, largest first."""
+def name_direction(
+    vector: NDArray[np.float64], names: Sequence[str], *, floor: float = 0.05, terms: int = 4
+) -> str:
+    """``'e1'`` or ``'d2 − 0.98·d3'``: the (at most ``terms``) largest parts of a direction."""
     v = np.asarray(vector, dtype=np.float64)
     lead = int(np.argmax(np.abs(v)))
     v = v / v[lead]
@@ -114,6 +116,9 @@ def name_direction(vector: NDArray[np.float64], names: Sequence[str], *, floor: 
     for i in np.argsort(-np.abs(v)):
         if i == lead or abs(v[i]) < floor:
             continue
+        if len(parts) == terms:
+            parts.append("…")
+            break
         sign = "−" if v[i] < 0 else "+"
         parts.append(f"{sign} {abs(v[i]):.2g}·{names[i]}")
     return " ".join(parts)

@@ -41,6 +41,7 @@ from scipy.optimize import OptimizeResult, least_squares
 from .cost import FixtureCost, hole_distance_errors
 from .identify import (
     PARAMETER_SCALES,
+    REASONS,
     Identifiability,
     analyse,
     covariance,
@@ -48,6 +49,7 @@ from .identify import (
     scale_observability,
 )
 from .model import INDEX_D, N_PARAMETERS, PARAMETER_NAMES, KinematicModel
+from .session import Session
 from .spsa import minimize_spsa
 
 log = logging.getLogger(__name__)
@@ -558,6 +560,8 @@ def validation_errors(
 
 __all__ = [
     "DEFAULT_NOISE",
+    "Calibration",
+    "calibrate_session",
     "METHODS",
     "PAPER_ITERATIONS",
     "PAPER_R",
@@ -571,3 +575,246 @@ __all__ = [
     "validation_errors",
 ]
 
+
+
+@dataclass
+class Calibration:
+    """A solved session: the fit, the validation figures and the output model."""
+
+    result: OptimizeResult
+    model: KinematicModel
+    training_locations: list[int]
+    validation_locations: list[tuple[str, int]]
+    validation_before: dict[str, Any] | None
+    validation_after: dict[str, Any] | None
+    outliers: list[dict[str, Any]]
+    session_digest: str
+    warnings: list[str]
+
+    def summary(self) -> dict[str, Any]:
+        """Everything a report or the file's provenance needs, JSON-ready."""
+        r = self.result
+        ident = r.identifiability
+        return {
+            "method": r.method,
+            "paper": bool(r.paper),
+            "success": bool(r.success),
+            "message": r.message,
+            "session_digest": self.session_digest,
+            "stages": [s.as_dict() for s in r.stages],
+            "training_locations": len(self.training_locations),
+            "validation_locations": len(self.validation_locations),
+            "free": list(r.free),
+            "fixed": list(r.fixed),
+            "unidentifiable": [
+                {
+                    "direction": d.name,
+                    "held": p,
+                    "reason": REASONS.get(p, "no effect on distances or parallelism"),
+                }
+                for d, p in zip(ident.unidentifiable, ident.to_fix, strict=True)
+            ],
+            "weak": [
+                {"direction": d.name, "relative_singular_value": d.relative_singular_value}
+                for d in ident.weak
+            ],
+            "condition_number": ident.condition_number,
+            "scale_relative_singular_value": r.scale_relative_singular_value,
+            "noise": r.noise.as_dict(),
+            "uncertainty": r.uncertainty,
+            "predicted_distance_sd_mm": r.predicted_distance_sd_mm,
+            "validation_before": _brief(self.validation_before),
+            "validation_after": _brief(self.validation_after),
+            "outliers": self.outliers,
+            "warnings": self.warnings,
+        }
+
+
+def _brief(v: dict[str, Any] | None) -> dict[str, Any] | None:
+    if v is None:
+        return None
+    return {k: val for k, val in v.items() if k != "per_location_mm"}
+
+
+def calibrate_session(
+    session: Session,
+    nominal: KinematicModel,
+    *,
+    method: str = "spsa+lm",
+    paper: bool = False,
+    tuned: bool = False,
+    iterations: int = PAPER_ITERATIONS,
+    seed: int | None = 0,
+    holdout: int = 0,
+    validate: Session | None = None,
+    fix: Sequence[str] = (),
+    free_hole_distance: bool = False,
+    hole_distance_mm: float | None = None,
+    prior_weight: float = 1.0,
+) -> Calibration:
+    """Solve a session (see :func:`fit`), refusing what cannot be solved.
+
+    Refuses (``ValueError``, naming the location or value): an incomplete
+    location, fewer than 2 complete training locations, D outside the
+    fixture bounds. ``holdout`` complete locations (drawn with ``seed``), the
+    session's ``validation`` locations and every complete location of
+    ``validate`` are never trained on; they give the before/after figures.
+    """
+    incomplete = session.incomplete_locations()
+    if incomplete:
+        detail = ", ".join(
+            f"location {loc} has only hole {next(h for (lc, h) in session.insertions if lc == loc)}"
+            for loc in incomplete
+        )
+        raise ValueError(
+            f"{session.path}: incomplete location(s): {detail}; re-measure the missing hole or undo it"
+        )
+    fixture = session.header.fixture
+    d_cert = fixture.hole_distance_mm if hole_distance_mm is None else float(hole_distance_mm)
+    lo, hi = fixture.bounds_mm
+    if not lo <= d_cert <= hi:
+        raise ValueError(
+            f"{session.path}: hole distance D = {d_cert} mm lies outside the fixture bounds "
+            f"[{lo}, {hi}] mm"
+        )
+    if int(holdout) != holdout or holdout < 0:
+        raise ValueError(f"`holdout` must be a non-negative integer, got {holdout!r}")
+    train = session.complete_locations(validation=False)
+    gen = np.random.default_rng(seed)
+    held: list[int] = []
+    if holdout:
+        if holdout > len(train) - 2:
+            raise ValueError(
+                f"`holdout` {holdout} leaves fewer than 2 of the {len(train)} complete "
+                "locations for training"
+            )
+        held = sorted(int(v) for v in gen.choice(train, size=int(holdout), replace=False))
+        train = [loc for loc in train if loc not in held]
+    if len(train) < 2:
+        raise ValueError(
+            f"{session.path}: need at least 2 complete fixture locations to train on, "
+            f"found {len(train)}"
+        )
+    warnings = list(session.warnings)
+    x_nom = nominal.to_vector()
+    x_nom[INDEX_D] = d_cert
+    r0, r1 = session.repeat_pairs()
+    noise = TermNoise.from_repeats(x_nom, r0, r1, nominal.beta_deg)
+    if noise is None:
+        noise = DEFAULT_NOISE
+        warnings.append(
+            "no repeat measurements in the session: using default noise figures "
+            f"(distance {DEFAULT_NOISE.distance_mm} mm) for weights and SPSA's C"
+        )
+    q0, q1, locs = session.pairs(train)
+    result = fit(
+        q0,
+        q1,
+        nominal,
+        method=method,
+        paper=paper,
+        tuned=tuned,
+        hole_distance_mm=d_cert,
+        bounds_mm=(lo, hi),
+        fix=fix,
+        free_hole_distance=free_hole_distance,
+        noise=noise,
+        iterations=iterations,
+        prior_weight=prior_weight,
+        rng=gen,
+    )
+    outliers = find_outliers(result.normalised_residuals, [int(v) for v in locs])
+    for o in outliers:
+        warnings.append(
+            f"location {o['location']} does not fit the others "
+            f"({o['score']:.0f} sigma): {o['message']}"
+        )
+    # validation: never trained on
+    vq0: list[NDArray[np.float64]] = []
+    vq1: list[NDArray[np.float64]] = []
+    vlocs: list[tuple[str, int]] = []
+    own_val = sorted(set(held) | set(session.complete_locations(validation=True)))
+    if own_val:
+        a, b, ids = session.pairs(own_val)
+        vq0.append(a)
+        vq1.append(b)
+        vlocs += [(session.path, int(i)) for i in ids]
+    if validate is not None:
+        bad = validate.incomplete_locations()
+        if bad:
+            warnings.append(f"{validate.path}: incomplete location(s) {bad} left out")
+        a, b, ids = validate.pairs(validate.complete_locations())
+        vq0.append(a)
+        vq1.append(b)
+        vlocs += [(validate.path, int(i)) for i in ids]
+    before = after = None
+    if vlocs:
+        a, b = np.vstack(vq0), np.vstack(vq1)
+        before = validation_errors(x_nom, a, b, d_cert, nominal.beta_deg)
+        after = validation_errors(result.x, a, b, d_cert, nominal.beta_deg)
+    cal = Calibration(
+        result=result,
+        model=result.model,
+        training_locations=[int(v) for v in locs],
+        validation_locations=vlocs,
+        validation_before=before,
+        validation_after=after,
+        outliers=outliers,
+        session_digest=session.digest,
+        warnings=warnings,
+    )
+    provenance = {
+        "method": method if not paper else f"{method} (paper)",
+        "settings": {
+            "paper": paper,
+            "tuned_spsa": tuned,
+            "iterations": iterations,
+            "seed": seed,
+            "holdout": holdout,
+            "fixed": list(result.fixed),
+            "free_hole_distance": free_hole_distance,
+            "prior_weight": prior_weight,
+            "stages": [s.settings for s in result.stages],
+        },
+        "session": {"path": session.path, "digest": session.digest},
+        "nominal_digest": nominal.digest(),
+        "statistics": {
+            k: v
+            for k, v in cal.summary().items()
+            if k
+            in (
+                "stages",
+                "training_locations",
+                "validation_locations",
+                "validation_before",
+                "validation_after",
+                "predicted_distance_sd_mm",
+                "uncertainty",
+                "noise",
+                "outliers",
+                "unidentifiable",
+                "condition_number",
+            )
+        },
+    }
+    arm = nominal.arm or (dict(session.header.arm) if session.header.arm else None)
+    model = KinematicModel.from_vector(
+        result.x, beta_deg=nominal.beta_deg, arm=arm, provenance=_jsonable(provenance)
+    )
+    cal.model = model
+    return cal
+
+
+def _jsonable(obj: Any) -> Any:
+    """Plain JSON types only (numpy scalars and arrays converted, NaN to None)."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
