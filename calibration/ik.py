@@ -338,3 +338,23 @@ def wrist_seed(
     miss = np.linalg.norm(z - np.repeat(axes, k, axis=0), axis=1).reshape(m, k)
     best = np.argmin(miss, axis=1)
     return cand.reshape(m, k, N_JOINTS)[np.arange(m), best]
+
+
+def within_reach(
+    model: KinematicModel, points_mm: ArrayLike, axes: ArrayLike, margin_mm: float = 5.0
+) -> NDArray[np.bool_]:
+    """A cheap necessary test (N,): is each target's wrist centre within the arm's stretch?
+
+    The shoulder–wrist distance of the planar picture in :func:`seed_pose` can
+    never exceed upper arm plus forearm; targets beyond are skipped before any
+    Newton iteration is spent on them.
+    """
+    p = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+    a = np.broadcast_to(np.atleast_2d(np.asarray(axes, dtype=np.float64)), p.shape)
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    j = model.joints
+    wrist = p - float(np.hypot(model.tip_mm[2] + j[4].d_mm, j[4].a_mm)) * a
+    r = np.hypot(wrist[:, 0], wrist[:, 1]) - j[0].a_mm
+    z = wrist[:, 2] - j[0].d_mm
+    reach = abs(j[1].a_mm) + float(np.hypot(j[3].d_mm, j[2].a_mm)) + abs(j[3].a_mm)
+    return np.hypot(r, z) < reach + margin_mm

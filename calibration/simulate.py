@@ -41,7 +41,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .ik import readings_from_gamma, solve_branch, tangent_basis, wrap_clearance
+from .ik import readings_from_gamma, solve_branch, tangent_basis, within_reach, wrap_clearance
 from .joint_sources import DemoArm, VirtualOperator
 from .model import N_JOINTS, KinematicModel, load_preset
 from .session import SessionWriter
@@ -159,6 +159,7 @@ def plan_placements(
     centres = np.zeros((n, 3))
     yaw = np.zeros(n)
     todo = np.arange(n)
+    barren = 0  # rounds in a row that placed nothing: the region is out of reach
     for _ in range(50):
         if todo.size == 0:
             break
@@ -170,7 +171,16 @@ def plan_placements(
         half = _half_span(yw, hole_distance_mm)
         points = np.concatenate((c - half, c + half))
         fl = np.concatenate((flips[todo], flips[todo]))
-        gamma, ok, _ = solve_branch(model, points, np.broadcast_to(DOWN, points.shape), fl)
+        axes = np.broadcast_to(DOWN, points.shape)
+        ok = within_reach(model, points, axes)
+        ok[:m] &= ok[m:]
+        ok[m:] = ok[:m]
+        gamma = np.zeros((2 * m, N_JOINTS))
+        if ok.any():
+            tried = np.nonzero(ok)[0]
+            g, solved, _ = solve_branch(model, points[tried], axes[tried], fl[tried])
+            gamma[tried] = g
+            ok[tried] = solved
         ok &= wrap_clearance(model, gamma) > WRAP_MARGIN_DEG
         # Both holes on one side of every reading's wrap: a pair that straddles
         # it would differ by 360·(f − 1) in γ, not by the fixture.
@@ -180,6 +190,9 @@ def plan_placements(
         centres[todo[good]] = c[good]
         yaw[todo[good]] = yw[good]
         todo = todo[~good]
+        barren = 0 if good.any() else barren + 1
+        if barren >= 5:
+            break
     if todo.size:
         raise ValueError(
             f"could not place the cuboid reachably for placements {todo.tolist()[:10]}: "
