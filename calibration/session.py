@@ -11,8 +11,13 @@ later line is one record:
   ``validation: true`` marks locations kept out of training.
 * ``repeat`` — the same fields, for repeated measurements of one fixed
   location (the paper measured the hole distance 16 times to set SPSA's C).
+* ``spat`` — one articulation of the single-point articulation test
+  (``idcmmd verify``): the stylus tip seated at place *p*, the arm in its
+  articulation *k*; same measurement fields. A later ``spat`` record for the
+  same (place, articulation) replaces the earlier one.
 * ``undo`` — cancels the latest earlier record of the named kind, location
-  and hole (the operator pressed "undo").
+  and hole (the operator pressed "undo"); for ``spat`` the location is the
+  place, ``articulation`` names the articulation and the hole is 0.
 
 A later ``insertion`` for the same (location, hole) replaces the earlier one,
 so re-measuring a location is an append, never an edit. Reading validates
@@ -93,15 +98,42 @@ class RepeatRecord(_Measurement):
     kind: Literal["repeat"]
 
 
+class SpatRecord(_Strict):
+    """One articulation of the single-point articulation test (``idcmmd verify``)."""
+
+    kind: Literal["spat"]
+    place: int = Field(ge=0)
+    articulation: int = Field(ge=0)
+    joint_deg: FiveFloats
+    joint_std_deg: FiveFloats
+    samples: int = Field(ge=1)
+    t: datetime
+
+    @model_validator(mode="after")
+    def _std_nonnegative(self) -> SpatRecord:
+        if any(s < 0 for s in self.joint_std_deg):
+            raise ValueError("joint_std_deg must be non-negative")
+        return self
+
+
 class UndoRecord(_Strict):
     kind: Literal["undo"]
-    undo: Literal["insertion", "repeat"]
+    undo: Literal["insertion", "repeat", "spat"]
     location: int = Field(ge=0)
     hole: Literal[0, 1]
     t: datetime
+    #: Only for ``undo: "spat"`` (``location`` is then the place); absent otherwise.
+    articulation: int | None = Field(default=None, ge=0, exclude_if=lambda v: v is None)
+
+    @model_validator(mode="after")
+    def _articulation_for_spat(self) -> UndoRecord:
+        if (self.undo == "spat") != (self.articulation is not None):
+            raise ValueError("`articulation` is required for undo 'spat' and only there")
+        return self
 
 
-Record = Annotated[InsertionRecord | RepeatRecord | UndoRecord, Field(discriminator="kind")]
+AnyRecord = InsertionRecord | RepeatRecord | SpatRecord | UndoRecord
+Record = Annotated[AnyRecord, Field(discriminator="kind")]
 _RECORD = TypeAdapter(Record)
 
 
@@ -117,17 +149,23 @@ class Session:
     header: SessionHeader
     insertions: dict[tuple[int, int], InsertionRecord] = field(default_factory=dict)
     repeats: list[RepeatRecord] = field(default_factory=list)
+    #: Single-point articulation records by (place, articulation).
+    spat: dict[tuple[int, int], SpatRecord] = field(default_factory=dict)
     #: Everything read, in file order (including undone and replaced records).
-    log: list[InsertionRecord | RepeatRecord | UndoRecord] = field(default_factory=list)
+    log: list[AnyRecord] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     digest: str = ""
 
-    def apply(self, record: InsertionRecord | RepeatRecord | UndoRecord) -> None:
+    def apply(self, record: AnyRecord) -> None:
         self.log.append(record)
         if isinstance(record, InsertionRecord):
             self.insertions[(record.location, record.hole)] = record
         elif isinstance(record, RepeatRecord):
             self.repeats.append(record)
+        elif isinstance(record, SpatRecord):
+            self.spat[(record.place, record.articulation)] = record
+        elif record.undo == "spat":
+            self.spat.pop((record.location, record.articulation or 0), None)
         elif record.undo == "insertion":
             self.insertions.pop((record.location, record.hole), None)
         else:
@@ -178,6 +216,15 @@ class Session:
         s0 = np.array([self.insertions[(j, 0)].joint_std_deg for j in locs], dtype=np.float64)
         s1 = np.array([self.insertions[(j, 1)].joint_std_deg for j in locs], dtype=np.float64)
         return s0.reshape(-1, 5), s1.reshape(-1, 5)
+
+    def spat_readings(self) -> dict[int, tuple[list[int], NDArray[np.float64]]]:
+        """Single-point articulation readings by place: (articulation ids, readings (n, 5))."""
+        out: dict[int, tuple[list[int], NDArray[np.float64]]] = {}
+        for place in sorted({p for p, _ in self.spat}):
+            arts = sorted(a for p, a in self.spat if p == place)
+            q = np.array([self.spat[(place, a)].joint_deg for a in arts], dtype=np.float64)
+            out[place] = (arts, q.reshape(-1, 5))
+        return out
 
     def repeat_pairs(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Repeated measurements paired in order: the k-th hole-0 with the k-th hole-1.
@@ -313,7 +360,7 @@ class SessionWriter:
                 os.fsync(fd)
         return cls(target, fd, session)
 
-    def append(self, record: InsertionRecord | RepeatRecord | UndoRecord) -> None:
+    def append(self, record: AnyRecord) -> None:
         """Write one record and make it durable before returning."""
         os.write(self._fd, _record_line(record))
         os.fsync(self._fd)
@@ -348,6 +395,39 @@ class SessionWriter:
 
     def undo(self, *, kind: Literal["insertion", "repeat"], location: int, hole: int) -> None:
         self.append(UndoRecord(kind="undo", undo=kind, location=location, hole=hole, t=now()))
+
+    def spat(
+        self,
+        *,
+        place: int,
+        articulation: int,
+        joint_deg: Iterable[float],
+        joint_std_deg: Iterable[float],
+        samples: int,
+    ) -> SpatRecord:
+        """Build, validate and append a single-point articulation record."""
+        record = _RECORD.validate_python(
+            {
+                "kind": "spat",
+                "place": place,
+                "articulation": articulation,
+                "joint_deg": [float(v) for v in joint_deg],
+                "joint_std_deg": [float(v) for v in joint_std_deg],
+                "samples": int(samples),
+                "t": now(),
+            },
+            strict=False,
+        )
+        self.append(record)
+        return record
+
+    def undo_spat(self, *, place: int, articulation: int) -> None:
+        """Cancel the latest ``spat`` record of (place, articulation)."""
+        self.append(
+            UndoRecord(
+                kind="undo", undo="spat", location=place, hole=0, articulation=articulation, t=now()
+            )
+        )
 
     def close(self) -> None:
         if self._fd >= 0:
