@@ -660,7 +660,13 @@ class HostConnection(_Buffer):
                 size, has_timer, n_an, a_bytes, n_enc = LAYOUTS[b & 0x3F]
                 end = pos + size
                 if end > n:
-                    return NEED_DATA
+                    # incomplete; but a header among the bytes so far cuts it short now
+                    m = _HIGH.search(buf, pos + 1)
+                    if m is None:
+                        return NEED_DATA
+                    self._pos = m.start()
+                    self.decode_errors += 1
+                    continue
                 payload = buf[pos + 1 : end]
                 if not payload.isascii():  # truncated packet: restart at the high byte
                     self._pos = pos + 1 + _HIGH.search(payload).start()
