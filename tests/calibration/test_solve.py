@@ -1,0 +1,184 @@
+"""Solving simulated sessions: recovery, refusals, holdout, outliers, the command line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from idcmm.calibration.cost import FixtureCost
+from idcmm.calibration.identify import PARAMETER_SCALES, analyse
+from idcmm.calibration.model import INDEX_D, PARAMETER_NAMES, KinematicModel, load_preset
+from idcmm.calibration.session import Session, SessionWriter, read_session
+from idcmm.calibration.simulate import simulate_preset
+from idcmm.calibration.solve import calibrate_session, fit, validation_errors
+from idcmm.daemon.cli import main
+
+
+@pytest.fixture(scope="module")
+def noisy(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    return simulate_preset(tmp_path_factory.mktemp("noisy"), seed=11)
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    return simulate_preset(
+        tmp_path_factory.mktemp("clean"), seed=4, noise_deg=0.0, heights_mm=(30.0, 90.0)
+    )
+
+
+def copy_session(src: Session, path: Path, edit=None, drop=()) -> Session:
+    """Rewrite a session record by record, optionally editing readings."""
+    fx = src.header.fixture
+    with SessionWriter.create(
+        path, hole_distance_mm=fx.hole_distance_mm, bounds_mm=fx.bounds_mm, arm=src.header.arm
+    ) as w:
+        for (loc, hole), rec in sorted(src.insertions.items()):
+            if (loc, hole) in drop:
+                continue
+            q = np.array(rec.joint_deg)
+            if edit is not None:
+                q = edit(loc, hole, q)
+            w.insertion(
+                location=loc,
+                hole=hole,
+                joint_deg=q,
+                joint_std_deg=rec.joint_std_deg,
+                samples=rec.samples,
+                validation=rec.validation,
+            )
+        for rec in src.repeats:
+            w.insertion(
+                location=rec.location,
+                hole=rec.hole,
+                joint_deg=rec.joint_deg,
+                joint_std_deg=rec.joint_std_deg,
+                samples=rec.samples,
+                kind="repeat",
+            )
+    return read_session(path)
+
+
+def test_noise_free_lm_recovers_every_identifiable_parameter(clean: dict[str, Path]) -> None:
+    session = read_session(clean["train"])
+    q0, q1, _ = session.pairs()
+    truth, nominal = load_preset("paper-true"), load_preset("paper-nominal")
+    res = fit(q0, q1, nominal, method="lm", prior_weight=0.0)
+    assert res.success
+    err = (res.x - truth.to_vector()) / PARAMETER_SCALES
+    # what is left must lie in the unidentifiable directions, found at the truth:
+    # the five exact ones, and those below 1e-8 of the largest singular value, which
+    # double precision and the simulator's IK tolerance (1e-9 mm) cannot resolve
+    jac = FixtureCost.build(q0, q1).residuals_and_jacobian(truth.to_vector(), structural=True)[1]
+    free = [i for i in range(29) if i != INDEX_D]
+    scaled = jac[:, free] * PARAMETER_SCALES[free]
+    _, s, vt = np.linalg.svd(scaled, full_matrices=False)
+    assert np.sum(s / s[0] < 1e-12) == len(analyse(jac, free).to_fix) == 5
+    null = vt[s / s[0] < 1e-8]
+    assert null.shape[0] <= 6
+    e = err[free]
+    identifiable_part = e - null.T @ (null @ e)
+    assert np.abs(identifiable_part).max() < 1e-6
+    # and directly on unknowns that take no part in those directions
+    for name in ("alpha2", "d4", "e4", "f2", "a2"):
+        assert abs(e[free.index(PARAMETER_NAMES.index(name))]) < 1e-6, name
+
+
+def test_tuned_spsa_gets_within_its_stated_tolerance(clean: dict[str, Path]) -> None:
+    # stated tolerance: in 700 iterations tuned SPSA alone removes at least 40 % of
+    # the nominal's validation error and 3/4 of the cost (it does not reach the
+    # floor; the least-squares stage does)
+    session = read_session(clean["train"])
+    cal = calibrate_session(session, load_preset("paper-nominal"), method="spsa", tuned=True,
+                            validate=read_session(clean["validate"]))
+    assert cal.validation_after["mean_mm"] < 0.6 * cal.validation_before["mean_mm"]
+    assert cal.result.stages[0].cost_after < 0.25 * cal.result.stages[0].cost_before
+
+
+def test_default_method_reaches_the_noise_floor(noisy: dict[str, Path]) -> None:
+    session, val = read_session(noisy["train"]), read_session(noisy["validate"])
+    nominal = KinematicModel.load(noisy["nominal"])
+    cal = calibrate_session(session, nominal, validate=val)
+    assert [s.method for s in cal.result.stages] == ["spsa", "lm"]
+    a, b, _ = val.pairs()
+    truth = KinematicModel.load(noisy["truth"])
+    floor = validation_errors(truth.to_vector(), a, b, 40.05, truth.beta_deg)["mean_mm"]
+    assert cal.validation_before["mean_mm"] > 3 * floor
+    assert cal.validation_after["mean_mm"] < 1.5 * floor  # 15 locations: a loose check
+    assert cal.outliers == []
+    assert set(cal.result.fixed) == {"a5", "d1", "d5", "e1", "hz", "D"}
+    assert 0 < cal.result.predicted_distance_sd_mm < 0.05
+
+
+def test_a_corrupted_insertion_is_flagged(noisy: dict[str, Path], tmp_path: Path) -> None:
+    src = read_session(noisy["train"])
+
+    def bump(loc: int, hole: int, q: np.ndarray) -> np.ndarray:
+        return q + np.array([0.0, 0.25, 0.0, 0.0, 0.0]) if (loc, hole) == (7, 1) else q
+
+    bad = copy_session(src, tmp_path / "bad.jsonl", edit=bump)
+    cal = calibrate_session(bad, load_preset("paper-nominal"), method="lm")
+    assert [o["location"] for o in cal.outliers] == [7]
+    assert any("re-measure location 7" in w for w in cal.warnings)
+
+
+def test_refusals_name_the_problem(noisy: dict[str, Path], tmp_path: Path) -> None:
+    src = read_session(noisy["train"])
+    nominal = load_preset("paper-nominal")
+    half = copy_session(src, tmp_path / "half.jsonl", drop={(3, 1)})
+    with pytest.raises(ValueError, match="location 3 has only hole 0"):
+        calibrate_session(half, nominal)
+    keep = {(0, 0), (0, 1)}
+    one = copy_session(src, tmp_path / "one.jsonl", drop=set(src.insertions) - keep)
+    with pytest.raises(ValueError, match="at least 2 complete"):
+        calibrate_session(one, nominal)
+    with pytest.raises(ValueError, match="outside the fixture bounds"):
+        calibrate_session(src, nominal, hole_distance_mm=40.5)
+    with pytest.raises(ValueError, match="`fix`"):
+        calibrate_session(src, nominal, fix=["zz9"])
+    with pytest.raises(ValueError, match="`method`"):
+        calibrate_session(src, nominal, method="newton")
+
+
+def test_holdout_never_trains_on_held_out_locations(noisy: dict[str, Path], tmp_path: Path) -> None:
+    src = read_session(noisy["train"])
+    nominal = load_preset("paper-nominal")
+    a = calibrate_session(src, nominal, method="lm", holdout=6, seed=3)
+    held = sorted({loc for _, loc in a.validation_locations})
+    assert len(held) == 6 and not set(held) & set(a.training_locations)
+
+    def wreck(loc: int, hole: int, q: np.ndarray) -> np.ndarray:
+        return q + 3.0 if loc in held else q
+
+    wrecked = copy_session(src, tmp_path / "wrecked.jsonl", edit=wreck)
+    b = calibrate_session(wrecked, nominal, method="lm", holdout=6, seed=3)
+    np.testing.assert_array_equal(a.result.x, b.result.x)  # training never saw them
+    assert b.validation_after["mean_mm"] > 10 * a.validation_after["mean_mm"]
+
+
+def test_command_line_writes_a_calibration_file(
+    noisy: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "cal.json"
+    rc = main(["calibrate", "solve", str(noisy["train"]), "--nominal", str(noisy["nominal"]),
+               "--out", str(out), "--method", "lm", "--validate", str(noisy["validate"]), "--json"])
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    model = KinematicModel.load(out)
+    prov = model.provenance
+    assert prov["method"] == "lm"
+    assert prov["session"]["digest"] == read_session(noisy["train"]).digest
+    assert prov["statistics"]["validation_after"]["mean_mm"] == pytest.approx(
+        report["validation_after"]["mean_mm"]
+    )
+    assert report["parameters"]["e1"]["fixed"] is True
+    rc = main(["calibrate", "solve", str(noisy["train"]), "--nominal", str(tmp_path / "none.json"),
+               "--out", str(out)])
+    assert rc == 2
+    assert "none.json" in capsys.readouterr().err
+    rc = main(["calibrate", "solve", str(noisy["train"]), "--nominal", str(noisy["nominal"]),
+               "--out", str(tmp_path / "p.json"), "--holdout", "5", "--paper", "--iterations", "50"])
+    table = capsys.readouterr().out
+    assert rc == 0 and "spsa (paper)" in table and "held-out" in table
