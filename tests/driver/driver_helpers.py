@@ -1,7 +1,8 @@
-"""Helpers shared by the driver tests: fixture replay, a controllable joint source, a fake device."""
+"""Driver test helpers: fixture replay, a controllable joint source, a fake device."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import threading
@@ -126,10 +127,8 @@ class ReplayDevice:
         self._stop.set()
         self._thread.join(2.0)
         for fd in (self.master, self.slave):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
 
 
 def signed_on_host() -> P.HostConnection:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 from driver_helpers import signed_on_host
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -23,11 +25,11 @@ def _drain(host: P.HostConnection, chunks: list[bytes]) -> list[object]:
 
 def _chunked(data: bytes, cuts: list[int]) -> list[bytes]:
     points = sorted({c % (len(data) + 1) for c in cuts} | {0, len(data)})
-    return [data[a:b] for a, b in zip(points, points[1:], strict=False)]
+    return [data[a:b] for a, b in itertools.pairwise(points)]
 
 
 def _occurs(raw: bytes, data: bytes) -> bool:
-    """``raw`` appears in ``data``; the analog extra byte may differ in bits of unreported controllers."""
+    """``raw`` is in ``data``; the analog extra byte may differ in unreported controllers' bits."""
     size, timer, n_an, a_bytes, _ = P.LAYOUTS[raw[0] & 0x3F]
     extra = 2 + 2 * timer + a_bytes - 1 if n_an else -1
     used = sum(1 << (6 - i) for i in range(min(n_an, 7)))
