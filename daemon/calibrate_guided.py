@@ -84,6 +84,9 @@ def register_guided(parser: argparse.ArgumentParser) -> None:
     )
     src.add_argument("--baud", type=int, default=115200, help="baud rate (115200)")
     src.add_argument(
+        "--emulate-serial", metavar="SERIAL", help=f"the emulated arm's serial ({EMULATED_SERIAL})"
+    )
+    src.add_argument(
         "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"
     )
     src.add_argument("--nominal", metavar="CAL", help="start from this calibration file")
@@ -99,7 +102,9 @@ def register_guided(parser: argparse.ArgumentParser) -> None:
         metavar="LOC,...",
         help="with --resume: measure these locations again (e.g. an outlier of the report)",
     )
-    flow.add_argument("--seed", type=int, default=0, help="placement plan (and emulation) seed")
+    flow.add_argument(
+        "--seed", type=int, help="placement plan (and emulation) seed (0; resumed: the session's)"
+    )
     flow.add_argument(
         "--hole-distance", type=float, metavar="MM", help="certified D of the fixture (40.05)"
     )
@@ -254,7 +259,7 @@ def open_session(
         nominal,
         locations=args.locations,
         validation=args.validation,
-        seed=args.seed,
+        seed=args.seed or 0,
         heights_mm=_heights(args.heights),
         hole_distance_mm=hole_distance,
     )
@@ -529,8 +534,8 @@ def _arm_for(args: argparse.Namespace, stack: ExitStack) -> Iterator[tuple[Any, 
             emulated_arm(
                 load_preset("paper-true"),
                 load_preset("paper-nominal"),
-                seed=args.seed,
-                serial=getattr(args, "emulate_serial", None) or EMULATED_SERIAL,
+                seed=args.seed or 0,
+                serial=args.emulate_serial or EMULATED_SERIAL,
             )
         )
         hook = getattr(args, "operator_hook", None)  # tests and `verify` wrap the operator
@@ -561,8 +566,23 @@ def _default_paths(args: argparse.Namespace) -> tuple[Path, Path]:
     return folder / f"session-{stamp}.jsonl", folder
 
 
+def _resume_seed(args: argparse.Namespace) -> None:
+    """A resumed session keeps its plan's seed (the emulated operator's too)."""
+    from idcmm.calibration.session import read_session
+
+    try:
+        seed = int(read_session(args.resume).header.meta["plan"]["seed"])
+    except (KeyError, TypeError, ValueError):
+        return  # open_session explains what is wrong with the file
+    if args.seed is not None and args.seed != seed:
+        raise GuideError(f"{args.resume} was planned with --seed {seed}, not {args.seed}")
+    args.seed = seed
+
+
 def run_flow(args: argparse.Namespace, display: Display) -> int:
     _check_counts(args)
+    if args.resume:
+        _resume_seed(args)
     session_path, workdir = _default_paths(args)
     t_start = time.monotonic()
     with ExitStack() as stack, _arm_for(args, stack) as (arm, operator, info):

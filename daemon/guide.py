@@ -22,7 +22,7 @@ job) or, with ``--emulate``, an :class:`EmulatedOperator` that moves the
 emulator's virtual arm into the hole and presses its virtual pedal; the
 readings then come back over the real pseudo-terminal protocol exactly as
 from hardware. The emulated seating error of step ``i`` comes from a random
-generator seeded with ``(seed, i, attempt)``, never from the clock, and the
+generator seeded with ``(seed, i)``, never from the clock, and the
 virtual arm holds perfectly still, so an emulated session is reproducible
 record for record (the encoders quantise each still pose to one count).
 """
@@ -258,7 +258,7 @@ class EmulatedOperator:
 
     ``seating_deg`` is the standard deviation of each seating (the stylus
     never sits twice the same in a hole; the paper's reading noise), drawn
-    per step and attempt from ``(seed, index, attempt)``.
+    per step from ``(seed, index)``.
     """
 
     def __init__(
@@ -284,7 +284,9 @@ class EmulatedOperator:
         gamma = self.arm.solve_ik(
             p.holes_mm[h][np.newaxis, :], p.axis[np.newaxis, :], wrist_flipped=p.wrist_flipped
         )[0]
-        rng = np.random.default_rng((self.seed, step.index, attempt))
+        # Seeded by the step alone: a retake after "hold still" seats the same way,
+        # so an interrupted and resumed session records exactly the same readings.
+        rng = np.random.default_rng((self.seed, step.index))
         return gamma + rng.normal(0.0, self.seating_deg, gamma.shape)
 
     def go_to(self, gamma_deg: np.ndarray, *, press: int | None = MAIN_PEDAL) -> None:
