@@ -203,9 +203,7 @@ def scale_observability(
     return float(np.linalg.norm(j @ v) / (np.linalg.norm(v) * top)) if top > 0 else 0.0
 
 
-def covariance(
-    jacobian: NDArray[np.float64], residual_variance: float
-) -> NDArray[np.float64]:
+def covariance(jacobian: NDArray[np.float64], residual_variance: float) -> NDArray[np.float64]:
     """Parameter covariance ``s² (JᵀJ)⁻¹`` for a Jacobian of noise-normalised residuals.
 
     ``jacobian`` includes any prior rows, so weak directions get the prior's

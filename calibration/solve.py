@@ -215,7 +215,9 @@ def run_spsa(
     objective = cost
     options: dict[str, Any] = {"R": R, "C": C}
     if tuned:
-        objective = FixtureCost.build(cost.q0, cost.q1, weights=noise.weights(), beta_deg=cost.beta_deg)
+        objective = FixtureCost.build(
+            cost.q0, cost.q1, weights=noise.weights(), beta_deg=cost.beta_deg
+        )
         options = {
             "C": 0.01,
             "scale": PARAMETER_SCALES[idx],
@@ -444,7 +446,9 @@ def fit(
             )
         )
         x = lm_res.x
-    final_free = [PARAMETER_NAMES[i] for i in (range(N_PARAMETERS) if paper and lm_res is None else free)]
+    final_free = [
+        PARAMETER_NAMES[i] for i in (range(N_PARAMETERS) if paper and lm_res is None else free)
+    ]
     uncertainty: dict[str, float] = {}
     predicted = float("nan")
     normed = FixtureCost.build(cost.q0, cost.q1, weights=noise.weights(), beta_deg=cost.beta_deg)
@@ -464,9 +468,7 @@ def fit(
         cov = cov_y * np.outer(PARAMETER_SCALES[idx], PARAMETER_SCALES[idx])
         uncertainty = {PARAMETER_NAMES[i]: float(np.sqrt(cov[k, k])) for k, i in enumerate(idx)}
         predicted = predicted_distance_sd(cost, x, idx, cov)
-    everything = [
-        i for i in range(N_PARAMETERS) if i != INDEX_D or free_hole_distance
-    ]
+    everything = [i for i in range(N_PARAMETERS) if i != INDEX_D or free_hole_distance]
     ident_after = identifiability(normed, x, everything)
     scale_sv = None
     if free_hole_distance:
@@ -503,7 +505,9 @@ def predicted_distance_sd(
     cost: FixtureCost, x: NDArray[np.float64], idx: NDArray[np.int64], cov: NDArray[np.float64]
 ) -> float:
     """RMS over the locations of the hole-distance standard uncertainty the parameters imply."""
-    _, j = FixtureCost.build(cost.q0, cost.q1, weights=(1, 0, 0, 0, 0), beta_deg=cost.beta_deg).residuals_and_jacobian(x)
+    _, j = FixtureCost.build(
+        cost.q0, cost.q1, weights=(1, 0, 0, 0, 0), beta_deg=cost.beta_deg
+    ).residuals_and_jacobian(x)
     g = j[0::5][:, idx]
     if INDEX_D in idx:  # the certified D is what measurements are compared to
         g[:, list(idx).index(INDEX_D)] = 0.0
@@ -560,13 +564,13 @@ def validation_errors(
 
 __all__ = [
     "DEFAULT_NOISE",
-    "Calibration",
-    "calibrate_session",
     "METHODS",
     "PAPER_ITERATIONS",
     "PAPER_R",
+    "Calibration",
     "Stage",
     "TermNoise",
+    "calibrate_session",
     "find_outliers",
     "fit",
     "predicted_distance_sd",
@@ -574,7 +578,6 @@ __all__ = [
     "run_spsa",
     "validation_errors",
 ]
-
 
 
 @dataclass
@@ -667,7 +670,8 @@ def calibrate_session(
             for loc in incomplete
         )
         raise ValueError(
-            f"{session.path}: incomplete location(s): {detail}; re-measure the missing hole or undo it"
+            f"{session.path}: incomplete location(s): {detail}; "
+            "re-measure the missing hole or undo it"
         )
     fixture = session.header.fixture
     d_cert = fixture.hole_distance_mm if hole_distance_mm is None else float(hole_distance_mm)

@@ -25,17 +25,33 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", required=True, help="calibration file to write")
     p.add_argument("--method", choices=("spsa", "lm", "spsa+lm"), default=None)
     p.add_argument(
-        "--paper", action="store_true", help="SPSA exactly as the paper: all 29 free, 700 iterations"
+        "--paper",
+        action="store_true",
+        help="SPSA exactly as the paper: all 29 free, 700 iterations",
     )
-    p.add_argument("--tuned-spsa", action="store_true", help="SPSA with scaling, gain calibration, averaging and blocking")
+    p.add_argument(
+        "--tuned-spsa",
+        action="store_true",
+        help="SPSA with scaling, gain calibration, averaging and blocking",
+    )
     p.add_argument("--iterations", type=int, default=700, help="SPSA iterations K (700)")
     p.add_argument("--seed", type=int, default=0)
     group = p.add_mutually_exclusive_group()
-    group.add_argument("--holdout", type=int, default=0, metavar="K", help="keep K locations out of training")
+    group.add_argument(
+        "--holdout", type=int, default=0, metavar="K", help="keep K locations out of training"
+    )
     group.add_argument("--validate", metavar="SESSION", help="validate on another session")
     p.add_argument("--fix", default="", metavar="NAME,...", help="hold more parameters at nominal")
-    p.add_argument("--free-d", action="store_true", help="estimate D too (reports the scale as unobservable)")
-    p.add_argument("--hole-distance", type=float, default=None, metavar="MM", help="certified D (default: the session header's)")
+    p.add_argument(
+        "--free-d", action="store_true", help="estimate D too (reports the scale as unobservable)"
+    )
+    p.add_argument(
+        "--hole-distance",
+        type=float,
+        default=None,
+        metavar="MM",
+        help="certified D (default: the session header's)",
+    )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--plot", metavar="PNG", help="draw cost history and per-location errors")
     p.set_defaults(func=solve_command)
@@ -78,7 +94,10 @@ def solve_command(args: argparse.Namespace) -> int:
         try:
             plot(cal, args.plot)
         except ImportError:
-            print("idcmmd calibrate solve: --plot needs matplotlib (pip install idcmm[plot])", file=sys.stderr)
+            print(
+                "idcmmd calibrate solve: --plot needs matplotlib (pip install idcmm[plot])",
+                file=sys.stderr,
+            )
             return 1
     for w in cal.warnings:
         log.warning("%s", w)

@@ -91,8 +91,13 @@ def test_tuned_spsa_gets_within_its_stated_tolerance(clean: dict[str, Path]) -> 
     # the nominal's validation error and 3/4 of the cost (it does not reach the
     # floor; the least-squares stage does)
     session = read_session(clean["train"])
-    cal = calibrate_session(session, load_preset("paper-nominal"), method="spsa", tuned=True,
-                            validate=read_session(clean["validate"]))
+    cal = calibrate_session(
+        session,
+        load_preset("paper-nominal"),
+        method="spsa",
+        tuned=True,
+        validate=read_session(clean["validate"]),
+    )
     assert cal.validation_after["mean_mm"] < 0.6 * cal.validation_before["mean_mm"]
     assert cal.result.stages[0].cost_after < 0.25 * cal.result.stages[0].cost_before
 
@@ -162,8 +167,22 @@ def test_command_line_writes_a_calibration_file(
     noisy: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "cal.json"
-    rc = main(["calibrate", "solve", str(noisy["train"]), "--nominal", str(noisy["nominal"]),
-               "--out", str(out), "--method", "lm", "--validate", str(noisy["validate"]), "--json"])
+    rc = main(
+        [
+            "calibrate",
+            "solve",
+            str(noisy["train"]),
+            "--nominal",
+            str(noisy["nominal"]),
+            "--out",
+            str(out),
+            "--method",
+            "lm",
+            "--validate",
+            str(noisy["validate"]),
+            "--json",
+        ]
+    )
     assert rc == 0
     report = json.loads(capsys.readouterr().out)
     model = KinematicModel.load(out)
@@ -174,11 +193,34 @@ def test_command_line_writes_a_calibration_file(
         report["validation_after"]["mean_mm"]
     )
     assert report["parameters"]["e1"]["fixed"] is True
-    rc = main(["calibrate", "solve", str(noisy["train"]), "--nominal", str(tmp_path / "none.json"),
-               "--out", str(out)])
+    rc = main(
+        [
+            "calibrate",
+            "solve",
+            str(noisy["train"]),
+            "--nominal",
+            str(tmp_path / "none.json"),
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 2
     assert "none.json" in capsys.readouterr().err
-    rc = main(["calibrate", "solve", str(noisy["train"]), "--nominal", str(noisy["nominal"]),
-               "--out", str(tmp_path / "p.json"), "--holdout", "5", "--paper", "--iterations", "50"])
+    rc = main(
+        [
+            "calibrate",
+            "solve",
+            str(noisy["train"]),
+            "--nominal",
+            str(noisy["nominal"]),
+            "--out",
+            str(tmp_path / "p.json"),
+            "--holdout",
+            "5",
+            "--paper",
+            "--iterations",
+            "50",
+        ]
+    )
     table = capsys.readouterr().out
     assert rc == 0 and "spsa (paper)" in table and "held-out" in table

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.optimize import OptimizeResult
 
 from idcmm.calibration.spsa import minimize_spsa
 
@@ -125,7 +126,9 @@ def test_gain_calibration_makes_the_first_step_b() -> None:
         rng=0,
         callback=lambda r: seen.append(r.x),
     )
-    assert abs(seen[0][0] - 1.0) == pytest.approx(0.05 * (1.0 + 1.0) ** 0.602 / (1.0 + 1.0) ** 0.602)
+    assert abs(seen[0][0] - 1.0) == pytest.approx(
+        0.05 * (1.0 + 1.0) ** 0.602 / (1.0 + 1.0) ** 0.602
+    )
     assert res.settings["R"] == pytest.approx(0.05 * 2.0**0.602 / 4.0)
     # and it finds a workable R for the quadratic without being told one
     q = minimize_spsa(quadratic, np.zeros(6), iterations=800, C=0.1, gain_step=0.5, rng=9)
@@ -139,7 +142,9 @@ def test_averaging_reduces_the_noise_of_the_result() -> None:
         def noisy(x: np.ndarray) -> float:
             return quadratic(x) + noise.normal(0.0, 0.05)
 
-        r = minimize_spsa(noisy, np.zeros(6), iterations=300, R=0.3, C=0.1, average=average, rng=seed)
+        r = minimize_spsa(
+            noisy, np.zeros(6), iterations=300, R=0.3, C=0.1, average=average, rng=seed
+        )
         assert r.nfev == 300 * (2 * average + 1) + 1
         return float(np.sum((r.x - X_STAR) ** 2))
 
@@ -151,7 +156,9 @@ def test_averaging_reduces_the_noise_of_the_result() -> None:
 def test_blocking_never_accepts_a_rise() -> None:
     # too big a gain oscillates without blocking; with it the history cannot rise
     wild = minimize_spsa(quadratic, np.zeros(6), iterations=200, R=3.0, C=0.1, rng=11)
-    blocked = minimize_spsa(quadratic, np.zeros(6), iterations=200, R=3.0, C=0.1, blocking=True, rng=11)
+    blocked = minimize_spsa(
+        quadratic, np.zeros(6), iterations=200, R=3.0, C=0.1, blocking=True, rng=11
+    )
     assert np.any(np.diff(wild.history) > 0)
     assert np.all(np.diff(blocked.history) <= 0)
     assert blocked.fun < quadratic(np.zeros(6))
@@ -159,8 +166,8 @@ def test_blocking_never_accepts_a_rise() -> None:
 
 
 def test_callback_stop_and_divergence_are_results_not_exceptions() -> None:
-    def stop(r: object) -> None:
-        if getattr(r, "nit") == 5:
+    def stop(r: OptimizeResult) -> None:
+        if r.nit == 5:
             raise StopIteration
 
     res = minimize_spsa(quadratic, np.zeros(6), iterations=100, R=0.5, C=0.1, rng=0, callback=stop)
