@@ -402,6 +402,11 @@ def write_session(
             f"`q0` and `q1` must have shape ({m}, {N_JOINTS}) for {m} placements, "
             f"got {a0.shape} and {a1.shape}"
         )
+    if repeats is not None:
+        r0 = np.atleast_2d(np.asarray(repeats[0], dtype=np.float64))
+        r1 = np.atleast_2d(np.asarray(repeats[1], dtype=np.float64))
+        if r0.shape != r1.shape or r0.shape[1:] != (N_JOINTS,):
+            raise ValueError(f"`repeats` must be two arrays (K, {N_JOINTS}) of one shape")
     gen = rng if rng is not None else np.random.default_rng(0)
     if joint_std_deg is None:
         s0, s1 = (_sample_stds(gen, m, samples, PAPER_NOISE_DEG) for _ in range(2))
@@ -412,33 +417,31 @@ def write_session(
     with SessionWriter.create(
         path, hole_distance_mm=hole_distance_mm, bounds_mm=bounds_mm, arm=arm, meta=head_meta
     ) as writer:
-        for j in range(m):
-            for hole, q, s in ((0, a0, s0), (1, a1, s1)):
-                writer.insertion(
-                    location=j,
-                    hole=hole,
-                    joint_deg=q[j],
-                    joint_std_deg=s[j],
-                    samples=samples,
-                    validation=validation,
-                )
+        _write_pairs(writer, (a0, a1), (s0, s1), samples, validation=validation)
         if repeats is not None:
-            r0 = np.atleast_2d(np.asarray(repeats[0], dtype=np.float64))
-            r1 = np.atleast_2d(np.asarray(repeats[1], dtype=np.float64))
-            if r0.shape != r1.shape or r0.shape[1:] != (N_JOINTS,):
-                raise ValueError(f"`repeats` must be two arrays (K, {N_JOINTS}) of one shape")
             k = r0.shape[0]
-            t0, t1 = (_sample_stds(gen, k, samples, PAPER_NOISE_DEG) for _ in range(2))
-            for i in range(k):
-                for hole, r, s in ((0, r0, t0), (1, r1, t1)):
-                    writer.insertion(
-                        location=i,
-                        hole=hole,
-                        joint_deg=r[i],
-                        joint_std_deg=s[i],
-                        samples=samples,
-                        kind="repeat",
-                    )
+            stds = tuple(_sample_stds(gen, k, samples, PAPER_NOISE_DEG) for _ in range(2))
+            _write_pairs(writer, (r0, r1), stds, samples, kind="repeat")
+
+
+def _write_pairs(
+    writer: SessionWriter,
+    readings: tuple[NDArray[np.float64], NDArray[np.float64]],
+    stds: tuple[NDArray[np.float64], NDArray[np.float64]],
+    samples: int,
+    **kind: Any,
+) -> None:
+    """Records for holes 0 and 1 of locations 0…M−1, in that order."""
+    for j in range(readings[0].shape[0]):
+        for hole in (0, 1):
+            writer.insertion(
+                location=j,
+                hole=hole,
+                joint_deg=readings[hole][j],
+                joint_std_deg=stds[hole][j],
+                samples=samples,
+                **kind,
+            )
 
 
 #: File names :func:`simulate_preset` writes, by role.
