@@ -1,0 +1,56 @@
+"""The progress display on a terminal and in logs, questions, and the home check."""
+
+from __future__ import annotations
+
+import io
+import os
+
+import pytest
+
+from idcmm.daemon.guide import Display, GuideError, check_homed
+
+
+def test_plain_lines_when_not_a_terminal():
+    out = io.StringIO()
+    d = Display(out)
+    assert not d.tty
+    d.status("location 1/45")
+    d.status("location 1/45")  # unchanged: not repeated
+    d.line("prompt")
+    d.status("location 2/45")
+    assert out.getvalue() == "location 1/45\nprompt\nlocation 2/45\n"
+
+
+def test_status_rewritten_in_place_on_a_terminal():
+    master, slave = os.openpty()
+    try:
+        with os.fdopen(slave, "w", closefd=True) as tty:
+            d = Display(tty)
+            assert d.tty
+            d.status("location 1/45")
+            d.status("location 2/45")
+            d.line("prompt")
+            tty.flush()
+            data = os.read(master, 4096).decode()
+    finally:
+        os.close(master)
+    assert data.startswith("\r\x1b[Klocation 1/45\r\x1b[Klocation 2/45\r\x1b[Kprompt")
+
+
+def test_questions_take_the_default_with_yes_or_at_end_of_input():
+    out = io.StringIO()
+    assert Display(out, assume_yes=True).ask("go on?", True)
+    assert "(--yes)" in out.getvalue()
+    assert not Display(io.StringIO(), answers=io.StringIO("n\n")).ask("go on?", True)
+    assert Display(io.StringIO(), answers=io.StringIO("yes\n")).ask("go on?", False)
+    assert Display(io.StringIO(), answers=io.StringIO("")).ask("go on?", True)
+    assert not Display(io.StringIO(), answers=io.StringIO("\n")).ask("go on?", False)
+
+
+def test_home_check_refuses_an_arm_never_homed():
+    with pytest.raises(GuideError, match=r"never homed.*--home"):
+        check_homed(None, Display(io.StringIO(), assume_yes=True), home_now=False, homed=False)  # type: ignore[arg-type]
+    d = Display(io.StringIO(), answers=io.StringIO("n\n"))
+    with pytest.raises(GuideError, match=r"not homed.*--home"):
+        check_homed(None, d, home_now=False, homed=None)  # type: ignore[arg-type]
+    check_homed(None, Display(io.StringIO(), assume_yes=True), home_now=False, homed=None)  # type: ignore[arg-type]
