@@ -9,8 +9,9 @@ The IK is a batched Levenberg–Marquardt iteration (per-row adaptive
 damping) on five residuals: the tip error (3) and the stylus
 axis's deviation from the wanted axis in a tangent basis of the wanted axis
 (2). Its Jacobian is central finite differences of the vectorised model, so
-one iteration for N targets is eleven model calls on (N, 5) arrays and never a
-Python loop over targets.
+one iteration for N targets is a dozen model calls on (N, 5) arrays and never
+a Python loop over targets. Rows that fail from the planar seed get a second
+try from a coarse search over the wrist joints.
 """
 
 from __future__ import annotations
@@ -300,7 +301,6 @@ def solve_branch(
         up2, wr2 = branch_of(g2)
         ok2 = (e2 < IK_TOLERANCE) & up2 & (wr2 == flipped[redo])
         gamma[redo[ok2]] = g2[ok2]
-        err[redo[ok2]] = e2[ok2]
         elbow_up[redo[ok2]] = True
         converged[redo[ok2]] = True
         ok[redo[ok2]] = True
@@ -341,13 +341,14 @@ def wrist_seed(
 
 
 def within_reach(
-    model: KinematicModel, points_mm: ArrayLike, axes: ArrayLike, margin_mm: float = 5.0
+    model: KinematicModel, points_mm: ArrayLike, axes: ArrayLike, margin_mm: float = 25.0
 ) -> NDArray[np.bool_]:
-    """A cheap necessary test (N,): is each target's wrist centre within the arm's stretch?
+    """A cheap test (N,): is each target's wrist centre within the arm's stretch?
 
-    The shoulder–wrist distance of the planar picture in :func:`seed_pose` can
-    never exceed upper arm plus forearm; targets beyond are skipped before any
-    Newton iteration is spent on them.
+    In the planar picture of :func:`seed_pose` the shoulder–wrist distance
+    cannot exceed upper arm plus forearm; ``margin_mm`` covers the small
+    offsets that picture leaves out, so only targets clearly beyond are
+    skipped before any Newton iteration is spent on them.
     """
     p = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
     a = np.broadcast_to(np.atleast_2d(np.asarray(axes, dtype=np.float64)), p.shape)

@@ -228,12 +228,19 @@ class VirtualOperator:
             self._plan.pop(0)
 
     def go_to(self, gamma_deg: ArrayLike, *, press: int | None = 0x01) -> None:
-        """Move smoothly to true joint angles γ (deg), hold still, press and release ``press``."""
+        """Move smoothly to true joint angles γ (deg), hold still, press and release ``press``.
+
+        Each joint turns the short way round, so γ and γ ± 360 are the same target.
+        """
         target = tuple(float(x) for x in np.asarray(gamma_deg, dtype=np.float64).reshape(-1))
         if len(target) != N_JOINTS or not all(math.isfinite(x) for x in target):
             raise ValueError(f"`gamma_deg` must be {N_JOINTS} finite angles, got {gamma_deg!r}")
         with self._lock:
-            seated = tuple(x + self._rng.gauss(0.0, self.noise_deg) for x in target)
+            # Each joint turns the short way round; the seating misses by noise_deg.
+            seated = tuple(
+                p + (x - p + 180.0) % 360.0 - 180.0 + self._rng.gauss(0.0, self.noise_deg)
+                for p, x in zip(self._pose, target, strict=True)
+            )
             t = self._start()
             t_move = t + self.move_s
             t_still = t_move + self.settle_s + self.hold_s

@@ -164,3 +164,13 @@ def test_operator_refuses_bad_commands_and_samples_from_threads(truth: Kinematic
     stop.set()
     thread.join(2.0)
     assert not thread.is_alive() and not errors
+
+
+def test_operator_turns_each_joint_the_short_way_round(truth: KinematicModel) -> None:
+    home = (35.0, 50.0, -30.0, 170.0, 160.0)
+    op = _operator(truth, seed=4, noise_deg=0.0, jitter_deg=0.0, home_gamma_deg=home)
+    t0 = time.monotonic()
+    op.go_to([35.0, 50.0, -30.0, -175.0, -170.0], press=None)  # 15° and 30° away, across ±180
+    path = np.array([op.gamma_and_buttons(t0 + k * 0.001)[0] for k in range(200)])
+    assert np.max(np.abs(np.diff(path, axis=0))) < 1.5  # no 330° swing, no jump
+    np.testing.assert_allclose(np.mod(path[-1], 360), np.mod([35, 50, -30, -175, -170], 360))
