@@ -371,8 +371,8 @@ class Service:
     def _check_identity(self) -> None:
         cal, dev = self._cal, self._device
         self._cal_warning = None
-        if cal is None or dev is None or not cal.model.arm:
-            return
+        if cal is None or dev is None or not cal.model.arm or cal.source.startswith("preset:"):
+            return  # a shipped preset belongs to no particular arm
         want = cal.model.arm.get("serial")
         if want and dev["serial"] and want != dev["serial"]:
             self._cal_warning = (

@@ -149,6 +149,8 @@ class Running:
         self.service.request_stop()
         self.thread.join(5)
         assert not self.thread.is_alive(), "the service did not stop within 5 s"
+        if self.error is None:  # its last word, before the viewer stops listening
+            wait_for(lambda: self.statuses[-1]["state"] == "stopping", what="status stopping")
         self.channels.close()
         for s in self._subs:
             s.undeclare()
@@ -278,7 +280,6 @@ def test_status_and_calibration_queryables_and_liveliness(bus: Bus, calib_file: 
         ("idcmm/arm0/alive", "SampleKind.PUT"),
         ("idcmm/arm0/alive", "SampleKind.DELETE"),
     ]
-    wait_for(lambda: run.statuses[-1]["state"] == "stopping", what="the last status")
     token_sub.undeclare()
 
 
