@@ -284,6 +284,7 @@ class Arm:
                 self._close_port()
                 now = time.monotonic()
                 if deadline is not None and now + delay > deadline:
+                    self._stream = stream  # still wanted: the next reconnect resumes it
                     raise
                 log.warning("%s: reconnect attempt %d failed: %s", self.url, attempt, exc)
                 time.sleep(delay)

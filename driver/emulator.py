@@ -504,8 +504,14 @@ class Emulator:
         return max(0.0, self._next_due - time.monotonic())
 
     # ------------------------------------------------------------------- output
-    def _send(self, data: bytes) -> None:
-        """Write ``data`` when the line would have finished sending it (10 bits a byte)."""
+    def _send(self, data: bytes, before_write: Callable[[float], None] | None = None) -> float:
+        """Write ``data`` when the line would have finished sending it (10 bits a byte).
+
+        Returns the monotonic time taken just before the write: the moment the
+        last byte is on the wire, never later than a reader can see it.
+        ``before_write(t)`` runs between that moment and the write (the journal,
+        so a reader never sees a packet before its record exists).
+        """
         now = time.monotonic()
         # A UART sends back to back: a start a little late (sleep overshoot) is
         # taken from where the line fell free, so the average rate stays exact.
@@ -525,10 +531,14 @@ class Emulator:
                     b ^= 1 << self._rng.randrange(8)
                 out.append(b)
             data = bytes(out)
+        t_written = time.monotonic()
+        if before_write is not None:
+            before_write(t_written)
         if self._line is not None and data:
             self._line.write(data)
             if self.tap is not None:
                 self.tap("<", data)
+        return t_written
 
     def _counts(self, joint_deg: Sequence[float], n_enc: int) -> list[int]:
         counts = [
@@ -547,22 +557,19 @@ class Emulator:
         counts = self._counts(joint_deg, max(n_enc, 5))
         timer = int((t - self._t0) * TIMER_HZ)
         data = P.build_packet(command, buttons, counts, timer=timer)
-        self._send(data)
+        journal = self.journal
+        record = None
+        if journal is not None:
+            sent = (tuple(counts[:n_enc]), tuple(float(x) for x in joint_deg), buttons & 0x7F)
+
+            def record(t_written: float) -> None:
+                journal(PacketRecord(t_written, *sent, data))
+
+        self._last_sent = self._send(data, record)
         self.packets_sent += 1
         self._last_start = t
-        self._last_sent = time.monotonic()
         self._last_counts = tuple(counts)
         self._last_buttons = buttons
-        if self.journal is not None:
-            self.journal(
-                PacketRecord(
-                    self._last_sent,
-                    tuple(counts[:n_enc]),
-                    tuple(float(x) for x in joint_deg),
-                    buttons & 0x7F,
-                    data,
-                )
-            )
 
     def _stream_step(self) -> None:
         rm = self._stream
@@ -629,8 +636,12 @@ class Emulator:
         elif isinstance(ev, ReportMotion):
             self._send(P.build_echo(P.REPORT_MOTION))
             self._stream = ev
-            self._last_counts = ()
-            self._next_due = time.monotonic()
+            # changes count from the registers as they are when the command arrives
+            now = time.monotonic()
+            joint_deg, buttons = self.source.sample(now)
+            self._last_counts = tuple(self._counts(joint_deg, 5))
+            self._last_buttons = buttons
+            self._next_due = now
         elif isinstance(ev, InsertMarker):
             self._send(P.build_marker_echo(ev.marker))
         elif isinstance(ev, SetBaud):

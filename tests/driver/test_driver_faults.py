@@ -1,0 +1,160 @@
+"""Device faults over a real pty: typed errors, and reconnect() brings the session back."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from driver_helpers import ControlledSource
+
+from idcmm.driver.arm import Arm, JointReading
+from idcmm.driver.emulator import Emulator, PacketRecord
+from idcmm.driver.errors import (
+    ArmConnectionError,
+    ArmError,
+    ArmResetError,
+    ArmTimeoutError,
+)
+
+
+@pytest.fixture
+def journal() -> list[PacketRecord]:
+    return []
+
+
+@pytest.fixture
+def source() -> ControlledSource:
+    return ControlledSource()
+
+
+@pytest.fixture
+def emulator(source: ControlledSource, journal: list[PacketRecord]) -> Iterator[Emulator]:
+    emu = Emulator(source, seed=7, journal=journal.append)
+    yield emu
+    emu.stop()
+    assert emu.exception is None
+
+
+@pytest.fixture
+def link(tmp_path: Path) -> str:
+    return str(tmp_path / "microscribe")
+
+
+@pytest.fixture
+def arm(emulator: Emulator, link: str) -> Iterator[Arm]:
+    emulator.serve_pty(link)
+    a = Arm(link, timeout=0.3)
+    a.open()
+    yield a
+    a.close()
+
+
+def _until_error(arm: Arm, limit: float = 5.0) -> ArmError:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < limit:
+        try:
+            arm.next_event(0.2)
+        except ArmError as exc:
+            return exc
+    raise AssertionError("no error raised")
+
+
+def test_unplug_is_a_connection_error_and_reconnect_waits_for_replug(
+    arm: Arm, emulator: Emulator, link: str
+) -> None:
+    arm.start_stream()
+    assert isinstance(arm.next_event(0.5), JointReading)
+    emulator.faults.unplug()
+    assert not Path(link).exists()  # the pty and its link are gone
+    err = _until_error(arm)
+    assert isinstance(err, ArmConnectionError)
+    assert err.__cause__ is not None
+    with pytest.raises(ArmConnectionError, match="cannot open"):
+        arm.reconnect(max_wait=0.2, backoff=(0.05, 0.1))
+    timer = threading.Timer(0.3, emulator.faults.replug)
+    timer.start()
+    t0 = time.monotonic()
+    info = arm.reconnect(max_wait=5.0, backoff=(0.05, 0.2))
+    timer.join()
+    assert time.monotonic() - t0 >= 0.25
+    assert info.serial == "40937"
+    assert arm.streaming  # the stream resumed by itself
+    assert isinstance(arm.next_event(0.5), JointReading)
+    assert arm.stats.reconnects == 1
+
+
+def test_power_cycle_is_a_reset_error_then_re_signon(arm: Arm, emulator: Emulator) -> None:
+    arm.start_stream()
+    assert isinstance(arm.next_event(0.5), JointReading)
+    emulator.faults.power_cycle()
+    err = _until_error(arm)
+    assert isinstance(err, ArmResetError)
+    assert "power-cycled" in str(err)
+    arm.reconnect(max_wait=3.0)
+    assert isinstance(arm.next_event(0.5), JointReading)
+
+
+def test_power_cycle_during_single_samples(arm: Arm, emulator: Emulator) -> None:
+    arm.read()
+    emulator.faults.power_cycle()
+    with pytest.raises(ArmResetError):
+        arm.read()
+    arm.reconnect(max_wait=3.0)
+    assert arm.read().counts[5] == 8416
+
+
+def test_stall_is_a_timeout_error(arm: Arm, emulator: Emulator) -> None:
+    arm.read()
+    emulator.faults.stall(1.5)
+    with pytest.raises(ArmTimeoutError, match="stopped answering") as err:
+        arm.read()
+    assert isinstance(err.value, TimeoutError)
+    time.sleep(1.0)
+    arm.reconnect(max_wait=3.0)
+    assert isinstance(arm.read(), JointReading)
+
+
+def test_stalled_stream_is_a_timeout_error(arm: Arm, emulator: Emulator) -> None:
+    arm.start_stream()
+    arm.next_event(0.5)
+    emulator.faults.stall(1.2)
+    assert isinstance(_until_error(arm), ArmTimeoutError)
+
+
+def test_garbage_and_corruption_are_counted_and_survived(
+    arm: Arm, emulator: Emulator, journal: list[PacketRecord]
+) -> None:
+    arm.start_stream()
+    arm.next_event(0.5)
+    emulator.faults.corrupt_rate = 0.002
+    emulator.faults.drop_rate = 0.002
+    for _ in range(5):
+        emulator.faults.garbage(40)
+    readings = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 1.0:
+        ev = arm.next_event(0.5)
+        if isinstance(ev, JointReading):
+            readings.append(ev)
+    emulator.faults.corrupt_rate = emulator.faults.drop_rate = 0.0
+    assert arm.stats.decode_errors > 0
+    assert len(readings) > 500  # most packets still arrive
+    sent = {rec.counts for rec in journal}
+    # a corrupted byte keeps bit 7 clear half the time: such packets decode to other counts.
+    # Everything else the driver reports was sent.
+    genuine = [r for r in readings if r.counts in sent]
+    assert len(genuine) >= 0.9 * len(readings)
+    arm.stop_stream()
+    assert arm.read().counts == journal[-1].counts
+
+
+def test_change_triggered_keepalive_detects_a_dead_device(arm: Arm, emulator: Emulator) -> None:
+    arm.start_stream(min_change_counts=50)
+    assert arm.next_event(0.3) is None
+    assert arm.next_event(0.4) is None  # past 2 x timeout: a marker round trip, stream restarted
+    assert arm.streaming
+    emulator.faults.power_cycle()
+    assert isinstance(_until_error(arm), ArmResetError)
