@@ -81,9 +81,11 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Placement:
     """One placement of the two-hole cuboid, in the arm's base frame.
+
+    Compared by identity (its fields are arrays); compare ``to_json()`` for values.
 
     ``holes_mm`` (2, 3): where the stylus tip sits in hole 0 and hole 1,
     ``hole_distance_mm`` apart; ``axis`` (3,): the unit stylus axis z6 when
@@ -140,8 +142,9 @@ def plan_placements(
     half the hole distance, so both holes lie inside), its yaw uniform over a
     full turn; placement ``i`` sits on plate ``heights_mm[i % len]`` and uses
     the flipped wrist if ``wrist_flip`` is True, or for odd ``i`` if it is
-    ``"alternate"``. Candidates that the true arm cannot reach in that posture
-    (or only with a reading near its wrap) are drawn again.
+    ``"alternate"``. Candidates that the true arm cannot reach in that posture,
+    or only with a reading near a wrap or with the two holes across one, are
+    drawn again.
     """
     if n < 0:
         raise ValueError(f"`n` must be non-negative, got {n}")
@@ -269,7 +272,12 @@ class VirtualArm:
         return gamma
 
     def readings(self, gamma_deg: ArrayLike, *, noise: bool = True) -> NDArray[np.float64]:
-        """Sensor readings θ (N, 5) in [0, 360) for true joint angles γ (deg)."""
+        """Sensor readings θ (N, 5) in [0, 360) for true joint angles γ (deg).
+
+        The inverse of Eq. 11 (:func:`.ik.readings_from_gamma`), plus Gaussian
+        noise of ``noise_deg`` if ``noise``, then rounded to whole encoder
+        counts if the arm has ``counts_per_rev``.
+        """
         theta = readings_from_gamma(self.model, gamma_deg)
         if noise and self.noise_deg > 0:
             theta = theta + self.rng.normal(0.0, self.noise_deg, theta.shape)
