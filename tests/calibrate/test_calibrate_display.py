@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import io
 import os
+import time
 
 import pytest
 
-from idcmm.daemon.guide import Display, GuideError, check_homed
+from idcmm.daemon.guide import Display, GuideError, KeyInput, check_homed
 
 
 def test_plain_lines_when_not_a_terminal():
@@ -54,3 +55,25 @@ def test_home_check_refuses_an_arm_never_homed():
     with pytest.raises(GuideError, match=r"not homed.*--home"):
         check_homed(None, d, home_now=False, homed=None)  # type: ignore[arg-type]
     check_homed(None, Display(io.StringIO(), assume_yes=True), home_now=False, homed=None)  # type: ignore[arg-type]
+
+
+def test_keys_typed_on_the_terminal_reach_the_flow():
+    master, slave = os.openpty()
+    stream = os.fdopen(slave, "r")
+    keys = KeyInput(stream)
+    try:
+        os.write(master, b"u\nQ\n")
+        got = []
+        deadline = time.monotonic() + 5
+        while len(got) < 2 and time.monotonic() < deadline:
+            key = keys.poll()
+            if key is None:
+                time.sleep(0.01)
+            else:
+                got.append(key)
+        assert got == ["u", "q"]
+    finally:
+        keys.close()
+        stream.close()
+        os.close(master)
+    assert KeyInput(io.StringIO("u\n")).poll() is None  # not a terminal: never read

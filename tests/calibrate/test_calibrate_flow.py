@@ -215,8 +215,9 @@ def test_resume_refused_for_another_arm(tmp_path, capsys):
 
 
 def test_resume_refused_for_another_fixture(tmp_path):
+    """Also: --home sends HOME_POS to the (emulated) arm before anything is taken."""
     path = tmp_path / "s.jsonl"
-    code, _ = run(
+    code, text = run(
         parse(
             "--repeats",
             "0",
@@ -227,9 +228,10 @@ def test_resume_refused_for_another_fixture(tmp_path):
             "--no-solve",
             "--session",
             str(path),
+            "--home",
         )
     )
-    assert code == 0
+    assert code == 0 and "Homed: the encoders now count from the home rest." in text
     for flag, value, reason in (
         ("--hole-distance", "50.0", "D = 40.05 mm"),
         ("--bounds", "39.9,40.1", "D bounds"),
