@@ -1,0 +1,122 @@
+"""``idcmmd emulate``: an emulated arm on a pseudo-terminal or a TCP port.
+
+Prints the path (or ``socket://`` URL) to open on the first line of stdout,
+then serves until SIGINT or SIGTERM. ``--preset paper`` (the default) puts the
+paper's nominal Table 1 into the EEPROM block (in DH0.5 form) and moves the
+joints as the paper's true Table 2 arm would; ``--preset 3dx`` is DAN's real
+3DX: its identity strings and block, joints from a virtual arm built from that
+block. The virtual arm comes from ``idcmm.calibration.simulate`` when it is
+installed, else from the driver's own wandering source.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+PRESETS = ("paper", "3dx")
+#: The paper arm's identity: a MicroScribe protocol, the preset's serial.
+PAPER_IDENTITY = {"model_name": "paper", "serial": "paper", "comment": "Standard"}
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "emulate",
+        help="serve an emulated arm on a pseudo-terminal or TCP port",
+        description="Serve an emulated MicroScribe arm; prints the path to open, then serves "
+        "until SIGINT/SIGTERM.",
+    )
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--pty", action="store_true", help="serve on a new pseudo-terminal (default)"
+    )
+    where.add_argument(
+        "--tcp", metavar="HOST:PORT", help="serve on a TCP port (socket://HOST:PORT)"
+    )
+    p.add_argument("--link", metavar="PATH", help="keep a symlink at PATH to the current pty")
+    p.add_argument("--preset", choices=PRESETS, default="paper", help="which arm (default paper)")
+    p.add_argument("--seed", type=int, help="seed of the virtual arm's motion and the faults")
+    p.add_argument("--baud", type=int, default=115200, help="line rate to pace at (default 115200)")
+    p.set_defaults(func=emulate_command)
+
+
+def parse_host_port(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (port 0 picks a free one)."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or int(port) > 65535:
+        raise ValueError(f"--tcp expects HOST:PORT, e.g. 127.0.0.1:4000, got {text!r}")
+    return host, int(port)
+
+
+def build_emulator(preset: str, *, seed: int | None, baudrate: int) -> Any:
+    """The emulator of a preset, its joint source wired in (the daemon layer knows both sides)."""
+    from idcmm.calibration.model import load_preset
+    from idcmm.calibration.sdk import dh05_from_model, model_from_dh05
+    from idcmm.driver.emulator import Emulator, WanderingSource
+    from idcmm.driver.params import DAN_3DX_BLOCK, DH05Block
+
+    if preset == "paper":
+        alpha, a, d, beta = dh05_from_model(load_preset("paper-nominal"))
+        block = DH05Block(tuple(alpha), tuple(a), tuple(d), beta)
+        identity: dict[str, str] | None = PAPER_IDENTITY
+        true_model = load_preset("paper-true")
+    else:
+        block = DAN_3DX_BLOCK
+        identity = None
+        b = DAN_3DX_BLOCK
+        true_model = model_from_dh05(b.alpha_raw, b.a_mils, b.d_mils, b.beta_raw)
+    try:
+        from idcmm.calibration.simulate import DemoArm
+    except ImportError:
+        log.warning("idcmm.calibration.simulate is not available; the joints wander at random")
+        source: Any = WanderingSource(seed)
+    else:
+        source = DemoArm(true_model, seed=seed)
+    return Emulator(source, identity=identity, dh05=block, baudrate=baudrate, seed=seed)
+
+
+def emulate_command(args: argparse.Namespace) -> int:
+    from idcmm.driver.protocol import AUTOBAUD_RATES
+
+    if args.baud not in AUTOBAUD_RATES:
+        print(f"idcmmd emulate: --baud must be one of {AUTOBAUD_RATES}", file=sys.stderr)
+        return 2
+    try:
+        tcp = parse_host_port(args.tcp) if args.tcp else None
+    except ValueError as exc:
+        print(f"idcmmd emulate: {exc}", file=sys.stderr)
+        return 2
+    if tcp and args.link:
+        print("idcmmd emulate: --link applies to --pty only", file=sys.stderr)
+        return 2
+    emu = build_emulator(args.preset, seed=args.seed, baudrate=args.baud)
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            if tcp:
+                host, port = emu.serve_tcp(*tcp)
+                address = f"socket://{host}:{port}"
+            else:
+                path = emu.serve_pty(args.link)
+                address = args.link or path
+        except OSError as exc:
+            print(f"idcmmd emulate: cannot serve: {exc}", file=sys.stderr)
+            return 1
+        print(address, flush=True)
+        log.info("emulated %s arm on %s at %d baud", args.preset, address, args.baud)
+        while not stop.wait(0.5):
+            if emu.exception is not None:
+                print(f"idcmmd emulate: emulator failed: {emu.exception!r}", file=sys.stderr)
+                return 1
+        return 0
+    finally:
+        emu.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
