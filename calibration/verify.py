@@ -1,0 +1,768 @@
+"""Performance verification of a calibrated arm, in the manner of ISO 10360-12 / ASME B89.4.22.
+
+A calibration is only as good as its proof, and the proof must come from
+readings the calibration never saw, taken over the whole working volume. Two
+of the standards' tests can be done with what is on the bench:
+
+* the **length test** (E_Uni-like): the two-hole cuboid's certified length D
+  measured at N locations spread over several heights (the plate and spacer
+  blocks), over orientations and out to near the reach limit, with the wrist
+  turned over at every other one. The error of location *j* is
+  ``E_j = |p⁰_j − p¹_j| − D`` (signed); the test reports every ``E_j``, their
+  maximum magnitude, mean and standard deviation, and passes when every
+  ``|E_j|`` is within the maximum permissible error.
+* the **single-point articulation test** (SPAT, L_Dia-like): the stylus tip
+  seated in one conical seat and the arm swung through several articulations
+  (the stylus tilted in different directions, the wrist normal or turned
+  over) at each of several places. Each articulation's tip ``p_i`` deviates
+  from the mean of its place by ``δ_i = |p_i − p̄|``; the test reports each
+  ``δ_i``, the maximum, and ``2σ`` with ``σ = √(Σ δ_i² / Σ (n_place − 1))``
+  pooled over the places (ASME B89.4.22's 2s_SPAT), and passes when the
+  maximum ``δ`` is within the maximum permissible error.
+
+Both tests are functions of the recorded *readings* and a model, so one set of
+readings evaluates the nominal and the calibrated model side by side: what the
+calibration bought, with nothing else changed.
+
+The plan (:func:`plan_verification`) is made with a model of the arm: the
+true arm's when emulating (the virtual operator needs its joint angles), the
+nominal otherwise (a technician needs only the words). An articulation set
+keeps every joint's readings within half a turn of each other, so no joint
+crosses its reading's wrap at 0/360 between articulations: the paper's
+``γ = f·θ + e`` with ``f ≠ 1`` jumps by ``360·(f − 1)`` there, an artefact
+of the model rather than a property of the arm.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .ik import branch_of, gamma_from_readings
+from .model import N_JOINTS, KinematicModel
+from .plan import describe_placement, placement_from_json
+from .session import Session
+from .simulate import PAPER_HOLE_DISTANCE_MM, Placement, VirtualArm, plan_placements
+
+PLAN_FORMAT = "idcmm-verify-plan/1"
+#: Plate heights for the length test (mm above the base frame): plate and spacer blocks.
+LENGTH_HEIGHTS_MM: tuple[float, ...] = (30.0, 80.0, 140.0)
+#: Distance bands from the base axis (mm); the last one reaches out to near the reach limit.
+REACH_BANDS_MM: tuple[tuple[float, float], ...] = ((220.0, 300.0), (300.0, 380.0), (380.0, 450.0))
+#: Places of the articulation test: (distance from the base axis mm, bearing deg, height mm).
+#: Bearings keep clear of straight ahead, where joint 1's reading wraps.
+SPAT_PLACES: tuple[tuple[float, float, float], ...] = (
+    (280.0, 30.0, 30.0),
+    (360.0, -35.0, 80.0),
+    (420.0, 25.0, 30.0),
+    (300.0, -25.0, 140.0),
+    (380.0, 45.0, 80.0),
+)
+#: How far the stylus tilts off the vertical in the articulation test (deg).
+SPAT_TILT_DEG = 30.0
+#: An articulation set keeps each joint's readings within this span (deg): under half a turn.
+_SPAN_LIMIT_DEG = 170.0
+#: Places tried (each further from the nominal place) before a SPAT plan gives up.
+_PLACE_ATTEMPTS = 5
+
+
+# ------------------------------------------------------------------------ the plan
+@dataclass(frozen=True)
+class Articulation:
+    """One posture of the articulation test: which way the stylus points, the wrist.
+
+    ``gamma_deg`` holds the joint angles of the planning model for it (the
+    emulated operator moves there; a technician reads :meth:`describe`).
+    """
+
+    axis: tuple[float, float, float]
+    wrist_flipped: bool
+    gamma_deg: tuple[float, ...]
+
+    @property
+    def tilt_deg(self) -> float:
+        """The stylus's angle off pointing straight down."""
+        return math.degrees(math.acos(max(-1.0, min(1.0, -self.axis[2]))))
+
+    @property
+    def toward_deg(self) -> float:
+        """The bearing (base frame, from the x axis) the stylus's top leans toward."""
+        return math.degrees(math.atan2(-self.axis[1], -self.axis[0])) % 360.0
+
+    def describe(self) -> str:
+        wrist = "wrist turned over" if self.wrist_flipped else "wrist normal"
+        if self.tilt_deg < 1.0:
+            return f"stylus vertical, {wrist}"
+        return f"stylus tilted {self.tilt_deg:.0f}° leaning toward {self.toward_deg:.0f}°, {wrist}"
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "axis": list(self.axis),
+            "wrist_flipped": self.wrist_flipped,
+            "gamma_deg": list(self.gamma_deg),
+        }
+
+    @classmethod
+    def from_json(cls, doc: Mapping[str, Any]) -> Articulation:
+        axis = tuple(float(v) for v in doc["axis"])
+        gamma = tuple(float(v) for v in doc["gamma_deg"])
+        if len(axis) != 3 or len(gamma) != N_JOINTS or not isinstance(doc["wrist_flipped"], bool):
+            raise ValueError("articulation: axis 3 numbers, gamma_deg 5, wrist_flipped a bool")
+        return cls(axis, doc["wrist_flipped"], gamma)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class SpatPlace:
+    """Where the conical seat goes for the articulation test, and the articulations there."""
+
+    point_mm: tuple[float, float, float]
+    articulations: tuple[Articulation, ...]
+
+    def describe(self, *, plate_mm: float) -> str:
+        x, y, z = self.point_mm
+        bearing = math.degrees(math.atan2(y, x))
+        side = "left" if bearing > 0 else "right"
+        on = (
+            "on the plate" if abs(z - plate_mm) < 1e-6 else f"{z - plate_mm:.0f} mm above the plate"
+        )
+        return (
+            f"seat {on}, {math.hypot(x, y):.0f} mm from the base axis, "
+            f"{abs(bearing):.0f}° {side} of straight ahead"
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "point_mm": list(self.point_mm),
+            "articulations": [a.to_json() for a in self.articulations],
+        }
+
+    @classmethod
+    def from_json(cls, doc: Mapping[str, Any]) -> SpatPlace:
+        point = tuple(float(v) for v in doc["point_mm"])
+        if len(point) != 3:
+            raise ValueError("spat place: point_mm must be 3 numbers")
+        return cls(point, tuple(Articulation.from_json(a) for a in doc["articulations"]))  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class VerificationPlan:
+    """The locations of one verification run, in the order they are prompted."""
+
+    length: tuple[Placement, ...]
+    spat: tuple[SpatPlace, ...]
+    hole_distance_mm: float
+    seed: int
+    heights_mm: tuple[float, ...] = LENGTH_HEIGHTS_MM
+
+    @property
+    def plate_mm(self) -> float:
+        return min(self.heights_mm)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "format": PLAN_FORMAT,
+            "seed": self.seed,
+            "hole_distance_mm": self.hole_distance_mm,
+            "heights_mm": list(self.heights_mm),
+            "length": [p.to_json() for p in self.length],
+            "spat": [s.to_json() for s in self.spat],
+        }
+
+    @classmethod
+    def from_json(cls, doc: Mapping[str, Any]) -> VerificationPlan:
+        """Rebuild a plan stored in a session header; ``ValueError`` names what is wrong."""
+        if not isinstance(doc, Mapping) or doc.get("format") != PLAN_FORMAT:
+            raise ValueError(f"verification plan: expected format {PLAN_FORMAT!r}")
+        try:
+            return cls(
+                tuple(placement_from_json(p) for p in doc["length"]),
+                tuple(SpatPlace.from_json(s) for s in doc["spat"]),
+                float(doc["hole_distance_mm"]),
+                int(doc["seed"]),
+                tuple(float(h) for h in doc["heights_mm"]),
+            )
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"verification plan: missing or malformed field ({exc})") from None
+
+
+def plan_length(
+    n: int,
+    rng: np.random.Generator,
+    model: KinematicModel,
+    *,
+    hole_distance_mm: float = PAPER_HOLE_DISTANCE_MM,
+    heights_mm: Sequence[float] = LENGTH_HEIGHTS_MM,
+    bands_mm: Sequence[tuple[float, float]] = REACH_BANDS_MM,
+) -> list[Placement]:
+    """``n`` cuboid placements cycling through every (height, reach band) cell.
+
+    Location ``j`` goes to cell ``j mod cells`` (heights vary fastest), at a
+    random position and yaw inside it, the wrist turned over for odd ``j``;
+    every placement is reachable by ``model`` in its posture.
+    """
+    cells = [(h, b) for b in bands_mm for h in heights_mm]
+    out = []
+    for j in range(n):
+        h, band = cells[j % len(cells)]
+        out.extend(
+            plan_placements(
+                1,
+                rng,
+                heights_mm=(h,),
+                wrist_flip=bool(j % 2),
+                hole_distance_mm=hole_distance_mm,
+                true_model=model,
+                radius_mm=band,
+            )
+        )
+    return out
+
+
+def _wrap_safe_subset(theta: NDArray[np.float64], n: int) -> list[int]:
+    """Up to ``n`` row indices whose readings span under half a turn on every joint.
+
+    Greedy in row order, started from each row in turn (the first row kept
+    decides which side of each wrap the set lies on); the largest set wins.
+    """
+    best: list[int] = []
+    rows = theta.shape[0]
+    for start in range(rows):
+        chosen: list[int] = []
+        lo = np.full(N_JOINTS, np.inf)
+        hi = np.full(N_JOINTS, -np.inf)
+        for i in (*range(start, rows), *range(start)):
+            new_lo, new_hi = np.minimum(lo, theta[i]), np.maximum(hi, theta[i])
+            if np.all(new_hi - new_lo < _SPAN_LIMIT_DEG):
+                chosen.append(i)
+                lo, hi = new_lo, new_hi
+                if len(chosen) == n:
+                    return sorted(chosen)
+        if len(chosen) > len(best):
+            best = chosen
+    return sorted(best)
+
+
+def plan_articulations(
+    point_mm: ArrayLike,
+    n: int,
+    rng: np.random.Generator,
+    model: KinematicModel,
+    *,
+    max_tilt_deg: float = SPAT_TILT_DEG,
+) -> tuple[Articulation, ...]:
+    """``n`` articulations about one point, wrist normal and turned over, wrap-safe.
+
+    Candidates come from :meth:`VirtualArm.articulations` (directions over a
+    cone, alternate wrist postures); taken in a random order, each is kept if
+    the set's readings still span under half a turn on every joint.
+    """
+    if n < 2:
+        raise ValueError(f"an articulation test needs at least 2 articulations, got {n}")
+    arm = VirtualArm(model, noise_deg=0.0)
+    theta = arm.articulations(point_mm, 4 * n, max_tilt_deg=max_tilt_deg, noise=False)
+    order = rng.permutation(theta.shape[0])
+    keep = [int(order[i]) for i in _wrap_safe_subset(theta[order], n)]
+    if len(keep) < n:
+        raise ValueError(
+            f"only {len(keep)} of {n} articulations about {np.round(point_mm, 1).tolist()} mm "
+            "keep every joint clear of its reading's wrap; choose another place"
+        )
+    gamma = gamma_from_readings(model, theta[keep])
+    _, axes = model.tip_and_axis(theta[keep])
+    _, flipped = branch_of(gamma)
+    return tuple(
+        Articulation(
+            (float(a[0]), float(a[1]), float(a[2])),
+            bool(f),
+            tuple(float(g) for g in row),
+        )
+        for a, f, row in zip(axes, flipped, gamma, strict=True)
+    )
+
+
+def plan_verification(
+    model: KinematicModel,
+    *,
+    seed: int = 0,
+    locations: int = 15,
+    places: int = 5,
+    articulations: int = 5,
+    hole_distance_mm: float = PAPER_HOLE_DISTANCE_MM,
+    heights_mm: Sequence[float] = LENGTH_HEIGHTS_MM,
+    max_tilt_deg: float = SPAT_TILT_DEG,
+) -> VerificationPlan:
+    """The whole run: ``locations`` length locations, ``places`` × ``articulations`` SPAT poses.
+
+    SPAT places cycle through :data:`SPAT_PLACES` (jittered by a few mm from
+    ``seed``); ``places`` or ``locations`` may be 0 to plan one test only.
+    """
+    if locations < 0 or places < 0:
+        raise ValueError("`locations` and `places` must be non-negative")
+    rng = np.random.default_rng(seed)
+    length = plan_length(
+        locations, rng, model, hole_distance_mm=hole_distance_mm, heights_mm=heights_mm
+    )
+    spat = []
+    for k in range(places):
+        r0, bearing, h = SPAT_PLACES[k % len(SPAT_PLACES)]
+        for attempt in range(_PLACE_ATTEMPTS):
+            # A place where too few articulations keep clear of the wraps moves a little.
+            r = r0 + rng.uniform(-10.0, 10.0) * (1 + attempt)
+            b = math.radians(bearing + rng.uniform(-5.0, 5.0) * (1 + attempt))
+            point = (r * math.cos(b), r * math.sin(b), h)
+            try:
+                arts = plan_articulations(
+                    point, articulations, rng, model, max_tilt_deg=max_tilt_deg
+                )
+            except ValueError:
+                if attempt == _PLACE_ATTEMPTS - 1:
+                    raise
+                continue
+            spat.append(SpatPlace(point, arts))
+            break
+    return VerificationPlan(
+        tuple(length), tuple(spat), float(hole_distance_mm), int(seed), tuple(heights_mm)
+    )
+
+
+def describe_length_location(plan: VerificationPlan, j: int) -> str:
+    """Where the technician puts the cuboid for length location ``j``."""
+    return describe_placement(plan.length[j], plate_mm=plan.plate_mm)
+
+
+# ------------------------------------------------------------------- the statistics
+@dataclass(frozen=True)
+class LengthResult:
+    """The length test of one model: every location's error and the summary."""
+
+    certified_mm: float
+    locations: tuple[int, ...]
+    measured_mm: NDArray[np.float64]
+    mpe_mm: float | None = None
+
+    @property
+    def errors_mm(self) -> NDArray[np.float64]:
+        """Measured minus certified length at each location (signed)."""
+        return self.measured_mm - self.certified_mm
+
+    @property
+    def n(self) -> int:
+        return int(self.measured_mm.size)
+
+    @property
+    def max_abs_mm(self) -> float:
+        return float(np.max(np.abs(self.errors_mm)))
+
+    @property
+    def mean_mm(self) -> float:
+        return float(np.mean(self.errors_mm))
+
+    @property
+    def std_mm(self) -> float:
+        """Sample standard deviation of the errors (0 for one location)."""
+        return float(np.std(self.errors_mm, ddof=1)) if self.n > 1 else 0.0
+
+    @property
+    def passed(self) -> bool | None:
+        """Every |E| within the MPE; ``None`` when no MPE was given."""
+        return None if self.mpe_mm is None else self.max_abs_mm <= self.mpe_mm
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "certified_mm": self.certified_mm,
+            "n": self.n,
+            "max_abs_mm": self.max_abs_mm,
+            "mean_mm": self.mean_mm,
+            "std_mm": self.std_mm,
+            "mpe_mm": self.mpe_mm,
+            "passed": self.passed,
+            "locations": [
+                {"location": loc, "measured_mm": float(m), "error_mm": float(e)}
+                for loc, m, e in zip(self.locations, self.measured_mm, self.errors_mm, strict=True)
+            ],
+        }
+
+
+def length_statistics(
+    measured_mm: ArrayLike,
+    certified_mm: float,
+    *,
+    locations: Sequence[int] | None = None,
+    mpe_mm: float | None = None,
+) -> LengthResult:
+    """A :class:`LengthResult` from measured lengths (M,) and the certified length."""
+    m = np.asarray(measured_mm, dtype=np.float64).reshape(-1)
+    if m.size == 0:
+        raise ValueError("the length test needs at least one location")
+    if not np.all(np.isfinite(m)):
+        raise ValueError("`measured_mm` must be finite")
+    locs = tuple(range(m.size)) if locations is None else tuple(int(v) for v in locations)
+    if len(locs) != m.size:
+        raise ValueError(f"`locations` has {len(locs)} entries for {m.size} lengths")
+    if mpe_mm is not None and not mpe_mm > 0:
+        raise ValueError(f"the length MPE must be positive, got {mpe_mm}")
+    m.setflags(write=False)
+    return LengthResult(float(certified_mm), locs, m, mpe_mm)
+
+
+def length_test(
+    model: KinematicModel,
+    q0: ArrayLike,
+    q1: ArrayLike,
+    certified_mm: float,
+    *,
+    locations: Sequence[int] | None = None,
+    mpe_mm: float | None = None,
+) -> LengthResult:
+    """The length test of ``model`` on readings of hole 0 and hole 1, each (M, 5)."""
+    p0, _ = model.tip_and_axis(q0)
+    p1, _ = model.tip_and_axis(q1)
+    if p0.shape != p1.shape:
+        raise ValueError(f"`q0` and `q1` differ in shape: {p0.shape} and {p1.shape}")
+    return length_statistics(
+        np.linalg.norm(p0 - p1, axis=1), certified_mm, locations=locations, mpe_mm=mpe_mm
+    )
+
+
+@dataclass(frozen=True)
+class SpatPlaceResult:
+    """One place of the articulation test: the tips, their mean, each deviation from it."""
+
+    place: int
+    articulations: tuple[int, ...]
+    points_mm: NDArray[np.float64]
+
+    @property
+    def centre_mm(self) -> NDArray[np.float64]:
+        return self.points_mm.mean(axis=0)
+
+    @property
+    def deviations_mm(self) -> NDArray[np.float64]:
+        """δ_i = |p_i − p̄| for each articulation."""
+        return np.linalg.norm(self.points_mm - self.centre_mm, axis=1)
+
+    @property
+    def n(self) -> int:
+        return int(self.points_mm.shape[0])
+
+    @property
+    def max_mm(self) -> float:
+        return float(self.deviations_mm.max())
+
+    @property
+    def two_sigma_mm(self) -> float:
+        """2·√(Σ δ² / (n − 1)) over this place."""
+        return 2.0 * math.sqrt(float(np.sum(self.deviations_mm**2)) / (self.n - 1))
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "place": self.place,
+            "n": self.n,
+            "centre_mm": self.centre_mm.tolist(),
+            "max_mm": self.max_mm,
+            "two_sigma_mm": self.two_sigma_mm,
+            "articulations": [
+                {"articulation": a, "point_mm": p.tolist(), "deviation_mm": float(d)}
+                for a, p, d in zip(
+                    self.articulations, self.points_mm, self.deviations_mm, strict=True
+                )
+            ],
+        }
+
+
+@dataclass(frozen=True)
+class SpatResult:
+    """The articulation test of one model over all its places."""
+
+    places: tuple[SpatPlaceResult, ...]
+    mpe_mm: float | None = None
+
+    @property
+    def n(self) -> int:
+        return sum(p.n for p in self.places)
+
+    @property
+    def max_mm(self) -> float:
+        """The largest deviation of any articulation from the mean of its place."""
+        return max(p.max_mm for p in self.places)
+
+    @property
+    def two_sigma_mm(self) -> float:
+        """2σ pooled over the places: 2·√(Σ δ² / Σ (n_place − 1))."""
+        ss = sum(float(np.sum(p.deviations_mm**2)) for p in self.places)
+        dof = sum(p.n - 1 for p in self.places)
+        return 2.0 * math.sqrt(ss / dof)
+
+    @property
+    def passed(self) -> bool | None:
+        """The largest deviation within the MPE; ``None`` when no MPE was given."""
+        return None if self.mpe_mm is None else self.max_mm <= self.mpe_mm
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "n": self.n,
+            "max_mm": self.max_mm,
+            "two_sigma_mm": self.two_sigma_mm,
+            "mpe_mm": self.mpe_mm,
+            "passed": self.passed,
+            "places": [p.to_json() for p in self.places],
+        }
+
+
+def spat_statistics(
+    points_by_place: Mapping[int, ArrayLike],
+    *,
+    articulations: Mapping[int, Sequence[int]] | None = None,
+    mpe_mm: float | None = None,
+) -> SpatResult:
+    """A :class:`SpatResult` from tip positions (n, 3) per place (n ≥ 2 each)."""
+    if not points_by_place:
+        raise ValueError("the articulation test needs at least one place")
+    if mpe_mm is not None and not mpe_mm > 0:
+        raise ValueError(f"the SPAT MPE must be positive, got {mpe_mm}")
+    out = []
+    for place in sorted(points_by_place):
+        pts = np.asarray(points_by_place[place], dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
+            raise ValueError(
+                f"place {place}: need at least 2 tip positions of 3 coordinates, got {pts.shape}"
+            )
+        arts = (
+            tuple(range(pts.shape[0]))
+            if articulations is None
+            else tuple(int(a) for a in articulations[place])
+        )
+        if len(arts) != pts.shape[0]:
+            raise ValueError(f"place {place}: {len(arts)} articulation ids for {pts.shape[0]} tips")
+        pts.setflags(write=False)
+        out.append(SpatPlaceResult(int(place), arts, pts))
+    return SpatResult(tuple(out), mpe_mm)
+
+
+def spat_test(
+    model: KinematicModel,
+    readings_by_place: Mapping[int, ArrayLike],
+    *,
+    articulations: Mapping[int, Sequence[int]] | None = None,
+    mpe_mm: float | None = None,
+) -> SpatResult:
+    """The articulation test of ``model`` on readings (n, 5) per place."""
+    points = {p: model.tip_and_axis(q)[0] for p, q in readings_by_place.items()}
+    return spat_statistics(points, articulations=articulations, mpe_mm=mpe_mm)
+
+
+# ------------------------------------------------------------------ the comparison
+@dataclass(frozen=True)
+class Verification:
+    """Both tests for several models from one set of readings (nominal, calibrated, …)."""
+
+    models: dict[str, dict[str, Any]]
+    length: dict[str, LengthResult] = field(default_factory=dict)
+    spat: dict[str, SpatResult] = field(default_factory=dict)
+    session: dict[str, Any] = field(default_factory=dict)
+
+    def improvement(
+        self, baseline: str = "nominal", against: str = "calibrated"
+    ) -> dict[str, float]:
+        """How many times smaller ``against``'s figures are than ``baseline``'s."""
+        out: dict[str, float] = {}
+
+        def ratio(a: float, b: float) -> float:
+            return a / b if b > 0 else math.inf
+
+        if baseline in self.length and against in self.length:
+            a, b = self.length[baseline], self.length[against]
+            out["length_max_abs"] = ratio(a.max_abs_mm, b.max_abs_mm)
+            out["length_rms"] = ratio(
+                float(np.sqrt(np.mean(a.errors_mm**2))), float(np.sqrt(np.mean(b.errors_mm**2)))
+            )
+        if baseline in self.spat and against in self.spat:
+            a2, b2 = self.spat[baseline], self.spat[against]
+            out["spat_max"] = ratio(a2.max_mm, b2.max_mm)
+            out["spat_two_sigma"] = ratio(a2.two_sigma_mm, b2.two_sigma_mm)
+        return out
+
+    @property
+    def passed(self) -> bool | None:
+        """Every test of the last model (the one under verification) within its MPE."""
+        name = list(self.models)[-1]
+        verdicts = [r.passed for r in (self.length.get(name), self.spat.get(name)) if r is not None]
+        given = [v for v in verdicts if v is not None]
+        return None if not given else all(given)
+
+    def to_json(self) -> dict[str, Any]:
+        names = list(self.models)
+        return {
+            "format": "idcmm-verification/1",
+            "session": self.session,
+            "models": self.models,
+            "verified_model": names[-1],
+            "length": {n: r.to_json() for n, r in self.length.items()},
+            "spat": {n: r.to_json() for n, r in self.spat.items()},
+            "improvement": {k: _finite(v) for k, v in self.improvement().items()},
+            "passed": self.passed,
+        }
+
+
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def verify_session(
+    session: Session,
+    models: Mapping[str, KinematicModel],
+    *,
+    tests: Sequence[str] = ("length", "spat"),
+    mpe_length_mm: float | None = None,
+    mpe_spat_mm: float | None = None,
+    certified_mm: float | None = None,
+    sources: Mapping[str, str] | None = None,
+) -> Verification:
+    """Evaluate the recorded readings with every model; the last model is the one verified.
+
+    The length test uses every complete location (certified length: the
+    session's fixture D unless ``certified_mm``); the articulation test every
+    place with at least two articulations recorded.
+    """
+    if not models:
+        raise ValueError("`models` must name at least one model")
+    unknown = [t for t in tests if t not in ("length", "spat")]
+    if unknown:
+        raise ValueError(f"unknown tests {unknown}; expected 'length' and/or 'spat'")
+    d = session.hole_distance_mm if certified_mm is None else float(certified_mm)
+    length: dict[str, LengthResult] = {}
+    spat: dict[str, SpatResult] = {}
+    if "length" in tests:
+        q0, q1, locs = session.pairs()
+        if locs.size == 0:
+            raise ValueError(f"{session.path}: no complete length-test location recorded")
+        for name, model in models.items():
+            length[name] = length_test(
+                model, q0, q1, d, locations=locs.tolist(), mpe_mm=mpe_length_mm
+            )
+    if "spat" in tests:
+        by_place = {p: v for p, v in session.spat_readings().items() if len(v[0]) >= 2}
+        if not by_place:
+            raise ValueError(f"{session.path}: no articulation-test place with 2 articulations")
+        readings = {p: q for p, (_, q) in by_place.items()}
+        arts = {p: a for p, (a, _) in by_place.items()}
+        for name, model in models.items():
+            spat[name] = spat_test(model, readings, articulations=arts, mpe_mm=mpe_spat_mm)
+    info = {
+        name: {"digest": m.digest(), "source": (sources or {}).get(name, "")}
+        for name, m in models.items()
+    }
+    return Verification(
+        info,
+        length,
+        spat,
+        {"path": session.path, "digest": session.digest, "certified_mm": d},
+    )
+
+
+# ----------------------------------------------------------------------- the report
+def _verdict(passed: bool | None) -> str:
+    return "" if passed is None else "PASS" if passed else "FAIL"
+
+
+def format_report(v: Verification) -> str:
+    """The verification report as a metrology lab prints it: tables, summary, verdicts."""
+    names = list(v.models)
+    w = max(12, *(len(n) + 2 for n in names))
+    lines: list[str] = ["Performance verification (after ISO 10360-12 / ASME B89.4.22)"]
+    for n in names:
+        src = v.models[n]["source"]
+        lines.append(f"  {n}: {src} (digest {v.models[n]['digest']})" if src else f"  {n}")
+    if v.session:
+        lines.append(f"  readings: {v.session['path']} (digest {v.session['digest']})")
+    if v.length:
+        first = v.length[names[0]]
+        lines += [
+            "",
+            f"Length test (E_Uni-like): certified length {first.certified_mm:.4f} mm, "
+            f"{first.n} locations",
+            "  location" + "".join(f"{n + ' E/mm':>{w + 3}}" for n in names),
+        ]
+        for k, loc in enumerate(first.locations):
+            lines.append(
+                f"  {loc:>8d}" + "".join(f"{v.length[n].errors_mm[k]:>+{w + 3}.4f}" for n in names)
+            )
+        for label, attr in (("max |E|", "max_abs_mm"), ("mean E", "mean_mm"), ("std E", "std_mm")):
+            lines.append(
+                f"  {label:>8s}"
+                + "".join(f"{getattr(v.length[n], attr):>{w + 3}.4f}" for n in names)
+            )
+        mpe = first.mpe_mm
+        if mpe is not None:
+            lines.append(
+                f"  {'MPE':>8s}"
+                + "".join(f"{_verdict(v.length[n].passed) + f' ≤{mpe:g}':>{w + 3}}" for n in names)
+            )
+    if v.spat:
+        first_s = v.spat[names[0]]
+        lines += [
+            "",
+            f"Single-point articulation test (SPAT, L_Dia-like): {len(first_s.places)} places, "
+            f"{first_s.n} articulations; δ = distance from the mean of its place",
+            "  place art" + "".join(f"{n + ' δ/mm':>{w + 3}}" for n in names),
+        ]
+        for i, place in enumerate(first_s.places):
+            for k, art in enumerate(place.articulations):
+                lines.append(
+                    f"  {place.place:>5d} {art:>3d}"
+                    + "".join(f"{v.spat[n].places[i].deviations_mm[k]:>{w + 3}.4f}" for n in names)
+                )
+            lines.append(
+                f"  {place.place:>5d} max"
+                + "".join(f"{v.spat[n].places[i].max_mm:>{w + 3}.4f}" for n in names)
+            )
+        for label, attr in (("max δ", "max_mm"), ("2σ", "two_sigma_mm")):
+            lines.append(
+                f"  {label:>9s}" + "".join(f"{getattr(v.spat[n], attr):>{w + 3}.4f}" for n in names)
+            )
+        mpe = first_s.mpe_mm
+        if mpe is not None:
+            lines.append(
+                f"  {'MPE':>9s}"
+                + "".join(f"{_verdict(v.spat[n].passed) + f' ≤{mpe:g}':>{w + 3}}" for n in names)
+            )
+    gains = v.improvement()
+    if gains and len(names) >= 2:
+        parts = {
+            "length_max_abs": "length max |E|",
+            "length_rms": "length RMS E",
+            "spat_max": "SPAT max δ",
+            "spat_two_sigma": "SPAT 2σ",
+        }
+        lines += ["", f"What the calibration bought ({names[0]} ÷ {names[-1]}):"]
+        lines += [f"  {parts[k]:<15s} {val:7.1f}×" for k, val in gains.items()]
+    verdict = v.passed
+    if verdict is not None:
+        lines += ["", f"Verdict for {names[-1]}: {'PASS' if verdict else 'FAIL'}"]
+    return "\n".join(lines)
+
+
+__all__ = [
+    "Articulation",
+    "LengthResult",
+    "SpatPlace",
+    "SpatPlaceResult",
+    "SpatResult",
+    "Verification",
+    "VerificationPlan",
+    "describe_length_location",
+    "format_report",
+    "length_statistics",
+    "length_test",
+    "plan_articulations",
+    "plan_length",
+    "plan_verification",
+    "spat_statistics",
+    "spat_test",
+    "verify_session",
+]
