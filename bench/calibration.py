@@ -38,6 +38,9 @@ METHODS: dict[str, dict[str, Any]] = {
     "c least squares": {"method": "lm"},
     "d default spsa+lm": {"method": "spsa+lm"},
 }
+#: Not one of the four: least squares with no prior, for the paper's claim that a
+#: gradient method breaks down on nearly parallel axes (joints 2 and 3).
+NO_PRIOR = {"method": "lm", "prior_weight": 0.0}
 
 
 def validation_set(seed: int, n: int, truth: KinematicModel) -> tuple[np.ndarray, np.ndarray]:
@@ -72,6 +75,36 @@ def run_one(
             for s in cal.result.stages
         ],
     }
+
+
+def parallel_axes(folder: Path, seed: int) -> dict[str, Any]:
+    """Relative singular value of the d2/d3 direction at the nominal and at the truth."""
+    from idcmm.calibration.cost import FixtureCost
+    from idcmm.calibration.model import INDEX_D
+    from idcmm.calibration.solve import identifiability
+
+    out = folder / f"s{seed}-m45-{abs(hash(json.dumps(None, sort_keys=True)))}"
+    if not (out / "train.jsonl").exists():
+        simulate_preset(out, seed=seed, locations=45, validation=0)
+    q0, q1, _ = read_session(out / "train.jsonl").pairs()
+    cost = FixtureCost.build(q0, q1)
+    free = [i for i in range(29) if i != INDEX_D]
+    result: dict[str, Any] = {}
+    for label, model in (
+        ("nominal", load_preset("paper-nominal")),
+        ("truth", load_preset("paper-true")),
+    ):
+        ident = identifiability(cost, model.to_vector(), free)
+        weak = [d for d in ident.weak if "d2" in d.name and "d3" in d.name]
+        result[label] = {
+            "alpha2_deg": model.joints[1].alpha_deg,
+            "unidentifiable": list(ident.to_fix),
+            "d2_d3_relative_singular_value": weak[0].relative_singular_value if weak else None,
+            "smallest_kept_relative_singular_value": float(
+                ident.singular_values[~(ident.singular_values < 1e-12)][-1]
+            ),
+        }
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,6 +145,11 @@ def main(argv: list[str] | None = None) -> int:
                 "stages": runs[0]["stages"],
             }
         doc["methods"] = main_rows
+        runs = [run_one(folder, s, 45, NO_PRIOR, vals[s]) for s in seeds]
+        doc["lm_without_prior_ratio"] = [
+            r["validation_mean_mm"] / floors[s] for r, s in zip(runs, seeds, strict=True)
+        ]
+        doc["parallel_axes"] = parallel_axes(folder, seeds[0])
         sweep_rows: dict[str, dict[int, float]] = {}
         for name in ("a spsa (paper)", "b spsa (options)", "c least squares", "d default spsa+lm"):
             sweep_rows[name] = {}
@@ -169,6 +207,17 @@ def print_tables(doc: dict[str, Any]) -> None:
         print(
             f"{name:<20}{r['median_wall_s']:>9.3f}/{r['max_wall_s']:<8.3f}"
             f"{r['median_evaluations']:>8.0f}{means:>40}{r['median_ratio']:>14.3f}"
+        )
+    print(
+        "least squares with no prior (the paper's gradient-method worry), ratio per draw: "
+        + ", ".join(f"{v:.3f}" for v in doc["lm_without_prior_ratio"])
+    )
+    for label, row in doc["parallel_axes"].items():
+        sv = row["d2_d3_relative_singular_value"]
+        print(
+            f"  at the {label} (alpha2 = {row['alpha2_deg']} deg): d2/d3 relative singular value "
+            f"{'—' if sv is None else f'{sv:.2g}'}; held as unidentifiable: "
+            + ", ".join(row["unidentifiable"])
         )
     sweep = doc["locations_sweep_median_ratio"]
     ms = list(next(iter(sweep.values())))

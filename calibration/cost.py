@@ -266,12 +266,17 @@ class FixtureCost:
         dist = v[:, INDEX_D, None] - np.sqrt((u * u).sum(axis=2))
         z0, z1 = z[:, :m], z[:, m:]
         dot = 1.0 - (z0 * z1).sum(axis=2)
-        cross = np.cross(z0, z1)
+        # z0 x z1 component by component (np.cross costs more than the rest together)
+        ax, ay, az = z0[..., 0], z0[..., 1], z0[..., 2]
+        bx, by, bz = z1[..., 0], z1[..., 1], z1[..., 2]
+        cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
         w = self.weights
         return (
             w[0] * (dist * dist).sum(axis=1)
             + w[1] * (dot * dot).sum(axis=1)
-            + (cross * cross).sum(axis=1) @ w[2:]
+            + w[2] * (cx * cx).sum(axis=1)
+            + w[3] * (cy * cy).sum(axis=1)
+            + w[4] * (cz * cz).sum(axis=1)
         )
 
     def residuals_and_jacobian(

@@ -50,6 +50,11 @@ PARAMETER_SCALES: NDArray[np.float64] = np.array(
 #: Relative singular value below which a direction is unidentifiable (exact
 #: invariances sit at ~1e-13; the weakest physical directions far above).
 NULL_TOL = 1e-12
+#: Relative singular value below which a direction is numerically unidentifiable
+#: at the solution: its parameters are determined no better than ~1e-8 of the
+#: residual scale, which rounding and any model imperfection exceed. The nearly
+#: parallel joints 2 and 3 of the paper's arm fall here (d2 − d3: ~3e-11).
+NUMERIC_TOL = 1e-8
 #: Relative singular value below which an identifiable direction is "weak".
 WEAK_TOL = 1e-3
 
@@ -78,6 +83,8 @@ class Direction:
     name: str
     coefficients: dict[str, float]
     relative_singular_value: float
+    #: The parameter whose holding removes this direction (unidentifiable ones only).
+    held: str = ""
 
 
 @dataclass(frozen=True)
@@ -168,7 +175,7 @@ def analyse(
             col = sparse[:, c]
             coeffs = {names[i]: float(col[i]) for i in np.flatnonzero(col)}
             sv = float(np.linalg.norm(j @ col) / (s[0] * np.linalg.norm(col)))
-            directions.append(Direction(name_direction(col, names), coeffs, sv))
+            directions.append(Direction(name_direction(col, names), coeffs, sv, names[_row]))
     weak = [
         Direction(
             name_direction(vt[i], names),

@@ -76,6 +76,13 @@ def format_table(cal: Calibration) -> str:
     if s["unidentifiable"]:
         lines += ["", "not identifiable from this fixture (held at nominal):"]
         lines += [f"  {u['direction']:<24} {u['reason']}" for u in s["unidentifiable"]]
+    if s["singular_at_solution"]:
+        lines += ["", "numerically singular at the solution:"]
+        lines += [
+            f"  {u['direction']:<24} relative singular value "
+            f"{u['relative_singular_value']:.2g}: {u['reason']}"
+            for u in s["singular_at_solution"]
+        ]
     if s["weak"]:
         lines += ["", "weakly identified (the prior keeps them near nominal):"]
         lines += [

@@ -40,8 +40,11 @@ from scipy.optimize import OptimizeResult, least_squares
 
 from .cost import FixtureCost, hole_distance_errors
 from .identify import (
+    NULL_TOL,
+    NUMERIC_TOL,
     PARAMETER_SCALES,
     REASONS,
+    Direction,
     Identifiability,
     analyse,
     covariance,
@@ -173,7 +176,11 @@ def choose_free(
 
 
 def identifiability(
-    cost: FixtureCost, x: NDArray[np.float64], candidates: Sequence[int]
+    cost: FixtureCost,
+    x: NDArray[np.float64],
+    candidates: Sequence[int],
+    *,
+    null_tol: float = NULL_TOL,
 ) -> Identifiability:
     """SVD analysis of the structural Jacobian at ``x``, on readings ``x`` fits perfectly.
 
@@ -183,7 +190,7 @@ def identifiability(
     q1 = perfect_fit_partner(x, cost.q0, cost.q1, cost.beta_deg)
     ideal = FixtureCost.build(cost.q0, q1, weights=cost.weights, beta_deg=cost.beta_deg)
     _, jac = ideal.residuals_and_jacobian(x, structural=True)
-    return analyse(jac, candidates)
+    return analyse(jac, candidates, null_tol=null_tol)
 
 
 def _embed(x_base: NDArray[np.float64], free: Sequence[int], ys: NDArray[np.float64]) -> Any:
@@ -424,12 +431,22 @@ def fit(
         )
         x = spsa_res.x
     lm_res: OptimizeResult | None = None
+    numeric_directions: list[Direction] = []
     if method in ("lm", "spsa+lm"):
         t0 = time.perf_counter()
         lm_free = free + ([INDEX_D] if free_hole_distance and INDEX_D not in free else [])
         lm_res = run_lm(
             cost, x, x_nom, sorted(lm_free), noise, prior_weight=prior_weight, d_bounds=d_bounds
         )
+        # Near-parallel axes (joints 2 and 3) can be far more parallel on the real arm
+        # than on the nominal one: look again at the solution and name what is
+        # numerically singular there. Not held: the prior already keeps it in
+        # place, and holding it at nominal would bias the directions it couples to.
+        normed_w = FixtureCost.build(
+            cost.q0, cost.q1, weights=noise.weights(), beta_deg=cost.beta_deg
+        )
+        again = identifiability(normed_w, lm_res.x, sorted(lm_free), null_tol=NUMERIC_TOL)
+        numeric_directions = list(again.unidentifiable)
         wall = time.perf_counter() - t0
         stages.append(
             Stage(
@@ -446,9 +463,12 @@ def fit(
             )
         )
         x = lm_res.x
-    final_free = [
-        PARAMETER_NAMES[i] for i in (range(N_PARAMETERS) if paper and lm_res is None else free)
-    ]
+    if paper and lm_res is None:
+        final_free = list(PARAMETER_NAMES)
+    elif lm_res is not None:
+        final_free = [PARAMETER_NAMES[i] for i in lm_res.free]
+    else:
+        final_free = [PARAMETER_NAMES[i] for i in free]
     uncertainty: dict[str, float] = {}
     predicted = float("nan")
     normed = FixtureCost.build(cost.q0, cost.q1, weights=noise.weights(), beta_deg=cost.beta_deg)
@@ -492,6 +512,7 @@ def fit(
         free=final_free,
         fixed=[n for n in PARAMETER_NAMES if n not in final_free],
         identifiability=ident,
+        numerically_unidentifiable=numeric_directions,
         identifiability_at_solution=ident_after,
         scale_relative_singular_value=scale_sv,
         uncertainty=uncertainty,
@@ -616,6 +637,14 @@ class Calibration:
                     "reason": REASONS.get(p, "no effect on distances or parallelism"),
                 }
                 for d, p in zip(ident.unidentifiable, ident.to_fix, strict=True)
+            ],
+            "singular_at_solution": [
+                {
+                    "direction": d.name,
+                    "relative_singular_value": d.relative_singular_value,
+                    "reason": "numerically singular at the solution; the prior holds it",
+                }
+                for d in r.numerically_unidentifiable
             ],
             "weak": [
                 {"direction": d.name, "relative_singular_value": d.relative_singular_value}

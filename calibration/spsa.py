@@ -187,7 +187,7 @@ def minimize_spsa(
         b = _positive("gain_step", gain_step)
         if int(gain_samples) != gain_samples or gain_samples < 1:
             raise ValueError(f"`gain_samples` must be a positive integer, got {gain_samples!r}")
-        deltas = gen.choice((-1.0, 1.0), size=(int(gain_samples), n))
+        deltas = 2.0 * gen.integers(0, 2, size=(int(gain_samples), n)) - 1.0
         pts = np.concatenate((x + C * s * deltas, x - C * s * deltas))
         vals = evaluate(pts)
         half = int(gain_samples)
@@ -207,7 +207,7 @@ def minimize_spsa(
     for k in range(1, iterations + 1):
         ck = C / k**gamma
         rk = R / (B + k) ** alpha
-        deltas = gen.choice((-1.0, 1.0), size=(average, n))
+        deltas = 2.0 * gen.integers(0, 2, size=(average, n)) - 1.0  # Eq. 7: Bernoulli ±1
         step = ck * s * deltas
         # the current point rides along with the perturbations: F(x_k) for the history
         pts = np.concatenate((x + step, x - step, x[None, :]))

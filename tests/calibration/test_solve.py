@@ -224,3 +224,30 @@ def test_command_line_writes_a_calibration_file(
     )
     table = capsys.readouterr().out
     assert rc == 0 and "spsa (paper)" in table and "held-out" in table
+
+
+def test_free_hole_distance_reports_the_scale_as_unobservable(noisy: dict[str, Path]) -> None:
+    session = read_session(noisy["train"])
+    cal = calibrate_session(
+        session, load_preset("paper-nominal"), method="lm", free_hole_distance=True
+    )
+    summary = cal.summary()
+    scale = [u for u in summary["unidentifiable"] if u["held"] == "D"]
+    assert scale and "common scale" in scale[0]["reason"]
+    assert "D" in cal.result.free  # estimated, but only through the prior and the bounds
+    assert 39.80 <= cal.model.hole_distance_mm <= 40.20
+    assert summary["scale_relative_singular_value"] < 1e-2
+
+
+def test_parallel_joints_2_and_3_do_not_break_least_squares(noisy: dict[str, Path]) -> None:
+    # The paper: a gradient method's Jacobian turns singular when consecutive axes are
+    # parallel. Once the unidentifiable set is held, LM converges; the d2/d3
+    # direction is named as numerically singular at the solution and the prior holds it.
+    session = read_session(noisy["train"])
+    cal = calibrate_session(
+        session, load_preset("paper-nominal"), method="lm", validate=read_session(noisy["validate"])
+    )
+    assert cal.result.success
+    names = [d["direction"] for d in cal.summary()["singular_at_solution"]]
+    assert any("d2" in n and "d3" in n for n in names)
+    assert cal.validation_after["mean_mm"] < 0.3 * cal.validation_before["mean_mm"]

@@ -33,7 +33,7 @@ def test_one_step_is_eq_15_with_the_gains_of_eqs_9_and_10() -> None:
         rng=np.random.default_rng(7),
         callback=lambda r: seen.append(r.x),
     )
-    delta = np.random.default_rng(7).choice((-1.0, 1.0), size=(1, 3))[0]
+    delta = 2.0 * np.random.default_rng(7).integers(0, 2, size=(1, 3))[0] - 1.0
     c1 = 0.05 / 1**0.101
     r1 = 0.2 / (0.1 + 1) ** 0.602  # B = 0.1 K with K = 1
     ghat = (g @ (x0 + c1 * delta) - g @ (x0 - c1 * delta)) / (2 * c1 * delta)
