@@ -173,13 +173,14 @@ def serve(settings: Settings, calibration: Calibration | None, url: str) -> int:
                 port_label=url,
                 notifier=notifier,
             )
-            log.info(
-                "idcmmd %s publishing on idcmm/%s/ (zenoh %s, listen %s, connect %s)",
-                settings.arm,
-                settings.arm,
-                settings.zenoh.mode,
-                settings.zenoh.listen,
-                settings.zenoh.connect,
+            z = settings.zenoh
+            where = ", ".join(z.listen if z.mode != "client" else z.connect) or "-"
+            print(
+                f"idcmmd run: arm {url}, calibration "
+                f"{calibration.source if calibration else 'from the arm'}, "
+                f"publishing idcmm/{settings.arm}/ (zenoh {z.mode} on {where})",
+                file=sys.stderr,
+                flush=True,
             )
             with signals_to(service):
                 service.run()
