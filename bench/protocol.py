@@ -1,0 +1,180 @@
+"""Benchmark of the HCI codec and the driver's streaming path.
+
+Figures (printed as one JSON document, then as a table):
+
+* ``codec_packets_per_s``: 0x23 packets (16 bytes) the host parser decodes per
+  second from a prepared byte stream fed in 4 KiB chunks (target ≥ 50 000/s,
+  i.e. ≥ 50× the 720/s that 115 200 baud carries);
+* ``stream_received_fraction``: packets the driver delivered over packets the
+  emulator sent, streaming 0x23 at a fixed rate over a pseudo-terminal at
+  115 200 baud (target ≥ 0.95). The emulator's count is read over a pipe at
+  the start and after the stream is cancelled, so the figure is good to about
+  one packet in the few thousand sent;
+* ``driver_cpu_share``: CPU time of the driver's process over wall time while
+  it streams (target < 0.15 of one core). The emulator runs in a separate
+  process so its pacing and packet building are not counted.
+
+Run from the repository root: ``python bench/protocol.py [--seconds S]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+CODEC_TARGET = 50_000
+FRACTION_TARGET = 0.95
+CPU_TARGET = 0.15
+
+
+def bench_codec(n_packets: int = 200_000) -> dict[str, float]:
+    from idcmm.driver import protocol as P
+
+    packets = [
+        P.build_packet(0x23, i & 3, [(i * k * 37) & 0x3FFF for k in range(1, 7)], timer=i)
+        for i in range(4096)
+    ]
+    stream = b"".join(packets[i % len(packets)] for i in range(n_packets))
+    chunks = [stream[i : i + 4096] for i in range(0, len(stream), 4096)]
+    host = P.HostConnection()
+    host.state = P.HostState.STREAMING
+    need = P.NEED_DATA
+    decoded = 0
+    t0 = time.perf_counter()
+    for chunk in chunks:
+        host.receive_data(chunk)
+        while host.next_event() is not need:
+            decoded += 1
+    dt = time.perf_counter() - t0
+    assert decoded == n_packets and host.decode_errors == 0, (decoded, host.decode_errors)
+    return {"codec_packets": decoded, "codec_seconds": dt, "codec_packets_per_s": decoded / dt}
+
+
+def serve_emulator(baud: int) -> int:
+    """Child process: an emulator on a pty; answers 'count' on stdin with packets sent."""
+    from idcmm.driver.emulator import Emulator, WanderingSource
+
+    emu = Emulator(WanderingSource(1), baudrate=baud, seed=1)
+    print(emu.serve_pty(), flush=True)
+    for line in sys.stdin:
+        if line.strip() == "count":
+            print(emu.packets_sent, flush=True)
+        elif line.strip() == "quit":
+            break
+    emu.stop()
+    return 0
+
+
+def bench_stream(seconds: float, baud: int) -> dict[str, float]:
+    from idcmm.driver.arm import Arm, JointReading
+
+    child = subprocess.Popen(
+        [sys.executable, __file__, "--serve-emulator", "--baud", str(baud)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert child.stdin is not None and child.stdout is not None
+
+    def count() -> int:
+        child.stdin.write("count\n")
+        child.stdin.flush()
+        return int(child.stdout.readline())
+
+    try:
+        path = child.stdout.readline().strip()
+        arm = Arm(path, baudrate=baud, timeout=1.0)
+        arm.open()
+        arm.start_stream()
+        arm.next_event(1.0)
+        sent0 = count()
+        received = 0
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        while time.perf_counter() - wall0 < seconds:
+            if isinstance(arm.next_event(1.0), JointReading):
+                received += 1
+        cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+        errors = arm.stats.decode_errors
+        arm.stop_stream()  # packets in flight now are dropped: counted as lost
+        sent = count() - sent0 - 1  # less the cancel's 0x80 reply
+        arm.close()
+        child.stdin.write("quit\n")
+        child.stdin.flush()
+        child.wait(timeout=10)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    line_rate = baud / 10 / 16
+    return {
+        "stream_seconds": wall,
+        "stream_baud": baud,
+        "stream_line_rate_packets_per_s": line_rate,
+        "stream_sent": sent,
+        "stream_received": received,
+        "stream_received_per_s": received / wall,
+        "stream_received_fraction": received / sent if sent else 0.0,
+        "stream_decode_errors": errors,
+        "driver_cpu_seconds": cpu,
+        "driver_cpu_share": cpu / wall,
+    }
+
+
+def table(figures: dict[str, float]) -> str:
+    rows = [
+        (
+            "codec decode rate",
+            f"{figures['codec_packets_per_s']:,.0f} packets/s",
+            f"≥ {CODEC_TARGET:,}/s",
+        ),
+        (
+            "stream rate",
+            f"{figures['stream_received_per_s']:.1f} packets/s "
+            f"(line {figures['stream_line_rate_packets_per_s']:.1f}/s)",
+            "",
+        ),
+        (
+            "received / sent",
+            f"{figures['stream_received']}/{figures['stream_sent']} = "
+            f"{figures['stream_received_fraction']:.4f}",
+            f"≥ {FRACTION_TARGET}",
+        ),
+        (
+            "driver CPU share",
+            f"{100 * figures['driver_cpu_share']:.2f} % of one core",
+            f"< {100 * CPU_TARGET:.0f} %",
+        ),
+        ("decode errors", f"{figures['stream_decode_errors']}", "0"),
+    ]
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    lines = [f"{'figure':<{w0}}  {'measured':<{w1}}  target", "-" * (w0 + w1 + 12)]
+    lines += [f"{a:<{w0}}  {b:<{w1}}  {c}" for a, b, c in rows]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=5.0, help="streaming time (default 5)")
+    parser.add_argument("--baud", type=int, default=115200)
+    parser.add_argument("--packets", type=int, default=200_000, help="codec packets (200000)")
+    parser.add_argument("--serve-emulator", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.serve_emulator:
+        return serve_emulator(args.baud)
+    figures = {**bench_codec(args.packets), **bench_stream(args.seconds, args.baud)}
+    figures["targets_met"] = bool(
+        figures["codec_packets_per_s"] >= CODEC_TARGET
+        and figures["stream_received_fraction"] >= FRACTION_TARGET
+        and figures["driver_cpu_share"] < CPU_TARGET
+    )
+    print(json.dumps(figures, indent=2))
+    print()
+    print(table(figures))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
