@@ -131,7 +131,7 @@ class SpatPlace:
             "on the plate" if abs(z - plate_mm) < 1e-6 else f"{z - plate_mm:.0f} mm above the plate"
         )
         return (
-            f"seat {on}, {math.hypot(x, y):.0f} mm from the base axis, "
+            f"{on}, {math.hypot(x, y):.0f} mm from the base axis, "
             f"{abs(bearing):.0f}° {side} of straight ahead"
         )
 
@@ -223,11 +223,12 @@ def plan_length(
     return out
 
 
-def _wrap_safe_subset(theta: NDArray[np.float64], n: int) -> list[int]:
-    """Up to ``n`` row indices whose readings span under half a turn on every joint.
+def _wrap_safe_subset(theta: NDArray[np.float64], n: int, flipped: NDArray[np.bool_]) -> list[int]:
+    """``n`` row indices (or as many as fit) whose readings span under half a turn per joint.
 
     Greedy in row order, started from each row in turn (the first row kept
-    decides which side of each wrap the set lies on); the largest set wins.
+    decides which side of each wrap the set lies on). Of the full sets, the
+    first with both wrist postures wins; otherwise the first full or largest.
     """
     best: list[int] = []
     rows = theta.shape[0]
@@ -241,7 +242,9 @@ def _wrap_safe_subset(theta: NDArray[np.float64], n: int) -> list[int]:
                 chosen.append(i)
                 lo, hi = new_lo, new_hi
                 if len(chosen) == n:
-                    return sorted(chosen)
+                    break
+        if len(chosen) == n and len(set(flipped[chosen].tolist())) == 2:
+            return sorted(chosen)
         if len(chosen) > len(best):
             best = chosen
     return sorted(best)
@@ -266,7 +269,8 @@ def plan_articulations(
     arm = VirtualArm(model, noise_deg=0.0)
     theta = arm.articulations(point_mm, 4 * n, max_tilt_deg=max_tilt_deg, noise=False)
     order = rng.permutation(theta.shape[0])
-    keep = [int(order[i]) for i in _wrap_safe_subset(theta[order], n)]
+    _, flipped_all = branch_of(gamma_from_readings(model, theta[order]))
+    keep = [int(order[i]) for i in _wrap_safe_subset(theta[order], n, flipped_all)]
     if len(keep) < n:
         raise ValueError(
             f"only {len(keep)} of {n} articulations about {np.round(point_mm, 1).tolist()} mm "
@@ -673,74 +677,66 @@ def _verdict(passed: bool | None) -> str:
 def format_report(v: Verification) -> str:
     """The verification report as a metrology lab prints it: tables, summary, verdicts."""
     names = list(v.models)
-    w = max(12, *(len(n) + 2 for n in names))
+    width = max(14, *(len(n) + 8 for n in names))
+
+    def row(label: str, cells: Sequence[str]) -> str:
+        return f"  {label:<10s}" + "".join(f"{c:>{width}s}" for c in cells)
+
+    def verdicts(results: Sequence[LengthResult | SpatResult]) -> str | None:
+        mpe = results[0].mpe_mm
+        if mpe is None:
+            return None
+        return row(f"MPE {mpe:g}", [_verdict(r.passed) for r in results])
+
     lines: list[str] = ["Performance verification (after ISO 10360-12 / ASME B89.4.22)"]
     for n in names:
         src = v.models[n]["source"]
-        lines.append(f"  {n}: {src} (digest {v.models[n]['digest']})" if src else f"  {n}")
+        lines.append(f"  {n}: {src + ', ' if src else ''}digest {v.models[n]['digest']}")
     if v.session:
         lines.append(f"  readings: {v.session['path']} (digest {v.session['digest']})")
     if v.length:
-        first = v.length[names[0]]
+        res = [v.length[n] for n in names]
         lines += [
             "",
-            f"Length test (E_Uni-like): certified length {first.certified_mm:.4f} mm, "
-            f"{first.n} locations",
-            "  location" + "".join(f"{n + ' E/mm':>{w + 3}}" for n in names),
+            f"Length test (E_Uni-like): certified length {res[0].certified_mm:.4f} mm, "
+            f"{res[0].n} locations; E = measured − certified",
+            row("location", [f"{n} E/mm" for n in names]),
         ]
-        for k, loc in enumerate(first.locations):
-            lines.append(
-                f"  {loc:>8d}" + "".join(f"{v.length[n].errors_mm[k]:>+{w + 3}.4f}" for n in names)
-            )
-        for label, attr in (("max |E|", "max_abs_mm"), ("mean E", "mean_mm"), ("std E", "std_mm")):
-            lines.append(
-                f"  {label:>8s}"
-                + "".join(f"{getattr(v.length[n], attr):>{w + 3}.4f}" for n in names)
-            )
-        mpe = first.mpe_mm
-        if mpe is not None:
-            lines.append(
-                f"  {'MPE':>8s}"
-                + "".join(f"{_verdict(v.length[n].passed) + f' ≤{mpe:g}':>{w + 3}}" for n in names)
-            )
+        for k, loc in enumerate(res[0].locations):
+            lines.append(row(str(loc), [f"{r.errors_mm[k]:+.4f}" for r in res]))
+        lines.append(row("max |E|", [f"{r.max_abs_mm:.4f}" for r in res]))
+        lines.append(row("mean E", [f"{r.mean_mm:+.4f}" for r in res]))
+        lines.append(row("std E", [f"{r.std_mm:.4f}" for r in res]))
+        line = verdicts(res)
+        lines += [line] if line else []
     if v.spat:
-        first_s = v.spat[names[0]]
+        sp = [v.spat[n] for n in names]
         lines += [
             "",
-            f"Single-point articulation test (SPAT, L_Dia-like): {len(first_s.places)} places, "
-            f"{first_s.n} articulations; δ = distance from the mean of its place",
-            "  place art" + "".join(f"{n + ' δ/mm':>{w + 3}}" for n in names),
+            f"Single-point articulation test (SPAT, L_Dia-like): {len(sp[0].places)} places, "
+            f"{sp[0].n} articulations; δ = distance from the mean of its place",
+            row("place.art", [f"{n} δ/mm" for n in names]),
         ]
-        for i, place in enumerate(first_s.places):
+        for i, place in enumerate(sp[0].places):
             for k, art in enumerate(place.articulations):
                 lines.append(
-                    f"  {place.place:>5d} {art:>3d}"
-                    + "".join(f"{v.spat[n].places[i].deviations_mm[k]:>{w + 3}.4f}" for n in names)
+                    row(f"{place.place}.{art}", [f"{r.places[i].deviations_mm[k]:.4f}" for r in sp])
                 )
-            lines.append(
-                f"  {place.place:>5d} max"
-                + "".join(f"{v.spat[n].places[i].max_mm:>{w + 3}.4f}" for n in names)
-            )
-        for label, attr in (("max δ", "max_mm"), ("2σ", "two_sigma_mm")):
-            lines.append(
-                f"  {label:>9s}" + "".join(f"{getattr(v.spat[n], attr):>{w + 3}.4f}" for n in names)
-            )
-        mpe = first_s.mpe_mm
-        if mpe is not None:
-            lines.append(
-                f"  {'MPE':>9s}"
-                + "".join(f"{_verdict(v.spat[n].passed) + f' ≤{mpe:g}':>{w + 3}}" for n in names)
-            )
-    gains = v.improvement()
-    if gains and len(names) >= 2:
-        parts = {
+            lines.append(row(f"{place.place} max", [f"{r.places[i].max_mm:.4f}" for r in sp]))
+        lines.append(row("max δ", [f"{r.max_mm:.4f}" for r in sp]))
+        lines.append(row("2σ", [f"{r.two_sigma_mm:.4f}" for r in sp]))
+        line = verdicts(sp)
+        lines += [line] if line else []
+    gains = v.improvement(names[0], names[-1]) if len(names) >= 2 else {}
+    if gains:
+        labels = {
             "length_max_abs": "length max |E|",
             "length_rms": "length RMS E",
             "spat_max": "SPAT max δ",
             "spat_two_sigma": "SPAT 2σ",
         }
         lines += ["", f"What the calibration bought ({names[0]} ÷ {names[-1]}):"]
-        lines += [f"  {parts[k]:<15s} {val:7.1f}×" for k, val in gains.items()]
+        lines += [f"  {labels[k]:<15s} {val:7.1f}×" for k, val in gains.items()]
     verdict = v.passed
     if verdict is not None:
         lines += ["", f"Verdict for {names[-1]}: {'PASS' if verdict else 'FAIL'}"]

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from idcmm.calibration.collect import Insertion, StillnessRule
-from idcmm.calibration.files import FileFormatError
+from idcmm.calibration.files import FileFormatError, parse_calibration
 from idcmm.calibration.model import KinematicModel, load_preset
 from idcmm.calibration.session import Session, SessionWriter, read_session
 from idcmm.calibration.simulate import PAPER_BOUNDS_MM, PAPER_HOLE_DISTANCE_MM, Placement
@@ -66,6 +66,7 @@ from .guide import (
     Step,
     check_homed,
     connect,
+    describe_step,
     emulated_arm,
     next_step,
 )
@@ -380,6 +381,7 @@ def open_session(
     identity: dict[str, str],
     planning_model: KinematicModel,
     tests: Sequence[str],
+    nominal: tuple[KinematicModel, str],
 ) -> tuple[SessionWriter, VerificationPlan, tuple[str, ...]]:
     """Create the session with its plan, or reopen ``--resume`` after checking it."""
     if args.resume:
@@ -419,6 +421,8 @@ def open_session(
         "tool": TOOL,
         "tests": list(tests),
         "emulated": bool(args.emulate),
+        "nominal": nominal[0].to_document(),
+        "nominal_source": nominal[1],
         "plan": plan.to_json(),
     }
     try:
@@ -478,7 +482,7 @@ def _arm(args: argparse.Namespace, stack: ExitStack) -> Iterator[tuple[Any, Oper
 
 # ---------------------------------------------------------------------- the run
 def collect(
-    args: argparse.Namespace, display: Display, session_path: Path, workdir: Path
+    args: argparse.Namespace, display: Display, session_path: Path
 ) -> tuple[KinematicModel, tuple[str, ...], str]:
     """Connect, plan, and record every step; returns (nominal, tests, nominal source)."""
     with ExitStack() as stack, _arm(args, stack) as (arm, operator, info):
@@ -496,7 +500,9 @@ def collect(
             source = "the arm's EEPROM parameters"
         check_homed(arm, display, home_now=args.home, homed=getattr(info, "homed", None))
         planning = load_preset("paper-true") if args.emulate else nominal
-        writer, plan, tests = open_session(args, session_path, identity, planning, TESTS[args.test])
+        writer, plan, tests = open_session(
+            args, session_path, identity, planning, TESTS[args.test], (nominal, source)
+        )
         stack.callback(writer.close)
         steps = make_steps(plan, tests)
         flow = VerifyFlow(plan, steps, writer, nominal, args.max_distance_error)
@@ -539,24 +545,61 @@ def collect(
     return nominal, tests, source
 
 
+def _calibrated(
+    args: argparse.Namespace, display: Display, workdir: Path, *, emulated: bool
+) -> tuple[KinematicModel, str]:
+    """The model under verification and where it came from."""
+    if args.calibration is None and not emulated:
+        raise GuideError("--calibration CAL: name the calibration file to verify")
+    spec = args.calibration or "simulated"
+    if spec != "simulated":
+        return load_model(spec), spec
+    if not emulated:
+        raise GuideError("--calibration simulated only makes sense for an emulated arm")
+    display.line("calibration: solving a simulated session of the paper's experiment ...")
+    model = simulated_calibration(args.seed or 0, workdir)
+    return model, "solved from a simulated paper session (idcmmd calibrate solve)"
+
+
+def recorded(args: argparse.Namespace) -> tuple[Session, KinematicModel, tuple[str, ...], str]:
+    """A complete session evaluated without an arm: (session, nominal, tests, nominal source)."""
+    session = read_session(args.resume)
+    meta = session.header.meta
+    try:
+        if meta.get("tool") != TOOL:
+            raise ValueError("no verification plan in its header")
+        plan = VerificationPlan.from_json(meta["plan"])
+        tests = tuple(str(t) for t in meta["tests"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise GuideError(f"{args.resume}: not a session of {TOOL} ({exc})") from None
+    todo = next_step(make_steps(plan, tests), session)
+    if todo is not None:
+        raise GuideError(
+            f"{args.resume} is not complete ({describe_step(todo)} is next): "
+            "continue it with --port URL or --emulate"
+        )
+    if args.nominal:
+        return session, KinematicModel.load(args.nominal), tests, args.nominal
+    if "nominal" not in meta:
+        raise GuideError(f"{args.resume}: no nominal model in its header; pass --nominal CAL")
+    nominal = parse_calibration(
+        json.dumps(meta["nominal"]), source=f"{args.resume}: header meta.nominal"
+    )
+    return session, nominal, tests, str(meta.get("nominal_source", "the session header"))
+
+
 def run_verify(args: argparse.Namespace, display: Display, out: Any) -> int:
     if args.resume:
         _resume_seed(args)
     session_path, workdir = _paths(args)
-    if args.calibration is None and not args.emulate:
-        raise GuideError("--calibration CAL: name the calibration file to verify")
-    spec = args.calibration or "simulated"
-    if spec == "simulated":
-        if not args.emulate:
-            raise GuideError("--calibration simulated only makes sense with --emulate")
-        display.line("calibration: solving a simulated session of the paper's experiment ...")
-        calibrated = simulated_calibration(args.seed or 0, workdir)
-        cal_source = "solved from a simulated paper session (idcmmd calibrate solve)"
+    if args.port or args.emulate:
+        calibrated, cal_source = _calibrated(args, display, workdir, emulated=args.emulate)
+        nominal, tests, nom_source = collect(args, display, session_path)
+        session = read_session(session_path)
     else:
-        calibrated = load_model(spec)
-        cal_source = spec
-    nominal, tests, nom_source = collect(args, display, session_path, workdir)
-    session = read_session(session_path)
+        session, nominal, tests, nom_source = recorded(args)
+        emulated = bool(session.header.meta.get("emulated"))
+        calibrated, cal_source = _calibrated(args, display, workdir, emulated=emulated)
     verification = verify_session(
         session,
         {"nominal": nominal, "calibrated": calibrated},
@@ -624,9 +667,10 @@ def plot_verification(v: Verification, path: str | Path) -> None:
 
 
 def verify_command(args: argparse.Namespace) -> int:
-    if not (args.port or args.emulate):
+    if not (args.port or args.emulate or args.resume):
         print(
-            f"{TOOL}: no arm: pass --port URL (e.g. /dev/microscribe) or --emulate",
+            f"{TOOL}: no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
+            "(or --resume FILE to evaluate a complete session)",
             file=sys.stderr,
         )
         return 2
