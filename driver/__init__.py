@@ -1,1 +1,59 @@
-"""idcmm.driver: the Immersion HCI protocol, the arm session and the emulator."""
+"""idcmm.driver: the Immersion HCI protocol, the arm session and the emulator.
+
+Modules, from the wire up:
+
+* :mod:`.protocol` (+ :mod:`.events`): the sans-I/O codec, host and device side;
+* :mod:`.params`: the EEPROM's DH0.5 block as raw integers;
+* :mod:`.transport`: a pyserial port opened by URL;
+* :mod:`.arm`: :class:`Arm`, the session (sign-on, info, samples, streams, reconnect);
+* :mod:`.errors`: the exception tree;
+* :mod:`.emulator`: the device side on a pty or TCP port, with fault injection;
+* :mod:`.protocol_emulator`: the ``emulator://`` pyserial URL;
+* :mod:`.transcript`: the text form of ``protocol_fixtures/``.
+
+The names below are importable from the package itself; each module is only
+imported when one of its names is first used, so ``import idcmm.driver.protocol``
+stays free of pyserial and threads.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "Arm": "arm",
+    "ArmInfo": "arm",
+    "ArmStats": "arm",
+    "ButtonEvent": "arm",
+    "JointReading": "arm",
+    "ArmConnectionError": "errors",
+    "ArmError": "errors",
+    "ArmProtocolError": "errors",
+    "ArmResetError": "errors",
+    "ArmTimeoutError": "errors",
+    "SignOnError": "errors",
+    "DH05Block": "params",
+    "Emulator": "emulator",
+    "FaultInjector": "emulator",
+    "JointSource": "emulator",
+    "PacketRecord": "emulator",
+    "StaticSource": "emulator",
+    "WanderingSource": "emulator",
+    "HostConnection": "protocol",
+    "DeviceConnection": "protocol",
+    "NEED_DATA": "protocol",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *__all__])

@@ -608,6 +608,8 @@ class Arm:
                 if deadline is not None:
                     left = deadline - now
                     if left <= 0:
+                        if self._feed(0.0):  # timeout 0 still takes what has arrived
+                            continue
                         self._sync_errors()
                         return None
                     wait = min(wait, left)

@@ -24,6 +24,10 @@ from .errors import ArmConnectionError
 
 log = logging.getLogger(__name__)
 
+# ``emulator://`` URLs (see .protocol_emulator): pyserial imports <package>.protocol_<scheme>.
+if __package__ and __package__ not in serial.protocol_handler_packages:
+    serial.protocol_handler_packages.append(__package__)
+
 #: Slice of a blocking wait on ports without a file descriptor (rfc2217://).
 _FALLBACK_POLL = 0.02
 

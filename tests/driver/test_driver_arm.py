@@ -314,3 +314,20 @@ def test_unclosed_arm_warns(emulator: Emulator) -> None:
 def test_default_identity_is_dans_3dx() -> None:
     assert DEFAULT_IDENTITY["serial"] == "40937"
     assert StaticSource().sample(0.0)[0][0] == pytest.approx(305.48583984375)
+
+
+def test_zero_timeout_takes_what_has_arrived(arm: Arm) -> None:
+    arm.start_stream()
+    time.sleep(0.05)
+    assert isinstance(arm.next_event(0), JointReading)
+    arm.stop_stream()
+
+
+def test_emulator_url() -> None:
+    with Arm("emulator://?seed=3&source=static", timeout=0.5) as arm:
+        assert arm.info is not None and arm.info.serial == "40937"
+        assert arm.read().counts == (13903, 6238, 6868, 2, 3193, 8416)
+    with pytest.raises(
+        ArmConnectionError, match=r"unknown option 'bogus'.*emulator://\[\?seed=N\]"
+    ):
+        Arm("emulator://?bogus=1").open()
