@@ -634,6 +634,9 @@ class Emulator:
         elif isinstance(ev, ConfigRequest):
             self._config(ev.command)
         elif isinstance(ev, ReportMotion):
+            if ev.command & P.CONFIG_BIT:
+                log.debug("emulator: REPORT_MOTION with config byte 0x%02X ignored", ev.command)
+                return
             self._send(P.build_echo(P.REPORT_MOTION))
             self._stream = ev
             # changes count from the registers as they are when the command arrives

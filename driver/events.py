@@ -174,24 +174,13 @@ class InsertMarker(Event):
 
 @dataclass(frozen=True, slots=True)
 class ReportMotion(Event):
-    """REPORT_MOTION's 24 argument bytes, decoded."""
+    """REPORT_MOTION's 24 argument bytes, decoded (as received: the builder validates)."""
 
     delay: int
     command: int
     button_mask: int
     analog_thresholds: tuple[int, ...]
     encoder_thresholds: tuple[int, ...]
-
-    def __post_init__(self) -> None:
-        if not 0 <= self.delay <= 0xFFFF:
-            raise ValueError(f"REPORT_MOTION delay must be 0…65535 ticks, got {self.delay}")
-        if self.command & 0x40:
-            raise ValueError(
-                "REPORT_MOTION needs a standard command byte (bit 6 clear), "
-                f"got 0x{self.command:02X}"
-            )
-        if len(self.analog_thresholds) != 8 or len(self.encoder_thresholds) != 6:
-            raise ValueError("REPORT_MOTION takes 8 controller and 6 encoder thresholds")
 
     @property
     def fixed_rate(self) -> bool:

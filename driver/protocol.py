@@ -213,8 +213,16 @@ def report_motion_request(
     rm = ReportMotion(
         delay, command, button_mask, tuple(analog_thresholds), tuple(encoder_thresholds)
     )
+    if not 0 <= delay <= 0xFFFF:
+        raise ValueError(f"REPORT_MOTION delay must be 0…65535 ticks, got {delay}")
+    if command & CONFIG_BIT:
+        raise ValueError(f"REPORT_MOTION needs a standard command byte, got 0x{command:02X}")
+    if len(rm.analog_thresholds) != 8 or len(rm.encoder_thresholds) != 6:
+        raise ValueError("REPORT_MOTION takes 8 controller and 6 encoder thresholds")
     if not 0 <= button_mask <= 0x7F or not all(0 <= t <= 0xFF for t in rm.analog_thresholds):
         raise ValueError("button mask and controller thresholds must be 0…127 / 0…255")
+    if not all(0 <= t <= 0xFFFF for t in rm.encoder_thresholds):
+        raise ValueError("encoder thresholds must be 0…65535 counts")
     return struct.pack(
         ">BHBB8B6H",
         REPORT_MOTION,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 
+import pytest
 from driver_helpers import signed_on_host
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -106,3 +107,28 @@ def test_resyncs_after_any_garbage(
     # every real packet after the garbage is decoded: the garbage costs at most
     # a packet of its own, never one of the real ones after it
     assert decoded[-len(packets) :] == packets
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=400), cuts=st.lists(st.integers(0, 400), max_size=10))
+def test_device_parser_never_raises(data: bytes, cuts: list[int]) -> None:
+    for start in P.DeviceState.SIGNON, P.DeviceState.SESSION:
+        device = P.DeviceConnection()
+        device.state = start
+        for chunk in _chunked(data, cuts):
+            device.receive_data(chunk)
+            while (ev := device.next_event()) is not P.NEED_DATA:
+                if type(ev).__name__ == "SignOnAttempt":
+                    device.accept_signon()
+                elif type(ev).__name__ == "PasswordSubmitted":
+                    device.password_reply(True)
+        assert device.buffered <= device.max_buffer
+
+
+def test_report_motion_builder_refuses_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="standard command byte"):
+        P.report_motion_request(command=0xC8)
+    with pytest.raises(ValueError, match="delay"):
+        P.report_motion_request(delay=70000)
+    with pytest.raises(ValueError, match="6 encoder"):
+        P.report_motion_request(encoder_thresholds=(1, 2))
