@@ -96,12 +96,12 @@ def run(seconds: float, baud: int) -> dict:
     port = _free_port()
     ep = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "NOTIFY_SOCKET": str(tmp / "notify")}
+    log = (tmp / "daemon.log").open("w+")  # a file, not a pipe nobody reads while it runs
     daemon = subprocess.Popen(
         [sys.executable, "-m", "idcmm.daemon", "run", "--port", link, "--baud", str(baud),
          "--calibration", "preset:paper-true", "--listen", ep],
         env=env,
-        stderr=subprocess.PIPE,
-        text=True,
+        stderr=log,
     )  # fmt: skip
     try:
         while b"READY=1" not in notify.recv(4096):
@@ -129,7 +129,11 @@ def run(seconds: float, baud: int) -> dict:
             sub.undeclare()
     finally:
         daemon.send_signal(signal.SIGTERM)
-        _, err = daemon.communicate(timeout=10)
+        t_term = time.monotonic()
+        daemon.wait(timeout=10)
+        stop_s = time.monotonic() - t_term
+        log.seek(0)
+        err = log.read()
         parent.send("stop")
         journal = parent.recv() if parent.poll(30) else []
         emu.join(10)
@@ -172,6 +176,7 @@ def run(seconds: float, baud: int) -> dict:
         "latency_ms_p99": _percentile(ms, 99),
         "latency_ms_max": ms[-1] if ms else float("nan"),
         "wire_time_ms": PACKET_BYTES * 10 / baud * 1e3,
+        "daemon_stop_s": stop_s,
         "targets": {"delivered_fraction": ">= 0.99", "daemon_cpu": "<= 0.25", "p99_ms": "<= 2"},
     }
 
@@ -192,6 +197,7 @@ def main() -> None:
         ("latency p99", f"{r['latency_ms_p99']:.3f} ms"),
         ("latency max", f"{r['latency_ms_max']:.3f} ms"),
         ("wire time (floor)", f"{r['wire_time_ms']:.3f} ms per {PACKET_BYTES}-byte packet"),
+        ("SIGTERM to exit", f"{r['daemon_stop_s']:.2f} s"),
     ]
     width = max(len(k) for k, _ in rows)
     for k, v in rows:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import faulthandler
 import logging
 import os
 import signal
@@ -194,6 +195,7 @@ def serve(settings: Settings, calibration: Calibration | None, url: str) -> int:
 
 
 def run_command(args: argparse.Namespace) -> int:
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1`: where is it stuck?
     try:
         settings = settings_from(args)
         calibration = resolve_calibration(settings)

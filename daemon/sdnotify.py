@@ -34,7 +34,11 @@ class Notifier:
         if not path:
             return
         address = "\0" + path[1:] if path.startswith("@") else path
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        # Non-blocking: a manager that stops reading (its queue holds ~10 datagrams)
+        # must cost a notification, never a hung reading loop.
+        sock = socket.socket(
+            socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK
+        )
         try:
             sock.connect(address)
         except OSError as exc:

@@ -318,10 +318,10 @@ class Service:
     def _housekeeping(self, now: float) -> bool:
         """Watchdog, reloads, status; True when the calibration in force changed."""
         changed = False
-        if now >= self._watchdog_due and self._notifier is not None:
-            self._notifier.watchdog()
-            interval = self._notifier.watchdog_interval or 1.0
-            self._watchdog_due = now + interval
+        notifier = self._notifier
+        if notifier is not None and notifier.watchdog_interval and now >= self._watchdog_due:
+            notifier.watchdog()
+            self._watchdog_due = now + notifier.watchdog_interval
         if self._reload or (
             now >= self._file_due and self.settings.watch_calibration and self._file_changed()
         ):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import socket
+import threading
 from pathlib import Path
 
 import pytest
@@ -62,3 +63,16 @@ def test_watchdog_interval_is_half_of_watchdog_usec():
 def test_unusable_socket_is_survived(tmp_path: Path):
     n = Notifier({"NOTIFY_SOCKET": str(tmp_path / "nobody-listens")})
     assert not n.enabled and not n.ready()
+
+
+def test_a_manager_that_stops_reading_never_blocks(listener):
+    sock, path = listener
+    n = Notifier({"NOTIFY_SOCKET": path})
+    results: list[bool] = []
+    # far beyond the receive queue; on a thread, so a blocking send fails the test
+    worker = threading.Thread(target=lambda: results.extend(n.watchdog() for _ in range(500)))
+    worker.start()
+    worker.join(5.0)
+    assert not worker.is_alive(), "sd_notify blocked on a full queue"
+    assert results[0] and not all(results)  # the first ones queued, the rest dropped
+    assert sock.recv(4096) == b"WATCHDOG=1"
