@@ -28,6 +28,7 @@ import logging
 import time
 import warnings
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
@@ -404,9 +405,24 @@ class Arm:
         self.stats.decode_errors = self._errors_before + self._conn.decode_errors
 
     def _await(self, kinds: tuple[type[Event], ...], what: str, *, probe: bool = True) -> Event:
-        """The next event of one of ``kinds``; stray packets are dropped, errors raised."""
+        """The next event of one of ``kinds``."""
+        return self._wait_for(lambda ev: isinstance(ev, kinds), what, probe=probe)
+
+    def _wait_for(
+        self,
+        match: Callable[[Event], bool],
+        what: str,
+        *,
+        probe: bool = True,
+        timeout: float | None = None,
+    ) -> Event:
+        """The next event ``match`` accepts; stray packets are dropped, errors raised.
+
+        After ``timeout`` (the arm's by default) the expected replies are
+        abandoned and the silence is explained (:meth:`_silence_error`).
+        """
         conn = self._conn
-        deadline = time.monotonic() + self.timeout
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         while True:
             ev = conn.next_event()
             if ev is P.NEED_DATA:
@@ -417,7 +433,7 @@ class Arm:
                     raise self._silence_error(what, probe)
                 self._feed(left)
                 continue
-            if isinstance(ev, kinds):
+            if match(ev):
                 self._sync_errors()
                 return ev
             if isinstance(ev, ReplyError):
@@ -498,22 +514,15 @@ class Arm:
         tr, conn = self._require(), self._conn
         tr.write(conn.send(P.command_request(SAMPLE_COMMAND)))
         header = SAMPLE_COMMAND | P.PACKET_MARKER
-        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
-        while True:
-            ev = conn.next_event()
-            if ev is P.NEED_DATA:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    conn.abandon()
-                    self._sync_errors()
-                    raise self._silence_error("sample packet", True)
-                self._feed(left)
-                continue
-            if isinstance(ev, StandardPacket) and ev.command == header:
-                self._sync_errors()
-                reading = self._reading(ev)
-                self._note_buttons(ev.buttons)
-                return reading
+        ev = self._wait_for(
+            lambda e: type(e) is StandardPacket and e.command == header,
+            "sample packet",
+            timeout=timeout,
+        )
+        assert isinstance(ev, StandardPacket)
+        reading = self._reading(ev)
+        self._note_buttons(ev.buttons)
+        return reading
 
     # ----------------------------------------------------------------- streaming
     def start_stream(
@@ -563,19 +572,10 @@ class Arm:
         self._pending.clear()
         tr, conn = self._require(), self._conn
         tr.write(conn.send(P.command_request(0x00)))
-        deadline = time.monotonic() + self.timeout
-        while True:
-            ev = conn.next_event()
-            if ev is P.NEED_DATA:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    conn.abandon()
-                    self._sync_errors()
-                    raise self._silence_error("reply to the stream cancel (0x00)", True)
-                self._feed(left)
-            elif isinstance(ev, StandardPacket) and ev.command == P.PACKET_MARKER:
-                self._sync_errors()
-                return
+        self._wait_for(
+            lambda e: type(e) is StandardPacket and e.command == P.PACKET_MARKER,
+            "reply to the stream cancel (0x00)",
+        )
 
     def next_event(self, timeout: float | None) -> JointReading | ButtonEvent | None:
         """The next reading or pedal event of the stream; ``None`` after ``timeout`` s.

@@ -386,6 +386,16 @@ class _Buffer:
             self.overflow_bytes += excess
             self.decode_errors += 1
 
+    def _skip_to(self, token: bytes) -> bool:
+        """Consume through ``token`` if buffered; else keep only a possible prefix of it."""
+        buf, pos = self._buf, self._pos
+        i = buf.find(token, pos)
+        if i < 0:
+            self._pos = max(pos, len(buf) - len(token) + 1)
+            return False
+        self._pos = i + len(token)
+        return True
+
     def clear(self) -> None:
         """Forget everything buffered (after the host flushed its input)."""
         self._buf.clear()
@@ -432,12 +442,7 @@ class DeviceConnection(_Buffer):
         buf, pos, n = self._buf, self._pos, len(self._buf)
         state = self.state
         if state is DeviceState.SIGNON:
-            i = buf.find(SIGNON, pos)
-            if i < 0:
-                self._pos = max(pos, n - len(SIGNON) + 1)
-                return NEED_DATA
-            self._pos = i + len(SIGNON)
-            return SignOnAttempt()
+            return SignOnAttempt() if self._skip_to(SIGNON) else NEED_DATA
         if state is DeviceState.LOCKED:
             i = buf.find(BEGIN, pos)
             j = buf.find(END_SESSION, pos, i if i >= 0 else n)
@@ -625,11 +630,8 @@ class HostConnection(_Buffer):
             pos = self._pos
             state = self.state
             if state is HostState.SIGNON:
-                i = buf.find(SIGNON, pos)
-                if i < 0:
-                    self._pos = max(pos, n - len(SIGNON) + 1)
+                if not self._skip_to(SIGNON):
                     return NEED_DATA
-                self._pos = i + len(SIGNON)
                 self.state = HostState.LOCKED
                 return SignOnEcho()
             if state is HostState.LOCKED:

@@ -19,24 +19,6 @@ from idcmm.driver.params import DAN_3DX_BLOCK, DH05Block
 
 
 @pytest.fixture
-def journal() -> list[PacketRecord]:
-    return []
-
-
-@pytest.fixture
-def source() -> ControlledSource:
-    return ControlledSource()
-
-
-@pytest.fixture
-def emulator(source: ControlledSource, journal: list[PacketRecord]) -> Iterator[Emulator]:
-    emu = Emulator(source, seed=1, journal=journal.append)
-    yield emu
-    emu.stop()
-    assert emu.exception is None
-
-
-@pytest.fixture
 def arm(emulator: Emulator) -> Iterator[Arm]:
     a = Arm(emulator.serve_pty(), timeout=0.5)
     a.open()

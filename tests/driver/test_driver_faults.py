@@ -8,7 +8,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from driver_helpers import ControlledSource
 
 from idcmm.driver.arm import Arm, JointReading
 from idcmm.driver.emulator import Emulator, PacketRecord
@@ -18,24 +17,6 @@ from idcmm.driver.errors import (
     ArmResetError,
     ArmTimeoutError,
 )
-
-
-@pytest.fixture
-def journal() -> list[PacketRecord]:
-    return []
-
-
-@pytest.fixture
-def source() -> ControlledSource:
-    return ControlledSource()
-
-
-@pytest.fixture
-def emulator(source: ControlledSource, journal: list[PacketRecord]) -> Iterator[Emulator]:
-    emu = Emulator(source, seed=7, journal=journal.append)
-    yield emu
-    emu.stop()
-    assert emu.exception is None
 
 
 @pytest.fixture
