@@ -632,7 +632,11 @@ class Arm:
         stream = self._stream
         assert stream is not None
         self._marker = (self._marker + 1) & 0x7F
-        self.insert_marker(self._marker)  # raises when the device is gone
+        try:
+            self.insert_marker(self._marker)  # raises when the device is gone
+        except ArmError:
+            self._stream = stream  # still wanted: reconnect() resumes it
+            raise
         self.start_stream(**stream)
 
     # ------------------------------------------------------------------ readings

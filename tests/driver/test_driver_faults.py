@@ -139,3 +139,6 @@ def test_change_triggered_keepalive_detects_a_dead_device(arm: Arm, emulator: Em
     assert arm.streaming
     emulator.faults.power_cycle()
     assert isinstance(_until_error(arm), ArmResetError)
+    arm.reconnect(max_wait=3.0)
+    assert arm.streaming
+    assert arm.next_event(0.2) is None  # change-triggered again: still arm, no packets
