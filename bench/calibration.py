@@ -43,9 +43,20 @@ METHODS: dict[str, dict[str, Any]] = {
 NO_PRIOR = {"method": "lm", "prior_weight": 0.0}
 
 
-def validation_set(seed: int, n: int, truth: KinematicModel) -> tuple[np.ndarray, np.ndarray]:
+#: Validation designs: the paper's (one plate, one wrist posture, as the training
+#: data) and a mixed one (two plate heights, wrist turned over every other time),
+#: which exposes models that are right only where they were trained.
+VALIDATION_DESIGNS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "mixed": {"heights_mm": (30.0, 90.0), "wrist_flip": "alternate"},
+}
+
+
+def validation_set(
+    seed: int, n: int, truth: KinematicModel, design: dict[str, Any] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(10_000 + seed)
-    placements = plan_placements(n, rng, true_model=truth)
+    placements = plan_placements(n, rng, true_model=truth, **(design or {}))
     return VirtualArm(truth, rng=rng).insert(placements)
 
 
@@ -54,7 +65,7 @@ def run_one(
     seed: int,
     locations: int,
     kwargs: dict[str, Any],
-    val: tuple[np.ndarray, np.ndarray],
+    val: dict[str, tuple[np.ndarray, np.ndarray]],
     design: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     out = folder / f"s{seed}-m{locations}-{abs(hash(json.dumps(design, sort_keys=True)))}"
@@ -65,11 +76,15 @@ def run_one(
     t0 = time.perf_counter()
     cal = calibrate_session(session, nominal, seed=seed, **kwargs)
     wall = time.perf_counter() - t0
-    after = validation_errors(cal.result.x, val[0], val[1], 40.05, nominal.beta_deg)
+    means = {
+        k: validation_errors(cal.result.x, v[0], v[1], 40.05, nominal.beta_deg)["mean_mm"]
+        for k, v in val.items()
+    }
     return {
         "wall_s": wall,
         "evaluations": int(sum(s.nfev for s in cal.result.stages)),
-        "validation_mean_mm": after["mean_mm"],
+        "validation_mean_mm": means["paper"],
+        "validation_mixed_mean_mm": means["mixed"],
         "stages": [
             {"method": s.method, "wall_s": s.wall_s, "evaluations": s.nfev}
             for s in cal.result.stages
@@ -78,7 +93,7 @@ def run_one(
 
 
 def parallel_axes(folder: Path, seed: int) -> dict[str, Any]:
-    """Relative singular value of the d2/d3 direction at the nominal and at the truth."""
+    """Relative singular value of the weakest d2/d3 direction at the nominal and at the truth."""
     from idcmm.calibration.cost import FixtureCost
     from idcmm.calibration.model import INDEX_D
     from idcmm.calibration.solve import identifiability
@@ -99,7 +114,7 @@ def parallel_axes(folder: Path, seed: int) -> dict[str, Any]:
         result[label] = {
             "alpha2_deg": model.joints[1].alpha_deg,
             "unidentifiable": list(ident.to_fix),
-            "d2_d3_relative_singular_value": weak[0].relative_singular_value if weak else None,
+            "d2_d3_relative_singular_value": weak[-1].relative_singular_value if weak else None,
             "smallest_kept_relative_singular_value": float(
                 ident.singular_values[~(ident.singular_values < 1e-12)][-1]
             ),
@@ -120,22 +135,33 @@ def main(argv: list[str] | None = None) -> int:
     doc: dict[str, Any] = {"seeds": seeds, "validation_placements": n_val, "locations": 45}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        vals = {s: validation_set(s, n_val, truth) for s in seeds}
-        floors = {
-            s: validation_errors(truth.to_vector(), *vals[s], 40.05, truth.beta_deg)["mean_mm"]
+        vals = {
+            s: {k: validation_set(s, n_val, truth, d) for k, d in VALIDATION_DESIGNS.items()}
             for s in seeds
         }
-        nominal_err = {
-            s: validation_errors(nominal.to_vector(), *vals[s], 40.05, nominal.beta_deg)["mean_mm"]
-            for s in seeds
-        }
+
+        def mean_error(model: KinematicModel, s: int, key: str) -> float:
+            q0, q1 = vals[s][key]
+            return validation_errors(model.to_vector(), q0, q1, 40.05, model.beta_deg)["mean_mm"]
+
+        floors = {s: mean_error(truth, s, "paper") for s in seeds}
+        mixed_floors = {s: mean_error(truth, s, "mixed") for s in seeds}
         doc["noise_floor_mm"] = floors
-        doc["nominal_mm"] = nominal_err
+        doc["nominal_mm"] = {s: mean_error(nominal, s, "paper") for s in seeds}
+        doc["mixed_noise_floor_mm"] = mixed_floors
+        doc["mixed_nominal_mm"] = {s: mean_error(nominal, s, "mixed") for s in seeds}
+
+        def ratios_of(runs: list[dict[str, Any]], key: str = "validation_mean_mm") -> list[float]:
+            base = floors if key == "validation_mean_mm" else mixed_floors
+            return [r[key] / base[s] for r, s in zip(runs, seeds, strict=True)]
+
         main_rows: dict[str, Any] = {}
         for name, kw in METHODS.items():
             runs = [run_one(folder, s, 45, kw, vals[s]) for s in seeds]
-            ratios = [r["validation_mean_mm"] / floors[s] for r, s in zip(runs, seeds, strict=True)]
+            ratios = ratios_of(runs)
+            mixed = ratios_of(runs, "validation_mixed_mean_mm")
             main_rows[name] = {
+                "median_mixed_ratio": statistics.median(mixed),
                 "median_wall_s": statistics.median(r["wall_s"] for r in runs),
                 "max_wall_s": max(r["wall_s"] for r in runs),
                 "median_evaluations": statistics.median(r["evaluations"] for r in runs),
@@ -146,9 +172,8 @@ def main(argv: list[str] | None = None) -> int:
             }
         doc["methods"] = main_rows
         runs = [run_one(folder, s, 45, NO_PRIOR, vals[s]) for s in seeds]
-        doc["lm_without_prior_ratio"] = [
-            r["validation_mean_mm"] / floors[s] for r, s in zip(runs, seeds, strict=True)
-        ]
+        doc["lm_without_prior_ratio"] = ratios_of(runs)
+        doc["lm_without_prior_mixed_ratio"] = ratios_of(runs, "validation_mixed_mean_mm")
         doc["parallel_axes"] = parallel_axes(folder, seeds[0])
         sweep_rows: dict[str, dict[int, float]] = {}
         for name in ("a spsa (paper)", "b spsa (options)", "c least squares", "d default spsa+lm"):
@@ -173,11 +198,19 @@ def main(argv: list[str] | None = None) -> int:
         for label, design in designs.items():
             row: dict[str, float] = {}
             for m in (20, 45):
-                ratios = []
-                for s in seeds[:3]:
-                    r = run_one(folder, s, m, METHODS["d default spsa+lm"], vals[s], design)
-                    ratios.append(r["validation_mean_mm"] / floors[s])
-                row[f"M={m}"] = statistics.median(ratios)
+                runs = [
+                    run_one(folder, s, m, METHODS["d default spsa+lm"], vals[s], design)
+                    for s in seeds[:3]
+                ]
+                row[f"M={m} paper-validation"] = statistics.median(
+                    [r["validation_mean_mm"] / floors[s] for r, s in zip(runs, seeds, strict=False)]
+                )
+                row[f"M={m} mixed-validation"] = statistics.median(
+                    [
+                        r["validation_mixed_mean_mm"] / mixed_floors[s]
+                        for r, s in zip(runs, seeds, strict=False)
+                    ]
+                )
             design_rows[label] = row
         doc["design_median_ratio_default"] = design_rows
     print(json.dumps(doc, indent=1, default=float))
@@ -199,18 +232,27 @@ def print_tables(doc: dict[str, Any]) -> None:
         + ", ".join(f"{v:.4f}" for v in doc["nominal_mm"].values())
     )
     print(
+        "mixed validation (two heights, wrist alternate): floor "
+        + ", ".join(f"{v:.4f}" for v in doc["mixed_noise_floor_mm"].values())
+        + "; nominal: "
+        + ", ".join(f"{v:.4f}" for v in doc["mixed_nominal_mm"].values())
+    )
+    print(
         f"\n{'method':<20}{'wall s (med/max)':>18}{'evals':>8}"
-        f"{'val. mean mm (per draw)':>40}{'median ratio':>14}"
+        f"{'val. mean mm (per draw)':>40}{'median ratio':>14}{'mixed ratio':>13}"
     )
     for name, r in doc["methods"].items():
         means = " ".join(f"{v:.4f}" for v in r["validation_mean_mm"])
         print(
             f"{name:<20}{r['median_wall_s']:>9.3f}/{r['max_wall_s']:<8.3f}"
             f"{r['median_evaluations']:>8.0f}{means:>40}{r['median_ratio']:>14.3f}"
+            f"{r['median_mixed_ratio']:>13.3f}"
         )
     print(
         "least squares with no prior (the paper's gradient-method worry), ratio per draw: "
         + ", ".join(f"{v:.3f}" for v in doc["lm_without_prior_ratio"])
+        + "; on the mixed validation: "
+        + ", ".join(f"{v:.3f}" for v in doc["lm_without_prior_mixed_ratio"])
     )
     for label, row in doc["parallel_axes"].items():
         sv = row["d2_d3_relative_singular_value"]
@@ -230,9 +272,12 @@ def print_tables(doc: dict[str, Any]) -> None:
             + "".join(f"{row[m]:>9.3f}" for m in ms)
             + f"{(str(need) if need else '>' + str(ms[-1])):>8}"
         )
-    print("\nplacement design, default method, median ratio to the floor (one-plate validation)")
-    for label, row in doc["design_median_ratio_default"].items():
-        print(f"  {label:<44}" + "".join(f"{k}: {v:.3f}   " for k, v in row.items()))
+    print("\nplacement design of the training data, default method, median ratio to the floor")
+    rows = doc["design_median_ratio_default"]
+    keys = list(next(iter(rows.values())))
+    print(f"  {'training design':<42}" + "".join(f"{k:>26}" for k in keys))
+    for label, row in rows.items():
+        print(f"  {label:<42}" + "".join(f"{row[k]:>26.3f}" for k in keys))
 
 
 if __name__ == "__main__":

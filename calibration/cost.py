@@ -229,6 +229,10 @@ class FixtureCost:
             raise ValueError(f"`beta_deg` must have {N_JOINTS} values, got {len(beta)}")
         return cls(a0, a1, _check_weights(weights), beta)
 
+    def with_weights(self, weights: ArrayLike) -> FixtureCost:
+        """The same readings under other weights (e.g. 1/σ² of each term)."""
+        return FixtureCost(self.q0, self.q1, _check_weights(weights), self.beta_deg)
+
     @property
     def n_locations(self) -> int:
         return int(self.q0.shape[0])

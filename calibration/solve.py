@@ -28,6 +28,7 @@ certified distance and held unless ``free_hole_distance``.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Sequence
@@ -44,7 +45,6 @@ from .identify import (
     NUMERIC_TOL,
     PARAMETER_SCALES,
     REASONS,
-    Direction,
     Identifiability,
     analyse,
     covariance,
@@ -86,12 +86,7 @@ class TermNoise:
         return 1.0 / self.sigmas() ** 2
 
     def as_dict(self) -> dict[str, Any]:
-        return {
-            "distance_mm": self.distance_mm,
-            "cross": self.cross,
-            "dot": self.dot,
-            "source": self.source,
-        }
+        return dataclasses.asdict(self)
 
     @classmethod
     def from_repeats(
@@ -222,9 +217,7 @@ def run_spsa(
     objective = cost
     options: dict[str, Any] = {"R": R, "C": C}
     if tuned:
-        objective = FixtureCost.build(
-            cost.q0, cost.q1, weights=noise.weights(), beta_deg=cost.beta_deg
-        )
+        objective = cost.with_weights(noise.weights())
         options = {
             "C": 0.01,
             "scale": PARAMETER_SCALES[idx],
@@ -271,7 +264,7 @@ def run_lm(
     """
     idx = np.array(free, dtype=np.int64)
     sc = PARAMETER_SCALES[idx]
-    normed = FixtureCost.build(cost.q0, cost.q1, weights=noise.weights(), beta_deg=cost.beta_deg)
+    normed = cost.with_weights(noise.weights())
     base = x_nominal.copy()
     base[np.setdiff1d(np.arange(N_PARAMETERS), idx)] = x_start[
         np.setdiff1d(np.arange(N_PARAMETERS), idx)
@@ -361,8 +354,10 @@ def fit(
     SPSA's C (default: the noise's distance standard deviation). Returns an
     ``OptimizeResult`` with ``x`` (29), ``model``, ``stages`` (one
     :class:`Stage` per optimiser), ``free``/``fixed`` (names),
-    ``identifiability``, ``uncertainty`` (standard uncertainty per free
-    unknown) and ``predicted_distance_sd_mm``.
+    ``identifiability`` (at the nominal), ``identifiability_at_solution``
+    (numerically singular directions there), ``uncertainty`` (standard
+    uncertainty per free unknown), ``predicted_distance_sd_mm`` and
+    ``normalised_residuals`` (M, 5).
     """
     if method not in METHODS:
         raise ValueError(f"`method` must be one of {', '.join(METHODS)}, got {method!r}")
@@ -431,22 +426,12 @@ def fit(
         )
         x = spsa_res.x
     lm_res: OptimizeResult | None = None
-    numeric_directions: list[Direction] = []
     if method in ("lm", "spsa+lm"):
         t0 = time.perf_counter()
         lm_free = free + ([INDEX_D] if free_hole_distance and INDEX_D not in free else [])
         lm_res = run_lm(
             cost, x, x_nom, sorted(lm_free), noise, prior_weight=prior_weight, d_bounds=d_bounds
         )
-        # Near-parallel axes (joints 2 and 3) can be far more parallel on the real arm
-        # than on the nominal one: look again at the solution and name what is
-        # numerically singular there. Not held: the prior already keeps it in
-        # place, and holding it at nominal would bias the directions it couples to.
-        normed_w = FixtureCost.build(
-            cost.q0, cost.q1, weights=noise.weights(), beta_deg=cost.beta_deg
-        )
-        again = identifiability(normed_w, lm_res.x, sorted(lm_free), null_tol=NUMERIC_TOL)
-        numeric_directions = list(again.unidentifiable)
         wall = time.perf_counter() - t0
         stages.append(
             Stage(
@@ -471,7 +456,7 @@ def fit(
         final_free = [PARAMETER_NAMES[i] for i in free]
     uncertainty: dict[str, float] = {}
     predicted = float("nan")
-    normed = FixtureCost.build(cost.q0, cost.q1, weights=noise.weights(), beta_deg=cost.beta_deg)
+    normed = cost.with_weights(noise.weights())
     if lm_res is not None:
         cov = lm_res.covariance
         idx = lm_res.free
@@ -488,8 +473,11 @@ def fit(
         cov = cov_y * np.outer(PARAMETER_SCALES[idx], PARAMETER_SCALES[idx])
         uncertainty = {PARAMETER_NAMES[i]: float(np.sqrt(cov[k, k])) for k, i in enumerate(idx)}
         predicted = predicted_distance_sd(cost, x, idx, cov)
-    everything = [i for i in range(N_PARAMETERS) if i != INDEX_D or free_hole_distance]
-    ident_after = identifiability(normed, x, everything)
+    # Near-parallel axes (joints 2 and 3) can be far more parallel on the real arm
+    # than on the nominal one: look again at the solution and name what is
+    # numerically singular there. Not held: the prior already keeps it in place,
+    # and holding it at nominal would bias the directions it couples to.
+    at_solution = identifiability(normed, x, list(idx), null_tol=NUMERIC_TOL)
     scale_sv = None
     if free_hole_distance:
         _, jac_after = normed.residuals_and_jacobian(x, structural=True)
@@ -512,8 +500,7 @@ def fit(
         free=final_free,
         fixed=[n for n in PARAMETER_NAMES if n not in final_free],
         identifiability=ident,
-        numerically_unidentifiable=numeric_directions,
-        identifiability_at_solution=ident_after,
+        identifiability_at_solution=at_solution,
         scale_relative_singular_value=scale_sv,
         uncertainty=uncertainty,
         predicted_distance_sd_mm=predicted,
@@ -526,9 +513,7 @@ def predicted_distance_sd(
     cost: FixtureCost, x: NDArray[np.float64], idx: NDArray[np.int64], cov: NDArray[np.float64]
 ) -> float:
     """RMS over the locations of the hole-distance standard uncertainty the parameters imply."""
-    _, j = FixtureCost.build(
-        cost.q0, cost.q1, weights=(1, 0, 0, 0, 0), beta_deg=cost.beta_deg
-    ).residuals_and_jacobian(x)
+    _, j = cost.with_weights((1, 0, 0, 0, 0)).residuals_and_jacobian(x)
     g = j[0::5][:, idx]
     if INDEX_D in idx:  # the certified D is what measurements are compared to
         g[:, list(idx).index(INDEX_D)] = 0.0
@@ -644,7 +629,7 @@ class Calibration:
                     "relative_singular_value": d.relative_singular_value,
                     "reason": "numerically singular at the solution; the prior holds it",
                 }
-                for d in r.numerically_unidentifiable
+                for d in r.identifiability_at_solution.unidentifiable
             ],
             "weak": [
                 {"direction": d.name, "relative_singular_value": d.relative_singular_value}
