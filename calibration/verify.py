@@ -340,6 +340,11 @@ def describe_length_location(plan: VerificationPlan, j: int) -> str:
 
 
 # ------------------------------------------------------------------- the statistics
+def _within(value_mm: float, mpe_mm: float) -> bool:
+    """``value ≤ MPE``, forgiving the last bits of floating point (1 nm)."""
+    return value_mm <= mpe_mm + 1e-6
+
+
 @dataclass(frozen=True)
 class LengthResult:
     """The length test of one model: every location's error and the summary."""
@@ -374,7 +379,7 @@ class LengthResult:
     @property
     def passed(self) -> bool | None:
         """Every |E| within the MPE; ``None`` when no MPE was given."""
-        return None if self.mpe_mm is None else self.max_abs_mm <= self.mpe_mm
+        return None if self.mpe_mm is None else _within(self.max_abs_mm, self.mpe_mm)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -505,7 +510,7 @@ class SpatResult:
     @property
     def passed(self) -> bool | None:
         """The largest deviation within the MPE; ``None`` when no MPE was given."""
-        return None if self.mpe_mm is None else self.max_mm <= self.mpe_mm
+        return None if self.mpe_mm is None else _within(self.max_mm, self.mpe_mm)
 
     def to_json(self) -> dict[str, Any]:
         return {
