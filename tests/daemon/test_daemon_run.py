@@ -266,6 +266,7 @@ def test_two_daemons_side_by_side_directly(tmp_path: Path):
             e.stop()
 
 
+@pytest.mark.slow
 def test_two_daemons_through_idcmmd_router_and_watch(tmp_path: Path):
     emus, links = _two_arms(tmp_path)
     rport = free_port()
@@ -304,9 +305,10 @@ def test_two_daemons_through_idcmmd_router_and_watch(tmp_path: Path):
             e.stop()
 
 
-def test_watch_points_only(tmp_path: Path):
+def test_watch_points_only():
     port = free_port()
     child = idcmmd("run", "--emulate", "--listen", endpoint(port))
+    watch = idcmmd("watch", "--points", "--seconds", "20", "--connect", endpoint(port))
     try:
         with session(connect=[endpoint(port)]) as sess:
             viewer = Viewer(sess)
@@ -316,8 +318,11 @@ def test_watch_points_only(tmp_path: Path):
             # the paper arm's 4096-count wrist encoders (0.088°) dominate the spread
             assert p.n >= 100 and max(p.std_mm) < 0.3
             viewer.close()
-        watch = idcmmd("watch", "--points", "--seconds", "7", "--connect", endpoint(port))
-        assert watch.wait(30) == 0, watch.stderr
-        assert any("POINT #" in ln for ln in watch.stdout.splitlines()), watch.stdout
+        wait_for(lambda: "POINT #1" in watch.stdout, 10, what="the point in watch's output")
+        assert watch.stop() == 0, watch.stderr
+        line = next(ln for ln in watch.stdout.splitlines() if "POINT #1" in ln)
+        assert line.startswith("arm0 POINT #1 right") and f"n={p.n}" in line
+        assert f"{p.tip_mm[0]:9.3f}" in line
     finally:
+        watch.stop()
         assert child.stop() == 0, child.stderr
