@@ -10,11 +10,14 @@ import warnings
 from collections.abc import Iterator
 
 import pytest
+import serial
 from driver_helpers import ControlledSource
 
+from idcmm.driver import protocol as P
 from idcmm.driver.arm import Arm, ButtonEvent, JointReading
 from idcmm.driver.emulator import DEFAULT_IDENTITY, Emulator, PacketRecord, StaticSource
 from idcmm.driver.errors import ArmConnectionError, ArmError, SignOnError
+from idcmm.driver.events import ProductId, SignOnEcho, StandardPacket
 from idcmm.driver.params import DAN_3DX_BLOCK, DH05Block
 
 
@@ -313,3 +316,41 @@ def test_emulator_url() -> None:
         ArmConnectionError, match=r"unknown option 'bogus'.*emulator://\[\?seed=N\]"
     ):
         Arm("emulator://?bogus=1").open()
+
+
+def test_emulator_answers_every_standard_command_byte(emulator: Emulator) -> None:
+    port = serial.Serial(emulator.serve_pty(), 115200, timeout=0.5)
+    host = P.HostConnection()
+
+    def events_until(n: int) -> list[object]:
+        out: list[object] = []
+        deadline = time.monotonic() + 2.0
+        while len(out) < n and time.monotonic() < deadline:
+            host.receive_data(port.read(port.in_waiting or 1))
+            while (ev := host.next_event()) is not P.NEED_DATA:
+                out.append(ev)
+        return out
+
+    try:
+        for _ in range(5):  # the emulator locks after three attempts
+            port.write(host.send(P.signon_request()))
+            time.sleep(0.015)
+            host.receive_data(port.read(port.in_waiting))
+            if isinstance(host.next_event(), SignOnEcho):
+                break
+        port.write(host.send(P.begin_request()))
+        assert events_until(1) == [ProductId("MSCR")]
+        for cmd in range(0x40):
+            port.write(host.send(bytes([0xD5 if cmd == 0x10 else 0xD4, cmd])))  # unknown first
+            (ev,) = events_until(1)
+            assert isinstance(ev, StandardPacket) and ev.command == cmd | 0x80
+            _, timer, n_an, _, n_enc = P.LAYOUTS[cmd]
+            assert len(ev.encoders) == n_enc and len(ev.analogs) == n_an
+            assert (ev.timer is not None) == timer
+            if n_enc >= 6:
+                assert ev.encoders[5] == 8416
+            if n_enc == 7:
+                assert ev.encoders[6] == 0
+        assert host.decode_errors == 0
+    finally:
+        port.close()
