@@ -176,6 +176,10 @@ class SpatStep(Step):
     def partner(self, session: Session) -> tuple[float, ...] | None:
         return None
 
+    def describe(self) -> str:
+        """How the guide names this step (undo messages, retries)."""
+        return f"articulation test place {self.location}, articulation {self.hole}"
+
     @property
     def gamma_deg(self) -> np.ndarray:
         assert self.spat is not None

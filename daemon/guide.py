@@ -305,6 +305,42 @@ class EmulatedOperator:
 
 
 # ------------------------------------------------------------------------ engine
+TIMER_TICKS = 1 << 14
+#: The arm's timer: one tick is about 1.111 ms (protocol sheet §2).
+TIMER_HZ = 900.0
+
+
+class DeviceClock:
+    """Seconds on the arm's own timer, unwrapped, for the still window.
+
+    The host stamps a packet when it arrives; after a pause of the host
+    (another process on the CPU) packets arrive in a burst with nearly one
+    stamp, and a window in host time would reach back into the motion before
+    the hold. The device timer says when each sample was taken. Packets
+    without a timer fall back to the host stamp.
+    """
+
+    def __init__(self) -> None:
+        self._last: int | None = None
+        self._wraps = 0
+
+    def __call__(self, reading: JointReading) -> float:
+        tick = reading.t_device
+        if tick is None:
+            return reading.t
+        if self._last is not None and tick < self._last:
+            self._wraps += 1  # the stream never pauses for the 18 s a wrap takes
+        self._last = tick
+        return (self._wraps * TIMER_TICKS + tick) / TIMER_HZ
+
+
+@dataclass(frozen=True, slots=True)
+class _Timed:
+    t: float
+    joint_deg: Sequence[float]
+    buttons: int
+
+
 Check = Callable[[Step, Insertion, Session], str | None]
 
 
@@ -349,6 +385,7 @@ class Guide:
         self.refusals = 0
         self.rejections = 0
         self.undos = 0
+        self.clock = DeviceClock()
 
     @property
     def session(self) -> Session:
@@ -359,6 +396,7 @@ class Guide:
         """Start the fixed-rate stream the still windows are taken from."""
         self.arm.start_stream(delay_ms=0, timer=True, min_change_counts=0)
         self.collector.reset()
+        self.clock = DeviceClock()
 
     def stop(self) -> None:
         with contextlib.suppress(ArmError):
@@ -383,7 +421,7 @@ class Guide:
             pressed = ev.buttons & ~buttons
             buttons = ev.buttons
             try:
-                result = self.collector.feed(ev)
+                result = self.collector.feed(_Timed(self.clock(ev), ev.joint_deg, ev.buttons))
             except (NotStillError, TooFewSamplesError) as exc:
                 result = exc
             if pressed & UNDO_PEDAL:
@@ -463,6 +501,9 @@ class Guide:
 
 
 def describe_step(step: Step) -> str:
+    describe = getattr(step, "describe", None)  # steps of other kinds (verify's SPAT) say it
+    if describe is not None:
+        return str(describe())
     if step.kind == "repeat":
         return f"repeat {step.location + 1}, hole {step.hole}"
     role = "validation location" if step.validation else "location"

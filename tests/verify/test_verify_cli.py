@@ -16,6 +16,7 @@ from idcmm.calibration.session import SessionWriter, read_session
 from idcmm.calibration.verify import VerificationPlan, length_test, spat_test
 from idcmm.daemon.cli import main
 from idcmm.daemon.cmd_verify import SpatStep, VerifyFlow, VerifyWriter, make_steps
+from idcmm.daemon.guide import Display, Guide, HumanOperator
 
 
 def run(*argv: str) -> tuple[int, str, str]:
@@ -246,7 +247,11 @@ def test_implausible_readings_are_rejected_and_spat_undo_is_recorded(emulated, t
     wrong = Insertion(tuple(src.insertions[(3, 1)].joint_deg), (0.0,) * 5, 20, 0.0, 0)
     reason = flow.check(steps[1], wrong, writer.session)
     assert reason is not None and "holes come out" in reason
-    guide_writer.undo(kind="spat", location=0, hole=0)
+    # the guide's own undo (the other pedal) cancels the latest SPAT record by name
+    guide = Guide(None, guide_writer, Display(io.StringIO()), HumanOperator())  # type: ignore[arg-type]
+    outcome = guide.undo(make_steps(plan, ("spat",)))
+    assert outcome.kind == "undone"
+    assert outcome.message == "undone: articulation test place 0, articulation 0"
     writer.close()
     s = read_session(path)
     assert s.spat == {} and (0, 0) in s.insertions
