@@ -292,7 +292,11 @@ class Arm:
                 delay = min(delay * 2.0, backoff[1])
         self.stats.reconnects += 1
         if stream is not None:
-            self.start_stream(**stream)
+            try:
+                self.start_stream(**stream)
+            except ArmError:
+                self._stream = stream
+                raise
         return info
 
     # ------------------------------------------------------------------ sign-on
