@@ -17,8 +17,9 @@ of the standards' tests can be done with what is on the bench:
   over) at each of several places. Each articulation's tip ``p_i`` deviates
   from the mean of its place by ``δ_i = |p_i − p̄|``; the test reports each
   ``δ_i``, the maximum, and ``2σ`` with ``σ = √(Σ δ_i² / Σ (n_place − 1))``
-  pooled over the places (ASME B89.4.22's 2s_SPAT), and passes when the
-  maximum ``δ`` is within the maximum permissible error.
+  pooled over the places (ASME B89.4.22's 2s_SPAT), and the largest
+  distance between two tips of one place (a diameter, L_Dia-like); it
+  passes when the maximum ``δ`` is within the maximum permissible error.
 
 Both tests are functions of the recorded *readings* and a model, so one set of
 readings evaluates the nominal and the calibrated model side by side: what the
@@ -468,6 +469,12 @@ class SpatPlaceResult:
         """2·√(Σ δ² / (n − 1)) over this place."""
         return 2.0 * math.sqrt(float(np.sum(self.deviations_mm**2)) / (self.n - 1))
 
+    @property
+    def span_mm(self) -> float:
+        """The largest distance between two articulations' tips (L_Dia-like: a diameter)."""
+        diff = self.points_mm[:, np.newaxis, :] - self.points_mm[np.newaxis, :, :]
+        return float(np.sqrt(np.max(np.sum(diff**2, axis=2))))
+
     def to_json(self) -> dict[str, Any]:
         return {
             "place": self.place,
@@ -475,6 +482,7 @@ class SpatPlaceResult:
             "centre_mm": self.centre_mm.tolist(),
             "max_mm": self.max_mm,
             "two_sigma_mm": self.two_sigma_mm,
+            "span_mm": self.span_mm,
             "articulations": [
                 {"articulation": a, "point_mm": p.tolist(), "deviation_mm": float(d)}
                 for a, p, d in zip(
@@ -508,6 +516,11 @@ class SpatResult:
         return 2.0 * math.sqrt(ss / dof)
 
     @property
+    def span_mm(self) -> float:
+        """The largest distance between two tips of one place, over the places."""
+        return max(p.span_mm for p in self.places)
+
+    @property
     def passed(self) -> bool | None:
         """The largest deviation within the MPE; ``None`` when no MPE was given."""
         return None if self.mpe_mm is None else _within(self.max_mm, self.mpe_mm)
@@ -517,6 +530,7 @@ class SpatResult:
             "n": self.n,
             "max_mm": self.max_mm,
             "two_sigma_mm": self.two_sigma_mm,
+            "span_mm": self.span_mm,
             "mpe_mm": self.mpe_mm,
             "passed": self.passed,
             "places": [p.to_json() for p in self.places],
@@ -730,6 +744,7 @@ def format_report(v: Verification) -> str:
             lines.append(row(f"{place.place} max", [f"{r.places[i].max_mm:.4f}" for r in sp]))
         lines.append(row("max δ", [f"{r.max_mm:.4f}" for r in sp]))
         lines.append(row("2σ", [f"{r.two_sigma_mm:.4f}" for r in sp]))
+        lines.append(row("max span", [f"{r.span_mm:.4f}" for r in sp]))
         line = verdicts(sp)
         lines += [line] if line else []
     gains = v.improvement(names[0], names[-1]) if len(names) >= 2 else {}

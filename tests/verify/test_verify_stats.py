@@ -115,6 +115,9 @@ def test_spat_statistics_hand_worked():
     # pooled: (4·2 + 2·2.25) / ((4 - 1) + (2 - 1)) = 12.5 / 4
     assert r.two_sigma_mm == pytest.approx(2 * math.sqrt(12.5 / 4))
     assert r.n == 6
+    assert p0.span_mm == pytest.approx(2 * math.sqrt(2))  # the square's diagonal
+    assert p4.span_mm == pytest.approx(3.0)
+    assert r.span_mm == pytest.approx(3.0)
     assert r.passed is True
     assert spat_statistics({0: pair}, mpe_mm=1.49).passed is False
 
