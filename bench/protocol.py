@@ -12,7 +12,10 @@ Figures (printed as one JSON document, then as a table):
   one packet in the few thousand sent;
 * ``driver_cpu_share``: CPU time of the driver's process over wall time while
   it streams (target < 0.15 of one core). The emulator runs in a separate
-  process so its pacing and packet building are not counted.
+  process so its pacing and packet building are not counted;
+* ``latency_*_ms``: from the moment the emulator wrote a packet's last byte
+  (its journal, CLOCK_MONOTONIC is shared between processes) to the
+  ``JointReading.t`` the driver stamped on it; packets matched by timer and counts.
 
 Run from the repository root: ``python bench/protocol.py [--seconds S]``.
 """
@@ -23,7 +26,9 @@ import argparse
 import json
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 CODEC_TARGET = 50_000
 FRACTION_TARGET = 0.95
@@ -55,14 +60,19 @@ def bench_codec(n_packets: int = 200_000) -> dict[str, float]:
 
 def serve_emulator(baud: int) -> int:
     """Child process: an emulator on a pty; answers 'count' on stdin with packets sent."""
-    from idcmm.driver.emulator import Emulator, WanderingSource
+    from idcmm.driver.emulator import Emulator, PacketRecord, WanderingSource
 
-    emu = Emulator(WanderingSource(1), baudrate=baud, seed=1)
+    records: list[PacketRecord] = []
+    emu = Emulator(WanderingSource(1), baudrate=baud, seed=1, journal=records.append)
     print(emu.serve_pty(), flush=True)
     for line in sys.stdin:
-        if line.strip() == "count":
+        word, _, arg = line.strip().partition(" ")
+        if word == "count":
             print(emu.packets_sent, flush=True)
-        elif line.strip() == "quit":
+        elif word == "dump":  # (packet bytes, t_written) of every standard packet
+            Path(arg).write_text(json.dumps([[r.data.hex(), r.t_written] for r in records]))
+            print("ok", flush=True)
+        elif word == "quit":
             break
     emu.stop()
     return 0
@@ -92,14 +102,23 @@ def bench_stream(seconds: float, baud: int) -> dict[str, float]:
         arm.next_event(1.0)
         sent0 = count()
         received = 0
+        arrivals: list[tuple[int | None, tuple[int, ...], float]] = []
         cpu0, wall0 = time.process_time(), time.perf_counter()
         while time.perf_counter() - wall0 < seconds:
-            if isinstance(arm.next_event(1.0), JointReading):
+            ev = arm.next_event(1.0)
+            if isinstance(ev, JointReading):
                 received += 1
+                arrivals.append((ev.t_device, ev.counts, ev.t))
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         errors = arm.stats.decode_errors
         arm.stop_stream()  # packets in flight now are dropped: counted as lost
         sent = count() - sent0 - 1  # less the cancel's 0x80 reply
+        with tempfile.TemporaryDirectory() as tmp:
+            dump = Path(tmp) / "journal.json"
+            child.stdin.write(f"dump {dump}\n")
+            child.stdin.flush()
+            child.stdout.readline()
+            written = json.loads(dump.read_text())
         arm.close()
         child.stdin.write("quit\n")
         child.stdin.flush()
@@ -107,8 +126,25 @@ def bench_stream(seconds: float, baud: int) -> dict[str, float]:
     finally:
         if child.poll() is None:
             child.kill()
+    # latency: the emulator's t_written (CLOCK_MONOTONIC is system-wide) to the reading's t
+    from idcmm.driver import protocol as P
+
+    sent_at: dict[tuple[int | None, tuple[int, ...]], float] = {}
+    for hex_data, t_written in written:
+        data = bytes.fromhex(hex_data)
+        if data[0] == 0xA3:
+            host = P.HostConnection()
+            host.state = P.HostState.STREAMING
+            host.receive_data(data)
+            pkt = host.next_event()
+            sent_at[(pkt.timer, pkt.encoders)] = t_written  # type: ignore[union-attr]
+    lat = sorted(t - sent_at[(td, c)] for td, c, t in arrivals if (td, c) in sent_at)
     line_rate = baud / 10 / 16
     return {
+        "latency_matched": len(lat),
+        "latency_median_ms": 1e3 * lat[len(lat) // 2] if lat else float("nan"),
+        "latency_p99_ms": 1e3 * lat[int(0.99 * (len(lat) - 1))] if lat else float("nan"),
+        "latency_max_ms": 1e3 * lat[-1] if lat else float("nan"),
         "stream_seconds": wall,
         "stream_baud": baud,
         "stream_line_rate_packets_per_s": line_rate,
@@ -147,6 +183,12 @@ def table(figures: dict[str, float]) -> str:
             f"< {100 * CPU_TARGET:.0f} %",
         ),
         ("decode errors", f"{figures['stream_decode_errors']}", "0"),
+        (
+            "latency write→reading",
+            f"median {figures['latency_median_ms']:.3f} ms, p99 {figures['latency_p99_ms']:.3f}"
+            f" ms, max {figures['latency_max_ms']:.3f} ms",
+            "",
+        ),
     ]
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)
