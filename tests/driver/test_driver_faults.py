@@ -142,3 +142,19 @@ def test_change_triggered_keepalive_detects_a_dead_device(arm: Arm, emulator: Em
     arm.reconnect(max_wait=3.0)
     assert arm.streaming
     assert arm.next_event(0.2) is None  # change-triggered again: still arm, no packets
+
+
+def test_tcp_unplug_and_replug(emulator: Emulator) -> None:
+    host, port = emulator.serve_tcp()
+    arm = Arm(f"socket://{host}:{port}", timeout=0.3)
+    arm.open()
+    try:
+        arm.start_stream()
+        assert isinstance(arm.next_event(0.5), JointReading)
+        emulator.faults.unplug()
+        assert isinstance(_until_error(arm), ArmConnectionError)
+        emulator.faults.replug()
+        arm.reconnect(max_wait=3.0)
+        assert isinstance(arm.next_event(0.5), JointReading)
+    finally:
+        arm.close()
