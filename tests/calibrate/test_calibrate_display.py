@@ -8,7 +8,8 @@ import time
 
 import pytest
 
-from idcmm.daemon.guide import Display, GuideError, KeyInput, check_homed
+from idcmm.daemon.guide import DeviceClock, Display, GuideError, KeyInput, check_homed
+from idcmm.driver.arm import JointReading
 
 
 def test_plain_lines_when_not_a_terminal():
@@ -77,3 +78,15 @@ def test_keys_typed_on_the_terminal_reach_the_flow():
         stream.close()
         os.close(master)
     assert KeyInput(io.StringIO("u\n")).poll() is None  # not a terminal: never read
+
+
+def test_device_clock_unwraps_the_14_bit_timer():
+    clock = DeviceClock()
+
+    def reading(tick, t=100.0):
+        return JointReading(1, t, tick, (0,) * 6, (0.0,) * 5, 0)
+
+    assert clock(reading(16380)) == pytest.approx(16380 / 900)
+    assert clock(reading(16383)) == pytest.approx(16383 / 900)
+    assert clock(reading(2)) == pytest.approx((16384 + 2) / 900)  # wrapped once
+    assert clock(reading(None, t=12.5)) == 12.5  # no timer: the host's stamp
