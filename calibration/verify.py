@@ -203,24 +203,34 @@ def plan_length(
     """``n`` cuboid placements cycling through every (height, reach band) cell.
 
     Location ``j`` goes to cell ``j mod cells`` (heights vary fastest), at a
-    random position and yaw inside it, the wrist turned over for odd ``j``;
-    every placement is reachable by ``model`` in its posture.
+    random position and yaw inside it, the wrist turned over for odd ``j``
+    (or, where that posture finds no placement, the other); every placement
+    is reachable by ``model`` in its posture.
     """
     cells = [(h, b) for b in bands_mm for h in heights_mm]
     out = []
     for j in range(n):
         h, band = cells[j % len(cells)]
-        out.extend(
-            plan_placements(
-                1,
-                rng,
-                heights_mm=(h,),
-                wrist_flip=bool(j % 2),
-                hole_distance_mm=hole_distance_mm,
-                true_model=model,
-                radius_mm=band,
-            )
-        )
+        flip = bool(j % 2)
+        # Out at the reach limit few poses keep both holes clear of every reading's
+        # wrap; a cell that gives none in one posture is tried again, then in the other.
+        for attempt, posture in enumerate((flip, flip, not flip)):
+            try:
+                placed = plan_placements(
+                    1,
+                    rng,
+                    heights_mm=(h,),
+                    wrist_flip=posture,
+                    hole_distance_mm=hole_distance_mm,
+                    true_model=model,
+                    radius_mm=band,
+                )
+            except ValueError:
+                if attempt == 2:
+                    raise
+                continue
+            out.extend(placed)
+            break
     return out
 
 
