@@ -323,6 +323,30 @@ class FixtureCost:
     def jacobian(self, x: ArrayLike) -> NDArray[np.float64]:
         return self.residuals_and_jacobian(x)[1]
 
+    def reading_jacobian(self, x: ArrayLike) -> NDArray[np.float64]:
+        """Derivatives (M, 5, 10) of the unweighted terms by the ten readings of each location.
+
+        Columns 0–4 are hole 0's θ1…θ5, 5–9 hole 1's, per degree: what carries
+        joint-reading noise into each term (``d/dθ_i = f_i · d/de_i``, Eq. 11).
+        """
+        v = self._check_x(x)
+        m = self.n_locations
+        p, z, dp, dz = kinematics(v, np.vstack((self.q0, self.q1)), self.beta_deg)
+        assert dp is not None and dz is not None
+        f = v[SLICE_F]
+        dpq, dzq = dp[:, :, SLICE_E] * f, dz[:, :, SLICE_E] * f
+        p0, p1, z0, z1 = p[:m], p[m:], z[:m], z[m:]
+        u = p0 - p1
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        g = np.empty((m, N_TERMS, 2 * N_JOINTS))
+        g[:, 0, :N_JOINTS] = -np.einsum("mk,mkj->mj", u, dpq[:m])
+        g[:, 0, N_JOINTS:] = np.einsum("mk,mkj->mj", u, dpq[m:])
+        g[:, 1, :N_JOINTS] = -np.einsum("mkj,mk->mj", dzq[:m], z1)
+        g[:, 1, N_JOINTS:] = -np.einsum("mk,mkj->mj", z0, dzq[m:])
+        g[:, 2:, :N_JOINTS] = np.cross(dzq[:m], z1[:, :, None], axis=1)
+        g[:, 2:, N_JOINTS:] = np.cross(z0[:, :, None], dzq[m:], axis=1)
+        return g
+
 
 def _terms(
     hole_distance: float,

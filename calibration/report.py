@@ -102,9 +102,16 @@ def plot(cal: Calibration, path: str | Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    end = 0
     for st in cal.result.stages:
         if st.history:
-            ax1.semilogy(st.history, label=st.method)
+            ax1.semilogy(range(end, end + len(st.history)), st.history, label=st.method)
+            end += len(st.history) - 1
+        else:  # least squares: its start and end, a few iterations wide
+            ax1.semilogy(
+                [end, end + st.nit], [st.cost_before, st.cost_after], "o-", label=st.method
+            )
+            end += st.nit
     ax1.set_xlabel("iteration")
     ax1.set_ylabel("cost F (Eq. 13)")
     ax1.set_title("cost history")

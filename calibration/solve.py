@@ -78,6 +78,28 @@ class TermNoise:
     cross: float
     dot: float
     source: str
+    #: Standard deviation of each joint's reading from one insertion to the next
+    #: (degrees), when repeats measured it; least squares then whitens each
+    #: location's residuals by the covariance this noise gives them there.
+    joint_deg: tuple[float, ...] | None = None
+
+    def whitening(self, cost: FixtureCost, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Per-location matrices W (M, 5, 5) with W r ~ N(0, I) for the terms r.
+
+        With ``joint_deg``: the covariance of each location's five terms is
+        ``G diag(σ²) Gᵀ`` (G from :meth:`FixtureCost.reading_jacobian` at ``x``);
+        W is its inverse square root on the directions the noise reaches (the
+        cross product along the axis and the second-order dot term carry none,
+        and get a zero row). Without: diag(1/σ) of the per-term figures.
+        """
+        m = cost.n_locations
+        if self.joint_deg is None:
+            return np.broadcast_to(np.diag(1.0 / self.sigmas()), (m, 5, 5))
+        g = cost.reading_jacobian(x) * np.tile(np.asarray(self.joint_deg), 2)
+        w, v = np.linalg.eigh(g @ np.transpose(g, (0, 2, 1)))
+        keep = w > w[:, -1:] * 1e-8
+        inv_sqrt = np.where(keep, 1.0 / np.sqrt(np.where(keep, w, 1.0)), 0.0)
+        return np.transpose(v, (0, 2, 1)) * inv_sqrt[:, :, None]
 
     def sigmas(self) -> NDArray[np.float64]:
         return np.array([self.distance_mm, self.dot, self.cross, self.cross, self.cross])
@@ -111,7 +133,10 @@ class TermNoise:
         if not (sd[0] > 0 and cross > 0):
             return None
         dot = max(float(sd[1]), cross**2 / 2.0)
-        return cls(float(sd[0]), cross, dot, f"{k} repeat pairs")
+        # each hole's readings scatter about their own mean; pool the two variances
+        joint = np.sqrt((r0[:k].var(axis=0, ddof=1) + r1[:k].var(axis=0, ddof=1)) / 2.0)
+        joint_sd = tuple(float(v) for v in joint) if np.all(joint > 0) else None
+        return cls(float(sd[0]), cross, dot, f"{k} repeat pairs", joint_sd)
 
 
 #: Used when a session has no repeat records: the paper preset's figures.
@@ -256,15 +281,39 @@ def run_lm(
     d_bounds: tuple[float, float] | None = None,
     max_nfev: int = 200,
 ) -> OptimizeResult:
-    """Least squares on noise-normalised residuals and the weak prior (see the module doc).
+    """Least squares on noise-whitened residuals and the weak prior (see the module doc).
 
-    Works in scaled unknowns ``y = (x − x_nominal) / PARAMETER_SCALES``; the
-    result carries ``x`` (29), the data χ², the covariance of ``x[free]`` and
-    ``residual_variance`` (χ² per degree of freedom).
+    Each location's five terms are multiplied by :meth:`TermNoise.whitening`,
+    taken at the start and once more at the first solution (the noise's reach
+    depends on the geometry a little), so the data part is a χ² in the
+    measured noise. Works in scaled unknowns
+    ``y = (x − x_nominal) / PARAMETER_SCALES``; the result carries ``x`` (29),
+    the data χ², the covariance of ``x[free]`` and ``residual_variance``
+    (χ² per degree of freedom).
     """
+    first = _lm_pass(cost, x_start, x_nominal, free, noise, prior_weight, d_bounds, max_nfev)
+    if noise.joint_deg is None:
+        return first
+    second = _lm_pass(cost, first.x, x_nominal, free, noise, prior_weight, d_bounds, max_nfev)
+    second.nfev += first.nfev
+    second.nit += first.nit
+    return second
+
+
+def _lm_pass(
+    cost: FixtureCost,
+    x_start: NDArray[np.float64],
+    x_nominal: NDArray[np.float64],
+    free: Sequence[int],
+    noise: TermNoise,
+    prior_weight: float,
+    d_bounds: tuple[float, float] | None,
+    max_nfev: int,
+) -> OptimizeResult:
     idx = np.array(free, dtype=np.int64)
     sc = PARAMETER_SCALES[idx]
-    normed = cost.with_weights(noise.weights())
+    unit = cost.with_weights(np.ones(5))
+    white = noise.whitening(unit, x_start)
     base = x_nominal.copy()
     base[np.setdiff1d(np.arange(N_PARAMETERS), idx)] = x_start[
         np.setdiff1d(np.arange(N_PARAMETERS), idx)
@@ -280,8 +329,11 @@ def run_lm(
         key = y.tobytes()
         if key not in cache:
             cache.clear()
-            r, j = normed.residuals_and_jacobian(unpack(y))
-            cache[key] = (r, j[:, idx] * sc)
+            r, j = unit.residuals_and_jacobian(unpack(y))
+            m = unit.n_locations
+            rw = np.einsum("mij,mj->mi", white, r.reshape(m, 5)).ravel()
+            jw = np.einsum("mij,mjk->mik", white, j.reshape(m, 5, -1)[:, :, idx] * sc)
+            cache[key] = (rw, jw.reshape(m * 5, idx.size))
         return cache[key]
 
     n = idx.size
@@ -307,7 +359,7 @@ def run_lm(
         fun, y0, jac=jac, xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=max_nfev, **kwargs
     )
     r_data, j_data = evaluate(res.x)
-    m = r_data.size
+    m = int(np.count_nonzero(np.any(white != 0.0, axis=2)))  # whitened rows that carry data
     chi2 = float(r_data @ r_data)
     dof = max(m - n, 1)
     variance = chi2 / dof

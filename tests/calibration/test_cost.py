@@ -96,3 +96,18 @@ def test_bad_input_names_the_argument() -> None:
         FixtureCost.build(np.zeros((3, 5)), np.zeros((3, 5)), weights=(1.0, -1.0, 0, 0, 0))
     with pytest.raises(ValueError, match="`x`"):
         FixtureCost.build(np.zeros((3, 5)), np.zeros((3, 5))).residuals(np.zeros(28))
+
+
+def test_reading_jacobian_matches_central_differences(truth: KinematicModel) -> None:
+    cost = FixtureCost.build(Q[:6], Q[6:12])
+    x = truth.to_vector()
+    g = cost.reading_jacobian(x)
+    h = 1e-6
+    for col in range(10):
+        hole, joint = divmod(col, 5)
+        qa = [cost.q0.copy(), cost.q1.copy()]
+        qb = [cost.q0.copy(), cost.q1.copy()]
+        qa[hole][:, joint] += h
+        qb[hole][:, joint] -= h
+        num = (FixtureCost.build(*qa).terms(x) - FixtureCost.build(*qb).terms(x)) / (2 * h)
+        np.testing.assert_allclose(g[:, :, col], num, rtol=1e-5, atol=1e-7)

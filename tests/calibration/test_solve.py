@@ -224,6 +224,25 @@ def test_command_line_writes_a_calibration_file(
     )
     table = capsys.readouterr().out
     assert rc == 0 and "spsa (paper)" in table and "held-out" in table
+    png = tmp_path / "report.png"
+    rc = main(
+        [
+            "calibrate",
+            "solve",
+            str(noisy["train"]),
+            "--nominal",
+            str(noisy["nominal"]),
+            "--out",
+            str(tmp_path / "q.json"),
+            "--method",
+            "lm",
+            "--holdout",
+            "5",
+            "--plot",
+            str(png),
+        ]
+    )
+    assert rc == 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_free_hole_distance_reports_the_scale_as_unobservable(noisy: dict[str, Path]) -> None:
@@ -251,3 +270,26 @@ def test_parallel_joints_2_and_3_do_not_break_least_squares(noisy: dict[str, Pat
     names = [d["direction"] for d in cal.summary()["singular_at_solution"]]
     assert any("d2" in n and "d3" in n for n in names)
     assert cal.validation_after["mean_mm"] < 0.3 * cal.validation_before["mean_mm"]
+
+
+def test_whitening_turns_the_propagated_covariance_into_the_identity(
+    noisy: dict[str, Path],
+) -> None:
+    from idcmm.calibration.solve import TermNoise
+
+    session = read_session(noisy["train"])
+    x = load_preset("paper-nominal").to_vector()
+    noise = TermNoise.from_repeats(x, *session.repeat_pairs(), (0.0,) * 5)
+    assert noise is not None and noise.joint_deg is not None
+    # the simulator's per-insertion joint noise is 0.004 deg; 16 repeats estimate it
+    assert all(0.002 < s < 0.007 for s in noise.joint_deg)
+    q0, q1, _ = session.pairs()
+    cost = FixtureCost.build(q0[:5], q1[:5])
+    w = noise.whitening(cost, x)
+    g = cost.reading_jacobian(x) * np.tile(noise.joint_deg, 2)
+    cov = g @ np.transpose(g, (0, 2, 1))
+    white = w @ cov @ np.transpose(w, (0, 2, 1))
+    for k in range(5):
+        kept = np.any(w[k] != 0, axis=1)
+        assert kept.sum() == 3  # distance and the two cross components across the axis
+        np.testing.assert_allclose(white[k][np.ix_(kept, kept)], np.eye(3), atol=1e-6)
