@@ -17,6 +17,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -26,6 +27,7 @@ from .config import (
     EMULATE_CALIBRATION,
     ConfigError,
     Settings,
+    ZenohUnreachable,
     add_zenoh_arguments,
     load_settings,
     open_session,
@@ -130,20 +132,55 @@ def emulated_arm(settings: Settings, seed: int | None) -> Iterator[str]:
         emu.stop()
 
 
-@contextlib.contextmanager
-def signals_to(service: Service) -> Iterator[None]:
-    """SIGTERM/SIGINT stop the loop, SIGHUP reloads the calibration; restored afterwards."""
-    handlers = {
-        signal.SIGTERM: lambda *_: service.request_stop(),
-        signal.SIGINT: lambda *_: service.request_stop(),
-        signal.SIGHUP: lambda *_: service.request_reload(),
-    }
-    old = {sig: signal.signal(sig, h) for sig, h in handlers.items()}
-    try:
-        yield
-    finally:
-        for sig, h in old.items():
+class Signals:
+    """SIGTERM/SIGINT stop, SIGHUP reloads; forwarded to the service once there is one.
+
+    Installed before the Zenoh session is opened, so a daemon still waiting
+    for its router stops as promptly as a running one. Restored on exit.
+    """
+
+    def __init__(self) -> None:
+        self.stop = threading.Event()
+        self.service: Service | None = None
+        self._old: dict[int, Any] = {}
+
+    def _on_stop(self, *_: object) -> None:
+        self.stop.set()
+        if self.service is not None:
+            self.service.request_stop()
+
+    def _on_hup(self, *_: object) -> None:
+        if self.service is not None:
+            self.service.request_reload()
+
+    def __enter__(self) -> Signals:
+        for sig, h in ((signal.SIGTERM, self._on_stop), (signal.SIGINT, self._on_stop),
+                       (signal.SIGHUP, self._on_hup)):  # fmt: skip
+            self._old[sig] = signal.signal(sig, h)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, h in self._old.items():
             signal.signal(sig, h)
+
+
+def open_when_reachable(settings: Settings, signals: Signals, notifier: Any) -> Any:
+    """Open the Zenoh session; in client mode, wait (with backoff) for the router.
+
+    A router that is down is not a configuration error: the daemon waits for
+    it as it waits for an unplugged arm. Returns None if stopped meanwhile.
+    """
+    delay = 0.5
+    while True:
+        try:
+            return open_session(settings.zenoh)
+        except ZenohUnreachable as exc:
+            log.warning("%s; retrying in %.1f s", exc, delay)
+        if notifier.watchdog_interval:
+            notifier.watchdog()
+        if signals.stop.wait(delay):
+            return None
+        delay = min(2 * delay, 5.0)
 
 
 def zenoh_logs_to_stderr() -> None:
@@ -162,34 +199,40 @@ def serve(settings: Settings, calibration: Calibration | None, url: str) -> int:
     from .service import Service, arm_connector
 
     notifier = Notifier()
-    session = open_session(settings.zenoh)
-    try:
-        channels = Channels(session, settings.arm)
+    with Signals() as signals:
+        session = open_when_reachable(settings, signals, notifier)
+        if session is None:
+            notifier.close()
+            return 0
         try:
-            service = Service(
-                settings,
-                arm_connector(settings, url),
-                channels,
-                calibration=calibration,
-                port_label=url,
-                notifier=notifier,
-            )
-            z = settings.zenoh
-            where = ", ".join(z.listen if z.mode != "client" else z.connect) or "-"
-            print(
-                f"idcmmd run: arm {url}, calibration "
-                f"{calibration.source if calibration else 'from the arm'}, "
-                f"publishing idcmm/{settings.arm}/ (zenoh {z.mode} on {where})",
-                file=sys.stderr,
-                flush=True,
-            )
-            with signals_to(service):
+            channels = Channels(session, settings.arm)
+            try:
+                service = Service(
+                    settings,
+                    arm_connector(settings, url),
+                    channels,
+                    calibration=calibration,
+                    port_label=url,
+                    notifier=notifier,
+                )
+                z = settings.zenoh
+                where = ", ".join(z.listen if z.mode != "client" else z.connect) or "-"
+                print(
+                    f"idcmmd run: arm {url}, calibration "
+                    f"{calibration.source if calibration else 'from the arm'}, "
+                    f"publishing idcmm/{settings.arm}/ (zenoh {z.mode} on {where})",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                signals.service = service
+                if signals.stop.is_set():
+                    service.request_stop()
                 service.run()
+            finally:
+                channels.close()
         finally:
-            channels.close()
-    finally:
-        session.close()
-        notifier.close()
+            session.close()
+            notifier.close()
     log.info("stopped")
     return 0
 

@@ -36,6 +36,10 @@ class ConfigError(ValueError):
     """A setting ``idcmmd`` refuses; the message names the file or flag, the key and why."""
 
 
+class ZenohUnreachable(ConfigError):
+    """Client mode found no router at its endpoints: not a configuration error, retry."""
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -231,4 +235,6 @@ def open_session(settings: ZenohSettings) -> Any:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
         where = f" (listen {settings.listen}, connect {settings.connect})"
-        raise ConfigError(f"zenoh: cannot open the session{where}: {exc}") from exc
+        unreachable = settings.mode == "client" and "Unable to connect" in str(exc)
+        cls = ZenohUnreachable if unreachable else ConfigError
+        raise cls(f"zenoh: cannot open the session{where}: {exc}") from exc

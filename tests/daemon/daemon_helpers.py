@@ -36,6 +36,11 @@ def test_config(
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    # retry a connection every 0.1-0.5 s (default 1-4 s), for viewers opened before a daemon
+    conf.insert_json5(
+        "connect/retry",
+        '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}',
+    )
     return conf
 
 
@@ -147,3 +152,15 @@ def copy_calibration(folder: Path, preset: str = "paper-true") -> Path:
     path = folder / "calibration.json"
     path.write_bytes(preset_path(preset).read_bytes())
     return path
+
+
+@contextlib.contextmanager
+def notify_listener(path: Path, timeout: float = 2.0) -> Iterator[socket.socket]:
+    """A Unix datagram socket bound at ``path``, standing in for systemd's NOTIFY_SOCKET."""
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(path))
+    sock.settimeout(timeout)
+    try:
+        yield sock
+    finally:
+        sock.close()

@@ -16,7 +16,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from daemon_helpers import Child, copy_calibration, endpoint, free_port, idcmmd, session, wait_for
+from daemon_helpers import (
+    Child,
+    copy_calibration,
+    endpoint,
+    free_port,
+    idcmmd,
+    notify_listener,
+    session,
+    wait_for,
+)
 
 from idcmm.calibration.model import load_preset
 from idcmm.calibration.sdk import dh05_from_model
@@ -79,12 +88,8 @@ def paper_emulator(**kw) -> Emulator:
 
 @pytest.fixture
 def notify_socket(tmp_path: Path):
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    path = tmp_path / "notify.sock"
-    sock.bind(str(path))
-    sock.settimeout(0.2)
-    yield sock, str(path)
-    sock.close()
+    with notify_listener(tmp_path / "notify.sock", timeout=0.2) as sock:
+        yield sock, str(tmp_path / "notify.sock")
 
 
 def _datagrams(sock: socket.socket, until: float) -> list[bytes]:
@@ -270,24 +275,18 @@ def test_two_daemons_side_by_side_directly(tmp_path: Path):
 def test_two_daemons_through_idcmmd_router_and_watch(tmp_path: Path):
     emus, links = _two_arms(tmp_path)
     rport = free_port()
-    router = idcmmd("router", "--listen", endpoint(rport))
+    behind = ("--mode", "client", "--connect", endpoint(rport))
+    run_args = ("run", "--calibration", "preset:paper-true", *behind)
     children = []
+    router = None
     try:
-        router.wait_stderr(endpoint(rport))
-        behind = ("--mode", "client", "--connect", endpoint(rport))
+        # the daemons start first: a router that is not up yet is waited for, not fatal
         for name, link in zip(("left", "right"), links, strict=True):
-            children.append(
-                idcmmd(
-                    "run",
-                    "--port",
-                    link,
-                    "--calibration",
-                    "preset:paper-true",
-                    "--arm",
-                    name,
-                    *behind,
-                )
-            )
+            children.append(idcmmd(*run_args, "--port", link, "--arm", name))
+        for c in children:
+            c.wait_stderr("retrying in")
+        router = idcmmd("router", "--listen", endpoint(rport))
+        router.wait_stderr(endpoint(rport))
         with session(connect=[endpoint(rport)], mode="client") as sess:
             viewer = Viewer(sess)
             wait_for(lambda: viewer.n("left") > 200 and viewer.n("right") > 200, 30, what="both")
@@ -300,7 +299,8 @@ def test_two_daemons_through_idcmmd_router_and_watch(tmp_path: Path):
     finally:
         for c in children:
             assert c.stop() == 0, c.stderr
-        assert router.stop() == 0, router.stderr
+        if router is not None:
+            assert router.stop() == 0, router.stderr
         for e in emus:
             e.stop()
 

@@ -8,18 +8,15 @@ import threading
 from pathlib import Path
 
 import pytest
+from daemon_helpers import notify_listener
 
 from idcmm.daemon.sdnotify import Notifier
 
 
 @pytest.fixture
 def listener(tmp_path: Path):
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    path = tmp_path / "notify"
-    sock.bind(str(path))
-    sock.settimeout(2.0)
-    yield sock, str(path)
-    sock.close()
+    with notify_listener(tmp_path / "notify") as sock:
+        yield sock, str(tmp_path / "notify")
 
 
 def test_ready_watchdog_status_on_a_path_socket(listener):

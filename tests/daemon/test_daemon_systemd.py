@@ -59,15 +59,18 @@ def _unit_copy(tmp_path: Path) -> Path:
     return copy
 
 
-def test_verify_prints_no_warnings(analyze: str, tmp_path: Path):
-    unit = _unit_copy(tmp_path)
-    r = subprocess.run(
+def _verify(analyze: str, unit: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
         [analyze, "verify", "--man=no", "--recursive-errors=no", str(unit)],
         capture_output=True,
         text=True,
         timeout=120,
-        cwd=tmp_path,
+        cwd=unit.parent,
     )
+
+
+def test_verify_prints_no_warnings(analyze: str, tmp_path: Path):
+    r = _verify(analyze, _unit_copy(tmp_path))
     assert r.returncode == 0 and not r.stdout.strip() and not r.stderr.strip(), (
         f"systemd-analyze verify complained:\n{r.stdout}{r.stderr}"
     )
@@ -77,13 +80,7 @@ def test_verify_would_catch_a_misspelt_key(analyze: str, tmp_path: Path):
     """The check above can fail: a typo prints a warning (even when the exit status is 0)."""
     unit = _unit_copy(tmp_path)
     unit.write_text(unit.read_text().replace("WatchdogSec=", "WatchdoggSec="))
-    r = subprocess.run(
-        [analyze, "verify", "--man=no", "--recursive-errors=no", str(unit)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-    )
+    r = _verify(analyze, unit)
     assert "WatchdoggSec" in r.stdout + r.stderr
 
 
