@@ -134,7 +134,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--articulations", type=_count(2), default=5, help="articulations per place (5)")
     files = p.add_mutually_exclusive_group()
     files.add_argument("--session", metavar="FILE", help="new session file to record into")
-    files.add_argument("--resume", metavar="FILE", help="continue this session where it stopped")
+    files.add_argument(
+        "--resume",
+        metavar="FILE",
+        help="continue this session where it stopped (without --port/--emulate: evaluate it)",
+    )
     p.add_argument(
         "--hole-distance",
         type=_positive,
