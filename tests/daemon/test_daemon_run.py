@@ -305,6 +305,7 @@ def test_two_daemons_through_idcmmd_router_and_watch(tmp_path: Path):
             e.stop()
 
 
+@pytest.mark.slow
 def test_watch_points_only():
     port = free_port()
     child = idcmmd("run", "--emulate", "--listen", endpoint(port))
