@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import select
+import time
 
 import serial
 
@@ -91,9 +92,13 @@ class SerialTransport:
             if n:
                 return port.read(n)
             if max_wait <= 0:
-                return port.read(1) if self._fd is None else b""
-            if self._fd is None:
-                return port.read(1) + port.read(port.in_waiting)
+                return b""
+            if self._fd is None:  # no descriptor to wait on: poll in short slices
+                deadline = time.monotonic() + max_wait
+                while True:
+                    first = port.read(1)
+                    if first or time.monotonic() >= deadline:
+                        return first + port.read(port.in_waiting) if first else b""
             ready, _, _ = select.select([self._fd], [], [], max_wait)
             if not ready:
                 return b""

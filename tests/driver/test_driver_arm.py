@@ -354,3 +354,20 @@ def test_emulator_answers_every_standard_command_byte(emulator: Emulator) -> Non
         assert host.decode_errors == 0
     finally:
         port.close()
+
+
+def test_transport_on_a_port_without_descriptor() -> None:
+    from idcmm.driver.transport import SerialTransport
+
+    t = SerialTransport("loop://", baudrate=115200)
+    t.open()
+    try:
+        t.write(b"\x83abc")
+        assert t.read(0.5) == b"\x83abc"
+        assert t.read(0) == b""
+        t0 = time.monotonic()
+        assert t.read(0.1) == b""
+        assert 0.09 <= time.monotonic() - t0 < 0.5
+    finally:
+        t.close()
+        t.close()
