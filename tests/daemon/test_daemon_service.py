@@ -50,9 +50,9 @@ class ScriptedArm:
     an unpaced burst on a busy machine could fill it.
     """
 
-    def __init__(self, events: Iterable[object]) -> None:
+    def __init__(self, events: Iterable[object], info: ArmInfo = INFO) -> None:
         self._events: Iterator[object] = iter(events)
-        self.info = INFO
+        self.info = info
         self.stats = ArmStats()
         self.closed = False
 
@@ -74,8 +74,9 @@ class ScriptedArm:
 class Script:
     """The connector: each call takes the next step (an exception or an event list)."""
 
-    def __init__(self, *steps: object) -> None:
+    def __init__(self, *steps: object, info: ArmInfo = INFO) -> None:
         self.steps = list(steps)
+        self.info = info
         self.calls = 0
         self.arms: list[ScriptedArm] = []
 
@@ -84,7 +85,7 @@ class Script:
         step = self.steps.pop(0) if self.steps else []
         if isinstance(step, BaseException):
             raise step
-        arm = ScriptedArm(step)  # type: ignore[arg-type]
+        arm = ScriptedArm(step, self.info)  # type: ignore[arg-type]
         self.arms.append(arm)
         return arm
 
@@ -377,3 +378,30 @@ def test_calibration_from_the_arm_needs_its_block(bus: Bus):
         run.stop()
     assert not run.tips
     assert any("DH0.5" in (s["last_error"] or "") for s in run.statuses)
+
+
+def test_calibration_from_the_arm_eeprom(bus: Bus):
+    """``calibration = "arm"``: the block holds Table 1, so tips are the paper's nominal model."""
+    from dataclasses import replace
+
+    from idcmm.calibration.sdk import dh05_from_model
+    from idcmm.driver.params import DH05Block
+
+    nominal = load_preset("paper-nominal")
+    alpha, a, d, beta = dh05_from_model(nominal)
+    info = replace(INFO, dh05=DH05Block(tuple(alpha), tuple(a), tuple(d), beta))
+    theta = (30.0, 60.0, 300.0, 45.0, 170.0)
+    run = Running(bus, Script(readings([theta] * 20), info=info), _settings(calibration="arm"))
+    try:
+        wait_for(lambda: len(run.tips) == 20, what="tips")
+    finally:
+        run.stop()
+    want, _ = nominal.tip_and_axis(theta)
+    other, _ = load_preset("paper-true").tip_and_axis(theta)
+    # DH0.5 holds lengths in mils (0.0254 mm): each of the chain's lengths may round by
+    # 12.7 µm, so the EEPROM model is Table 1 to a few hundredths of a mm, far from Table 2
+    # (7.8 mm away at this pose)
+    got = np.array(run.tips[-1]["tip_mm"])
+    assert np.linalg.norm(got - want[0]) < 0.1
+    assert np.linalg.norm(got - other[0]) > 5.0
+    assert run.statuses[-1]["calibration"]["source"] == "arm"
