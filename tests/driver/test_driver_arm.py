@@ -19,6 +19,7 @@ from idcmm.driver.emulator import DEFAULT_IDENTITY, Emulator, PacketRecord, Stat
 from idcmm.driver.errors import ArmConnectionError, ArmError, SignOnError
 from idcmm.driver.events import ProductId, SignOnEcho, StandardPacket
 from idcmm.driver.params import DAN_3DX_BLOCK, DH05Block
+from idcmm.driver.transport import SerialTransport
 
 
 @pytest.fixture
@@ -357,8 +358,6 @@ def test_emulator_answers_every_standard_command_byte(emulator: Emulator) -> Non
 
 
 def test_transport_on_a_port_without_descriptor() -> None:
-    from idcmm.driver.transport import SerialTransport
-
     t = SerialTransport("loop://", baudrate=115200)
     t.open()
     try:
