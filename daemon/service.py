@@ -267,46 +267,49 @@ class Service:
         model = self._cal.model  # type: ignore[union-attr]
         encode = self._encoder.encode  # type: ignore[union-attr]
         offset = self._clock_offset
-        while True:
-            ev = next_event(EVENT_TIMEOUT_S)
-            if type(ev) is JointReading:
-                t = ev.t
-                tip, axis = model.tip_and_axis_one(ev.joint_deg)
-                n += 1
-                point = points.add(t, tip, axis)
-                if point is not None:
-                    self._emit_point(point)
-                if not period or t >= next_tip:
-                    if period:
-                        next_tip = max(next_tip + period, t - period)
-                    put(
-                        encode(
-                            ev.seq,
-                            int((t + offset) * 1e9),
-                            ev.t_device,
-                            tip,
-                            axis,
-                            ev.joint_deg,
-                            ev.buttons,
+        try:
+            while True:
+                ev = next_event(EVENT_TIMEOUT_S)
+                if type(ev) is JointReading:
+                    t = ev.t
+                    tip, axis = model.tip_and_axis_one(ev.joint_deg)
+                    n += 1
+                    point = points.add(t, tip, axis)
+                    if point is not None:
+                        self._emit_point(point)
+                    if not period or t >= next_tip:
+                        if period:  # keep the average rate; after a gap, start afresh
+                            next_tip = next_tip + period if t - next_tip < period else t + period
+                        put(
+                            encode(
+                                ev.seq,
+                                int((t + offset) * 1e9),
+                                ev.t_device,
+                                tip,
+                                axis,
+                                ev.joint_deg,
+                                ev.buttons,
+                            )
                         )
-                    )
-                    if not self._ready:
-                        self._became_ready()
-                if t < due:
+                        if not self._ready:
+                            self._became_ready()
+                    if t < due:
+                        continue
+                elif isinstance(ev, ButtonEvent):
+                    if ev.pressed:
+                        points.press(ev.t, ev.button)
                     continue
-            elif isinstance(ev, ButtonEvent):
-                if ev.pressed:
-                    points.press(ev.t, ev.button)
-                continue
-            now = time.monotonic()
-            due = now + HOUSEKEEPING_S
-            self._packets = n
-            if self._stop.is_set():
-                return
-            if self._housekeeping(now):
-                model = self._cal.model  # type: ignore[union-attr]
-                encode = self._encoder.encode  # type: ignore[union-attr]
-            offset = self._clock_offset
+                now = time.monotonic()
+                due = now + HOUSEKEEPING_S
+                self._packets = n
+                if self._stop.is_set():
+                    return
+                if self._housekeeping(now):
+                    model = self._cal.model  # type: ignore[union-attr]
+                    encode = self._encoder.encode  # type: ignore[union-attr]
+                offset = self._clock_offset
+        finally:
+            self._packets = n  # readings since the last housekeeping count too
 
     def _became_ready(self) -> None:
         self._ready = True

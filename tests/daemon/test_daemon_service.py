@@ -8,6 +8,7 @@ paths through the real driver and a pseudo-terminal.
 
 from __future__ import annotations
 
+import itertools
 import json
 import threading
 import time
@@ -210,13 +211,15 @@ def test_tips_are_the_calibrated_model_of_every_reading(bus: Bus):
 def test_decimation_to_tip_rate(bus: Bus):
     thetas = [(10.0, 20.0, 30.0, 40.0, 50.0)] * 300  # 3 s at 100 Hz
     cal = load_calibration("preset:paper-true")
-    run = Running(bus, Script(readings(thetas)), _settings(tip_rate_hz=10), cal)
+    run = Running(bus, Script(readings(thetas, t0=1000.0)), _settings(tip_rate_hz=10), cal)
     try:
         wait_for(lambda: run.service.status()["packets"] == 300, what="all readings")
         time.sleep(0.2)
     finally:
         run.stop()
     assert 29 <= len(run.tips) <= 31, len(run.tips)
+    seqs = [t["seq"] for t in run.tips]
+    assert min(b - a for a, b in itertools.pairwise(seqs)) >= 9  # never two within 0.1 s
 
 
 def test_pedal_press_gives_the_still_tip(bus: Bus):
