@@ -535,13 +535,19 @@ _CONFIG_KIND: Final = {
     **dict.fromkeys(PASSWORD_COMMANDS, _Kind.ECHO),
 }
 
-#: Host state after an event is received (state, event type) -> new state;
-#: pairs that are missing leave the state alone.
+_END_ECHO: Final = "end-session-echo"
+
+#: Host state after an event is *received*: (state, event type) -> new state;
+#: pairs that are missing leave the state alone. END_SESSION's echo is keyed by
+#: its command byte (``Echo`` serves several commands), see ``_END_ECHO``.
+#: What *sending* does (BEGIN -> AWAIT_ID, any command ends STREAMING) is in
+#: ``HostConnection._expect_reply``.
 HOST_TRANSITIONS: Final = {
     (HostState.SIGNON, SignOnEcho): HostState.LOCKED,
     (HostState.AWAIT_ID, ProductId): HostState.SESSION,
     (HostState.AWAIT_ID, ReplyError): HostState.SESSION,
     (HostState.SESSION, MotionStarted): HostState.STREAMING,
+    (HostState.SESSION, _END_ECHO): HostState.SIGNON,
 }
 
 
@@ -630,10 +636,7 @@ class HostConnection(_Buffer):
             pos = self._pos
             state = self.state
             if state is HostState.SIGNON:
-                if not self._skip_to(SIGNON):
-                    return NEED_DATA
-                self.state = HostState.LOCKED
-                return SignOnEcho()
+                return self._after(SignOnEcho()) if self._skip_to(SIGNON) else NEED_DATA
             if state is HostState.LOCKED:
                 self._pos = n  # extra echoes; the host flushes here anyway
                 return NEED_DATA
@@ -646,14 +649,12 @@ class HostConnection(_Buffer):
                     if n - pos > MAX_STRING:
                         self._pos = n
                         self.decode_errors += 1
-                        self.state = HostState.SESSION
-                        return ReplyError(
-                            None, "product id longer than 64 bytes", bytes(buf[pos:n])
+                        return self._after(
+                            ReplyError(None, "product id longer than 64 bytes", bytes(buf[pos:n]))
                         )
                     return NEED_DATA
                 self._pos = i + 1
-                self.state = HostState.SESSION
-                return ProductId(buf[pos:i].decode("latin-1"))
+                return self._after(ProductId(buf[pos:i].decode("latin-1")))
             if pos >= n:
                 return NEED_DATA
             b = buf[pos]
@@ -721,15 +722,19 @@ class HostConnection(_Buffer):
             if ev is NEED_DATA:
                 return NEED_DATA
             ex.popleft()
-            new = HOST_TRANSITIONS.get((self.state, type(ev)))
-            if new is not None:
-                self.state = new
-            if isinstance(ev, Echo) and ev.command == END_SESSION:
-                self.state = HostState.SIGNON
-                self.stream_command = None
-            elif isinstance(ev, MotionStarted):
+            if isinstance(ev, MotionStarted):
                 self.stream_command = ev.command
-            return ev
+            elif isinstance(ev, Echo) and ev.command == END_SESSION:
+                self.stream_command = None
+                return self._after(ev, _END_ECHO)
+            return self._after(ev)
+
+    def _after(self, ev: Event, key: object = None) -> Event:
+        """Apply :data:`HOST_TRANSITIONS` for a received event; returns the event."""
+        new = HOST_TRANSITIONS.get((self.state, key if key is not None else type(ev)))
+        if new is not None:
+            self.state = new
+        return ev
 
     def _read_config(self, expected: tuple[_Kind, int, int], pos: int, n: int) -> Event | _NeedData:
         kind, cmd, extra = expected
