@@ -11,12 +11,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from idcmm.calibration.files import FileFormatError
-from idcmm.calibration.sdk import model_from_dh05
-from idcmm.driver.arm import Arm, ArmInfo
-from idcmm.driver.errors import ArmError
+if TYPE_CHECKING:  # imported when run, so that building the parser stays fast
+    from idcmm.driver.arm import ArmInfo
 
 
 def register(subparsers: Any) -> None:
@@ -84,6 +82,11 @@ def _text(info: ArmInfo) -> str:
 
 
 def info_command(args: argparse.Namespace) -> int:
+    from idcmm.calibration.files import FileFormatError
+    from idcmm.calibration.sdk import model_from_dh05
+    from idcmm.driver.arm import Arm
+    from idcmm.driver.errors import ArmError
+
     try:
         with Arm(args.port, baudrate=args.baud) as arm:
             info = arm.info
