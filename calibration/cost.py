@@ -27,6 +27,7 @@ with :func:`idcmm.calibration.model.forward` to rounding.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -151,16 +152,26 @@ def kinematics(
 
 def _constant_rotations(alpha_deg: NDArray[np.float64], beta_deg: ArrayLike) -> NDArray[np.float64]:
     """RotX(alpha) · RotY(beta) for every parameter set and joint: (P, 5, 3, 3)."""
-    beta = np.broadcast_to(np.asarray(beta_deg, dtype=np.float64), alpha_deg.shape)
     ca, sa = np.cos(alpha_deg * _DEG), np.sin(alpha_deg * _DEG)
+    out = np.zeros((*alpha_deg.shape, 3, 3))
+    beta = np.asarray(beta_deg, dtype=np.float64)
+    if not np.any(beta):  # RotX(alpha) alone: the usual case, and SPSA's hot path
+        out[..., 0, 0] = 1.0
+        out[..., 1, 1] = ca
+        out[..., 1, 2] = -sa
+        out[..., 2, 1] = sa
+        out[..., 2, 2] = ca
+        return out
     cb, sb = np.cos(beta * _DEG), np.sin(beta * _DEG)
-    zero = np.zeros_like(ca)
-    rows = (
-        np.stack((cb, zero, sb), axis=-1),
-        np.stack((sa * sb, ca, -sa * cb), axis=-1),
-        np.stack((-ca * sb, sa, ca * cb), axis=-1),
-    )
-    return np.stack(rows, axis=-2)
+    out[..., 0, 0] = cb
+    out[..., 0, 2] = sb
+    out[..., 1, 0] = sa * sb
+    out[..., 1, 1] = ca
+    out[..., 1, 2] = -sa * cb
+    out[..., 2, 0] = -ca * sb
+    out[..., 2, 1] = sa
+    out[..., 2, 2] = ca * cb
+    return out
 
 
 def kinematics_many(
@@ -233,6 +244,11 @@ class FixtureCost:
         """The same readings under other weights (e.g. 1/σ² of each term)."""
         return FixtureCost(self.q0, self.q1, _check_weights(weights), self.beta_deg)
 
+    @functools.cached_property
+    def _both(self) -> NDArray[np.float64]:
+        """Hole-0 readings, then hole-1 readings (2M, 5), stacked once."""
+        return np.vstack((self.q0, self.q1))
+
     @property
     def n_locations(self) -> int:
         return int(self.q0.shape[0])
@@ -265,7 +281,7 @@ class FixtureCost:
         if v.ndim != 2 or v.shape[1] != N_PARAMETERS:
             raise ValueError(f"`xs` must have shape (P, {N_PARAMETERS}), got {v.shape}")
         m = self.n_locations
-        p, z = kinematics_many(v, np.vstack((self.q0, self.q1)), self.beta_deg)
+        p, z = kinematics_many(v, self._both, self.beta_deg)
         u = p[:, :m] - p[:, m:]
         dist = v[:, INDEX_D, None] - np.sqrt((u * u).sum(axis=2))
         z0, z1 = z[:, :m], z[:, m:]

@@ -9,15 +9,19 @@ Methods (one :class:`scipy.optimize.OptimizeResult` for each; see :func:`fit`):
   did instead: all 29 unknowns free, only D bounded (to the fixture bounds).
   ``tuned=True`` switches on the options of :mod:`.spsa` (scaling, gain
   calibration, averaging, blocking) on the noise-normalised cost.
-* ``lm`` — ``scipy.optimize.least_squares`` on the residual vector, each
-  term divided by its measured noise (:class:`TermNoise`, from the session's
-  repeat records), with the analytic Jacobian of :mod:`.cost`, plus a weak
+* ``lm`` — ``scipy.optimize.least_squares`` on the residual vector weighted
+  by the measured noise (:class:`TermNoise`, from the session's repeat
+  records): each location's terms are whitened by the covariance that the
+  repeats' joint-reading scatter gives them at that pose (or, without repeats,
+  divided by per-term figures), with the analytic Jacobian of :mod:`.cost`, plus a weak
   prior toward the nominal: one extra residual per free unknown,
   ``(x − x_nominal) / σ_prior`` with ``σ_prior`` =
   :data:`~.identify.PARAMETER_SCALES` (1 mm, 1°, 0.01, ...) scaled by
   ``1 / prior_weight``. The fixture cannot see some directions at all and
   others only faintly (joints 2 and 3 are nearly parallel); without the prior
-  the faint ones amplify noise into unphysical values.
+  the faint ones amplify noise into unphysical values (on the paper preset:
+  α1 off by 87° and d4 by 650 mm, a model that fits the one-plate design but
+  is 80–370× the noise floor on a second plate height; see the benchmark).
 * ``spsa+lm`` (default) — the paper's SPSA, then least squares from its
   result. The stages are reported separately.
 
