@@ -29,8 +29,8 @@ import logging
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
-from contextlib import ExitStack, contextmanager
+from collections.abc import Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -53,28 +53,24 @@ from idcmm.calibration.verify import (
     verify_session,
 )
 
+from .calibrate_guided import EMULATED_SERIAL, _arm_for
 from .guide import (
     Display,
     EmulatedOperator,
     Guide,
     GuideError,
-    HumanOperator,
     KeyInput,
-    Operator,
     OperatorQuit,
     Outcome,
     Step,
     check_homed,
-    connect,
     describe_step,
-    emulated_arm,
     next_step,
 )
 
 log = logging.getLogger(__name__)
 
 TOOL = "idcmmd verify"
-EMULATED_SERIAL = "EMU-PAPER"
 #: An articulation whose tip lies this far (mm, nominal model) from its place's first is refused.
 MAX_SPAT_SPREAD_MM = 25.0
 TESTS = {"length": ("length",), "spat": ("spat",), "all": ("length", "spat")}
@@ -90,17 +86,14 @@ def _positive(text: str) -> float:
     return value
 
 
-def _count(minimum: int) -> Any:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
-        return value
-
-    return parse
+def _check_counts(args: argparse.Namespace) -> None:
+    for flag, value, least in (
+        ("--locations", args.locations, 1),
+        ("--places", args.places, 1),
+        ("--articulations", args.articulations, 2),
+    ):
+        if value < least:
+            raise GuideError(f"{flag}: at least {least}, got {value}")
 
 
 def register(subparsers: Any) -> None:
@@ -129,9 +122,9 @@ def register(subparsers: Any) -> None:
         "--nominal", metavar="CAL", help="the nominal model (default: the arm's EEPROM block)"
     )
     p.add_argument("--test", choices=tuple(TESTS), default="all", help="which tests (all)")
-    p.add_argument("--locations", type=_count(1), default=15, help="length-test locations (15)")
-    p.add_argument("--places", type=_count(1), default=5, help="articulation-test places (5)")
-    p.add_argument("--articulations", type=_count(2), default=5, help="articulations per place (5)")
+    p.add_argument("--locations", type=int, default=15, help="length-test locations (15)")
+    p.add_argument("--places", type=int, default=5, help="articulation-test places (5)")
+    p.add_argument("--articulations", type=int, default=5, help="articulations per place (5)")
     files = p.add_mutually_exclusive_group()
     files.add_argument("--session", metavar="FILE", help="new session file to record into")
     files.add_argument(
@@ -164,7 +157,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--json", action="store_true", help="print the report as JSON (prompts: stderr)")
     p.add_argument("--plot", metavar="FILE", help="draw per-location errors (PNG, matplotlib)")
     p.add_argument("--yes", action="store_true", help="answer every question with its default")
-    p.set_defaults(func=verify_command)
+    p.add_argument(
+        "--emulate-serial", metavar="SERIAL", help=f"the emulated arm's serial ({EMULATED_SERIAL})"
+    )
+    p.set_defaults(func=verify_command, operator_hook=VerifyOperator)
 
 
 # ------------------------------------------------------------------ steps, records
@@ -463,37 +459,14 @@ def _paths(args: argparse.Namespace) -> tuple[Path, Path]:
     return folder / f"verify-{stamp}.jsonl", folder
 
 
-@contextmanager
-def _arm(args: argparse.Namespace, stack: ExitStack) -> Iterator[tuple[Any, Operator, Any]]:
-    if args.emulate:
-        path, base = stack.enter_context(
-            emulated_arm(
-                load_preset("paper-true"),
-                load_preset("paper-nominal"),
-                seed=args.seed or 0,
-                serial=EMULATED_SERIAL,
-            )
-        )
-        operator: Operator = VerifyOperator(base)
-        url: str = path
-    else:
-        if not args.port:
-            raise GuideError("no arm: pass --port URL (e.g. /dev/microscribe) or --emulate")
-        url = args.port
-        operator = HumanOperator()
-    arm, info = connect(url, baudrate=args.baud)
-    try:
-        yield arm, operator, info
-    finally:
-        arm.close()
-
-
 # ---------------------------------------------------------------------- the run
 def collect(
     args: argparse.Namespace, display: Display, session_path: Path
 ) -> tuple[KinematicModel, tuple[str, ...], str]:
     """Connect, plan, and record every step; returns (nominal, tests, nominal source)."""
-    with ExitStack() as stack, _arm(args, stack) as (arm, operator, info):
+    # The calibration flow's arm setup; its operator hook lets verify's operator
+    # also swing the arm through the articulations.
+    with ExitStack() as stack, _arm_for(args, stack) as (arm, operator, info):
         identity = info.identity()
         display.line(
             f"arm: {info.product_name} {info.model_name} serial {info.serial} ({info.version})"
@@ -597,6 +570,7 @@ def recorded(args: argparse.Namespace) -> tuple[Session, KinematicModel, tuple[s
 
 
 def run_verify(args: argparse.Namespace, display: Display, out: Any) -> int:
+    _check_counts(args)
     if args.resume:
         _resume_seed(args)
     session_path, workdir = _paths(args)

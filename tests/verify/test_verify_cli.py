@@ -193,6 +193,8 @@ def test_refusals_name_what_is_wrong(emulated, tmp_path):
     assert rc == 2 and "--calibration CAL" in err
     rc, _, err = run("--yes")
     assert rc == 2 and "--port URL" in err
+    rc, _, err = run("--emulate", "--yes", "--articulations", "1")
+    assert rc == 2 and "--articulations: at least 2, got 1" in err
     rc, _, err = run("--emulate", "--yes", "--calibration", str(tmp_path / "missing.json"))
     assert rc == 2 and "missing.json" in err
     rc, _, err = run("--emulate", "--yes", "--calibration", "preset:nonesuch")
