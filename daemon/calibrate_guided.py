@@ -445,9 +445,19 @@ def _cond(c: float) -> str:
 
 # ----------------------------------------------------------------- solve, install
 def solve_and_report(
-    session_path: Path, nominal: KinematicModel, out: Path, display: Display, *, as_json: bool
+    session_path: Path,
+    nominal: KinematicModel,
+    out: Path,
+    display: Display,
+    *,
+    as_json: bool,
+    arm_flag: str = "--port URL",
 ) -> Any:
-    """Solve the recorded session exactly as ``idcmmd calibrate solve`` does and report."""
+    """Solve the recorded session exactly as ``idcmmd calibrate solve`` does and report.
+
+    With ``as_json`` the JSON report alone goes to standard output (the
+    progress display is then on standard error).
+    """
     from idcmm.calibration.report import format_table, report_json
     from idcmm.calibration.session import read_session
     from idcmm.calibration.solve import calibrate_session
@@ -455,11 +465,14 @@ def solve_and_report(
     session = read_session(session_path)
     cal = calibrate_session(session, nominal, method="spsa+lm", seed=0)
     cal.model.save(out)
-    display.line(report_json(cal) if as_json else format_table(cal))
+    if as_json:
+        print(report_json(cal), flush=True)
+    else:
+        display.line(format_table(cal))
     for item in cal.outliers:
         display.line(
             f"location {item['location']} stands out ({item['score']:.1f} σ): re-measure it? "
-            f"`idcmmd calibrate --resume {session_path} --remeasure {item['location']}`"
+            f"idcmmd calibrate {arm_flag} --resume {session_path} --remeasure {item['location']}"
         )
     display.line(f"calibration written to {out}")
     return cal
@@ -584,6 +597,7 @@ def run_flow(args: argparse.Namespace, display: Display) -> int:
     if args.resume:
         _resume_seed(args)
     session_path, workdir = _default_paths(args)
+    args.session_path = session_path
     t_start = time.monotonic()
     with ExitStack() as stack, _arm_for(args, stack) as (arm, operator, info):
         identity = info.identity()
@@ -656,7 +670,10 @@ def run_flow(args: argparse.Namespace, display: Display) -> int:
         display.line(f"session complete: solve it with `idcmmd calibrate solve {session_path} ...`")
         return 0
     out = Path(args.out) if args.out else workdir / (session_path.stem + "-calibration.json")
-    cal = solve_and_report(session_path, nominal, out, display, as_json=args.json)
+    arm_flag = "--emulate" if args.emulate else f"--port {args.port}"
+    cal = solve_and_report(
+        session_path, nominal, out, display, as_json=args.json, arm_flag=arm_flag
+    )
     status = 0
     if args.install:
         target = install_target(args, workdir)
@@ -672,11 +689,15 @@ def guided_command(args: argparse.Namespace) -> int:
     ):
         args.calibrate_parser.print_help()
         return 2
-    display = Display(assume_yes=args.yes)
+    display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
     try:
         return run_flow(args, display)
-    except OperatorQuit as exc:
-        display.line(f"{exc}; continue later with --resume")
+    except (OperatorQuit, KeyboardInterrupt) as exc:
+        where = getattr(args, "session_path", None)
+        display.line(
+            f"{exc or 'interrupted'}; everything recorded is in {where}: continue with "
+            f"--resume {where}"
+        )
         return 130
     except (GuideError, FileFormatError) as exc:
         print(f"idcmmd calibrate: {exc}", file=sys.stderr)

@@ -68,6 +68,11 @@ class Mistakes:
             self.inner.go_to(self.inner.target(step, attempt, hole=1 - step.hole))
             self.done.append("wrong_hole")
             return
+        if attempt == 0 and step.index == self.at.get("off"):
+            # seated, still, plausible, but the wrist sits 0.3° off: an outlier
+            self.inner.go_to(self.inner.target(step, attempt) + np.array([0.0, 0.0, 0.0, 0.0, 0.3]))
+            self.done.append("off")
+            return
         if attempt == 0 and step.index == self.at.get("undo"):
             self.inner.press_undo()
             self.done.append("undo")
@@ -243,24 +248,60 @@ def test_resume_refused_for_another_fixture(tmp_path):
 
 
 @pytest.mark.slow
-def test_full_emulated_flow_improves_held_out_error_threefold_and_installs(tmp_path):
+def test_full_emulated_flow_flags_an_outlier_then_remeasures_installs_threefold(tmp_path):
+    """16 repeats + 45 + 15 locations; one insertion seated badly is flagged in the report,
+    re-measured on resume, and the installed calibration is ≥ 3× better held-out."""
     target = tmp_path / "daemon" / "calibration.json"
     target.parent.mkdir()
-    target.write_text(load_preset("paper-nominal").to_document().__repr__())  # an old file
+    load_preset("paper-nominal").save(target)  # the daemon's old file
     old = target.read_text()
     path = tmp_path / "s.jsonl"
-    args = parse("--session", str(path), "--install", "--install-to", str(target))
-    code, text = run(args)
+    hooks: list[Mistakes] = []
+
+    def hook(op):
+        hooks.append(Mistakes(op, off=32 + 2 * 5 + 1))  # location 5, hole 1
+        return hooks[0]
+
+    code, text = run(parse("--session", str(path)), hook)
     assert code == 0, text[-3000:]
+    assert hooks[0].done == ["off"]
     s = read_session(path)
     assert len(s.repeats) == 32
     assert len(s.complete_locations(validation=False)) == 45
     assert len(s.complete_locations(validation=True)) == 15
-    installed = KinematicModel.load(target)
+    assert "held-out" in text and "location 5 stands out" in text
+    assert f"idcmmd calibrate --emulate --resume {path} --remeasure 5" in text
+    bad = s.insertions[(5, 1)].joint_deg
+    args = parse(
+        "--resume", str(path), "--remeasure", "5", "--install", "--install-to", str(target)
+    )
+    code, text = run(args)
+    assert code == 0, text[-3000:]
+    assert "stands out" not in text and f"installed {target}" in text
+    s = read_session(path)
+    assert s.insertions[(5, 1)].joint_deg != bad
     assert (tmp_path / "daemon" / "calibration.json.bak").read_text() == old
     # independent check of the figure: nominal vs installed on the held-out pairs
+    installed = KinematicModel.load(target)
     q0, q1, _ = s.pairs(validation=True)
     before = pair_errors(load_preset("paper-nominal"), q0, q1, 40.05).mean()
     after = pair_errors(installed, q0, q1, 40.05).mean()
     assert after * 3 <= before, (before, after)
-    assert "held-out" in text and f"installed {target}" in text
+
+
+def test_remeasure_on_resume_takes_a_location_again(tmp_path):
+    path = tmp_path / "s.jsonl"
+    small = ["--repeats", "0", "--locations", "3", "--validation", "0", "--no-solve"]
+    code, _ = run(parse(*small, "--session", str(path)))
+    assert code == 0
+    before = len(read_session(path).log)
+    code, text = run(parse("--resume", str(path), "--remeasure", "1", "--no-solve"))
+    assert code == 0, text
+    s = read_session(path)
+    tail = [(r.kind, r.location, r.hole) for r in s.log[before:]]
+    assert tail == [("undo", 1, 0), ("undo", 1, 1), ("insertion", 1, 0), ("insertion", 1, 1)]
+    assert s.complete_locations() == [0, 1, 2]
+    with pytest.raises(GuideError, match="location 7 is not in this session"):
+        run(parse("--resume", str(path), "--remeasure", "7", "--no-solve"))
+    with pytest.raises(GuideError, match="--remeasure needs --resume"):
+        run(parse("--session", str(tmp_path / "n.jsonl"), "--remeasure", "1"))
