@@ -541,7 +541,13 @@ def install(cal: Any, target: Path, display: Display, *, reload_pid: int | None)
 
 # --------------------------------------------------------------------- the flow
 @contextmanager
-def _arm_for(args: argparse.Namespace, stack: ExitStack) -> Iterator[tuple[Any, Operator, Any]]:
+def arm_for(args: argparse.Namespace, stack: ExitStack) -> Iterator[tuple[Any, Operator, Any]]:
+    """The open arm, who operates it, and its info, from ``--port`` or ``--emulate``.
+
+    Shared with ``idcmmd verify``. ``args`` needs ``port``, ``emulate``,
+    ``baud``, ``seed`` and ``emulate_serial``; an ``operator_hook`` default
+    (callable) may wrap the emulated operator.
+    """
     if args.emulate:
         path, operator = stack.enter_context(
             emulated_arm(
@@ -564,6 +570,9 @@ def _arm_for(args: argparse.Namespace, stack: ExitStack) -> Iterator[tuple[Any, 
         yield arm, operator, info
     finally:
         arm.close()
+
+
+_arm_for = arm_for  # the name `idcmmd verify` first imported
 
 
 def _default_paths(args: argparse.Namespace) -> tuple[Path, Path]:
@@ -599,7 +608,7 @@ def run_flow(args: argparse.Namespace, display: Display) -> int:
     session_path, workdir = _default_paths(args)
     args.session_path = session_path
     t_start = time.monotonic()
-    with ExitStack() as stack, _arm_for(args, stack) as (arm, operator, info):
+    with ExitStack() as stack, arm_for(args, stack) as (arm, operator, info):
         identity = info.identity()
         display.line(
             f"arm: {info.product_name} {info.model_name} serial {info.serial} ({info.version}), "
