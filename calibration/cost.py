@@ -82,6 +82,13 @@ def _constant_rotation(alpha_deg: float, beta_deg: float) -> NDArray[np.float64]
     return np.array([[cb, 0.0, sb], [sa * sb, ca, -sa * cb], [-ca * sb, sa, ca * cb]])
 
 
+def _cross(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Cross product along axis 1 (broadcasting): ``np.cross`` is several times slower here."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=1)
+
+
 def kinematics(
     x: ArrayLike,
     q: NDArray[np.float64],
@@ -136,16 +143,16 @@ def kinematics(
     xi = np.stack(axes_x, axis=2)
     xo = np.stack(origins_x, axis=2)
     # rotation about joint i's axis by one degree of gamma_i
-    dp_gamma = np.cross(zi, p[:, :, None] - oi, axis=1) * _DEG
-    dz_gamma = np.cross(zi, z[:, :, None], axis=1) * _DEG
+    dp_gamma = _cross(zi, p[:, :, None] - oi) * _DEG
+    dz_gamma = _cross(zi, z[:, :, None]) * _DEG
     dp[:, :, SLICE_E] = dp_gamma
     dz[:, :, SLICE_E] = dz_gamma
     dp[:, :, SLICE_F] = dp_gamma * q[:, None, :]
     dz[:, :, SLICE_F] = dz_gamma * q[:, None, :]
     dp[:, :, SLICE_D] = zi
     dp[:, :, SLICE_A] = xi
-    dp[:, :, SLICE_ALPHA] = np.cross(xi, p[:, :, None] - xo, axis=1) * _DEG
-    dz[:, :, SLICE_ALPHA] = np.cross(xi, z[:, :, None], axis=1) * _DEG
+    dp[:, :, SLICE_ALPHA] = _cross(xi, p[:, :, None] - xo) * _DEG
+    dz[:, :, SLICE_ALPHA] = _cross(xi, z[:, :, None]) * _DEG
     dp[:, :, SLICE_TIP] = rot
     return p, z, dp, dz
 
@@ -325,14 +332,12 @@ class FixtureCost:
             mean = z0 + z1
             mean /= np.linalg.norm(mean, axis=1, keepdims=True)
             jac[:, 1, :] = 0.0  # second order at a perfect fit
-            jac[:, 2:, :] = np.cross(dz[:m] - dz[m:], mean[:, :, None], axis=1)
+            jac[:, 2:, :] = _cross(dz[:m] - dz[m:], mean[:, :, None])
         else:
             jac[:, 1, :] = -(
                 np.einsum("mkj,mk->mj", dz[:m], z1) + np.einsum("mk,mkj->mj", z0, dz[m:])
             )
-            jac[:, 2:, :] = np.cross(dz[:m], z1[:, :, None], axis=1) + np.cross(
-                z0[:, :, None], dz[m:], axis=1
-            )
+            jac[:, 2:, :] = _cross(dz[:m], z1[:, :, None]) + _cross(z0[:, :, None], dz[m:])
         sw = np.sqrt(self.weights)
         return (t * sw).ravel(), (jac * sw[None, :, None]).reshape(m * N_TERMS, N_PARAMETERS)
 
@@ -359,8 +364,8 @@ class FixtureCost:
         g[:, 0, N_JOINTS:] = np.einsum("mk,mkj->mj", u, dpq[m:])
         g[:, 1, :N_JOINTS] = -np.einsum("mkj,mk->mj", dzq[:m], z1)
         g[:, 1, N_JOINTS:] = -np.einsum("mk,mkj->mj", z0, dzq[m:])
-        g[:, 2:, :N_JOINTS] = np.cross(dzq[:m], z1[:, :, None], axis=1)
-        g[:, 2:, N_JOINTS:] = np.cross(z0[:, :, None], dzq[m:], axis=1)
+        g[:, 2:, :N_JOINTS] = _cross(dzq[:m], z1[:, :, None])
+        g[:, 2:, N_JOINTS:] = _cross(z0[:, :, None], dzq[m:])
         return g
 
 
@@ -374,7 +379,7 @@ def _terms(
     out = np.empty((p0.shape[0], N_TERMS))
     out[:, 0] = hole_distance - np.linalg.norm(p0 - p1, axis=1)
     out[:, 1] = 1.0 - np.einsum("mk,mk->m", z0, z1)
-    out[:, 2:] = np.cross(z0, z1)
+    out[:, 2:] = _cross(z0, z1)
     return out
 
 
@@ -395,6 +400,6 @@ def hole_distance_errors(
     m = a0.shape[0]
     p, z, _, _ = kinematics(v, np.vstack((a0, a1)), beta_deg, derivatives=False)
     dist = np.abs(hole_distance_mm - np.linalg.norm(p[:m] - p[m:], axis=1))
-    cross = np.linalg.norm(np.cross(z[:m], z[m:]), axis=1)
+    cross = np.linalg.norm(_cross(z[:m], z[m:]), axis=1)
     dot = np.einsum("mk,mk->m", z[:m], z[m:])
     return dist, np.rad2deg(np.arctan2(cross, dot))
