@@ -39,21 +39,11 @@ PACKET_BYTES = 16  # 0x23: header, buttons, timer, six encoder fields
 
 def _emulator(link: str, baud: int, conn) -> None:
     """Child process: serve the paper arm until told to stop, then send the journal back."""
-    from idcmm.calibration.model import load_preset
-    from idcmm.calibration.sdk import dh05_from_model
-    from idcmm.calibration.simulate import DemoArm
-    from idcmm.driver.emulator import Emulator
-    from idcmm.driver.params import DH05Block
+    from idcmm.daemon.cmd_emulate import build_emulator
 
     journal: list[tuple[float, bytes, tuple[int, ...]]] = []
-    alpha, a, d, beta = dh05_from_model(load_preset("paper-nominal"))
-    emu = Emulator(
-        DemoArm(load_preset("paper-true"), seed=1),
-        dh05=DH05Block(tuple(alpha), tuple(a), tuple(d), beta),
-        baudrate=baud,
-        seed=1,
-        journal=lambda r: journal.append((r.t_written, r.data, r.counts)),
-    )
+    emu = build_emulator("paper", seed=1, baudrate=baud)
+    emu.journal = lambda r: journal.append((r.t_written, r.data, r.counts))
     emu.serve_pty(link=link)
     conn.send("ready")
     conn.recv()
@@ -82,6 +72,8 @@ def _percentile(sorted_values: list[float], q: float) -> float:
 def run(seconds: float, baud: int) -> dict:
     import zenoh
 
+    from idcmm.daemon.config import ZenohSettings, zenoh_config_from
+
     tmp = Path(tempfile.mkdtemp(prefix="idcmm-bench-"))
     link = str(tmp / "arm")
     ctx = mp.get_context("spawn")
@@ -107,12 +99,7 @@ def run(seconds: float, baud: int) -> dict:
         while b"READY=1" not in notify.recv(4096):
             pass
         received: list[tuple[float, bytes]] = []
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("listen/endpoints", "[]")
-        conf.insert_json5("connect/endpoints", json.dumps([ep]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("scouting/gossip/enabled", "false")
+        conf = zenoh_config_from(ZenohSettings(listen=[], connect=[ep]))  # as `idcmmd watch`
         mono = time.monotonic
         with zenoh.open(conf) as session:
             sub = session.declare_subscriber(

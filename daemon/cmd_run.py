@@ -111,19 +111,9 @@ def resolve_calibration(settings: Settings) -> Calibration | None:
 @contextlib.contextmanager
 def emulated_arm(settings: Settings, seed: int | None) -> Iterator[str]:
     """The paper's arm on a pseudo-terminal: nominal Table 1 in EEPROM, true Table 2 joints."""
-    from idcmm.calibration.model import load_preset
-    from idcmm.calibration.sdk import dh05_from_model
-    from idcmm.calibration.simulate import DemoArm
-    from idcmm.driver.emulator import Emulator
-    from idcmm.driver.params import DH05Block
+    from .cmd_emulate import build_emulator
 
-    alpha, a, d, beta = dh05_from_model(load_preset("paper-nominal"))
-    emu = Emulator(
-        DemoArm(load_preset("paper-true"), seed=seed),
-        dh05=DH05Block(tuple(alpha), tuple(a), tuple(d), beta),
-        baudrate=settings.baudrate,
-        seed=seed,
-    )
+    emu = build_emulator("paper", seed=seed, baudrate=settings.baudrate)
     try:
         path = emu.serve_pty()
         log.info("emulated arm on %s", path)

@@ -28,11 +28,9 @@ from daemon_helpers import (
 )
 
 from idcmm.calibration.model import load_preset
-from idcmm.calibration.sdk import dh05_from_model
-from idcmm.calibration.simulate import DemoArm
+from idcmm.daemon.cmd_emulate import build_emulator
 from idcmm.daemon.messages import PointMessage, StatusMessage, TipMessage
-from idcmm.driver.emulator import Emulator
-from idcmm.driver.params import DH05Block
+from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV, Emulator
 
 
 class Viewer:
@@ -76,14 +74,9 @@ class Viewer:
             s.undeclare()
 
 
-def paper_emulator(**kw) -> Emulator:
-    alpha, a, d, beta = dh05_from_model(load_preset("paper-nominal"))
-    return Emulator(
-        DemoArm(load_preset("paper-true"), seed=2),
-        dh05=DH05Block(tuple(alpha), tuple(a), tuple(d), beta),
-        seed=2,
-        **kw,
-    )
+def paper_emulator() -> Emulator:
+    """What ``idcmmd emulate --preset paper`` serves: Table 1 in EEPROM, Table 2 joints."""
+    return build_emulator("paper", seed=2, baudrate=115200)
 
 
 @pytest.fixture
@@ -135,7 +128,10 @@ def test_emulate_publishes_notifies_and_stops_on_sigterm(notify_socket):
         tips = [TipMessage.model_validate(t) for t in viewer.tips["arm0"]]
         true = load_preset("paper-true")
         assert {t.calibration for t in tips} == {true.digest()}
-        want, _ = true.tip_and_axis([t.joint_deg for t in tips[-50:]])
+        # θ is a whole number of counts: recover it exactly from the 5-decimal field
+        cpr = np.array(DEFAULT_COUNTS_PER_REV)
+        theta = np.round(np.array([t.joint_deg for t in tips[-50:]]) * cpr / 360) * 360 / cpr
+        want, _ = true.tip_and_axis(theta)
         np.testing.assert_allclose([t.tip_mm for t in tips[-50:]], want, atol=6e-5)
         seqs = [t.seq for t in tips]
         assert seqs == sorted(seqs) and all(t.t_device is not None for t in tips)

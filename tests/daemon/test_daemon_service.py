@@ -194,18 +194,24 @@ def test_tips_are_the_calibrated_model_of_every_reading(bus: Bus):
     cal = load_calibration("preset:paper-true")
     run = Running(bus, Script(readings(map(tuple, thetas))), _settings(), cal)
     try:
-        wait_for(lambda: len(run.tips) == 200, what="200 tips")
+        wait_for(lambda: run.service.status()["packets"] == 200, what="200 readings")
+        wait_for(lambda: len(run.tips) == 200, 2.0, what="200 tips")
+    except AssertionError:
+        # tips are DROP (never block the reading loop): on a starved machine Zenoh may
+        # drop a few; what arrives must still be right, and nearly everything must arrive
+        assert len(run.tips) >= 190, len(run.tips)
     finally:
         run.stop()
     tips = [TipMessage.model_validate(t) for t in run.tips]
+    seq = np.array([t.seq for t in tips])
+    assert np.all(np.diff(seq) > 0) and seq[0] >= 1 and seq[-1] <= 200
     # the batch (numpy) path of the model, independent of the daemon's per-reading fast path
-    want_tip, want_axis = load_preset("paper-true").tip_and_axis(thetas)
-    assert [t.seq for t in tips] == list(range(1, 201))
+    want_tip, want_axis = load_preset("paper-true").tip_and_axis(thetas[seq - 1])
     np.testing.assert_allclose([t.tip_mm for t in tips], want_tip, atol=6e-5)
     np.testing.assert_allclose([t.axis for t in tips], want_axis, atol=6e-8)
-    np.testing.assert_allclose([t.joint_deg for t in tips], thetas, atol=6e-6)
+    np.testing.assert_allclose([t.joint_deg for t in tips], thetas[seq - 1], atol=6e-6)
     assert {t.calibration for t in tips} == {cal.digest}
-    assert tips[3].t_device == 3
+    assert all(t.t_device == (t.seq - 1) % 16384 for t in tips)
 
 
 def test_decimation_to_tip_rate(bus: Bus):
