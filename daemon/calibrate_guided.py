@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from idcmm.calibration.collect import Insertion, StillnessRule
+from idcmm.calibration.collect import Insertion
 from idcmm.calibration.files import FileFormatError, atomic_write_text
 from idcmm.calibration.model import KinematicModel, load_preset
 from idcmm.calibration.plan import (
@@ -49,15 +49,14 @@ from idcmm.calibration.session import Session, SessionWriter
 
 from .guide import (
     Display,
-    Guide,
     GuideError,
     HumanOperator,
-    KeyInput,
     Operator,
     OperatorQuit,
     Outcome,
     Step,
     check_homed,
+    collect,
     connect,
     emulated_arm,
     next_step,
@@ -421,6 +420,10 @@ class Flow:
             text += f" · last pair {self.last_error_mm:+.3f} mm off D (nominal)"
         return text
 
+    def repeatability_line(self, display: Display) -> None:
+        if self.count("repeat"):
+            display.line(self.repeatability())
+
     def repeatability(self) -> str:
         r0, r1 = self.writer.session.repeat_pairs()
         n = min(len(r0), len(r1))
@@ -644,37 +647,23 @@ def run_flow(args: argparse.Namespace, display: Display) -> int:
             f"predicted condition number {_cond(plan.predicted_condition[-1])} over "
             f"{len(plan.identifiable)} identifiable parameters"
         )
-        rule = StillnessRule(
-            window_s=args.window_s or (0.1 if args.emulate else 0.25),
-            max_spread_deg=args.max_spread_deg,
-        )
-        keys = KeyInput(enabled=not args.yes and not args.emulate)
-        stack.callback(keys.close)
-        guide = Guide(
+        repeat_steps = [s for s in steps if s.kind == "repeat"]
+        guide = collect(
             arm,
             writer,
             display,
             operator,
-            rule=rule,
+            [(repeat_steps, flow.repeatability_line), (steps, None)],
+            prompt=flow.prompt,
+            progress=flow.progress,
             check=flow.check,
-            keys=keys,
-            step_timeout_s=10.0 if args.emulate else None,
+            emulated=args.emulate,
+            interactive=not args.yes,
+            window_s=args.window_s,
+            max_spread_deg=args.max_spread_deg,
         )
-        guide.start()
-        try:
-            repeat_steps = [s for s in steps if s.kind == "repeat"]
-            guide.run(repeat_steps, prompt=flow.prompt, progress=flow.progress)
-            if repeat_steps:
-                display.line(flow.repeatability())
-            guide.run(steps, prompt=flow.prompt, progress=flow.progress)
-        finally:
-            guide.stop()
         assert next_step(steps, writer.session) is None
-        display.line(
-            f"collected {len(steps)} insertions in {time.monotonic() - t_start:.1f} s "
-            f"({guide.refusals} refused as not still, {guide.rejections} rejected as "
-            f"implausible, {guide.undos} undone)"
-        )
+        display.line(guide.summary(len(steps), "insertions", time.monotonic() - t_start))
     if args.no_solve:
         display.line(f"session complete: solve it with `idcmmd calibrate solve {session_path} ...`")
         return 0

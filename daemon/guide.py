@@ -463,6 +463,12 @@ class Guide:
         )
         return Outcome("recorded", step, "", result)
 
+    def summary(self, count: int, noun: str, seconds: float) -> str:
+        return (
+            f"collected {count} {noun} in {seconds:.1f} s ({self.refusals} refused as not "
+            f"still, {self.rejections} rejected as implausible, {self.undos} undone)"
+        )
+
     def undo(self, steps: Sequence[Step]) -> Outcome:
         """Cancel the latest record of this flow (an ``undo`` record in the session file)."""
         last = last_recorded(steps, self.session)
@@ -498,6 +504,56 @@ class Guide:
                 text = progress(outcome)
                 if text:
                     self.display.status(text)
+
+
+def collect(
+    arm: Arm,
+    writer: SessionWriter,
+    display: Display,
+    operator: Operator,
+    phases: Sequence[tuple[Sequence[Step], Callable[[Display], None] | None]],
+    *,
+    prompt: Callable[[Step, int], str],
+    progress: Callable[[Outcome], str | None] | None = None,
+    check: Check | None = None,
+    emulated: bool,
+    interactive: bool,
+    window_s: float | None = None,
+    max_spread_deg: float = 0.05,
+) -> Guide:
+    """A guided flow's whole collection: stream, take each phase's missing steps, stop.
+
+    ``phases`` are ``(steps, after)``: every step of a phase not yet in the
+    session is taken in order, then ``after(display)`` (if given) reports on
+    it. The still window is 0.25 s at the bench and 0.1 s emulated (the
+    virtual operator holds still only briefly) unless ``window_s`` says;
+    keys are read only from an interactive terminal. Returns the guide (its
+    counts of refusals, rejections and undos) once every step is recorded.
+    """
+    rule = StillnessRule(
+        window_s=window_s or (0.1 if emulated else 0.25), max_spread_deg=max_spread_deg
+    )
+    keys = KeyInput(enabled=interactive and not emulated)
+    guide = Guide(
+        arm,
+        writer,
+        display,
+        operator,
+        rule=rule,
+        check=check,
+        keys=keys,
+        step_timeout_s=10.0 if emulated else None,
+    )
+    guide.start()
+    try:
+        for steps, after in phases:
+            guide.run(steps, prompt=prompt, progress=progress)
+            if after is not None:
+                after(display)
+    finally:
+        guide.stop()
+        keys.close()
+    return guide
 
 
 def describe_step(step: Step) -> str:
