@@ -71,6 +71,7 @@ def emulated(tmp_path_factory):
         "--plot",
         str(plot),
     )
+    assert rc == 0, err
     return {"rc": rc, "doc": json.loads(out), "err": err, "session": session, "plot": plot}
 
 
