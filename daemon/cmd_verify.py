@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from idcmm.calibration.collect import Insertion, StillnessRule
+from idcmm.calibration.collect import Insertion
 from idcmm.calibration.files import FileFormatError, parse_calibration
 from idcmm.calibration.model import KinematicModel, load_preset
 from idcmm.calibration.session import Session, SessionWriter, read_session
@@ -53,13 +53,11 @@ from idcmm.calibration.verify import (
     verify_session,
 )
 
-from .calibrate_guided import EMULATED_SERIAL, _arm_for
+from .calibrate_guided import EMULATED_SERIAL, arm_for
 from .guide import (
     Display,
     EmulatedOperator,
-    Guide,
     GuideError,
-    KeyInput,
     OperatorQuit,
     Outcome,
     Step,
@@ -67,6 +65,7 @@ from .guide import (
     describe_step,
     next_step,
 )
+from .guide import collect as run_guided
 
 log = logging.getLogger(__name__)
 
@@ -466,7 +465,7 @@ def collect(
     """Connect, plan, and record every step; returns (nominal, tests, nominal source)."""
     # The calibration flow's arm setup; its operator hook lets verify's operator
     # also swing the arm through the articulations.
-    with ExitStack() as stack, _arm_for(args, stack) as (arm, operator, info):
+    with ExitStack() as stack, arm_for(args, stack) as (arm, operator, info):
         identity = info.identity()
         display.line(
             f"arm: {info.product_name} {info.model_name} serial {info.serial} ({info.version})"
@@ -495,34 +494,23 @@ def collect(
             f"out to near the reach limit, {len(plan.spat)} articulation places × "
             f"{len(plan.spat[0].articulations) if plan.spat else 0} articulations"
         )
-        rule = StillnessRule(
-            window_s=args.window_s or (0.1 if args.emulate else 0.25),
-            max_spread_deg=args.max_spread_deg,
-        )
-        keys = KeyInput(enabled=not args.yes and not args.emulate)
-        stack.callback(keys.close)
-        guide = Guide(
+        t0 = time.monotonic()
+        guide = run_guided(
             arm,
             VerifyWriter(writer),  # type: ignore[arg-type]
             display,
             operator,
-            rule=rule,
+            [(steps, None)],
+            prompt=flow.prompt,
+            progress=flow.progress,
             check=flow.check,
-            keys=keys,
-            step_timeout_s=10.0 if args.emulate else None,
+            emulated=args.emulate,
+            interactive=not args.yes,
+            window_s=args.window_s,
+            max_spread_deg=args.max_spread_deg,
         )
-        t0 = time.monotonic()
-        guide.start()
-        try:
-            guide.run(steps, prompt=flow.prompt, progress=flow.progress)
-        finally:
-            guide.stop()
         assert next_step(steps, writer.session) is None
-        display.line(
-            f"collected {len(steps)} readings in {time.monotonic() - t0:.1f} s "
-            f"({guide.refusals} refused as not still, {guide.rejections} rejected as "
-            f"implausible, {guide.undos} undone)"
-        )
+        display.line(guide.summary(len(steps), "readings", time.monotonic() - t0))
     return nominal, tests, source
 
 
