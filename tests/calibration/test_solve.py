@@ -163,84 +163,41 @@ def test_holdout_never_trains_on_held_out_locations(noisy: dict[str, Path], tmp_
     assert b.validation_after["mean_mm"] > 10 * a.validation_after["mean_mm"]
 
 
+def solve(session: Path, nominal: Path, out: Path, *extra: str) -> int:
+    """Run ``idcmmd calibrate solve`` in-process."""
+    return main(
+        ["calibrate", "solve", str(session), "--nominal", str(nominal), "--out", str(out), *extra]
+    )
+
+
 def test_command_line_writes_a_calibration_file(
     noisy: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "cal.json"
-    rc = main(
-        [
-            "calibrate",
-            "solve",
-            str(noisy["train"]),
-            "--nominal",
-            str(noisy["nominal"]),
-            "--out",
-            str(out),
-            "--method",
-            "lm",
-            "--validate",
-            str(noisy["validate"]),
-            "--json",
-        ]
+    train, nominal = noisy["train"], noisy["nominal"]
+    rc = solve(
+        train, nominal, out, "--method", "lm", "--validate", str(noisy["validate"]), "--json"
     )
     assert rc == 0
     report = json.loads(capsys.readouterr().out)
     model = KinematicModel.load(out)
     prov = model.provenance
     assert prov["method"] == "lm"
-    assert prov["session"]["digest"] == read_session(noisy["train"]).digest
+    assert prov["session"]["digest"] == read_session(train).digest
     assert prov["statistics"]["validation_after"]["mean_mm"] == pytest.approx(
         report["validation_after"]["mean_mm"]
     )
     assert report["parameters"]["e1"]["fixed"] is True
-    rc = main(
-        [
-            "calibrate",
-            "solve",
-            str(noisy["train"]),
-            "--nominal",
-            str(tmp_path / "none.json"),
-            "--out",
-            str(out),
-        ]
-    )
-    assert rc == 2
+    assert solve(train, tmp_path / "none.json", out) == 2
     assert "none.json" in capsys.readouterr().err
-    rc = main(
-        [
-            "calibrate",
-            "solve",
-            str(noisy["train"]),
-            "--nominal",
-            str(noisy["nominal"]),
-            "--out",
-            str(tmp_path / "p.json"),
-            "--holdout",
-            "5",
-            "--paper",
-            "--iterations",
-            "50",
-        ]
+    rc = solve(
+        train, nominal, tmp_path / "p.json", "--holdout", "5", "--paper", "--iterations", "50"
     )
     table = capsys.readouterr().out
     assert rc == 0 and "spsa (paper)" in table and "held-out" in table
     png = tmp_path / "report.png"
-    rc = main(
-        [
-            "calibrate",
-            "solve",
-            str(noisy["train"]),
-            "--nominal",
-            str(noisy["nominal"]),
-            "--out",
-            str(tmp_path / "q.json"),
-            "--method",
-            "lm",
-            "--holdout",
-            "5",
-            "--plot",
-            str(png),
-        ]
+    rc = solve(
+        train, nominal, tmp_path / "q.json", "--method", "lm", "--holdout", "5", "--plot", str(png)
     )
     assert rc == 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
