@@ -200,6 +200,13 @@ def test_refusals_name_what_is_wrong(emulated, tmp_path):
     assert rc == 2 and "missing.json" in err
     rc, _, err = run("--emulate", "--yes", "--calibration", "preset:nonesuch")
     assert rc == 2 and "no preset named 'nonesuch'" in err
+    taken = emulated["session"]
+    before = taken.read_bytes()
+    rc, _, err = run(
+        "--emulate", "--yes", "--calibration", "preset:paper-true", "--session", str(taken)
+    )
+    assert rc == 2 and f"continue it with --resume {taken}" in err
+    assert taken.read_bytes() == before  # and left as it was
     part = tmp_path / "part.jsonl"
     part.write_text("".join(emulated["session"].read_text().splitlines(keepends=True)[:5]))
     rc, _, err = run("--resume", str(part), "--calibration", "preset:paper-true")
