@@ -396,9 +396,11 @@ class Flow:
 
     def progress(self, outcome: Outcome) -> str | None:
         session = self.writer.session
-        if outcome.kind == "recorded" and outcome.step and outcome.step.partner(session) is None:
+        if outcome.kind in ("refused", "rejected", "nothing-to-undo") or outcome.step is None:
+            return None  # the reason is on the line above; nothing changed
+        if outcome.kind == "recorded" and outcome.step.partner(session) is None:
             return None  # the first hole of a pair changes nothing worth a line
-        if outcome.kind == "recorded" and outcome.step and outcome.step.kind == "repeat":
+        if outcome.step.kind == "repeat":
             done = len(session.repeat_pairs()[1])
             text = f"repeatability: {done}/{self.count('repeat')} pairs"
             if self.last_error_mm is not None:
