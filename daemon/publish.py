@@ -2,10 +2,13 @@
 
 Quality of service, chosen per stream:
 
-* ``tip`` — congestion control DROP, express: a live stream at line rate in
-  which the newest sample matters. DROP only ever drops when Zenoh's
-  transmit queue is full (a stalled link); the reading loop must never block
-  on the network, or the serial buffer would overflow instead.
+* ``tip`` — congestion control DROP: a live stream at line rate in which the
+  newest sample matters. DROP only drops when Zenoh's transmit queue stays
+  full (a stalled link, a starved machine); the reading loop must never block
+  on the network, or the serial buffer would overflow instead. Not express:
+  an express message takes a whole batch of the (two-batch) queue, so a
+  starved transmit thread drops tips after a 1 ms wait, while batched tips
+  share a batch; measured latency is the same either way (bench/pipeline.py).
 * ``point`` and ``status`` — BLOCK, higher priority: rare messages a user
   must not lose.
 
@@ -46,7 +49,6 @@ class Channels:
                 key(arm, "tip"),
                 encoding=JSON,
                 congestion_control=zenoh.CongestionControl.DROP,
-                express=True,
             )
         )
         self.point = self._keep(

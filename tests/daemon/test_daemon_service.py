@@ -199,7 +199,8 @@ def test_tips_are_the_calibrated_model_of_every_reading(bus: Bus):
     except AssertionError:
         # tips are DROP (never block the reading loop): on a starved machine Zenoh may
         # drop a few; what arrives must still be right, and nearly everything must arrive
-        assert len(run.tips) >= 190, len(run.tips)
+        got = {t["seq"] for t in run.tips}
+        assert len(got) >= 190, f"missing seqs {sorted(set(range(1, 201)) - got)}"
     finally:
         run.stop()
     tips = [TipMessage.model_validate(t) for t in run.tips]
