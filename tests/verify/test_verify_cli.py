@@ -5,6 +5,10 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -266,3 +270,61 @@ def test_implausible_readings_are_rejected_and_spat_undo_is_recorded(emulated, t
     s = read_session(path)
     assert s.spat == {} and (0, 0) in s.insertions
     assert first.done_in(s) is False and steps[0].done_in(s) is True
+
+
+def test_sigkill_mid_run_then_resume_loses_and_doubles_nothing(tmp_path):
+    """A real process killed with SIGKILL while it records; --resume finishes the session."""
+    session = tmp_path / "killed.jsonl"
+    argv = [
+        sys.executable,
+        "-m",
+        "idcmm.daemon",
+        "verify",
+        "--emulate",
+        "--yes",
+        "--seed",
+        "3",
+        "--locations",
+        "2",
+        "--places",
+        "1",
+        "--articulations",
+        "3",
+        "--calibration",
+        "preset:paper-true",
+        "--session",
+        str(session),
+    ]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and proc.poll() is None:
+            if session.exists() and len(session.read_bytes().splitlines()) >= 1 + 3:
+                break
+            time.sleep(0.01)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    kept = session.read_bytes()
+    n_kept = len(read_session(session).log)
+    assert 3 <= n_kept < 7
+    rc, _, err = run(
+        "--emulate", "--yes", "--resume", str(session), "--calibration", "preset:paper-true"
+    )
+    assert rc == 0, err
+    assert session.read_bytes().startswith(kept[: kept.rfind(b"\n") + 1])  # what was kept, kept
+    s = read_session(session)
+    kinds, _ = records(session)
+    assert [(r["kind"], r.get("location", r.get("place"))) for r in kinds] == [
+        ("insertion", 0),
+        ("insertion", 0),
+        ("insertion", 1),
+        ("insertion", 1),
+        ("spat", 0),
+        ("spat", 0),
+        ("spat", 0),
+    ]
+    assert s.complete_locations() == [0, 1] and sorted(s.spat) == [(0, 0), (0, 1), (0, 2)]
