@@ -7,8 +7,9 @@ Methods (one :class:`scipy.optimize.OptimizeResult` for each; see :func:`fit`):
   on the identifiable unknowns, with the Eq. 12 cost and
   :data:`~.cost.DEFAULT_WEIGHTS`. ``paper=True`` runs it exactly as the paper
   did instead: all 29 unknowns free, only D bounded (to the fixture bounds).
-  ``tuned=True`` switches on the options of :mod:`.spsa` (scaling, gain
-  calibration, averaging, blocking) on the noise-normalised cost.
+  ``tuned=True`` switches on options of :mod:`.spsa` (per-unknown scaling,
+  gain calibration, blocking; gradient averaging measured worse per
+  evaluation here, so it stays at 1) on the noise-normalised cost.
 * ``lm`` — ``scipy.optimize.least_squares`` on the residual vector weighted
   by the measured noise (:class:`TermNoise`, from the session's repeat
   records): each location's terms are whitened by the covariance that the
@@ -238,9 +239,9 @@ def run_spsa(
 ) -> OptimizeResult:
     """SPSA on the unknowns ``free`` of the 29, others held at ``x_start``.
 
-    Paper gains by default; ``tuned`` runs SPSA with every option of
-    :mod:`.spsa` on the noise-normalised cost, in units of
-    :data:`PARAMETER_SCALES`.
+    Paper gains by default; ``tuned`` runs SPSA with scaling (in units of
+    :data:`PARAMETER_SCALES`), gain calibration (first step 0.05 of those
+    units) and blocking on the noise-normalised cost.
     """
     idx = list(free)
     objective = cost
@@ -251,7 +252,7 @@ def run_spsa(
             "C": 0.01,
             "scale": PARAMETER_SCALES[idx],
             "gain_step": 0.05,
-            "average": 2,
+            "average": 1,
             "blocking": True,
         }
 
