@@ -254,6 +254,12 @@ def open_session(
                     writer.undo(kind="insertion", location=loc, hole=hole)
         return writer, plan, repeats
     hole_distance = d if d is not None else DEFAULT_HOLE_DISTANCE_MM
+    lo, hi = bounds or DEFAULT_BOUNDS_MM
+    if not (hole_distance > 0 and lo <= hole_distance <= hi):
+        raise GuideError(
+            f"--hole-distance/--bounds: D = {hole_distance} mm must be positive and lie "
+            f"within the bounds [{lo}, {hi}] mm"
+        )
     plan = make_plan(
         nominal,
         locations=args.locations,
@@ -272,8 +278,6 @@ def open_session(
         )
     except FileExistsError:
         raise GuideError(f"{path} exists: continue it with --resume {path}") from None
-    except ValueError as exc:
-        raise GuideError(f"fixture: {exc}") from None
     return writer, plan, args.repeats
 
 

@@ -305,3 +305,12 @@ def test_remeasure_on_resume_takes_a_location_again(tmp_path):
         run(parse("--resume", str(path), "--remeasure", "7", "--no-solve"))
     with pytest.raises(GuideError, match="--remeasure needs --resume"):
         run(parse("--session", str(tmp_path / "n.jsonl"), "--remeasure", "1"))
+
+
+def test_bad_fixture_options_refused_before_anything_is_written(tmp_path):
+    path = tmp_path / "s.jsonl"
+    with pytest.raises(GuideError, match=r"within the bounds \[40.3, 40.5\]"):
+        run(parse("--bounds", "40.3,40.5", "--session", str(path), "--no-solve"))
+    with pytest.raises(GuideError, match="expected LO,HI"):
+        run(parse("--bounds", "40", "--session", str(path), "--no-solve"))
+    assert not path.exists()
