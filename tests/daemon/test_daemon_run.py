@@ -314,12 +314,16 @@ def test_watch_points_only():
             p = PointMessage.model_validate(viewer.points[0])
             # the paper arm's 4096-count wrist encoders (0.088°) dominate the spread
             assert p.n >= 100 and max(p.std_mm) < 0.3
+            # watch may have connected after the first point (Zenoh retries every 1-4 s)
+            wait_for(lambda: "POINT #" in watch.stdout, 15, what="a point in watch's output")
+            assert watch.stop() == 0, watch.stderr
+            line = next(ln for ln in watch.stdout.splitlines() if "POINT #" in ln)
+            seq = int(line.split("#")[1].split()[0])
+            wait_for(lambda: len(viewer.points) >= seq, what="the same point at the viewer")
+            p = PointMessage.model_validate(viewer.points[seq - 1])
+            assert line.startswith(f"arm0 POINT #{seq} right") and f"n={p.n}" in line
+            assert f"{p.tip_mm[0]:9.3f}" in line
             viewer.close()
-        wait_for(lambda: "POINT #1" in watch.stdout, 10, what="the point in watch's output")
-        assert watch.stop() == 0, watch.stderr
-        line = next(ln for ln in watch.stdout.splitlines() if "POINT #1" in ln)
-        assert line.startswith("arm0 POINT #1 right") and f"n={p.n}" in line
-        assert f"{p.tip_mm[0]:9.3f}" in line
     finally:
         watch.stop()
         assert child.stop() == 0, child.stderr
