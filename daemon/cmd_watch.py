@@ -12,11 +12,14 @@ from __future__ import annotations
 import argparse
 import json
 import queue
+import re
 import signal
 import sys
 import threading
 import time
 from typing import Any
+
+import zenoh
 
 from .config import (
     DEFAULT_ENDPOINT,
@@ -37,7 +40,9 @@ def register(subparsers: Any) -> None:
         help="show live tips, points and status of running daemons",
         description=f"Subscribe to idcmm/<arm>/... (connects to {DEFAULT_ENDPOINT} by default).",
     )
-    p.add_argument("--arm", default="*", metavar="NAME", help="arm name, or * for all (default)")
+    p.add_argument(
+        "--arm", default="*", metavar="NAME", help="arm name or pattern (left-*), * for all"
+    )
     p.add_argument("--points", action="store_true", help="print digitised points only")
     p.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
     add_zenoh_arguments(p)
@@ -83,18 +88,26 @@ def watch_command(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"idcmmd watch: {exc}", file=sys.stderr)
         return 2
+    arm = args.arm if args.arm == "*" else re.sub(r"(?<!\$)\*", "$*", args.arm)  # left-* → left-$*
+    try:
+        zenoh.KeyExpr(key(arm, "tip"))
+    except zenoh.ZError as exc:
+        session.close()
+        print(f"idcmmd watch: --arm {args.arm!r} is not a usable name or pattern: {exc}",
+              file=sys.stderr)  # fmt: skip
+        return 2
     board = _Board()
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
     leaves = ("point",) if args.points else ("tip", "point", "status")
     subs = []
     try:
-        subs = [session.declare_subscriber(key(args.arm, leaf), board.on_sample) for leaf in leaves]
+        subs = [session.declare_subscriber(key(arm, leaf), board.on_sample) for leaf in leaves]
         if not args.points:
-            for reply in session.get(key(args.arm, "status"), timeout=2.0):
+            for reply in session.get(key(arm, "status"), timeout=2.0):
                 if reply.ok is not None:
                     board.on_sample(reply.ok)
-        print(f"watching {key(args.arm, '*')} via {', '.join(settings.connect)}", flush=True)
+        print(f"watching {key(arm, '*')} via {', '.join(settings.connect)}", flush=True)
         deadline = time.monotonic() + args.seconds if args.seconds else None
         last_counts: dict[str, int] = {}
         last_t = time.monotonic()

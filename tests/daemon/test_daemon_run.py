@@ -32,6 +32,11 @@ from idcmm.daemon.cmd_emulate import build_emulator
 from idcmm.daemon.messages import PointMessage, StatusMessage, TipMessage
 from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV, Emulator
 
+#: Every daemon here gets a name of its own: the machine is shared, and a daemon of
+#: another test run that happens onto the same network must not count as ours.
+ARM = f"test{os.getpid()}"
+LEFT, RIGHT = f"{ARM}-left", f"{ARM}-right"
+
 
 class Viewer:
     """Records everything published under idcmm/** and liveliness tokens."""
@@ -39,7 +44,7 @@ class Viewer:
     def __init__(self, sess) -> None:
         self.sess = sess
         self.tips: dict[str, list[dict]] = {}
-        self.points: list[dict] = []
+        self.points: dict[str, list[dict]] = {}
         self.statuses: dict[str, list[dict]] = {}
         self.alive: list[tuple[str, str]] = []
         self._subs = [
@@ -55,18 +60,18 @@ class Viewer:
         if leaf == "tip":
             self.tips.setdefault(arm, []).append(msg)
         elif leaf == "point":
-            self.points.append(msg)
+            self.points.setdefault(arm, []).append(msg)
         elif leaf == "status":
             self.statuses.setdefault(arm, []).append(msg)
 
-    def last(self, arm: str = "arm0") -> dict:
+    def last(self, arm: str = ARM) -> dict:
         st = self.statuses.get(arm)
         return st[-1] if st else {}
 
-    def state(self, arm: str = "arm0") -> str | None:
+    def state(self, arm: str = ARM) -> str | None:
         return self.last(arm).get("state")
 
-    def n(self, arm: str = "arm0") -> int:
+    def n(self, arm: str = ARM) -> int:
         return len(self.tips.get(arm, []))
 
     def close(self) -> None:
@@ -103,7 +108,7 @@ def test_emulate_publishes_notifies_and_stops_on_sigterm(notify_socket):
     with session(connect=[endpoint(port)]) as sess:
         viewer = Viewer(sess)
         env = {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"}  # ping every 0.5 s
-        child = idcmmd("run", "--emulate", "--listen", endpoint(port), env=env)
+        child = idcmmd("run", "--emulate", "--arm", ARM, "--listen", endpoint(port), env=env)
         try:
             got = _datagrams(sock, time.monotonic() + 30)
             ready = [d for d in got if b"READY=1" in d]
@@ -111,9 +116,9 @@ def test_emulate_publishes_notifies_and_stops_on_sigterm(notify_socket):
             assert any(b"WATCHDOG=1" in d for d in got)
             # READY comes after the first publication: by then tips are flowing
             wait_for(lambda: viewer.n() > 300, what="tips")
-            wait_for(lambda: ("idcmm/arm0/alive", "SampleKind.PUT") in viewer.alive, what="token")
+            wait_for(lambda: (f"idcmm/{ARM}/alive", "SampleKind.PUT") in viewer.alive, what="token")
             cal = json.loads(
-                next(iter(sess.get("idcmm/arm0/calibration", timeout=5))).ok.payload.to_bytes()
+                next(iter(sess.get(f"idcmm/{ARM}/calibration", timeout=5))).ok.payload.to_bytes()
             )
             assert cal["format"] == "idcmm-calibration/1"
         finally:
@@ -123,9 +128,9 @@ def test_emulate_publishes_notifies_and_stops_on_sigterm(notify_socket):
         assert rc == 0, child.stderr
         assert took < 2.0, f"SIGTERM took {took:.2f} s"
         wait_for(
-            lambda: ("idcmm/arm0/alive", "SampleKind.DELETE") in viewer.alive, what="undeclare"
+            lambda: (f"idcmm/{ARM}/alive", "SampleKind.DELETE") in viewer.alive, what="undeclare"
         )
-        tips = [TipMessage.model_validate(t) for t in viewer.tips["arm0"]]
+        tips = [TipMessage.model_validate(t) for t in viewer.tips[ARM]]
         true = load_preset("paper-true")
         assert {t.calibration for t in tips} == {true.digest()}
         # θ is a whole number of counts: recover it exactly from the 5-decimal field
@@ -149,7 +154,7 @@ def _start_daemon(port: int, link: str, *extra: str) -> Child:
         "preset:paper-true",
         "--listen",
         endpoint(port),
-        *extra,
+        *(extra or ("--arm", ARM)),
     )
 
 
@@ -167,7 +172,7 @@ def test_unplug_power_cycle_and_garbage_are_survived(tmp_path: Path):
             # cable pulled
             emu.faults.unplug()
             wait_for(lambda: viewer.state() == "disconnected", what="status disconnected")
-            down = viewer.statuses["arm0"][-1]
+            down = viewer.statuses[ARM][-1]
             assert down["last_error"] and down["device"] is None
             time.sleep(1.0)
             n = viewer.n()
@@ -180,14 +185,14 @@ def test_unplug_power_cycle_and_garbage_are_survived(tmp_path: Path):
             n = viewer.n()
             wait_for(lambda: viewer.state() == "connected", 20, what="re-signed-on")
             wait_for(lambda: viewer.n() > n + 200, what="tips after power-cycle")
-            st = StatusMessage.model_validate(viewer.statuses["arm0"][-1])
+            st = StatusMessage.model_validate(viewer.statuses[ARM][-1])
             assert st.reconnects >= 2
             # garbage on the line costs packets, not the stream
             emu.faults.garbage(200)
             n = viewer.n()
             wait_for(lambda: viewer.n() > n + 300, what="tips after garbage")
             status = StatusMessage.model_validate_json(
-                next(iter(sess.get("idcmm/arm0/status", timeout=5))).ok.payload.to_bytes()
+                next(iter(sess.get(f"idcmm/{ARM}/status", timeout=5))).ok.payload.to_bytes()
             )
             assert status.state == "connected" and status.decode_errors > 0
             assert child.proc.poll() is None  # it never exited
@@ -202,7 +207,9 @@ def test_sighup_reloads_and_a_bad_file_is_refused(tmp_path: Path):
     link = str(tmp_path / "microscribe")
     cal = copy_calibration(tmp_path)
     conf = tmp_path / "idcmmd.toml"
-    conf.write_text(f'port = "{link}"\ncalibration = "{cal}"\nwatch_calibration = false\n')
+    conf.write_text(
+        f'arm = "{ARM}"\nport = "{link}"\ncalibration = "{cal}"\nwatch_calibration = false\n'
+    )
     emu = paper_emulator()
     emu.serve_pty(link=link)
     port = free_port()
@@ -221,11 +228,11 @@ def test_sighup_reloads_and_a_bad_file_is_refused(tmp_path: Path):
             )
             n = viewer.n()
             wait_for(lambda: viewer.n() > n + 100, what="tips after the refusal")
-            assert viewer.tips["arm0"][-1]["calibration"] == load_preset("paper-true").digest()
+            assert viewer.tips[ARM][-1]["calibration"] == load_preset("paper-true").digest()
             nominal.save(cal)
             os.kill(child.proc.pid, signal.SIGHUP)
             wait_for(
-                lambda: viewer.tips["arm0"][-1]["calibration"] == nominal.digest(),
+                lambda: viewer.tips[ARM][-1]["calibration"] == nominal.digest(),
                 what="the new calibration",
             )
             viewer.close()
@@ -255,10 +262,10 @@ def test_two_daemons_side_by_side_directly(tmp_path: Path):
         # the viewer connects to both daemons (peers); each daemon listens on its own port
         with session(connect=[endpoint(p) for p in ports]) as sess:
             viewer = Viewer(sess)
-            for name, link, port in zip(("left", "right"), links, ports, strict=True):
+            for name, link, port in zip((LEFT, RIGHT), links, ports, strict=True):
                 children.append(_start_daemon(port, link, "--arm", name))
-            wait_for(lambda: viewer.n("left") > 200 and viewer.n("right") > 200, 30, what="both")
-            assert set(viewer.tips) == {"left", "right"}
+            wait_for(lambda: viewer.n(LEFT) > 200 and viewer.n(RIGHT) > 200, 30, what="both")
+            assert {LEFT, RIGHT} <= set(viewer.tips)
             viewer.close()
     finally:
         for c in children:
@@ -277,7 +284,7 @@ def test_two_daemons_through_idcmmd_router_and_watch(tmp_path: Path):
     router = None
     try:
         # the daemons start first: a router that is not up yet is waited for, not fatal
-        for name, link in zip(("left", "right"), links, strict=True):
+        for name, link in zip((LEFT, RIGHT), links, strict=True):
             children.append(idcmmd(*run_args, "--port", link, "--arm", name))
         for c in children:
             c.wait_stderr("retrying in")
@@ -285,13 +292,13 @@ def test_two_daemons_through_idcmmd_router_and_watch(tmp_path: Path):
         router.wait_stderr(endpoint(rport))
         with session(connect=[endpoint(rport)], mode="client") as sess:
             viewer = Viewer(sess)
-            wait_for(lambda: viewer.n("left") > 200 and viewer.n("right") > 200, 30, what="both")
+            wait_for(lambda: viewer.n(LEFT) > 200 and viewer.n(RIGHT) > 200, 30, what="both")
             viewer.close()
-        watch = idcmmd("watch", "--seconds", "2", *behind)
+        watch = idcmmd("watch", "--seconds", "2", "--arm", f"{ARM}-*", *behind)
         assert watch.wait(30) == 0, watch.stderr
         lines = watch.stdout.splitlines()
-        assert any(ln.startswith("left connected") and "Hz" in ln for ln in lines), lines
-        assert any(ln.startswith("right connected") for ln in lines), lines
+        assert any(ln.startswith(f"{LEFT} connected") and "Hz" in ln for ln in lines), lines
+        assert any(ln.startswith(f"{RIGHT} connected") for ln in lines), lines
     finally:
         for c in children:
             assert c.stop() == 0, c.stderr
@@ -304,14 +311,16 @@ def test_two_daemons_through_idcmmd_router_and_watch(tmp_path: Path):
 @pytest.mark.slow
 def test_watch_points_only():
     port = free_port()
-    child = idcmmd("run", "--emulate", "--listen", endpoint(port))
-    watch = idcmmd("watch", "--points", "--seconds", "20", "--connect", endpoint(port))
+    child = idcmmd("run", "--emulate", "--arm", ARM, "--listen", endpoint(port))
+    watch = idcmmd(
+        "watch", "--points", "--arm", ARM, "--seconds", "20", "--connect", endpoint(port)
+    )
     try:
         with session(connect=[endpoint(port)]) as sess:
             viewer = Viewer(sess)
             # DemoArm pauses and presses the pedal every 6 s
-            wait_for(lambda: viewer.points, 20, what="a point")
-            p = PointMessage.model_validate(viewer.points[0])
+            wait_for(lambda: viewer.points.get(ARM), 20, what="a point")
+            p = PointMessage.model_validate(viewer.points[ARM][0])
             # the paper arm's 4096-count wrist encoders (0.088°) dominate the spread
             assert p.n >= 100 and max(p.std_mm) < 0.3
             # watch may have connected after the first point (Zenoh retries every 1-4 s)
@@ -319,9 +328,9 @@ def test_watch_points_only():
             assert watch.stop() == 0, watch.stderr
             line = next(ln for ln in watch.stdout.splitlines() if "POINT #" in ln)
             seq = int(line.split("#")[1].split()[0])
-            wait_for(lambda: len(viewer.points) >= seq, what="the same point at the viewer")
-            p = PointMessage.model_validate(viewer.points[seq - 1])
-            assert line.startswith(f"arm0 POINT #{seq} right") and f"n={p.n}" in line
+            wait_for(lambda: len(viewer.points[ARM]) >= seq, what="the point at the viewer")
+            p = PointMessage.model_validate(viewer.points[ARM][seq - 1])
+            assert line.startswith(f"{ARM} POINT #{seq} right") and f"n={p.n}" in line
             assert f"{p.tip_mm[0]:9.3f}" in line
             viewer.close()
     finally:

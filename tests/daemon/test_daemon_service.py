@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import threading
 import time
 from collections.abc import Iterable, Iterator
@@ -28,6 +29,9 @@ from idcmm.daemon.publish import Channels
 from idcmm.daemon.service import Service, load_calibration
 from idcmm.driver.arm import ArmInfo, ArmStats, ButtonEvent, JointReading
 from idcmm.driver.errors import ArmConnectionError, ArmResetError
+
+#: A name of its own: another test run on this shared machine may publish arm0.
+ARM = f"svc{os.getpid()}"
 
 INFO = ArmInfo(
     product_id="MSCR",
@@ -127,11 +131,11 @@ class Running:
         self.statuses: list[dict] = []
         v = bus.viewer
         self._subs = [
-            v.declare_subscriber("idcmm/arm0/tip", lambda s: self.tips.append(_json(s))),
-            v.declare_subscriber("idcmm/arm0/point", lambda s: self.points.append(_json(s))),
-            v.declare_subscriber("idcmm/arm0/status", lambda s: self.statuses.append(_json(s))),
+            v.declare_subscriber(f"idcmm/{ARM}/tip", lambda s: self.tips.append(_json(s))),
+            v.declare_subscriber(f"idcmm/{ARM}/point", lambda s: self.points.append(_json(s))),
+            v.declare_subscriber(f"idcmm/{ARM}/status", lambda s: self.statuses.append(_json(s))),
         ]
-        self.channels = Channels(bus.daemon, "arm0")
+        self.channels = Channels(bus.daemon, ARM)
         wait_for(lambda: self.channels.tip.matching_status, what="the viewer's subscriber")
         wait_for(lambda: self.channels.status.matching_status, what="the status subscriber")
         self.service = Service(
@@ -160,7 +164,7 @@ class Running:
             raise self.error
 
     def get(self, leaf: str) -> bytes:
-        replies = list(self.bus.viewer.get(f"idcmm/arm0/{leaf}", timeout=5.0))
+        replies = list(self.bus.viewer.get(f"idcmm/{ARM}/{leaf}", timeout=5.0))
         assert len(replies) == 1 and replies[0].ok is not None, replies
         assert replies[0].ok.encoding == zenoh.Encoding.APPLICATION_JSON
         return replies[0].ok.payload.to_bytes()
@@ -183,7 +187,11 @@ def bus():
 
 
 def _settings(**kw) -> Settings:
-    base = {"reconnect": {"backoff_min_s": 0.05, "backoff_max_s": 0.2}, "status_interval_s": 0.2}
+    base = {
+        "arm": ARM,
+        "reconnect": {"backoff_min_s": 0.05, "backoff_max_s": 0.2},
+        "status_interval_s": 0.2,
+    }
     base.update(kw)
     return Settings.model_validate(base)
 
@@ -277,19 +285,19 @@ def test_status_and_calibration_queryables_and_liveliness(bus: Bus, calib_file: 
             lambda: (m := StatusMessage.model_validate_json(run.get("status"))).packets == 50 and m,
             what="the status to count 50 packets",
         )
-        assert status.state == "connected" and status.arm == "arm0"
+        assert status.state == "connected" and status.arm == ARM
         assert status.device is not None and status.device.serial == "12345"
         assert status.calibration is not None and status.calibration.digest == cal.digest
         assert status.calibration.source == str(calib_file)
         assert run.get("calibration") == calib_file.read_bytes()
-        replies = list(bus.viewer.liveliness().get("idcmm/arm0/alive", timeout=2.0))
-        assert [str(r.ok.key_expr) for r in replies] == ["idcmm/arm0/alive"]
+        replies = list(bus.viewer.liveliness().get(f"idcmm/{ARM}/alive", timeout=2.0))
+        assert [str(r.ok.key_expr) for r in replies] == [f"idcmm/{ARM}/alive"]
     finally:
         run.stop()
     wait_for(lambda: len(alive) == 2, what="the token to disappear")
     assert alive == [
-        ("idcmm/arm0/alive", "SampleKind.PUT"),
-        ("idcmm/arm0/alive", "SampleKind.DELETE"),
+        (f"idcmm/{ARM}/alive", "SampleKind.PUT"),
+        (f"idcmm/{ARM}/alive", "SampleKind.DELETE"),
     ]
     token_sub.undeclare()
 
