@@ -114,22 +114,22 @@ def watch_command(args: argparse.Namespace) -> int:
         while not stop.wait(REFRESH_S):
             now = time.monotonic()
             while not board.points.empty():
-                arm, p = board.points.get()
+                name, p = board.points.get()
                 print(
-                    f"{arm} POINT #{p['seq']} {p['pedal']:5s} {_fmt3(p['tip_mm'])} mm "
+                    f"{name} POINT #{p['seq']} {p['pedal']:5s} {_fmt3(p['tip_mm'])} mm "
                     f"± {_fmt3(p['std_mm'])} n={p['n']}",
                     flush=True,
                 )
             if not args.points:
-                for arm in sorted(set(board.tips) | set(board.status)):
-                    n = board.counts.get(arm, 0)
-                    rate = (n - last_counts.get(arm, 0)) / (now - last_t)
-                    last_counts[arm] = n
-                    st = board.status.get(arm, {})
-                    tip = board.tips.get(arm, {})
+                for name in sorted(set(board.tips) | set(board.status)):
+                    n = board.counts.get(name, 0)
+                    rate = (n - last_counts.get(name, 0)) / (now - last_t)
+                    last_counts[name] = n
+                    st = board.status.get(name, {})
+                    tip = board.tips.get(name, {})
                     cal = (st.get("calibration") or {}).get("digest", tip.get("calibration", "?"))
                     print(
-                        f"{arm} {st.get('state', '?'):12s} tip {_fmt3(tip.get('tip_mm'))} mm "
+                        f"{name} {st.get('state', '?'):12s} tip {_fmt3(tip.get('tip_mm'))} mm "
                         f"{rate:6.1f} Hz  points {st.get('points', 0)}  cal {cal}",
                         flush=True,
                     )
