@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+import zenoh
 from daemon_helpers import endpoint, free_port, idcmmd, session, wait_for
 
 
@@ -18,7 +19,10 @@ def test_router_forwards_between_clients_and_stops_on_sigterm():
             session(connect=[endpoint(port)], mode="client") as b,
         ):
             sub = b.declare_subscriber("idcmm/test/**", lambda s: got.append(s.payload.to_bytes()))
-            pub = a.declare_publisher("idcmm/test/x")
+            # BLOCK: the default DROP may lose samples on a loaded machine.
+            pub = a.declare_publisher(
+                "idcmm/test/x", congestion_control=zenoh.CongestionControl.BLOCK
+            )
             wait_for(lambda: pub.matching_status, what="the subscriber to be seen via the router")
             for i in range(10):
                 pub.put(b"%d" % i)
