@@ -1,0 +1,253 @@
+"""Nothing exposed: a daemon with mutual TLS and a read-only ACL, and what any peer can reach.
+
+Certificates are made here with the ``openssl`` command line: a lab CA, the
+daemon's certificate (``localhost``/127.0.0.1), a listed reader ``viewer``, an
+unlisted ``intruder`` signed by the same CA, and a ``viewer`` signed by a rogue
+CA. The daemon (``idcmmd run --emulate``, a child process) listens on
+``tls/127.0.0.1`` only. Every negative case is run beside a positive control
+on the same daemon, so "nothing arrived" cannot be a slow start.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from idcmm.daemon.security import client_config, daemon_config, read_only_acl, write_config
+
+ARM = f"sec{os.getpid()}"
+OPENSSL = shutil.which("openssl")
+EXT = "subjectAltName=DNS:localhost,IP:127.0.0.1\nextendedKeyUsage=serverAuth,clientAuth\n"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _openssl(*args: str) -> None:
+    assert OPENSSL, "the openssl command line is needed to make the test certificates"
+    subprocess.run([OPENSSL, *args], check=True, capture_output=True)
+
+
+def _ca(folder: Path, name: str) -> None:
+    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+             "-keyout", str(folder / f"{name}.key"), "-out", str(folder / f"{name}.pem"),
+             "-subj", f"/CN={name}-root", "-days", "2",
+             "-addext", "basicConstraints=critical,CA:TRUE",
+             "-addext", "keyUsage=critical,keyCertSign")  # fmt: skip
+
+
+def _leaf(folder: Path, name: str, cn: str, ca: str) -> None:
+    ext = folder / f"{name}.ext"
+    ext.write_text(EXT)
+    _openssl("req", "-new", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+             "-keyout", str(folder / f"{name}.key"), "-out", str(folder / f"{name}.csr"),
+             "-subj", f"/CN={cn}")  # fmt: skip
+    _openssl("x509", "-req", "-in", str(folder / f"{name}.csr"), "-CA", str(folder / f"{ca}.pem"),
+             "-CAkey", str(folder / f"{ca}.key"), "-CAcreateserial", "-days", "2",
+             "-extfile", str(ext), "-out", str(folder / f"{name}.pem"))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("pki")
+    _ca(folder, "lab")
+    _ca(folder, "rogue")
+    _leaf(folder, "daemon", "idcmmd", "lab")
+    _leaf(folder, "viewer", "viewer", "lab")
+    _leaf(folder, "intruder", "intruder", "lab")
+    _leaf(folder, "forged", "viewer", "rogue")
+    return folder
+
+
+class Daemon:
+    def __init__(self, args: list[str]) -> None:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        env.pop("NOTIFY_SOCKET", None)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "idcmm.daemon", "run", "--emulate", "--arm", ARM, *args],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+
+    def stop(self) -> str:
+        self.proc.terminate()
+        try:
+            _, err = self.proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            _, err = self.proc.communicate()
+        return err
+
+
+@pytest.fixture(scope="module")
+def tls_daemon(pki: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[int]:
+    port = _free_port()
+    doc = daemon_config(
+        [f"tls/127.0.0.1:{port}"],
+        ca=pki / "lab.pem",
+        cert=pki / "daemon.pem",
+        key=pki / "daemon.key",
+        readers=["viewer"],
+        arm=ARM,
+    )
+    path = write_config(tmp_path_factory.mktemp("conf") / "daemon.json5", doc)
+    daemon = Daemon(["--zenoh-config", str(path)])
+    try:
+        yield port
+    finally:
+        err = daemon.stop()
+        assert daemon.proc.returncode == 0, err
+        assert "Traceback" not in err, err
+
+
+def _plain_config(connect: list[str], **tls: str) -> zenoh.Config:
+    doc: dict = {
+        "mode": "client",
+        "connect": {"endpoints": connect},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+    if tls:
+        doc["transport"] = {"link": {"tls": tls}}
+    return zenoh.Config.from_json5(json.dumps(doc))
+
+
+def _reads(conf: zenoh.Config, wait_s: float, *, retry: bool = False) -> tuple[int, list[str]]:
+    """(tips received in ``wait_s``, keys that answered a query of idcmm/ARM/**); (0, []) if
+    the session cannot even open (a client that reaches no peer). ``retry``: keep trying
+    to open for ``wait_s`` (the daemon may still be starting)."""
+    tips: list[int] = []
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            s = zenoh.open(conf)
+            break
+        except zenoh.ZError:
+            if not retry or time.monotonic() > deadline:
+                return 0, []
+            time.sleep(0.2)
+    try:
+        sub = s.declare_subscriber(f"idcmm/{ARM}/tip", lambda _: tips.append(1))
+        deadline = max(deadline, time.monotonic() + 3.0)
+        while time.monotonic() < deadline and not tips:
+            time.sleep(0.05)
+        keys = [str(r.ok.key_expr) for r in s.get(f"idcmm/{ARM}/**", timeout=2.0) if r.ok]
+        sub.undeclare()
+        return len(tips), sorted(keys)
+    finally:
+        s.close()
+
+
+def _viewer(pki: Path, port: int, name: str, *, host: str = "localhost") -> zenoh.Config:
+    doc = client_config(
+        [f"tls/{host}:{port}"],
+        ca=pki / "lab.pem",
+        cert=pki / f"{name}.pem",
+        key=pki / f"{name}.key",
+    )
+    return zenoh.Config.from_json5(json.dumps(doc))
+
+
+def test_listed_reader_receives_tips_and_answers(pki: Path, tls_daemon: int):
+    n, keys = _reads(_viewer(pki, tls_daemon, "viewer"), 30.0, retry=True)
+    assert n > 0
+    assert keys == [f"idcmm/{ARM}/calibration", f"idcmm/{ARM}/status"]
+
+
+@pytest.mark.parametrize("who", ["intruder", "forged", "no-certificate", "plain-tcp"])
+def test_without_a_listed_valid_certificate_nothing_is_readable(pki, tls_daemon, who):
+    if who in ("intruder", "forged"):
+        conf = _viewer(pki, tls_daemon, who)  # intruder: valid but unlisted; forged: rogue CA
+    elif who == "no-certificate":
+        conf = _plain_config(
+            [f"tls/localhost:{tls_daemon}"], root_ca_certificate=str(pki / "lab.pem")
+        )
+    else:
+        conf = _plain_config([f"tcp/127.0.0.1:{tls_daemon}"])
+    control = _viewer(pki, tls_daemon, "viewer")
+    assert _reads(control, 30.0, retry=True)[0] > 0  # the daemon is up and publishing
+    assert _reads(conf, 3.0) == (0, [])
+    assert _reads(control, 10.0, retry=True)[0] > 0  # and still is
+
+
+def test_nothing_on_the_network_changes_the_daemon(tmp_path: Path):
+    """Plain loopback daemon: every put, delete and query a peer can send leaves it as it was.
+
+    The daemon declares no subscriber, so a put on reload/home/recalibrate (or on
+    the calibration key itself) reaches nothing; its only queryables are status
+    and calibration, and querying them changes neither.
+    """
+    port = _free_port()
+    daemon = Daemon(["--listen", f"tcp/127.0.0.1:{port}", "--no-scouting"])
+    try:
+        conf = _plain_config([f"tcp/127.0.0.1:{port}"])
+        conf.insert_json5("mode", '"peer"')  # a peer keeps retrying while the daemon starts
+        retry = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+        conf.insert_json5("connect/retry", json.dumps(retry))
+        with zenoh.open(conf) as s:
+            deadline = time.monotonic() + 20.0
+            before = None
+            while before is None and time.monotonic() < deadline:
+                replies = [r.ok for r in s.get(f"idcmm/{ARM}/status", timeout=1.0) if r.ok]
+                st = json.loads(replies[0].payload.to_bytes()) if replies else None
+                before = st if st and st["state"] == "connected" else None
+                time.sleep(0.1)
+            assert before is not None, "the daemon never connected"
+            cal_before = [r.ok.payload.to_bytes() for r in s.get(f"idcmm/{ARM}/calibration")]
+            answering = sorted(str(r.ok.key_expr) for r in s.get("**", timeout=2.0) if r.ok)
+            assert answering == [f"idcmm/{ARM}/calibration", f"idcmm/{ARM}/status"]
+            bogus = json.dumps({"a1": 1.0, "D": 0.0}).encode()
+            for leaf in ("reload", "home", "recalibrate", "calibration", "status", "stop", "**"):
+                s.put(f"idcmm/{ARM}/{leaf}", bogus)
+                s.delete(f"idcmm/{ARM}/{leaf}")
+                list(s.get(f"idcmm/{ARM}/{leaf}", payload=bogus, timeout=0.5))
+            time.sleep(1.5)
+            after = json.loads(
+                next(
+                    r.ok for r in s.get(f"idcmm/{ARM}/status", timeout=2.0) if r.ok
+                ).payload.to_bytes()
+            )
+            cal_after = [r.ok.payload.to_bytes() for r in s.get(f"idcmm/{ARM}/calibration")]
+        assert cal_after == cal_before
+        assert after["state"] == "connected"
+        assert after["calibration"] == before["calibration"]
+        assert after["reconnects"] == before["reconnects"] == 0
+        assert after["homed"] is False
+        assert after["packets"] > before["packets"]  # still measuring
+    finally:
+        err = daemon.stop()
+    assert daemon.proc.returncode == 0, err
+
+
+def test_builders_refuse_what_would_open_the_daemon(pki: Path):
+    with pytest.raises(ValueError, match="listen"):
+        daemon_config(
+            ["tcp/0.0.0.0:7447"],
+            ca=pki / "lab.pem",
+            cert=pki / "daemon.pem",
+            key=pki / "daemon.key",
+            readers=["viewer"],
+        )
+    with pytest.raises(ValueError, match="readers"):
+        read_only_acl([])
+    with pytest.raises(ValueError, match="key: no such file"):
+        client_config(
+            ["tls/localhost:1"], ca=pki / "lab.pem", cert=pki / "viewer.pem", key=pki / "nope"
+        )
+    acl = read_only_acl(["viewer"], "arm0")
+    assert acl["default_permission"] == "deny"
+    assert acl["rules"][0]["key_exprs"] == ["idcmm/arm0/**"]
