@@ -61,6 +61,8 @@ TIP_TOLERANCE_MM = 2e-4  # the tip is published with 4 decimals
 #: A jump no hand gives an arm in one packet (1.4 ms): ≥ 8 counts is ≥ 0.18° (≥ 0.7° on joints 4-5).
 SPIKE_COUNTS = 8
 SUPPORTED_BUTTONS = 0x03
+#: Neighbours farther apart than this (a gap in the stream) leave the middle tip undecided.
+SPIKE_GAP_S = 0.02
 KINDS = ("unplug", "power_cycle", "garbage", "drop", "corrupt", "stall")
 
 
@@ -139,6 +141,10 @@ class Checker:
         self.first_tip_t: float | None = None
         self._recent: collections.deque[list[Any]] = collections.deque(maxlen=4096)
         self._cursor = 0
+        self._window: collections.deque[tuple[float, tuple[int, ...], Any]] = collections.deque(
+            maxlen=3
+        )
+        self.filter: collections.Counter[str] = collections.Counter()
 
     # ----------------------------------------------------------------- threads
     def on_packet(self, record: Any) -> None:
@@ -205,6 +211,40 @@ class Checker:
         if self.first_tip_t is None:
             self.first_tip_t = t_arrival
         counts = self._counts(msg["joint_deg"])
+        wrong_before = len(self.wrong)
+        self._match(t_arrival, msg, counts)
+        self._spike_filter(
+            t_arrival, counts, self.wrong[-1] if len(self.wrong) > wrong_before else None
+        )
+
+    def _spike_filter(
+        self, t: float, counts: tuple[int, ...], wrong: dict[str, Any] | None
+    ) -> None:
+        """What a filter with one packet of look-ahead would do with the published stream.
+
+        The middle of three consecutive tips (no more than ``SPIKE_GAP_S`` apart) is
+        refused when some joint stands ``SPIKE_COUNTS`` or more from both neighbours
+        while the neighbours agree within that: a single corrupted packet, since no
+        hand moves an arm that far and back in two packet times.
+        """
+        w = self._window
+        w.append((t, counts, wrong))
+        if len(w) < 3:
+            return
+        (ta, a, _), (_, m, m_wrong), (tb, b, _) = w
+        if tb - ta > SPIKE_GAP_S:
+            if m_wrong is not None:
+                self.filter["undecided"] += 1
+                m_wrong["spike"] = None
+            return
+        spike = min(_jump(a, m), _jump(m, b)) >= SPIKE_COUNTS and _jump(a, b) < SPIKE_COUNTS
+        if m_wrong is not None:
+            m_wrong["spike"] = spike
+            self.filter["refused_wrong" if spike else "passed_wrong"] += 1
+        elif spike:
+            self.filter["refused_good"] += 1
+
+    def _match(self, t_arrival: float, msg: dict[str, Any], counts: tuple[int, ...]) -> None:
         key = (counts, msg["buttons"], msg["t_device"])
         # the same counts, buttons and timer tick can repeat (an arm at rest, 900 Hz timer):
         # take the oldest such packet not yet published
@@ -286,6 +326,11 @@ def _detectable(info: dict[str, Any]) -> str | None:
     return None
 
 
+def _jump(a: tuple[int, ...], b: tuple[int, ...]) -> int:
+    """The largest change of one joint between two count vectors (14-bit wrap-around)."""
+    return max(min((x - y) % 16384, (y - x) % 16384) for x, y in zip(a, b, strict=True))
+
+
 def _end(e: Episode) -> float:
     """Until when an episode disturbs the line: its first tip, at least ``MARGIN_S`` after."""
     end = e.first_tip if e.first_tip is not None else float("inf")
@@ -338,6 +383,7 @@ def run_soak(
     *,
     seed: int = 1,
     gap_s: tuple[float, float] = (2.0, 6.0),
+    kinds: tuple[str, ...] = KINDS,
     workdir: Path | None = None,
     log=None,
 ) -> dict[str, Any]:
@@ -401,12 +447,11 @@ def run_soak(
                 break
             rss["max"] = max(rss["max"], _rss_mb(child.pid))
             if now >= next_fault:
-                kind = rng.choice(KINDS)
+                kind = rng.choice(kinds)
                 faults[kind] += 1
                 episode = _inject(emu, kind, rng, checker, stop)
-                while episode.first_tip is None and time.monotonic() < min(
-                    episode.back + GIVE_UP_S, stop
-                ):
+                # past the end too: the last fault's recovery counts like the others
+                while episode.first_tip is None and time.monotonic() < episode.back + GIVE_UP_S:
                     checker.process(time.monotonic())
                     time.sleep(0.01)
                 if log is not None:
@@ -474,6 +519,11 @@ def run_soak(
             default=0.0,
         ),
         "wrong_max_mm": max((w.get("error_mm", 0.0) for w in checker.wrong), default=0.0),
+        "spike_filter": {
+            k: checker.filter[k]
+            for k in ("refused_wrong", "passed_wrong", "undecided", "refused_good")
+        },
+        "spike_filter_passed_max_mm": _passed_max(checker),
         "wrong_examples": checker.wrong[:20],
         "truth_max_mm": round(checker.truth_max_mm, 4),
         "counted_sent": checker.counted_sent,
@@ -496,6 +546,13 @@ def run_soak(
     return figures
 
 
+def _passed_max(checker: Checker) -> float:
+    """The largest error among wrong tips that the spike filter would not have refused."""
+    return max(
+        (w.get("error_mm", 0.0) for w in checker.wrong if w.get("spike") is False), default=0.0
+    )
+
+
 def table(f: dict[str, Any]) -> str:
     rows = [
         ("duration", f"{f['seconds']} s, seed {f['seed']}", ""),
@@ -514,6 +571,11 @@ def table(f: dict[str, Any]) -> str:
             f"{f['wrong']} ({f['wrong_outside_corruption']} outside corrupted-byte episodes), "
             f"max error {f['wrong_max_mm']} mm",
             "0",
+        ),
+        (
+            "  spike filter (1-packet look-ahead)",
+            f"{f['spike_filter']}; passed ones err by ≤ {f['spike_filter_passed_max_mm']} mm",
+            "",
         ),
         (
             "  a plausibility check would catch",

@@ -1,0 +1,127 @@
+"""A short soak (``bench/soak.py`` for ~30 s with faults every 1-3 s) and the soak's own checker.
+
+The full ten minutes is a benchmark (``python bench/soak.py``); here the same
+code runs briefly, so a regression in recovery or in what gets published shows
+up in the suite. The checker is tested first on a hand-made journal, so a
+soak that reports nothing wrong is known to be able to report something.
+
+Known limit, measured by the bench and not asserted here: the HCI packet has
+no checksum, so a corrupted payload byte whose bit 7 stays clear decodes as a
+valid, wrong reading and is published. Only faults other than byte corruption
+are required to publish nothing wrong.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from idcmm.calibration.model import load_preset
+from idcmm.daemon.messages import TipEncoder
+from idcmm.driver import protocol as P
+from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV, PacketRecord
+
+ROOT = Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("idcmm_bench_soak", ROOT / "bench" / "soak.py")
+assert _spec is not None and _spec.loader is not None
+soak = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = soak
+_spec.loader.exec_module(soak)
+
+MODEL = load_preset("paper-true")
+CPR = DEFAULT_COUNTS_PER_REV
+
+
+class _Sample:
+    """What Zenoh hands a subscriber callback: only ``payload.to_bytes()`` is used."""
+
+    def __init__(self, data: bytes) -> None:
+        self.payload = self
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+def _record(t: float, counts: tuple[int, ...], timer: int) -> PacketRecord:
+    data = P.build_packet(0x23, 0, [*counts, 8416], timer=timer)
+    joint = tuple(c * 360.0 / n + 0.001 for c, n in zip(counts, CPR, strict=True))
+    return PacketRecord(t, (*counts, 8416), joint, 0, data)
+
+
+def _tip(counts: tuple[int, ...], timer: int, *, seq: int = 1) -> bytes:
+    joint = tuple(c * 360.0 / n for c, n in zip(counts, CPR, strict=True))
+    tip, axis = MODEL.tip_and_axis_one(joint)
+    return TipEncoder(MODEL.digest()).encode(seq, 0, timer, tip, axis, joint, 0)
+
+
+def test_checker_tells_sent_from_corrupted_and_counts_deliveries():
+    checker = soak.Checker(MODEL, CPR)
+    base = (1071, 2333, 7612, 510, 1868)
+    for i in range(6):  # six packets 1.4 ms apart, moving one count a packet on joint 1
+        counts = (base[0] + i, *base[1:])
+        checker.on_packet(_record(100.0 + 0.0014 * i, counts, 600 + i))
+    checker.inbox.append((100.001, _tip(base, 600)))  # sent: matches
+    checker.inbox.append((100.003, _tip((base[0] + 1, *base[1:]), 601)))  # sent: matches
+    wrong = (base[0] + 2 + 64, *base[1:])  # bit 6 of the low byte flipped in transit
+    checker.inbox.append((100.004, _tip(wrong, 602)))
+    checker.inbox.append((100.005, _tip((base[0] + 3, *base[1:]), 603)))
+    checker.inbox.append((100.006, _tip((base[0] + 3, *base[1:]), 603)))  # published twice
+    moved = json.loads(_tip((base[0] + 4, *base[1:]), 604))
+    moved["tip_mm"][0] += 0.01  # right counts, wrong kinematics
+    checker.inbox.append((100.007, json.dumps(moved).encode()))
+    checker.process(100.01)
+    assert (checker.published, checker.matched, checker.duplicates) == (6, 4, 1)
+    assert len(checker.wrong) == 2
+    flip, kin = checker.wrong
+    assert flip["count_diff"] == [64, 0, 0, 0, 0] and flip["detectable_by"] == "spike"
+    assert "differs from the model by 0.0100 mm" in kin["why"]
+    assert checker.filter["refused_wrong"] == 1 and checker.filter["refused_good"] == 0
+    # the quantisation (0.001° on every joint) is seen and stays small
+    assert 0.0 < checker.truth_max_mm < 0.05
+    # settle: the first packet precedes the first tip (start-up, not counted); of the five
+    # after it, 601, 603 and 604 arrived (604 with a wrong tip, counted above), 602 arrived
+    # corrupted and 605 never
+    checker.process(200.0)
+    assert (checker.counted_sent, checker.counted_delivered) == (5, 3)
+
+
+def test_checker_excludes_disturbed_packets_from_the_delivered_fraction():
+    checker = soak.Checker(MODEL, CPR)
+    base = (1071, 2333, 7612, 510, 1868)
+    checker.on_packet(_record(10.0, base, 1))
+    checker.inbox.append((10.001, _tip(base, 1)))  # the first tip: counting starts after it
+    checker.on_packet(_record(10.5, base, 3))
+    checker.inbox.append((10.501, _tip(base, 3)))  # undisturbed and published: counted
+    checker.process(10.6)
+    checker.episodes.append(soak.Episode("unplug", 11.0, back=12.0))
+    checker.on_packet(_record(11.5, base, 5))  # while unplugged: never published, not counted
+    checker.on_packet(_record(12.5, base, 9))
+    checker.inbox.append((12.501, _tip(base, 9)))  # the recovery: not counted
+    checker.on_packet(_record(13.0, base, 13))  # after the recovery, lost: counted
+    checker.process(12.6)
+    assert checker.episodes[0].recovery_s == pytest.approx(0.501)
+    checker.process(100.0)
+    assert (checker.counted_sent, checker.counted_delivered) == (2, 1)
+
+
+@pytest.mark.slow
+def test_short_soak_with_every_fault(tmp_path: Path):
+    lines: list[str] = []
+    f = soak.run_soak(30.0, seed=7, gap_s=(1.0, 3.0), workdir=tmp_path, log=lines.append)
+    report = json.dumps({k: v for k, v in f.items() if k != "wrong_examples"}, indent=1)
+    report += "\n" + "\n".join(lines)
+    assert f["crashes"] == 0 and not f["emulator_failed"], report
+    assert f["fault_count"] >= 8, report
+    assert f["unrecovered"] == 0, report
+    # the bench holds each recovery to 2 s; a shared, loaded test machine gets 50 % more
+    assert f["recovery_max_s"] < 1.5 * soak.RECOVERY_TARGET_S, report
+    assert f["wrong_outside_corruption"] == 0, report
+    assert f["spike_filter"]["refused_good"] == 0, report  # real motion is never a spike
+    assert f["published"] > 10_000, report
+    assert f["delivered_fraction"] >= soak.DELIVERED_TARGET, report
+    assert f["rss_growth_mb"] < soak.RSS_GROWTH_TARGET_MB, report
