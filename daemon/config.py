@@ -199,7 +199,7 @@ def zenoh_config_from(settings: ZenohSettings) -> Any:
             conf = zenoh.Config.from_json5(text)
         except zenoh.ZError as exc:
             raise ConfigError(f"{settings.config}: not a valid Zenoh configuration: {exc}") from exc
-        wanted = explicit
+        wanted = explicit | _unset_scouting(conf)
     else:
         conf = zenoh.Config()
         wanted = set(ZenohSettings.model_fields)
@@ -224,6 +224,13 @@ def zenoh_config_from(settings: ZenohSettings) -> Any:
         except zenoh.ZError as exc:
             raise ConfigError(f"zenoh.{name}: {exc} (got {value!r})") from exc
     return conf
+
+
+def _unset_scouting(conf: Any) -> set[str]:
+    """Scouting keys a Zenoh file leaves out: they get the daemon's defaults (off), not
+    Zenoh's own (multicast on), so a file that only adds TLS does not start announcing."""
+    keys = {"multicast_scouting": "scouting/multicast/enabled", "gossip": "scouting/gossip/enabled"}
+    return {name for name, key in keys.items() if conf.get_json(key) == "null"}
 
 
 def open_session(settings: ZenohSettings) -> Any:

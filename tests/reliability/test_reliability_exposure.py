@@ -251,3 +251,21 @@ def test_builders_refuse_what_would_open_the_daemon(pki: Path):
     acl = read_only_acl(["viewer"], "arm0")
     assert acl["default_permission"] == "deny"
     assert acl["rules"][0]["key_exprs"] == ["idcmm/arm0/**"]
+
+
+def test_a_zenoh_file_without_scouting_keys_does_not_start_announcing(tmp_path: Path):
+    """Zenoh's own default is multicast scouting on; a file that only adds TLS keeps it off."""
+    from idcmm.daemon.config import ZenohSettings, zenoh_config_from
+
+    bare = tmp_path / "bare.json5"
+    bare.write_text('{listen: {endpoints: ["tcp/127.0.0.1:0"]}}')
+    assert zenoh.Config.from_json5(bare.read_text()).get_json("scouting/multicast/enabled") == (
+        "null"  # unset: Zenoh would scout
+    )
+    conf = zenoh_config_from(ZenohSettings(config=bare))
+    assert conf.get_json("scouting/multicast/enabled") == "false"
+    assert conf.get_json("scouting/gossip/enabled") == "false"
+    asked = tmp_path / "asked.json5"
+    asked.write_text("{scouting: {multicast: {enabled: true}}}")
+    conf = zenoh_config_from(ZenohSettings(config=asked))
+    assert conf.get_json("scouting/multicast/enabled") == "true"  # written out: the user's choice
