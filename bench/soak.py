@@ -133,6 +133,7 @@ class Checker:
         self.published = 0
         self.matched = 0
         self.duplicates = 0
+        self.duplicates_during: collections.Counter[str] = collections.Counter()
         self.wrong: list[dict[str, Any]] = []
         self.truth_max_mm = 0.0
         self.counted_sent = 0
@@ -255,6 +256,7 @@ class Checker:
         entry = next((e for e in same if not e[1]), None)
         if entry is None:
             self.duplicates += 1
+            self.duplicates_during[str(self._during(t_arrival))] += 1
             return
         entry[1] = True
         self.matched += 1
@@ -270,6 +272,12 @@ class Checker:
             return
         truth, _ = self.model.tip_and_axis_one(rec[4])
         self.truth_max_mm = max(self.truth_max_mm, _dist(truth, msg["tip_mm"]))
+
+    def _during(self, t: float) -> str | None:
+        """The kind of fault disturbing the line at ``t``, if any."""
+        return next(
+            (e.kind for e in reversed(self.episodes) if e.start - MARGIN_S <= t <= _end(e)), None
+        )
 
     def _wrong(self, t: float, msg: dict[str, Any], counts: tuple[int, ...], why: str) -> None:
         """A publication that matches nothing sent: describe it against the nearest packet."""
@@ -301,9 +309,7 @@ class Checker:
                 error_mm=round(_dist(truth, msg["tip_mm"]), 4),
             )
             info["detectable_by"] = _detectable(info)
-        info["during"] = next(
-            (e.kind for e in reversed(self.episodes) if e.start - MARGIN_S <= t <= _end(e)), None
-        )
+        info["during"] = self._during(t)
         self.wrong.append(info)
 
 
@@ -525,6 +531,10 @@ def run_soak(
         },
         "spike_filter_passed_max_mm": _passed_max(checker),
         "wrong_examples": checker.wrong[:20],
+        "wrong_outside_corruption_examples": [w for w in checker.wrong if w["during"] != "corrupt"][
+            :50
+        ],
+        "duplicates_during": dict(checker.duplicates_during),
         "truth_max_mm": round(checker.truth_max_mm, 4),
         "counted_sent": checker.counted_sent,
         "counted_delivered": checker.counted_delivered,
