@@ -168,6 +168,30 @@ def test_listed_reader_receives_tips_and_answers(pki: Path, tls_daemon: int):
     assert keys == [f"idcmm/{ARM}/calibration", f"idcmm/{ARM}/status"]
 
 
+def test_idcmmd_watch_reads_through_a_viewer_file(pki: Path, tls_daemon: int, tmp_path: Path):
+    """As the README tells a user: ``idcmmd watch --zenoh-config viewer.json5 --connect …``."""
+    for name in ("viewer", "intruder"):
+        doc = client_config(
+            [f"tls/localhost:{tls_daemon}"],
+            ca=pki / "lab.pem",
+            cert=pki / f"{name}.pem",
+            key=pki / f"{name}.key",
+            mode="peer",
+        )
+        path = write_config(tmp_path / f"{name}.json5", doc)
+        r = subprocess.run(
+            [sys.executable, "-m", "idcmm.daemon", "watch", "--arm", ARM, "--seconds", "4",
+             "--zenoh-config", str(path), "--connect", f"tls/localhost:{tls_daemon}"],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        connected = [line for line in r.stdout.splitlines() if f"{ARM} connected" in line]
+        if name == "viewer":
+            assert connected and "(no data)" not in connected[-1], r.stdout
+        else:
+            assert not connected, r.stdout
+
+
 @pytest.mark.parametrize("who", ["intruder", "forged", "no-certificate", "plain-tcp"])
 def test_without_a_listed_valid_certificate_nothing_is_readable(pki, tls_daemon, who):
     if who in ("intruder", "forged"):
