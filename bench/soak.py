@@ -244,6 +244,8 @@ class Checker:
             self.filter["refused_wrong" if spike else "passed_wrong"] += 1
         elif spike:
             self.filter["refused_good"] += 1
+            # next to no fault: real motion taken for a spike (a false alarm proper)
+            self.filter["refused_good_undisturbed"] += self._during(t) is None
 
     def _match(self, t_arrival: float, msg: dict[str, Any], counts: tuple[int, ...]) -> None:
         key = (counts, msg["buttons"], msg["t_device"])
@@ -517,6 +519,7 @@ def run_soak(
         "duplicates": checker.duplicates,
         "wrong": len(checker.wrong),
         "wrong_outside_corruption": sum(w["during"] != "corrupt" for w in checker.wrong),
+        "wrong_by_fault": dict(collections.Counter(str(w["during"]) for w in checker.wrong)),
         "wrong_detectable": dict(
             collections.Counter(str(w.get("detectable_by")) for w in checker.wrong)
         ),
@@ -527,7 +530,13 @@ def run_soak(
         "wrong_max_mm": max((w.get("error_mm", 0.0) for w in checker.wrong), default=0.0),
         "spike_filter": {
             k: checker.filter[k]
-            for k in ("refused_wrong", "passed_wrong", "undecided", "refused_good")
+            for k in (
+                "refused_wrong",
+                "passed_wrong",
+                "undecided",
+                "refused_good",
+                "refused_good_undisturbed",
+            )
         },
         "spike_filter_passed_max_mm": _passed_max(checker),
         "wrong_examples": checker.wrong[:20],
@@ -578,8 +587,7 @@ def table(f: dict[str, Any]) -> str:
         ("tips published", f"{f['published']} ({f['duplicates']} duplicates)", ""),
         (
             "wrong tips published",
-            f"{f['wrong']} ({f['wrong_outside_corruption']} outside corrupted-byte episodes), "
-            f"max error {f['wrong_max_mm']} mm",
+            f"{f['wrong']}, during {f['wrong_by_fault']}, max error {f['wrong_max_mm']} mm",
             "0",
         ),
         (
