@@ -18,7 +18,10 @@ Figures (JSON, then a table):
 * ``wrong``: published tips whose (counts, buttons, timer) match no packet the
   emulator sent in the second before, or whose ``tip_mm`` disagrees with the
   model applied to those counts by more than the 4-decimal formatting
-  (target 0); every one is listed with the size of its error;
+  (target 0); each is described against the packet nearest to it (count
+  differences, error in mm, the fault it fell in, which plausibility check
+  could have refused it), and ``spike_filter`` says what a filter with one
+  packet of look-ahead would have done with the published stream;
 * ``truth_max_mm``: the largest distance between a matched tip and the model
   applied to the *continuous* joints (the encoder's quantisation, not a fault);
 * ``delivered_fraction``: published over sent, for packets sent while the
@@ -128,8 +131,6 @@ class Checker:
         self._pending: collections.deque[list[Any]] = collections.deque()  # [rec, delivered]
         self._index: dict[tuple, list[Any]] = {}
         self.episodes: list[Episode] = []
-        self.plugged = True
-        self.unplugged_since: float | None = None
         self.published = 0
         self.matched = 0
         self.duplicates = 0
@@ -138,7 +139,6 @@ class Checker:
         self.truth_max_mm = 0.0
         self.counted_sent = 0
         self.counted_delivered = 0
-        self.last_tip_t = 0.0
         self.first_tip_t: float | None = None
         self._recent: collections.deque[list[Any]] = collections.deque(maxlen=4096)
         self._cursor = 0
@@ -208,7 +208,6 @@ class Checker:
 
     def _check(self, t_arrival: float, msg: dict[str, Any]) -> None:
         self.published += 1
-        self.last_tip_t = t_arrival
         if self.first_tip_t is None:
             self.first_tip_t = t_arrival
         counts = self._counts(msg["joint_deg"])
