@@ -114,8 +114,11 @@ def load_settings(
     for dotted, value in (overrides or {}).items():
         *parents, leaf = dotted.split(".")
         table = data
-        for p in parents:
+        for i, p in enumerate(parents):
             table = table.setdefault(p, {})
+            if not isinstance(table, dict):  # e.g. `zenoh = "peer"` in the file, and --listen
+                name = ".".join(parents[: i + 1])
+                raise ConfigError(f"{source}: {name}: expected a table, got {type(table).__name__}")
         table[leaf] = value
     where = f"{source}{' + flags' if overrides else ''}" if source else "command line"
     try:

@@ -114,6 +114,28 @@ def test_toml_loader_on_arbitrary_documents(doc: dict) -> None:
     check_file(toml_document(doc).encode())
 
 
+#: The keys ``idcmmd run``'s flags override (cmd_run.settings_from, config.zenoh_overrides).
+FLAG_KEYS = ("port", "emulate", "calibration", "arm", "baudrate", "zenoh.config", "zenoh.mode",
+             "zenoh.listen", "zenoh.connect", "zenoh.multicast_scouting")  # fmt: skip
+
+
+@FUZZ
+@given(
+    st.dictionaries(keys | st.sampled_from(["zenoh", "arm", "port"]), toml_values, max_size=4),
+    st.dictionaries(st.sampled_from(FLAG_KEYS), toml_values, min_size=1, max_size=3),
+)
+@example({"zenoh": "peer"}, {"zenoh.listen": ["tcp/127.0.0.1:0"]})  # found: a TypeError
+def test_toml_documents_with_flag_overrides(doc: dict, overrides: dict) -> None:
+    path = _tmp / "idcmmd.toml"
+    path.write_text(toml_document(doc), encoding="utf-8")
+    try:
+        s, _ = load_settings(path, overrides)
+    except ConfigError as exc:
+        assert str(exc).startswith(str(path)), exc
+    else:
+        assert isinstance(s, Settings)
+
+
 def spots(doc: dict, prefix: str = "") -> list[str]:
     out = []
     for k, v in doc.items():
