@@ -198,6 +198,8 @@ def zenoh_config_from(settings: ZenohSettings) -> Any:
             text = settings.config.read_text(encoding="utf-8")
         except OSError as exc:
             raise ConfigError(f"{settings.config}: cannot read: {exc.strerror or exc}") from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{settings.config}: not UTF-8 text: {exc}") from exc
         try:
             conf = zenoh.Config.from_json5(text)
         except zenoh.ZError as exc:

@@ -136,6 +136,20 @@ def test_toml_documents_with_flag_overrides(doc: dict, overrides: dict) -> None:
         assert isinstance(s, Settings)
 
 
+@FUZZ
+@given(st.binary(max_size=300) | st.text(max_size=200).map(str.encode))
+@example(b"\xff\xfe{")  # found: UnicodeDecodeError
+@example(b'{"mode": "peer", "listen": {"endpoints": ["tcp/127.0.0.1:0"]}}')
+@example(b"{transport: {link: {tls: {root_ca_certificate: 5}}}}")
+def test_zenoh_file_loader_on_arbitrary_bytes(data: bytes) -> None:
+    path = _tmp / "zenoh.json5"
+    path.write_bytes(data)
+    try:
+        zenoh_config_from(ZenohSettings(config=path))
+    except ConfigError as exc:
+        assert str(exc).startswith(str(path)), exc
+
+
 def spots(doc: dict, prefix: str = "") -> list[str]:
     out = []
     for k, v in doc.items():
