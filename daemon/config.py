@@ -50,6 +50,11 @@ class StreamSettings(_Section):
     delay_ms: int = Field(0, ge=0, le=65535)
     min_change_counts: int = Field(0, ge=0, le=65535)
     timer: bool = True
+    #: refuse packets no arm can send (the driver's framing, button, timer and spike
+    #: checks); false publishes every well-formed packet, damaged or not
+    plausibility: bool = True
+    #: the spike check's limit: the fastest a hand turns a joint, degrees per second
+    max_joint_speed_dps: float = Field(720.0, gt=0.0, le=100000.0)
 
 
 class PointSettings(_Section):

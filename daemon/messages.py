@@ -100,6 +100,12 @@ class StatusMessage(_Message):
     packet_rate_hz: float = Field(description="readings per second over the last interval")
     packets: int = Field(description="readings since start")
     decode_errors: int = Field(description="packets the driver discarded, since start")
+    implausible: int = Field(
+        description="well-formed packets refused by the plausibility checks, since start"
+    )
+    implausible_by: dict[str, int] = Field(
+        description="the same by check: framing, buttons, timer, spike"
+    )
     reconnects: int = Field(description="successful reconnections since start")
     points: int
     points_rejected: int = Field(description="presses without enough still samples")

@@ -158,6 +158,7 @@ class Service:
         self._homed = False
         self._packets = 0
         self._decode_errors_closed = 0  # from connections already closed
+        self._implausible_closed: dict[str, int] = {}
         self._arm: ArmLike | None = None
         self._connections = 0
         self._points_sent = 0
@@ -211,6 +212,8 @@ class Service:
             finally:
                 self._arm = None
                 self._decode_errors_closed += _decode_errors(arm)
+                for reason, n in _implausible(arm).items():
+                    self._implausible_closed[reason] = self._implausible_closed.get(reason, 0) + n
                 try:
                     arm.close()
                 except (ArmError, OSError) as exc:
@@ -432,6 +435,9 @@ class Service:
         now = time.monotonic() if now is None else now
         cal = self._cal
         arm = self._arm
+        implausible = dict(self._implausible_closed)
+        for reason, n in (_implausible(arm) if arm else {}).items():
+            implausible[reason] = implausible.get(reason, 0) + n
         return {
             "arm": self.settings.arm,
             "state": self._state,
@@ -442,6 +448,8 @@ class Service:
             "packet_rate_hz": round(self._rate, 2) if self._state == "connected" else 0.0,
             "packets": self._packets,
             "decode_errors": self._decode_errors_closed + (_decode_errors(arm) if arm else 0),
+            "implausible": sum(implausible.values()),
+            "implausible_by": implausible,
             "reconnects": max(0, self._connections - 1),
             "points": self._points_sent,
             "points_rejected": self._points_rejected,
@@ -478,6 +486,12 @@ def _decode_errors(arm: ArmLike) -> int:
     return int(getattr(stats, "decode_errors", 0) or 0)
 
 
+def _implausible(arm: ArmLike) -> dict[str, int]:
+    """The driver's refused packets by check (a copy: Zenoh's thread reads status)."""
+    by = getattr(getattr(arm, "stats", None), "implausible_by", None)
+    return dict(by) if isinstance(by, dict) else {}
+
+
 def arm_connector(settings: Settings, url: str) -> Connector:
     """Open ``url`` with the driver, sign on, optionally home, and start REPORT_MOTION."""
     from idcmm.driver.arm import Arm
@@ -485,7 +499,13 @@ def arm_connector(settings: Settings, url: str) -> Connector:
     s = settings.stream
 
     def connect() -> ArmLike:
-        arm = Arm(url, baudrate=settings.baudrate, timeout=1.0)
+        arm = Arm(
+            url,
+            baudrate=settings.baudrate,
+            timeout=1.0,
+            plausibility=s.plausibility,
+            max_joint_speed_dps=s.max_joint_speed_dps,
+        )
         try:
             arm.open()
             if settings.home_on_connect:

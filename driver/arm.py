@@ -10,6 +10,15 @@ sequence follows the facts sheet (``shared/protocol/HCI.md`` §1–4):
    and, when the comment says "Beta", GET_EXT_PARAMS;
 3. samples (``0x23``: timer and six encoder fields) or REPORT_MOTION streams.
 
+Streamed packets pass plausibility checks before they become readings (HCI
+packets carry no checksum, so a damaged packet can be well formed): the byte
+after a packet must be a header (*framing*), no button the arm lacks may be
+pressed (*buttons*), the device timer may not run ahead of the host's clock
+(*timer*), and no joint may move farther than a hand can turn it since the
+previous packet received (*spike*). Refused packets are counted in
+``stats.implausible`` by reason. A flip in the low bits of a count that stays
+within one packet's plausible motion cannot be told from motion.
+
 Faults come out typed (:mod:`.errors`). When a request goes unanswered the
 driver probes once: a device that answers ``IMMC`` again has been power-cycled
 (:class:`ArmResetError`), one that stays silent has stopped answering
@@ -29,7 +38,7 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
 
@@ -72,6 +81,21 @@ PROBE_TIMEOUT = 0.4
 SAMPLE_COMMAND = 0x23
 STREAM_COMMAND_TIMER = 0x23
 STREAM_COMMAND = 0x03
+#: The fastest a hand turns any joint of the arm: two turns a second, a flick of
+#: the stylus (base and shoulder move far slower). One packet time (1.39 ms) at
+#: that speed is 1.0°: 45.5 counts at 16384 counts/rev, 22.8 at 8192, 11.4 at 4096.
+MAX_JOINT_SPEED_DPS = 720.0
+#: Counts a joint may move beyond that speed (the encoder's rounding).
+SPIKE_MARGIN_COUNTS = 1
+#: How far the device timer may run ahead of the host's clock between two packets:
+#: the host stamps a packet when it reads it, so one read late shortens the next
+#: interval by that lateness. 20 ms = 18 ticks; a flip of timer bit 5 or above shows.
+TIMER_SLACK_S = 0.02
+#: One tick of the 14-bit device timer (900 Hz, facts sheet §2).
+TIMER_TICK_S = 1.0 / 900.0
+#: A packet that ends the bytes read so far, and was completed by a later read,
+#: waits this many byte times for the byte after it (87 µs a byte at 115200 baud).
+FRAMING_WAIT_BYTES = 4
 #: Identity strings, in the order they are asked for.
 IDENTITY_COMMANDS = (
     ("product_name", P.GET_PROD_NAME),
@@ -135,13 +159,18 @@ class ArmStats:
     decode_errors: int = 0
     bytes_in: int = 0
     reconnects: int = 0
+    #: streamed packets refused as implausible, and by reason
+    #: (``framing``, ``buttons``, ``timer``, ``spike``)
+    implausible: int = 0
+    implausible_by: dict[str, int] = field(default_factory=dict)
 
 
 class Arm:
     """A MicroScribe-style arm on a serial line named by URL.
 
     ``timeout`` bounds every reply; sign-on has its own bound
-    (``signon_timeout``, 3 s as in the SDK).
+    (``signon_timeout``, 3 s as in the SDK). ``plausibility`` checks streamed
+    packets (module docstring), with joints limited to ``max_joint_speed_dps``.
     """
 
     _is_shutdown = True  # flips in open(); __del__ looks at it
@@ -153,11 +182,17 @@ class Arm:
         baudrate: int = 115200,
         timeout: float = 1.0,
         signon_timeout: float = SIGNON_TIMEOUT,
+        plausibility: bool = True,
+        max_joint_speed_dps: float = MAX_JOINT_SPEED_DPS,
     ) -> None:
         if baudrate not in P.AUTOBAUD_RATES:
             raise ValueError(f"baudrate must be one of {P.AUTOBAUD_RATES}, got {baudrate}")
         if timeout <= 0 or signon_timeout <= 0:
             raise ValueError("timeout and signon_timeout must be positive")
+        if not max_joint_speed_dps > 0:
+            raise ValueError(f"max_joint_speed_dps must be positive, got {max_joint_speed_dps}")
+        self.plausibility = plausibility
+        self.max_joint_speed_dps = float(max_joint_speed_dps)
         self.url = url
         self.baudrate = baudrate
         self.timeout = timeout
@@ -176,6 +211,10 @@ class Arm:
         self._seq = 0
         self._marker = 0
         self._angle = ((0, 0.0),) * 5
+        self._fed_onto = 0  # bytes already buffered when the last read arrived
+        self._ref: tuple[float, int | None, tuple[int, ...]] | None = None  # (t, timer, counts)
+        self._rates: tuple[float, ...] = ()  # plausible counts per second, per joint
+        self._buttons_ok = 0x7F
 
     # ------------------------------------------------------------------ lifetime
     def __enter__(self) -> Arm:
@@ -229,6 +268,9 @@ class Arm:
         self._angle = tuple(
             (cpr[i] - 1, 360.0 / cpr[i]) if i < len(cpr) and cpr[i] else (0, 0.0) for i in range(5)
         )
+        speed = self.max_joint_speed_dps / 360.0
+        self._rates = tuple(speed * c for c in cpr[:5])
+        self._buttons_ok = info.supported_buttons or 0x7F  # no mask reported: any button
         log.info(
             "%s: %s %s serial %s (%s), counts/rev %s",
             self.url,
@@ -396,6 +438,7 @@ class Arm:
 
     def _feed(self, max_wait: float) -> bool:
         """Read once (up to ``max_wait`` s) into the codec; True if bytes arrived."""
+        self._fed_onto = self._conn.buffered
         data = self._require().read(max_wait)
         if not data:
             return False
@@ -567,6 +610,7 @@ class Arm:
         }
         self._stream_fixed_rate = fixed
         self._last_packet = time.monotonic()
+        self._ref = None
 
     def stop_stream(self) -> None:
         """Cancel streaming the SDK's way (a 0x00 request) and drop packets in flight."""
@@ -620,7 +664,12 @@ class Arm:
                 self._feed(wait)
                 continue
             if type(ev) is StandardPacket and ev.command == header:
-                self._last_packet = self._rx_time
+                self._last_packet = t = self._rx_time
+                if self.plausibility:
+                    reason = self._implausible(ev, t)
+                    if reason is not None:
+                        self._refuse(ev, reason)
+                        continue
                 reading = self._reading(ev)
                 if ev.buttons != self._buttons:
                     events = self._button_events(reading)
@@ -628,6 +677,64 @@ class Arm:
                     pending.append(reading)
                     return events[0]
                 return reading
+
+    # -------------------------------------------------------------- plausibility
+    def _framed(self) -> bool:
+        """Is the byte after the packet just decoded a header (or is there none)?
+
+        A packet whose header lost some payload bytes, followed by a packet whose
+        header was lost, decodes padded with the second one's payload; the byte
+        after it is then payload, not a header. When nothing follows yet and the
+        packet was completed by a later read than the one that brought its
+        start, the driver waits a few byte times for the next byte; if none
+        comes (the end of a burst, a quiet change-triggered stream) the packet
+        is accepted.
+        """
+        conn = self._conn
+        nxt = conn.peek()
+        if nxt is None:
+            if not self._fed_onto:
+                return True  # the whole packet came in one read that began at its header
+            t = self._rx_time
+            self._feed(FRAMING_WAIT_BYTES * 10.0 / self.baudrate)
+            self._rx_time = t
+            nxt = conn.peek()
+            if nxt is None:
+                return True
+        return nxt >= P.PACKET_MARKER
+
+    def _implausible(self, ev: StandardPacket, t: float) -> str | None:
+        """Why a streamed packet cannot be what the arm sent, or None."""
+        if not self._framed():
+            return "framing"  # bytes of two packets: not a reference for the next one
+        ref = self._ref
+        counts = ev.encoders
+        self._ref = (t, ev.timer, counts)  # the previous *received* packet, refused or not
+        if ev.buttons & ~self._buttons_ok:
+            return "buttons"
+        if ref is None:
+            return None
+        t0, timer0, counts0 = ref
+        dt = P.packet_size(ev.command) * 10.0 / self.baudrate  # the wire time: a minimum
+        if ev.timer is not None and timer0 is not None:
+            ticks = (ev.timer - timer0) & 0x3FFF
+            elapsed = ticks * TIMER_TICK_S
+            if elapsed > (t - t0) + TIMER_SLACK_S:
+                return "timer"
+            dt = max(dt, elapsed)
+        else:
+            dt = max(dt, t - t0)
+        for c, c0, rate in zip(counts, counts0, self._rates, strict=False):  # 6 fields, 5 rates
+            d = (c - c0) & 0x3FFF
+            if min(d, 0x4000 - d) > rate * dt + SPIKE_MARGIN_COUNTS:
+                return "spike"
+        return None
+
+    def _refuse(self, ev: StandardPacket, reason: str) -> None:
+        stats = self.stats
+        stats.implausible += 1
+        stats.implausible_by[reason] = stats.implausible_by.get(reason, 0) + 1
+        log.debug("%s: refused a %s-implausible packet %s", self.url, reason, ev)
 
     def _stream_silent(self) -> None:
         if self._stream_fixed_rate:

@@ -296,6 +296,10 @@ class FaultInjector:
         """Write ``n`` random bytes onto the line now."""
         self._emulator._call("garbage", n)
 
+    def write(self, data: bytes) -> None:
+        """Write ``data`` onto the line now, paced like the device's bytes (hand-made damage)."""
+        self._emulator._call("write", bytes(data))
+
     def stall(self, seconds: float) -> None:
         """The device stops answering (input swallowed, no output) for ``seconds``."""
         self.stall_until = time.monotonic() + seconds
@@ -477,6 +481,9 @@ class Emulator:
 
     def _do_garbage(self, n: int) -> None:
         self._send(bytes(self._rng.randrange(256) for _ in range(n)))
+
+    def _do_write(self, data: bytes) -> None:
+        self._send(data)
 
     def _do_unplug(self) -> None:
         if self._line is not None:

@@ -405,6 +405,10 @@ class _Buffer:
     def buffered(self) -> int:
         return len(self._buf) - self._pos
 
+    def peek(self) -> int | None:
+        """The next unparsed byte, or None (the driver's framing check looks past a packet)."""
+        return self._buf[self._pos] if self._pos < len(self._buf) else None
+
 
 class DeviceConnection(_Buffer):
     """The device's end: host bytes in, request events out.
