@@ -17,11 +17,15 @@ Figures (JSON, then a table):
   (target: each < 2 s);
 * ``wrong``: published tips whose (counts, buttons, timer) match no packet the
   emulator sent in the second before, or whose ``tip_mm`` disagrees with the
-  model applied to those counts by more than the 4-decimal formatting
-  (target 0); each is described against the packet nearest to it (count
-  differences, error in mm, the fault it fell in, which plausibility check
-  could have refused it), and ``spike_filter`` says what a filter with one
-  packet of look-ahead would have done with the published stream;
+  model applied to those counts by more than the 4-decimal formatting; each is
+  described against the packet nearest to it (count differences, error in mm,
+  the fault it fell in) and sorted into ``wrong_detectable`` (the daemon's
+  plausibility checks must have refused it: target 0) and
+  ``wrong_undetectable`` (HCI has no checksum: damage within the checks'
+  limits, or next to a packet the daemon refused or lost, whose bytes the soak
+  cannot see); ``spike_filter`` says what a filter with one packet of
+  look-ahead would have done with the published stream;
+* ``implausible``: the packets the daemon refused, by check, from its status;
 * ``truth_max_mm``: the largest distance between a matched tip and the model
   applied to the *continuous* joints (the encoder's quantisation, not a fault);
 * ``delivered_fraction``: published over sent, for packets sent while the
@@ -30,7 +34,8 @@ Figures (JSON, then a table):
 * ``rss_start_mb`` / ``rss_end_mb``: the daemon's resident memory after a
   warm-up and at the end (growth target < 5 MB).
 
-Run from the repository root: ``python bench/soak.py [--seconds 600] [--seed 1]``.
+Run from the repository root: ``python bench/soak.py [--seconds 600] [--seed 1] [--raw]``
+(``--raw``: the daemon runs with ``[stream] plausibility = false``, for a before/after).
 """
 
 from __future__ import annotations
@@ -66,6 +71,10 @@ SPIKE_COUNTS = 8
 SUPPORTED_BUTTONS = 0x03
 #: Neighbours farther apart than this (a gap in the stream) leave the middle tip undecided.
 SPIKE_GAP_S = 0.02
+#: A timer is called detectably ahead only by this much more than the daemon's slack
+#: (the soak sees write and arrival times, not the daemon's read times).
+TIMER_CLEAR_S = 0.01
+WIRE_S = 16 * 10 / 115200  # one 0x23 packet at 115200 baud
 KINDS = ("unplug", "power_cycle", "garbage", "drop", "corrupt", "stall")
 
 
@@ -146,6 +155,8 @@ class Checker:
             maxlen=3
         )
         self.filter: collections.Counter[str] = collections.Counter()
+        self._prev: tuple[Any, Any, float] | None = None  # last tip: (msg, record or None, t)
+        self.status: dict[str, Any] = {}
 
     # ----------------------------------------------------------------- threads
     def on_packet(self, record: Any) -> None:
@@ -155,6 +166,10 @@ class Checker:
         self.journal.append(
             (record.t_written, record.counts[:5], record.buttons, timer, record.joint_deg)
         )
+
+    def on_status(self, sample: Any) -> None:
+        """Zenoh's thread: the daemon's latest status (the implausible counts)."""
+        self.status = json.loads(sample.payload.to_bytes())
 
     def on_sample(self, sample: Any) -> None:
         """Zenoh's thread: keep the bytes, parse later."""
@@ -212,10 +227,12 @@ class Checker:
             self.first_tip_t = t_arrival
         counts = self._counts(msg["joint_deg"])
         wrong_before = len(self.wrong)
-        self._match(t_arrival, msg, counts)
+        rec = self._match(t_arrival, msg, counts)
         self._spike_filter(
             t_arrival, counts, self.wrong[-1] if len(self.wrong) > wrong_before else None
         )
+        if rec is not False:  # not a duplicate
+            self._prev = (msg, rec, t_arrival)
 
     def _spike_filter(
         self, t: float, counts: tuple[int, ...], wrong: dict[str, Any] | None
@@ -246,19 +263,20 @@ class Checker:
             # next to no fault: real motion taken for a spike (a false alarm proper)
             self.filter["refused_good_undisturbed"] += self._during(t) is None
 
-    def _match(self, t_arrival: float, msg: dict[str, Any], counts: tuple[int, ...]) -> None:
+    def _match(self, t_arrival: float, msg: dict[str, Any], counts: tuple[int, ...]) -> Any:
+        """The record a right tip came from; None for a wrong tip, False for a duplicate."""
         key = (counts, msg["buttons"], msg["t_device"])
         # the same counts, buttons and timer tick can repeat (an arm at rest, 900 Hz timer):
         # take the oldest such packet not yet published
         same = [e for e in self._index.get(key, ()) if 0.0 <= t_arrival - e[0][0] <= MATCH_WINDOW_S]
         if not same:
             self._wrong(t_arrival, msg, counts, "no packet with these counts, buttons and timer")
-            return
+            return None
         entry = next((e for e in same if not e[1]), None)
         if entry is None:
             self.duplicates += 1
             self.duplicates_during[str(self._during(t_arrival))] += 1
-            return
+            return False
         entry[1] = True
         self.matched += 1
         rec = entry[0]
@@ -270,9 +288,10 @@ class Checker:
         err = _dist(exact, msg["tip_mm"])
         if err > TIP_TOLERANCE_MM:
             self._wrong(t_arrival, msg, counts, f"tip differs from the model by {err:.4f} mm")
-            return
+            return None
         truth, _ = self.model.tip_and_axis_one(rec[4])
         self.truth_max_mm = max(self.truth_max_mm, _dist(truth, msg["tip_mm"]))
+        return rec
 
     def _during(self, t: float) -> str | None:
         """The kind of fault disturbing the line at ``t``, if any."""
@@ -281,20 +300,29 @@ class Checker:
         )
 
     def _wrong(self, t: float, msg: dict[str, Any], counts: tuple[int, ...], why: str) -> None:
-        """A publication that matches nothing sent: describe it against the nearest packet."""
+        """A publication that matches nothing sent: describe it against the nearest packet.
+
+        Nearest: differing in the fewest fields (counts, buttons, timer), then by
+        the smallest count differences.
+        """
         best = None
-        for entry in reversed(self._recent):
-            rec = entry[0]
+        recent = self._recent
+        for i in range(len(recent) - 1, -1, -1):
+            rec = recent[i][0]
             if rec[0] > t:
                 continue
             if t - rec[0] > MATCH_WINDOW_S:
                 break
-            diff = sum(
+            diffs = [
                 min((a - b) % 16384, (b - a) % 16384) for a, b in zip(rec[1], counts, strict=True)
-            )
-            score = (diff, rec[2] != msg["buttons"], rec[3] != msg["t_device"])
+            ]
+            buttons, timer = rec[2] != msg["buttons"], rec[3] != msg["t_device"]
+            # a damaged packet differs from its own in few fields; neighbours differ in
+            # the timer and in every moving joint as well
+            fields = sum(d != 0 for d in diffs) + buttons + timer
+            score = (fields, sum(diffs), buttons, timer)
             if best is None or score < best[0]:
-                best = (score, rec)
+                best = (score, rec, recent[i - 1][0] if i > 0 else None)
         info: dict[str, Any] = {"t": round(t, 3), "why": why, "joint_deg": msg["joint_deg"]}
         if best is not None:
             rec = best[1]
@@ -309,28 +337,54 @@ class Checker:
                 timer=(msg["t_device"], rec[3]),
                 error_mm=round(_dist(truth, msg["tip_mm"]), 4),
             )
-            info["detectable_by"] = _detectable(info)
+            info["detectable_by"], info["context"] = self._detectable(t, msg, counts, rec, best[2])
+        else:
+            info["detectable_by"], info["context"] = None, "no packet near it"
         info["during"] = self._during(t)
         self.wrong.append(info)
 
+    def _detectable(
+        self, t: float, msg: dict[str, Any], counts: tuple[int, ...], rec: Any, before: Any
+    ) -> tuple[str | None, str]:
+        """Which plausibility check must have refused this tip, and the context it saw.
 
-def _detectable(info: dict[str, Any]) -> str | None:
-    """Which plausibility check could have refused this tip (HCI packets carry no checksum).
+        The daemon compares a packet with the one it received just before. The
+        soak knows that packet only when it was published right: the tip before
+        this one came from the packet sent just before this one's. Then this
+        tip is *detectable* when, against that packet, it shows a button the arm
+        lacks, a timer ahead of the clock by clearly more than the slack (the
+        clock: the longer of the gap between the two packets' writes and the one
+        between the two tips' arrivals, which a late read stretches), or a joint
+        moved beyond the fastest hand in the time the packets' timers say
+        passed (the driver's limit, worked out here from its constants).
+        Otherwise the daemon's reference was a packet it refused or lost
+        (damaged too, perhaps the same way), which no check without a checksum
+        can see past.
+        """
+        from idcmm.driver.arm import (
+            MAX_JOINT_SPEED_DPS,
+            SPIKE_MARGIN_COUNTS,
+            TIMER_SLACK_S,
+            TIMER_TICK_S,
+        )
 
-    ``spike``: a joint jumped by at least ``SPIKE_COUNTS`` from the packet
-    actually sent, farther than a hand moves an arm in one packet time, and
-    back at the next one (a filter with one packet of look-ahead);
-    ``timer``: the device timer did not advance as the line's clock did;
-    ``buttons``: a button the arm does not have. None: nothing in the packet
-    shows it (a flip in the low bits of a count, within one packet's motion).
-    """
-    if max(abs(d) for d in info["count_diff"]) >= SPIKE_COUNTS:
-        return "spike"
-    if info["buttons"][0] & ~SUPPORTED_BUTTONS:
-        return "buttons"
-    if info["timer"][0] != info["timer"][1]:
-        return "timer"
-    return None
+        if msg["buttons"] & ~SUPPORTED_BUTTONS:
+            return "buttons", "any"
+        prev = self._prev
+        if prev is None or prev[1] is None or before is None or prev[1] is not before:
+            return None, "after a refused or lost packet"
+        pmsg = prev[0]
+        ticks = (msg["t_device"] - pmsg["t_device"]) % 16384
+        clock = max(rec[0] - before[0], t - prev[2])
+        if ticks * TIMER_TICK_S > clock + TIMER_SLACK_S + TIMER_CLEAR_S:
+            return "timer", "after a right tip"
+        dt = max(WIRE_S, ticks * TIMER_TICK_S)
+        prev_counts = self._counts(pmsg["joint_deg"])
+        for c, p, cpr in zip(counts, prev_counts, self.cpr, strict=True):
+            limit = MAX_JOINT_SPEED_DPS / 360.0 * cpr * dt + SPIKE_MARGIN_COUNTS
+            if min((c - p) % cpr, (p - c) % cpr) > limit:  # published angles: counts mod cpr
+                return "spike", "after a right tip"
+        return None, "within the limits after a right tip"
 
 
 def _jump(a: tuple[int, ...], b: tuple[int, ...]) -> int:
@@ -393,6 +447,7 @@ def run_soak(
     kinds: tuple[str, ...] = KINDS,
     workdir: Path | None = None,
     log=None,
+    plausibility: bool = True,
 ) -> dict[str, Any]:
     """Run the soak for ``seconds``; returns the figures (see the module docstring)."""
     from idcmm.calibration.model import load_preset
@@ -405,7 +460,12 @@ def run_soak(
     assert folder is not None
     link = str(folder / "arm")
     settings = folder / "idcmmd.toml"
-    settings.write_text("# the soak runs on the defaults\n", encoding="utf-8")
+    settings.write_text(
+        "# the soak runs on the defaults\n"
+        if plausibility
+        else "[stream]\nplausibility = false  # raw packets: the before of a before/after\n",
+        encoding="utf-8",
+    )
     checker = Checker(load_preset("paper-true"), DEFAULT_COUNTS_PER_REV)
     emu = build_emulator("paper", seed=seed, baudrate=115200)
     emu.journal = checker.on_packet
@@ -433,6 +493,7 @@ def run_soak(
     rss: dict[str, float] = {}
     session = zenoh.open(_zenoh_config(ep))
     sub = session.declare_subscriber("idcmm/soak/tip", checker.on_sample)
+    status_sub = session.declare_subscriber("idcmm/soak/status", checker.on_status)
     try:
         deadline = time.monotonic() + 30.0
         while checker.first_tip_t is None:
@@ -473,6 +534,7 @@ def run_soak(
         checker.process(time.monotonic() + SETTLE_S + 1.0)  # settle everything
     finally:
         sub.undeclare()
+        status_sub.undeclare()
         session.close()
         if child.poll() is None:
             child.terminate()
@@ -518,14 +580,24 @@ def run_soak(
         "duplicates": checker.duplicates,
         "wrong": len(checker.wrong),
         "wrong_outside_corruption": sum(w["during"] != "corrupt" for w in checker.wrong),
+        "wrong_outside_damage": sum(w["during"] not in ("corrupt", "drop") for w in checker.wrong),
         "wrong_by_fault": dict(collections.Counter(str(w["during"]) for w in checker.wrong)),
-        "wrong_detectable": dict(
-            collections.Counter(str(w.get("detectable_by")) for w in checker.wrong)
+        "wrong_detectable": sum(bool(w.get("detectable_by")) for w in checker.wrong),
+        "wrong_detectable_by": dict(
+            collections.Counter(w["detectable_by"] for w in checker.wrong if w["detectable_by"])
+        ),
+        "wrong_detectable_examples": [w for w in checker.wrong if w["detectable_by"]][:20],
+        "wrong_undetectable": sum(not w.get("detectable_by") for w in checker.wrong),
+        "wrong_undetectable_by_context": dict(
+            collections.Counter(w["context"] for w in checker.wrong if not w["detectable_by"])
         ),
         "wrong_undetectable_max_mm": max(
             (w.get("error_mm", 0.0) for w in checker.wrong if not w.get("detectable_by")),
             default=0.0,
         ),
+        "plausibility": plausibility,
+        "implausible": checker.status.get("implausible"),
+        "implausible_by": checker.status.get("implausible_by"),
         "wrong_max_mm": max((w.get("error_mm", 0.0) for w in checker.wrong), default=0.0),
         "spike_filter": {
             k: checker.filter[k]
@@ -557,7 +629,8 @@ def run_soak(
         and not figures["emulator_failed"]
         and unrecovered == 0
         and figures["recovery_over_target"] == 0
-        and figures["wrong"] == 0
+        and figures["wrong_detectable"] == 0
+        and figures["wrong_outside_damage"] == 0
         and delivered >= DELIVERED_TARGET
         and figures["rss_growth_mb"] < RSS_GROWTH_TARGET_MB
     )
@@ -587,7 +660,7 @@ def table(f: dict[str, Any]) -> str:
         (
             "wrong tips published",
             f"{f['wrong']}, during {f['wrong_by_fault']}, max error {f['wrong_max_mm']} mm",
-            "0",
+            "only from damaged bytes",
         ),
         (
             "  spike filter (1-packet look-ahead)",
@@ -595,8 +668,19 @@ def table(f: dict[str, Any]) -> str:
             "",
         ),
         (
-            "  a plausibility check would catch",
-            f"{f['wrong_detectable']}; the rest err by ≤ {f['wrong_undetectable_max_mm']} mm",
+            "  detectable (a check must refuse)",
+            f"{f['wrong_detectable']} {f['wrong_detectable_by']}",
+            "0",
+        ),
+        (
+            "  undetectable without a checksum",
+            f"{f['wrong_undetectable']} {f['wrong_undetectable_by_context']}, "
+            f"max error {f['wrong_undetectable_max_mm']} mm",
+            "",
+        ),
+        (
+            "refused as implausible",
+            f"{f['implausible']} {f['implausible_by']} (plausibility {f['plausibility']})",
             "",
         ),
         ("tip vs continuous truth", f"max {f['truth_max_mm']} mm (encoder quantisation)", ""),
@@ -624,9 +708,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=600.0, help="soak time (default 600)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the faults and the arm")
     parser.add_argument("--verbose", action="store_true", help="one line per fault on stderr")
+    parser.add_argument(
+        "--raw", action="store_true", help="run the daemon with [stream] plausibility = false"
+    )
     args = parser.parse_args(argv)
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.verbose else None
-    figures = run_soak(args.seconds, seed=args.seed, log=log)
+    figures = run_soak(args.seconds, seed=args.seed, log=log, plausibility=not args.raw)
     print(json.dumps(figures, indent=2))
     print()
     print(table(figures))

@@ -5,11 +5,13 @@ code runs briefly, so a regression in recovery or in what gets published shows
 up in the suite. The checker is tested first on a hand-made journal, so a
 soak that reports nothing wrong is known to be able to report something.
 
-Known limit, measured by the bench and not asserted here: the HCI packet has
-no checksum, so a corrupted payload byte whose bit 7 stays clear, or dropped
-payload bytes together with the next packet's header, decode as a valid,
-wrong reading and are published. Only faults other than damaged bytes are
-required to publish nothing wrong.
+Known limit: the HCI packet has no checksum. The daemon's plausibility checks
+(framing, buttons, timer, joint speed) refuse damage they can see, and the
+soak asserts that no wrong tip they must have refused is published; a flip
+in the low bits of a count, within what a hand could move the joint in one
+packet time, or damage next to a packet the daemon refused (its reference),
+stays undetectable and is only measured. Faults other than damaged bytes must
+publish nothing wrong at all.
 """
 
 from __future__ import annotations
@@ -54,10 +56,10 @@ def _record(t: float, counts: tuple[int, ...], timer: int) -> PacketRecord:
     return PacketRecord(t, (*counts, 8416), joint, 0, data)
 
 
-def _tip(counts: tuple[int, ...], timer: int, *, seq: int = 1) -> bytes:
+def _tip(counts: tuple[int, ...], timer: int, *, seq: int = 1, buttons: int = 0) -> bytes:
     joint = tuple(c * 360.0 / n for c, n in zip(counts, CPR, strict=True))
     tip, axis = MODEL.tip_and_axis_one(joint)
-    return TipEncoder(MODEL.digest()).encode(seq, 0, timer, tip, axis, joint, 0)
+    return TipEncoder(MODEL.digest()).encode(seq, 0, timer, tip, axis, joint, buttons)
 
 
 def test_checker_tells_sent_from_corrupted_and_counts_deliveries():
@@ -80,6 +82,7 @@ def test_checker_tells_sent_from_corrupted_and_counts_deliveries():
     assert len(checker.wrong) == 2
     flip, kin = checker.wrong
     assert flip["count_diff"] == [64, 0, 0, 0, 0] and flip["detectable_by"] == "spike"
+    assert flip["context"] == "after a right tip"
     assert "differs from the model by 0.0100 mm" in kin["why"]
     assert checker.filter["refused_wrong"] == 1 and checker.filter["refused_good"] == 0
     # the quantisation (0.001° on every joint) is seen and stays small
@@ -89,6 +92,40 @@ def test_checker_tells_sent_from_corrupted_and_counts_deliveries():
     # corrupted and 605 never
     checker.process(200.0)
     assert (checker.counted_sent, checker.counted_delivered) == (5, 3)
+
+
+def test_checker_sorts_wrong_tips_into_detectable_and_not():
+    """By hand: 720°/s for one packet time is 45.5 counts on joint 1 (16384/rev), + 1."""
+    checker = soak.Checker(MODEL, CPR)
+    base = (1071, 2333, 7612, 510, 1868)
+    for i in range(8):  # 1.4 ms apart, one count a packet on joint 1, one tick a packet
+        checker.on_packet(_record(100.0 + 0.0014 * i, (base[0] + i, *base[1:]), 600 + i))
+
+    def at(i: int, extra: int = 0, timer: int = 0, buttons: int = 0) -> None:
+        counts = (base[0] + i + extra, *base[1:])
+        tip = _tip(counts, 600 + i + timer, buttons=buttons)
+        checker.inbox.append((100.0015 + 0.0014 * i, tip))
+
+    at(0)
+    at(1, extra=16)  # 17 counts from the right tip before: within the limit
+    at(3, extra=64)  # 602 never published: the daemon's reference is unknown
+    at(4)
+    at(5, extra=48)  # 49 > 46.5 after a right tip: a spike the daemon must refuse
+    at(6)
+    at(7, timer=40)  # 41 ticks = 46 ms after a tip 1.4 ms before: > 20 ms slack + 10 ms
+    checker.process(100.1)
+    kinds = [(w["detectable_by"], w["context"]) for w in checker.wrong]
+    assert kinds == [
+        (None, "within the limits after a right tip"),
+        (None, "after a refused or lost packet"),
+        ("spike", "after a right tip"),
+        ("timer", "after a right tip"),
+    ]
+    checker = soak.Checker(MODEL, CPR)
+    checker.on_packet(_record(100.0, base, 600))
+    checker.inbox.append((100.001, _tip(base, 600, buttons=0x10)))  # no such pedal
+    checker.process(100.1)
+    assert [w["detectable_by"] for w in checker.wrong] == ["buttons"]
 
 
 def test_checker_excludes_disturbed_packets_from_the_delivered_fraction():
@@ -122,9 +159,12 @@ def test_short_soak_with_every_fault(tmp_path: Path):
     # the bench holds each recovery to 2 s; a shared, loaded test machine gets 50 % more
     assert f["recovery_max_s"] < 1.5 * soak.RECOVERY_TARGET_S, report
     # a cable pulled, a power cycle, garbage or a stall never publish a wrong tip; damaged
-    # bytes can (no checksum: a flip that keeps bit 7 clear, or dropped bytes together
-    # with the next packet's header), which the bench measures
+    # bytes can, but only damage no check can see without a checksum
     assert set(f["wrong_by_fault"]) <= {"corrupt", "drop"}, report
+    assert f["wrong_detectable"] == 0, report
+    assert f["wrong_detectable"] + f["wrong_undetectable"] == f["wrong"], report
+    assert isinstance(f["implausible"], int), report  # the daemon's status carries the count
+    assert f["faults"].get("corrupt", 0) == 0 or f["implausible"] > 0, report
     assert f["spike_filter"]["refused_good_undisturbed"] == 0, report  # motion is no spike
     assert f["published"] > 10_000, report
     assert f["delivered_fraction"] >= soak.DELIVERED_TARGET, report
