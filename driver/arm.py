@@ -91,8 +91,9 @@ SPIKE_MARGIN_COUNTS = 1
 #: the host stamps a packet when it reads it, so one read late shortens the next
 #: interval by that lateness. 20 ms = 18 ticks; a flip of timer bit 5 or above shows.
 TIMER_SLACK_S = 0.02
-#: One tick of the 14-bit device timer (900 Hz, facts sheet §2).
+#: One tick of the 14-bit device timer (900 Hz, facts sheet §2), and its wrap (18.2 s).
 TIMER_TICK_S = 1.0 / 900.0
+TIMER_WRAP_S = 0x4000 * TIMER_TICK_S
 #: A packet that ends the bytes read so far, and was completed by a later read,
 #: waits this many byte times for the byte after it (87 µs a byte at 115200 baud).
 FRAMING_WAIT_BYTES = 4
@@ -670,7 +671,7 @@ class Arm:
                     if reason is not None:
                         self._refuse(ev, reason)
                         continue
-                reading = self._reading(ev)
+                reading = self._reading(ev, t)
                 if ev.buttons != self._buttons:
                     events = self._button_events(reading)
                     pending.extend(events[1:])
@@ -695,9 +696,7 @@ class Arm:
         if nxt is None:
             if not self._fed_onto:
                 return True  # the whole packet came in one read that began at its header
-            t = self._rx_time
-            self._feed(FRAMING_WAIT_BYTES * 10.0 / self.baudrate)
-            self._rx_time = t
+            self._feed(FRAMING_WAIT_BYTES * 10.0 / self.baudrate)  # stamps what follows
             nxt = conn.peek()
             if nxt is None:
                 return True
@@ -716,7 +715,9 @@ class Arm:
             return None
         t0, timer0, counts0 = ref
         dt = P.packet_size(ev.command) * 10.0 / self.baudrate  # the wire time: a minimum
-        if ev.timer is not None and timer0 is not None:
+        if t - t0 > TIMER_WRAP_S / 2:  # a quiet stream: the timer may have wrapped
+            dt = t - t0
+        elif ev.timer is not None and timer0 is not None:
             ticks = (ev.timer - timer0) & 0x3FFF
             elapsed = ticks * TIMER_TICK_S
             if elapsed > (t - t0) + TIMER_SLACK_S:
@@ -751,7 +752,7 @@ class Arm:
         self.start_stream(**stream)
 
     # ------------------------------------------------------------------ readings
-    def _reading(self, ev: StandardPacket) -> JointReading:
+    def _reading(self, ev: StandardPacket, t: float | None = None) -> JointReading:
         self._seq += 1
         self.stats.packets += 1
         c = ev.encoders
@@ -760,7 +761,7 @@ class Arm:
             raise ArmProtocolError(f"{self.url}: packet has {len(c)} encoder fields, expected 6")
         return JointReading(
             self._seq,
-            self._rx_time,
+            self._rx_time if t is None else t,
             ev.timer,
             c,
             (
