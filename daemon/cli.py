@@ -2,8 +2,8 @@
 
 Each subcommand lives in a module of its own (``idcmm.daemon.cmd_<name>``)
 that exposes ``register(subparsers)``; the module adds its parser and sets
-``func`` to a function ``(args) -> int``. Modules are imported only to build
-the parser, never for their side effects, so ``idcmmd --help`` stays fast.
+``func`` to a function ``(args) -> int``. Importing a module only defines
+things: heavy imports (zenoh, the solvers) happen inside the functions.
 """
 
 from __future__ import annotations
@@ -39,13 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"{__package__}.cmd_{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"{__package__}.cmd_{name}":
-                raise
-            continue
-        module.register(sub)
+        importlib.import_module(f"{__package__}.cmd_{name}").register(sub)
     return parser
 
 
