@@ -30,6 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _common import figure_table
+
 CODEC_TARGET = 50_000
 FRACTION_TARGET = 0.95
 CPU_TARGET = 0.15
@@ -190,11 +192,7 @@ def table(figures: dict[str, float]) -> str:
             "",
         ),
     ]
-    w0 = max(len(r[0]) for r in rows)
-    w1 = max(len(r[1]) for r in rows)
-    lines = [f"{'figure':<{w0}}  {'measured':<{w1}}  target", "-" * (w0 + w1 + 12)]
-    lines += [f"{a:<{w0}}  {b:<{w1}}  {c}" for a, b, c in rows]
-    return "\n".join(lines)
+    return figure_table(rows)
 
 
 def main(argv: list[str] | None = None) -> int:

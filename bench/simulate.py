@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import best_of
 
 from idcmm.calibration.ik import gamma_from_readings
 from idcmm.calibration.model import load_preset
@@ -31,15 +32,6 @@ from idcmm.calibration.simulate import (
     plan_placements,
     simulate_preset,
 )
-
-
-def best_of(fn, repeat: int) -> tuple[float, object]:
-    best, out = float("inf"), None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def validation_errors(folder: Path) -> dict[str, tuple[float, float]]:

@@ -54,6 +54,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from _common import figure_table
+
 RECOVERY_TARGET_S = 2.0
 DELIVERED_TARGET = 0.99
 RSS_GROWTH_TARGET_MB = 5.0
@@ -696,11 +698,7 @@ def table(f: dict[str, Any]) -> str:
             f"< {RSS_GROWTH_TARGET_MB} MB",
         ),
     ]
-    w0 = max(len(r[0]) for r in rows)
-    w1 = max(len(r[1]) for r in rows)
-    lines = [f"{'figure':<{w0}}  {'measured':<{w1}}  target", "-" * (w0 + w1 + 12)]
-    lines += [f"{a:<{w0}}  {b:<{w1}}  {c}" for a, b, c in rows]
-    return "\n".join(lines)
+    return figure_table(rows)
 
 
 def main(argv: list[str] | None = None) -> int:

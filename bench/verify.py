@@ -23,20 +23,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import best_of
 
 from idcmm.calibration.model import load_preset
 from idcmm.calibration.session import SessionWriter, read_session
 from idcmm.calibration.simulate import VirtualArm
 from idcmm.calibration.verify import plan_verification, verify_session
-
-
-def best_of(fn, repeat: int) -> tuple[float, object]:
-    best, out = float("inf"), None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def simulated_session(path: Path, locations: int, places: int) -> None:

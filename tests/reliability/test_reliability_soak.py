@@ -29,6 +29,8 @@ from idcmm.driver import protocol as P
 from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV, PacketRecord
 
 ROOT = Path(__file__).resolve().parents[2]
+# The bench scripts import their shared helpers (bench/_common.py) as a script would.
+sys.path.insert(0, str(ROOT / "bench"))
 _spec = importlib.util.spec_from_file_location("idcmm_bench_soak", ROOT / "bench" / "soak.py")
 assert _spec is not None and _spec.loader is not None
 soak = importlib.util.module_from_spec(_spec)
