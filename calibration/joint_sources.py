@@ -52,9 +52,10 @@ def _smoothstep(x: float) -> float:
 class DemoArm:
     """A slowly wandering arm that pauses every few seconds and presses the pedal.
 
-    The motion is a sum of two sinusoids per joint around a comfortable pose
-    in front of the arm (tip 20…140 mm above the base, stylus pointing down),
-    evaluated at a *warped* time that stands still during pauses: each cycle
+    The motion is a sum of two sinusoids per joint around a comfortable pose in
+    front of the arm (``center_deg``; by default the paper arm's, tip 20…140 mm
+    above the base, stylus pointing down), evaluated at a *warped* time that
+    stands still during pauses: each cycle
     is ``move_s`` of motion (eased in and out) and ``hold_s`` still, with bit 0
     pressed for ``press_s`` starting ``press_at_s`` into the pause. The pose
     range keeps every joint clear of its reading's wrap-around, so the tip
@@ -64,6 +65,10 @@ class DemoArm:
     #: The middle of the motion and the amplitude of each joint (true angles γ, deg).
     CENTER_DEG = (35.0, 50.0, -30.0, 30.0, 160.0)
     AMPLITUDE_DEG = (25.0, 8.0, 12.0, 20.0, 15.0)
+    #: The same kind of pose for a MicroScribe 3DX, whose joints count the other way
+    #: round: CENTER_DEG there holds the stylus up, 320 mm above the base. This one
+    #: points it down at a part 200 mm in front, tip 30…125 mm above the base.
+    CENTER_3DX_DEG = (35.0, -60.0, -140.0, -180.0, 160.0)
 
     def __init__(
         self,
@@ -75,9 +80,14 @@ class DemoArm:
         hold_s: float = 2.0,
         press_at_s: float = 0.8,
         press_s: float = 0.15,
+        center_deg: Sequence[float] | None = None,
     ) -> None:
         if noise_deg < 0:
             raise ValueError(f"`noise_deg` must be non-negative, got {noise_deg}")
+        center = tuple(float(c) for c in (self.CENTER_DEG if center_deg is None else center_deg))
+        if len(center) != N_JOINTS:
+            raise ValueError(f"`center_deg` must have {N_JOINTS} angles, got {len(center)}")
+        self.center_deg = center
         if move_s <= 0 or hold_s <= 0:
             raise ValueError("`move_s` and `hold_s` must be positive")
         if not (press_at_s >= 0 and press_at_s + press_s <= hold_s):
@@ -119,7 +129,7 @@ class DemoArm:
         s, _ = self._warped(t)
         return tuple(
             c + a * sum(w * math.sin(om * s + ph) for w, om, ph in terms)
-            for c, a, terms in zip(self.CENTER_DEG, self.AMPLITUDE_DEG, self._terms, strict=True)
+            for c, a, terms in zip(self.center_deg, self.AMPLITUDE_DEG, self._terms, strict=True)
         )
 
     def holding(self, t: float) -> bool:

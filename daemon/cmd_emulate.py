@@ -5,8 +5,7 @@ then serves until SIGINT or SIGTERM. ``--preset paper`` (the default) puts the
 paper's nominal Table 1 into the EEPROM block (in DH0.5 form) and moves the
 joints as the paper's true Table 2 arm would; ``--preset 3dx`` is DAN's real
 3DX: its identity strings and block, joints from a virtual arm built from that
-block. The virtual arm comes from ``idcmm.calibration.simulate`` when it is
-installed, else from the driver's own wandering source.
+block (presets in :mod:`idcmm.daemon.emulated`).
 """
 
 from __future__ import annotations
@@ -18,11 +17,11 @@ import sys
 import threading
 from typing import Any
 
+from idcmm.daemon.emulated import build_emulator
+
 log = logging.getLogger(__name__)
 
 PRESETS = ("paper", "3dx")
-#: The paper arm's identity: a MicroScribe protocol, the preset's serial.
-PAPER_IDENTITY = {"model_name": "paper", "serial": "paper", "comment": "Standard"}
 
 
 def register(subparsers: Any) -> None:
@@ -52,33 +51,6 @@ def parse_host_port(text: str) -> tuple[str, int]:
     if not sep or not host or not port.isdigit() or int(port) > 65535:
         raise ValueError(f"--tcp expects HOST:PORT, e.g. 127.0.0.1:4000, got {text!r}")
     return host, int(port)
-
-
-def build_emulator(preset: str, *, seed: int | None, baudrate: int) -> Any:
-    """The emulator of a preset, its joint source wired in (the daemon layer knows both sides)."""
-    from idcmm.calibration.model import load_preset
-    from idcmm.calibration.sdk import dh05_from_model, model_from_dh05
-    from idcmm.driver.emulator import Emulator, WanderingSource
-    from idcmm.driver.params import DAN_3DX_BLOCK, DH05Block
-
-    if preset == "paper":
-        alpha, a, d, beta = dh05_from_model(load_preset("paper-nominal"))
-        block = DH05Block(tuple(alpha), tuple(a), tuple(d), beta)
-        identity: dict[str, str] | None = PAPER_IDENTITY
-        true_model = load_preset("paper-true")
-    else:
-        block = DAN_3DX_BLOCK
-        identity = None
-        b = DAN_3DX_BLOCK
-        true_model = model_from_dh05(b.alpha_raw, b.a_mils, b.d_mils, b.beta_raw)
-    try:
-        from idcmm.calibration.simulate import DemoArm
-    except ImportError:
-        log.warning("idcmm.calibration.simulate is not available; the joints wander at random")
-        source: Any = WanderingSource(seed)
-    else:
-        source = DemoArm(true_model, seed=seed)
-    return Emulator(source, identity=identity, dh05=block, baudrate=baudrate, seed=seed)
 
 
 def emulate_command(args: argparse.Namespace) -> int:

@@ -629,8 +629,12 @@ def emulated_arm(
     """
     from idcmm.calibration.sdk import dh05_from_model
     from idcmm.calibration.simulate import DemoArm
-    from idcmm.driver.emulator import Emulator
     from idcmm.driver.params import DH05Block
+    from idcmm.driver.urlhandler.protocol_emulator import (
+        EmulatedArm,
+        emulator_for_url,
+        emulator_url,
+    )
 
     home = DemoArm.CENTER_DEG
     virtual = VirtualOperator(
@@ -645,12 +649,13 @@ def emulated_arm(
         home_gamma_deg=home,
     )
     alpha, a, d, beta = dh05_from_model(nominal)
-    emu = Emulator(
-        virtual,
-        identity={"serial": serial} if serial else None,
-        dh05=DH05Block(tuple(alpha), tuple(a), tuple(d), beta),
-        counts_per_rev=EMULATED_COUNTS_PER_REV,
-        seed=seed,
+    emu = emulator_for_url(
+        emulator_url(seed=seed, serial=serial or None),
+        arm=EmulatedArm(
+            virtual,
+            dh05=DH05Block(tuple(alpha), tuple(a), tuple(d), beta),
+            counts_per_rev=EMULATED_COUNTS_PER_REV,
+        ),
     )
     try:
         path = emu.serve_pty()

@@ -8,7 +8,7 @@ Modules, from the wire up:
 * :mod:`.arm`: :class:`Arm`, the session (sign-on, info, samples, streams, reconnect);
 * :mod:`.errors`: the exception tree;
 * :mod:`.emulator`: the device side on a pty or TCP port, with fault injection;
-* :mod:`.protocol_emulator`: the ``emulator://`` pyserial URL;
+* :mod:`.urlhandler`: the ``emulator://`` pyserial URL, where emulated arms are built;
 * :mod:`.transcript`: the text form of ``protocol_fixtures/``.
 
 The names below are importable from the package itself; each module is only

@@ -25,9 +25,10 @@ from .errors import ArmConnectionError
 
 log = logging.getLogger(__name__)
 
-# ``emulator://`` URLs (see .protocol_emulator): pyserial imports <package>.protocol_<scheme>.
-if __package__ and __package__ not in serial.protocol_handler_packages:
-    serial.protocol_handler_packages.append(__package__)
+# ``emulator://`` URLs (see .urlhandler): pyserial imports <package>.protocol_<scheme>.
+_HANDLERS = f"{__package__}.urlhandler"
+if __package__ and _HANDLERS not in serial.protocol_handler_packages:
+    serial.protocol_handler_packages.append(_HANDLERS)
 
 #: Slice of a blocking wait on ports without a file descriptor (rfc2217://).
 _FALLBACK_POLL = 0.02

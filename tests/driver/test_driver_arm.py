@@ -310,7 +310,7 @@ def test_zero_timeout_takes_what_has_arrived(arm: Arm) -> None:
 
 
 def test_emulator_url() -> None:
-    with Arm("emulator://?seed=3&source=static", timeout=0.5) as arm:
+    with Arm("emulator://?seed=3&preset=static", timeout=0.5) as arm:
         assert arm.info is not None and arm.info.serial == "40937"
         assert arm.read().counts == (13903, 6238, 6868, 2, 3193, 8416)
     with pytest.raises(

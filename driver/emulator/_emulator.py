@@ -26,24 +26,19 @@ applied on the device's output, except a stall, which also swallows input.
 from __future__ import annotations
 
 import contextlib
-import errno
 import logging
-import math
 import os
 import queue
 import random
 import select
-import socket
-import termios
 import threading
 import time
-import tty
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
-from . import protocol as P
-from .events import (
+from .. import protocol as P
+from ..events import (
     Begin,
     ConfigRequest,
     EndSession,
@@ -57,7 +52,10 @@ from .events import (
     StandardRequest,
     UnknownCommand,
 )
-from .params import DAN_3DX_BLOCK, DH05Block
+from ..params import DAN_3DX_BLOCK, DH05Block
+from ._faults import FaultInjector
+from ._lines import PtyLine, TcpLine
+from ._sources import JointSource
 
 log = logging.getLogger(__name__)
 
@@ -91,70 +89,6 @@ _STRING_FIELDS = {
     P.GET_PRM_FORMAT: "param_format",
     P.GET_VERSION: "version",
 }
-_TERMIOS_BAUD = {
-    getattr(termios, f"B{r}"): r for r in P.AUTOBAUD_RATES if hasattr(termios, f"B{r}")
-}
-
-
-class JointSource(Protocol):
-    """Where the emulator's joints come from."""
-
-    def sample(self, t: float) -> tuple[Sequence[float], int]:
-        """(5 joint sensor angles θ in degrees, buttons bitmask) at monotonic time ``t``."""
-        ...
-
-
-@dataclass(frozen=True)
-class StaticSource:
-    """An arm that never moves (fixtures, transcripts)."""
-
-    joint_deg: tuple[float, ...] = (
-        305.48583984375,
-        137.0654296875,
-        301.81640625,
-        0.17578125,
-        280.634765625,
-    )
-    buttons: int = 0
-
-    def sample(self, t: float) -> tuple[Sequence[float], int]:
-        return self.joint_deg, self.buttons
-
-
-class WanderingSource:
-    """A slowly wandering arm with a pedal press every ``press_every`` seconds.
-
-    Each joint follows a sum of two slow sines with seeded phases and
-    amplitudes of a few degrees around a home-like pose; the right pedal is down
-    for ``press_for`` seconds of each period. Deterministic for a given seed.
-    """
-
-    def __init__(
-        self, seed: int | None = None, *, press_every: float = 5.0, press_for: float = 0.3
-    ) -> None:
-        rng = random.Random(seed)
-        self._t0 = time.monotonic()
-        self._terms = [
-            (
-                centre,
-                [
-                    (rng.uniform(1.0, 8.0), rng.uniform(0.02, 0.2), rng.uniform(0, 2 * math.pi))
-                    for _ in range(2)
-                ],
-            )
-            for centre in (0.0, 130.0, 300.0, 0.0, 280.0)
-        ]
-        self.press_every = press_every
-        self.press_for = press_for
-
-    def sample(self, t: float) -> tuple[Sequence[float], int]:
-        s = t - self._t0
-        joints = [
-            c + sum(a * math.sin(2 * math.pi * f * s + ph) for a, f, ph in terms)
-            for c, terms in self._terms
-        ]
-        buttons = 1 if self.press_every > 0 and (s % self.press_every) < self.press_for else 0
-        return joints, buttons
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,155 +103,6 @@ class PacketRecord:
 
 
 # ------------------------------------------------------------------------ lines
-class _PtyLine:
-    """A pseudo-terminal: the host opens the slave path; we hold the master."""
-
-    def __init__(self, link: str | None) -> None:
-        self.master, self.slave = os.openpty()
-        tty.setraw(self.slave)
-        os.set_blocking(self.master, False)
-        self.path = os.ttyname(self.slave)
-        self.link = link
-        if link:
-            tmp = f"{link}.{os.getpid()}.tmp"
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-            os.symlink(self.path, tmp)
-            os.replace(tmp, link)
-
-    @property
-    def address(self) -> str:
-        return self.link or self.path
-
-    def read_fds(self) -> list[int]:
-        return [self.master]
-
-    def on_readable(self, fd: int) -> bytes:
-        try:
-            return os.read(self.master, 4096)
-        except BlockingIOError:
-            return b""
-        except OSError as exc:
-            if exc.errno == errno.EIO:
-                return b""
-            raise
-
-    def write(self, data: bytes) -> None:
-        # nobody reading: the bytes are lost, as on an unplugged line
-        with contextlib.suppress(OSError):
-            os.write(self.master, data)
-
-    def host_baud(self) -> int | None:
-        try:
-            return _TERMIOS_BAUD.get(termios.tcgetattr(self.slave)[4])
-        except termios.error:
-            return None
-
-    def close(self) -> None:
-        for fd in (self.master, self.slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
-        if self.link:
-            with contextlib.suppress(OSError):
-                if os.readlink(self.link) == self.path:
-                    os.unlink(self.link)
-
-
-class _TcpLine:
-    """A TCP port for ``socket://``: one client at a time, a newer one replaces it."""
-
-    def __init__(self, host: str, port: int) -> None:
-        self.listener = socket.create_server((host, port), reuse_port=False)
-        self.host, self.port = self.listener.getsockname()[:2]
-        self.client: socket.socket | None = None
-
-    @property
-    def address(self) -> str:
-        return f"socket://{self.host}:{self.port}"
-
-    def read_fds(self) -> list[Any]:
-        return [self.listener] + ([self.client] if self.client else [])
-
-    def on_readable(self, fd: Any) -> bytes:
-        if fd is self.listener:
-            client, _ = self.listener.accept()
-            client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            client.setblocking(False)
-            self._drop_client()
-            self.client = client
-            return b""
-        try:
-            data = fd.recv(4096)
-        except (BlockingIOError, InterruptedError):
-            return b""
-        except OSError:
-            data = b""
-        if not data:
-            self._drop_client()
-        return data
-
-    def write(self, data: bytes) -> None:
-        if self.client is None:
-            return
-        with contextlib.suppress(BlockingIOError, OSError):
-            self.client.send(data)
-
-    def host_baud(self) -> int | None:
-        return None
-
-    def _drop_client(self) -> None:
-        if self.client is not None:
-            with contextlib.suppress(OSError):
-                self.client.close()
-            self.client = None
-
-    def close(self) -> None:
-        self._drop_client()
-        with contextlib.suppress(OSError):
-            self.listener.close()
-
-
-# ----------------------------------------------------------------------- faults
-class FaultInjector:
-    """Line and device faults, safe to call from any thread.
-
-    ``drop_rate`` and ``corrupt_rate`` are per output byte (a corrupted byte
-    has one random bit flipped). The other faults run on the emulator's
-    thread; the call returns once they have taken effect.
-    """
-
-    def __init__(self, emulator: Emulator) -> None:
-        self._emulator = emulator
-        self.drop_rate = 0.0
-        self.corrupt_rate = 0.0
-        self.stall_until = 0.0
-
-    def garbage(self, n: int) -> None:
-        """Write ``n`` random bytes onto the line now."""
-        self._emulator._call("garbage", n)
-
-    def write(self, data: bytes) -> None:
-        """Write ``data`` onto the line now, paced like the device's bytes (hand-made damage)."""
-        self._emulator._call("write", bytes(data))
-
-    def stall(self, seconds: float) -> None:
-        """The device stops answering (input swallowed, no output) for ``seconds``."""
-        self.stall_until = time.monotonic() + seconds
-
-    def unplug(self) -> None:
-        """Pull the cable: the line closes (the pty and its link vanish)."""
-        self._emulator._call("unplug")
-
-    def replug(self) -> None:
-        """Plug the cable back: a new pty (the link follows it) or the TCP port again."""
-        self._emulator._call("replug")
-
-    def power_cycle(self) -> None:
-        """The arm loses power: session, stream and baud lock are gone."""
-        self._emulator._call("power_cycle")
-
-
-# --------------------------------------------------------------------- emulator
 class Emulator:
     """An arm on a pseudo-terminal or a TCP port, serving counts from a joint source."""
 
@@ -371,8 +156,9 @@ class Emulator:
         self._last_buttons = 0
         self._t0 = time.monotonic()
         self._line_free = 0.0
-        self._line: _PtyLine | _TcpLine | None = None
-        self._line_factory: Callable[[], _PtyLine | _TcpLine] | None = None
+        self._heard = 0.0  # when the host's last byte finished arriving (its line time)
+        self._line: PtyLine | TcpLine | None = None
+        self._line_factory: Callable[[], PtyLine | TcpLine] | None = None
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
         self._calls: queue.Queue[tuple[str, tuple[Any, ...], threading.Event]] = queue.Queue()
@@ -383,16 +169,16 @@ class Emulator:
     # ------------------------------------------------------------------ serving
     def serve_pty(self, link: str | None = None) -> str:
         """Serve on a new pseudo-terminal; returns the slave path (or ``link``, kept current)."""
-        self._start(lambda: _PtyLine(link))
+        self._start(lambda: PtyLine(link))
         assert self._line is not None
         return self._line.path
 
     def serve_tcp(self, host: str = "127.0.0.1", port: int = 0) -> tuple[str, int]:
         """Serve on a TCP port (``socket://host:port`` for pyserial); returns (host, port)."""
-        first = _TcpLine(host, port)
+        first = TcpLine(host, port)
         bound = (first.host, first.port)
         lines = iter([first])
-        self._start(lambda: next(lines, None) or _TcpLine(*bound))
+        self._start(lambda: next(lines, None) or TcpLine(*bound))
         return bound
 
     @property
@@ -401,7 +187,7 @@ class Emulator:
         line = self._line
         return None if line is None else line.address
 
-    def _start(self, factory: Callable[[], _PtyLine | _TcpLine]) -> None:
+    def _start(self, factory: Callable[[], PtyLine | TcpLine]) -> None:
         if self._thread is not None:
             raise RuntimeError("an Emulator serves one line; make another for a second one")
         self._line_factory = factory
@@ -523,6 +309,8 @@ class Emulator:
         # A UART sends back to back: a start a little late (sleep overshoot) is
         # taken from where the line fell free, so the average rate stays exact.
         start = self._line_free if self._line_free >= now - _CATCH_UP else now
+        # ... and a reply cannot start before the request's last byte has arrived.
+        start = max(start, self._heard)
         done = start + len(data) * 10.0 / self.baudrate
         if done > now:
             time.sleep(done - now)
@@ -614,6 +402,9 @@ class Emulator:
             self.tap(">", data)
         if self._stalled():
             return
+        # The host's bytes take line time too: they were written about now, so
+        # the last one is in when the line has carried them all (10 bits each).
+        self._heard = max(time.monotonic(), self._heard) + len(data) * 10.0 / self.baudrate
         conn = self._conn
         conn.receive_data(data)
         while True:
@@ -626,9 +417,13 @@ class Emulator:
         if not isinstance(ev, SignOnAttempt | Begin | PasswordSubmitted | PasswordArguments):
             self._stream = None  # any new command ends a stream
         if isinstance(ev, SignOnAttempt):
+            host = self._line.host_baud() if self._line is not None else None
+            if host is not None and host < P.AUTOBAUD_RATES[0]:
+                # the arm's autobaud knows nothing below 9600: it hears noise, says nothing
+                log.debug("emulator: IMMC at %d baud ignored (9600 at least)", host)
+                return
             self._attempts += 1
             if self._attempts >= self._attempts_needed:
-                host = self._line.host_baud() if self._line is not None else None
                 if host is not None:
                     self.baudrate = host
                 self._send(self._conn.accept_signon())
@@ -691,13 +486,4 @@ class Emulator:
             self._send(P.build_echo(cmd))
 
 
-__all__ = [
-    "DEFAULT_COUNTS_PER_REV",
-    "DEFAULT_IDENTITY",
-    "Emulator",
-    "FaultInjector",
-    "JointSource",
-    "PacketRecord",
-    "StaticSource",
-    "WanderingSource",
-]
+__all__ = ["DEFAULT_COUNTS_PER_REV", "DEFAULT_IDENTITY", "Emulator", "PacketRecord"]

@@ -1,0 +1,27 @@
+"""The emulated arm: the device side of the HCI codec on a real pty or TCP port.
+
+* :mod:`._emulator`: :class:`Emulator`, the device (sign-on, replies, streams,
+  line pacing) served by one thread;
+* :mod:`._lines`: the pseudo-terminal and TCP ends of the line;
+* :mod:`._faults`: :class:`FaultInjector`, what a bad cable or a power cut does;
+* :mod:`._sources`: the joint sources the driver ships (static, wandering).
+
+Build emulated arms by URL (``emulator://?preset=NAME``, see
+:mod:`idcmm.driver.urlhandler.protocol_emulator`): that is the one place that
+picks a preset's joint source, identity and parameter block.
+"""
+
+from ._emulator import DEFAULT_COUNTS_PER_REV, DEFAULT_IDENTITY, Emulator, PacketRecord
+from ._faults import FaultInjector
+from ._sources import JointSource, StaticSource, WanderingSource
+
+__all__ = [
+    "DEFAULT_COUNTS_PER_REV",
+    "DEFAULT_IDENTITY",
+    "Emulator",
+    "FaultInjector",
+    "JointSource",
+    "PacketRecord",
+    "StaticSource",
+    "WanderingSource",
+]

@@ -1,0 +1,88 @@
+"""The emulator as strict as the arm, and the one place emulated arms are built (its URL)."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+import serial
+
+from idcmm.driver import protocol as P
+from idcmm.driver.arm import Arm
+from idcmm.driver.emulator import Emulator, StaticSource
+from idcmm.driver.urlhandler.protocol_emulator import (
+    EmulatedArm,
+    emulator_for_url,
+    emulator_url,
+    parse_url,
+    preset_names,
+)
+
+
+def _signon_answer(port: serial.Serial, seconds: float) -> bytes:
+    """What the device says to the SDK's sign-on attempts (C5 IMMC every 15 ms) in ``seconds``."""
+    got = b""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end and P.SIGNON not in got:
+        port.write(P.signon_request())
+        time.sleep(0.015)
+        got += port.read(port.in_waiting)
+    return got
+
+
+@pytest.mark.parametrize("baud", [1200, 2400, 4800])
+def test_no_signon_below_9600_baud(baud: int) -> None:
+    """HCI.md: the arm's autobaud tries 9600…115200 only; below that it answers nothing."""
+    with Emulator(StaticSource(), seed=1) as emu:
+        port = serial.Serial(emu.serve_pty(), baud, timeout=0)
+        try:
+            assert _signon_answer(port, 0.3) == b""
+            port.baudrate = 9600  # the same line at a rate the arm knows: it locks on
+            assert P.SIGNON in _signon_answer(port, 1.0)
+        finally:
+            port.close()
+
+
+def test_a_polling_host_pays_for_its_own_bytes() -> None:
+    """One request byte and a 12-byte reply (0x01: five encoders) are 13 byte times a round.
+
+    At 115200 baud that allows 886 replies/s; pacing only the device's bytes gave 961.
+    """
+    with Arm("emulator://?preset=static", timeout=0.5) as arm:
+        port = arm._require()._port  # the arm's own open port, already signed on
+        assert port is not None
+        n = 300
+        reply = P.packet_size(0x01)
+        assert reply == 12
+        start = time.monotonic()
+        for _ in range(n):
+            port.write(b"\x01")
+            got = b""
+            while len(got) < reply:
+                got += port.read(reply - len(got)) or b""
+        rate = n / (time.monotonic() - start)
+    assert rate <= 115200 / 10 / 13 * 1.002  # ≈ 886 replies/s at most
+
+
+def test_url_options_round_trip() -> None:
+    url = emulator_url("static", seed=4, baud=9600, serial="S1")
+    opts = parse_url(url)
+    assert (opts.preset, opts.seed, opts.baud, opts.serial) == ("static", 4, 9600, "S1")
+    assert parse_url("emulator://").preset == "wander"
+
+
+def test_unknown_preset_names_the_known_ones() -> None:
+    assert {"static", "wander"} <= set(preset_names())
+    with pytest.raises(ValueError, match=r"unknown emulator preset 'nope'; known: .*static"):
+        emulator_for_url("emulator://?preset=nope")
+
+
+def test_a_joint_source_handed_in_and_the_serial_from_the_url() -> None:
+    source = StaticSource(joint_deg=(90.0, 180.0, 45.0, 0.0, 270.0))
+    emu = emulator_for_url(
+        "emulator://?serial=X42", arm=EmulatedArm(source, counts_per_rev=(4096,) * 5)
+    )
+    with emu, Arm(emu.serve_pty(), timeout=0.5) as arm:
+        assert arm.info is not None and arm.info.serial == "X42"
+        assert arm.info.counts_per_rev[:5] == (4096,) * 5
+        assert arm.read().counts[:5] == (1024, 2048, 512, 0, 3072)  # θ/360·4096
