@@ -14,6 +14,7 @@ Key expressions, under ``idcmm/<arm>/``: ``tip`` (every reading), ``point``
 from __future__ import annotations
 
 import json
+from enum import StrEnum
 from pathlib import Path
 from typing import Literal
 
@@ -86,11 +87,21 @@ class CalibrationInfo(_Message):
     warning: str | None = Field(None, description="e.g. the file names another arm's serial")
 
 
+class State(StrEnum):
+    """The daemon's connection to its arm, as ``status.state`` says it on the wire."""
+
+    STARTING = "starting"  # the process is up, nothing tried yet
+    SIGNING_ON = "signing-on"  # opening the port, signing on, reading the arm's identity
+    CONNECTED = "connected"  # streaming: tips are being published
+    DISCONNECTED = "disconnected"  # a fault; reconnecting with backoff (last_error says why)
+    STOPPING = "stopping"  # SIGTERM/SIGINT: the last status before the process exits
+
+
 class StatusMessage(_Message):
     """``idcmm/<arm>/status``: published on every change of state and every status interval."""
 
     arm: str
-    state: Literal["starting", "signing-on", "connected", "disconnected", "stopping"]
+    state: State = Field(description="the connection to the arm (see State)")
     port: str = Field(description="the serial URL the daemon opens")
     device: DeviceInfo | None = Field(description="identity of the connected arm, if any")
     homed: bool = Field(description="HOME_POS was sent on this connection (home_on_connect)")

@@ -1,19 +1,22 @@
-"""The measurement loop: arm → calibrated model → Zenoh, surviving every device fault.
+"""The measurement loop: arm → calibrated model → listeners → Zenoh, surviving every fault.
 
 One thread does everything that touches the arm or the model, so a
 calibration swap is atomic by construction: it happens between two readings,
 in the loop itself. Signal handlers and Zenoh callbacks only set flags or read
-prepared bytes.
+what the loop counts.
 
 The arm comes through a narrow seam: ``connect()`` returns an opened,
 streaming object with ``next_event(timeout)``, ``close()``, ``info`` and
 ``stats`` (the driver's :class:`~idcmm.driver.arm.Arm`). A connection that
-fails or breaks is closed and a new one opened after a backoff; the Zenoh
-session, and everything declared on it, stays.
+fails or breaks is closed and a new one opened (the daemon's reconnect
+policy, :meth:`Service.run`); the Zenoh session, and everything declared on
+it, stays.
 
-Per reading the loop does the kinematics, one ``%`` format and one ``put``;
-everything else (watchdog, status, the calibration file's mtime, stop and
-reload flags) runs at most ten times a second, at "housekeeping".
+Per reading the loop does the kinematics and hands the tip to its listeners
+(:mod:`.listeners`: tip publisher, point detector, counters), which format
+it once and ``put`` it once; everything else (watchdog, status, the
+calibration file's mtime, stop and reload flags) runs at most ten times a
+second, at "housekeeping".
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -34,8 +37,8 @@ from idcmm.driver.errors import ArmError
 
 from . import __version__
 from .config import Settings
-from .messages import PointMessage, TipEncoder
-from .points import PEDALS, Point, PointDetector
+from .listeners import Listener, PointPublisher, StreamCounters, TipPublisher, WallClock
+from .messages import CalibrationInfo, DeviceInfo, State, StatusMessage
 
 log = logging.getLogger(__name__)
 
@@ -44,9 +47,16 @@ FILE_POLL_S = 1.0
 EVENT_TIMEOUT_S = 0.2
 
 
+class ArmStatsLike(Protocol):
+    """The driver's counters the status reports (:class:`~idcmm.driver.arm.ArmStats`)."""
+
+    decode_errors: int
+    implausible_by: dict[str, int]
+
+
 class ArmLike(Protocol):
     info: Any
-    stats: Any
+    stats: ArmStatsLike
 
     def next_event(self, timeout: float | None) -> Any: ...
 
@@ -123,7 +133,12 @@ def calibration_from_arm(info: Any) -> Calibration:
 
 
 class Service:
-    """The loop behind ``idcmmd run``; :meth:`run` returns after :meth:`request_stop`."""
+    """The loop behind ``idcmmd run``; :meth:`run` returns after :meth:`request_stop`.
+
+    Lifecycle (connect, stream, fault, back off, reconnect), the calibration in
+    force (hot reload) and the status message live here; what happens to each
+    reading lives in the listeners (:mod:`.listeners`).
+    """
 
     def __init__(
         self,
@@ -144,36 +159,36 @@ class Service:
         self._port_label = port_label
         self._stop = threading.Event()
         self._reload = False
-        self._cal = calibration
+        self._t0 = time.monotonic()
+        self._clock = WallClock()
+        p = settings.points
+        self._tips = TipPublisher(
+            channels.tip.put, self._clock, rate_hz=settings.tip_rate_hz, on_first=self._ready
+        )
+        self._points = PointPublisher(
+            channels.point.put,
+            self._clock,
+            window_s=p.window_s,
+            still_mm=p.still_mm,
+            min_samples=p.min_samples,
+        )
+        self._counters = StreamCounters(self._t0)
+        #: fed in this order: the tip goes out before anything else looks at it
+        self.listeners: list[Listener] = [self._tips, self._points, self._counters]
+        self._cal: Calibration | None = None
         self._cal_error: str | None = None
         self._cal_warning: str | None = None
-        self._encoder = TipEncoder(calibration.digest) if calibration else None
-        p = settings.points
-        self._points = PointDetector(p.window_s, p.still_mm, p.min_samples)
-        self._tip_period = 1.0 / settings.tip_rate_hz if settings.tip_rate_hz > 0 else 0.0
-        # status counters
-        self._t0 = time.monotonic()
-        self._state = "starting"
-        self._device: dict[str, Any] | None = None
+        self._state = State.STARTING
+        self._device: DeviceInfo | None = None
         self._homed = False
-        self._packets = 0
-        self._decode_errors_closed = 0  # from connections already closed
-        self._implausible_closed: dict[str, int] = {}
         self._arm: ArmLike | None = None
+        self._closed = DriverCounts()  # the driver's counters of connections already closed
         self._connections = 0
-        self._points_sent = 0
-        self._points_rejected = 0
         self._last_error: str | None = None
-        self._rate = 0.0
-        self._rate_mark = (self._t0, 0)
-        self._status_due = 0.0
-        self._watchdog_due = 0.0
-        self._file_due = 0.0
-        self._ready = False
-        self._clock_offset = time.time() - time.monotonic()
-        if calibration:
-            channels.set_calibration(calibration.document)
+        self._status_due = self._watchdog_due = self._file_due = 0.0
         channels.status_provider = self.status_bytes
+        if calibration is not None:
+            self._install(calibration, publish=False)
 
     # --------------------------------------------------------------- control
     def request_stop(self) -> None:
@@ -190,37 +205,43 @@ class Service:
 
     # ------------------------------------------------------------------ loop
     def run(self) -> None:
-        backoff = self.settings.reconnect.backoff_min_s
+        """Connect, stream, and after any device fault reconnect (the daemon's one policy).
+
+        A connection that streamed and broke is reopened at once: a power-cycled
+        or replugged arm answers the first sign-on. Attempts that fail back off
+        from ``backoff_min_s``, doubling up to ``backoff_max_s``, until one streams.
+        """
+        r = self.settings.reconnect
+        backoff = Backoff(r.backoff_min_s, r.backoff_max_s)
         self._publish_status()
         while not self._stop.is_set():
-            if self._state == "starting":
-                self._set_state("signing-on")
+            if self._state is State.STARTING:
+                self._set_state(State.SIGNING_ON)
             try:
                 arm = self._connect()
             except (ArmError, OSError) as exc:
                 self._fault(exc)
-                self._wait(backoff)
-                backoff = min(2 * backoff, self.settings.reconnect.backoff_max_s)
+                self._wait(backoff.next())
                 continue
             self._arm = arm
+            packets = self._counters.packets
             try:
                 self._on_connected(arm)
-                backoff = self.settings.reconnect.backoff_min_s
                 self._stream(arm)
             except (ArmError, OSError, FileFormatError) as exc:  # the last: an arm without DH0.5
                 self._fault(exc)
             finally:
                 self._arm = None
-                self._decode_errors_closed += _decode_errors(arm)
-                for reason, n in _implausible(arm).items():
-                    self._implausible_closed[reason] = self._implausible_closed.get(reason, 0) + n
+                self._closed.add(arm.stats)
                 try:
                     arm.close()
                 except (ArmError, OSError) as exc:
                     log.debug("closing the arm after a fault: %s", exc)
+            if self._counters.packets > packets:  # it streamed: retry at once
+                backoff.reset()
             if not self._stop.is_set():
-                self._wait(backoff)
-        self._set_state("stopping")
+                self._wait(backoff.next())
+        self._set_state(State.STOPPING)
         if self._notifier is not None:
             self._notifier.stopping()
 
@@ -236,14 +257,14 @@ class Service:
 
     def _on_connected(self, arm: ArmLike) -> None:
         info = arm.info
-        self._device = {
-            "product_id": info.product_id,
-            "product_name": info.product_name,
-            "model_name": info.model_name,
-            "serial": info.serial,
-            "version": info.version,
-            "counts_per_rev": list(info.counts_per_rev),
-        }
+        self._device = DeviceInfo(
+            product_id=info.product_id,
+            product_name=info.product_name,
+            model_name=info.model_name,
+            serial=info.serial,
+            version=info.version,
+            counts_per_rev=list(info.counts_per_rev),
+        )
         self._homed = self.settings.home_on_connect
         if self.settings.calibration == "arm":
             self._install(calibration_from_arm(info))
@@ -257,65 +278,40 @@ class Service:
             info.serial,
             self._port_label,
         )
-        self._set_state("connected")
+        self._set_state(State.CONNECTED)
 
     def _stream(self, arm: ArmLike) -> None:
-        next_event = arm.next_event
-        put = self._channels.tip.put
-        points = self._points
-        period = self._tip_period
-        next_tip = 0.0
-        n = self._packets
-        due = 0.0
-        model = self._cal.model  # type: ignore[union-attr]
-        encode = self._encoder.encode  # type: ignore[union-attr]
-        offset = self._clock_offset
-        try:
-            while True:
-                ev = next_event(EVENT_TIMEOUT_S)
-                if type(ev) is JointReading:
-                    t = ev.t
-                    tip, axis = model.tip_and_axis_one(ev.joint_deg)
-                    n += 1
-                    point = points.add(t, tip, axis)
-                    if point is not None:
-                        self._emit_point(point)
-                    if not period or t >= next_tip:
-                        if period:  # keep the average rate; after a gap, start afresh
-                            next_tip = next_tip + period if t - next_tip < period else t + period
-                        put(
-                            encode(
-                                ev.seq,
-                                int((t + offset) * 1e9),
-                                ev.t_device,
-                                tip,
-                                axis,
-                                ev.joint_deg,
-                                ev.buttons,
-                            )
-                        )
-                        if not self._ready:
-                            self._became_ready()
-                    if t < due:
-                        continue
-                elif isinstance(ev, ButtonEvent):
-                    if ev.pressed:
-                        points.press(ev.t, ev.button)
-                    continue
-                now = time.monotonic()
-                due = now + HOUSEKEEPING_S
-                self._packets = n
-                if self._stop.is_set():
-                    return
-                if self._housekeeping(now):
-                    model = self._cal.model  # type: ignore[union-attr]
-                    encode = self._encoder.encode  # type: ignore[union-attr]
-                offset = self._clock_offset
-        finally:
-            self._packets = n  # readings since the last housekeeping count too
+        """Feed the listeners until a fault raises or a stop is asked.
 
-    def _became_ready(self) -> None:
-        self._ready = True
+        Per reading: the kinematics and the listeners' ``on_tip`` (one format and
+        one ``put`` among them); the rest runs at most every ``HOUSEKEEPING_S``.
+        """
+        next_event = arm.next_event
+        tip_and_axis = self._cal.model.tip_and_axis_one  # type: ignore[union-attr]
+        on_tip = tuple(listener.on_tip for listener in self.listeners)
+        on_button = tuple(listener.on_button for listener in self.listeners)
+        due = 0.0
+        while True:
+            ev = next_event(EVENT_TIMEOUT_S)
+            if type(ev) is JointReading:
+                tip, axis = tip_and_axis(ev.joint_deg)
+                for f in on_tip:
+                    f(ev, tip, axis)
+                if ev.t < due:
+                    continue
+            elif type(ev) is ButtonEvent:
+                for g in on_button:
+                    g(ev)
+                continue
+            now = time.monotonic()
+            due = now + HOUSEKEEPING_S
+            if self._stop.is_set():
+                return
+            if self._housekeeping(now):
+                tip_and_axis = self._cal.model.tip_and_axis_one  # type: ignore[union-attr]
+
+    def _ready(self) -> None:
+        """The first tip of the process is out: tell systemd (Type=notify) and the log."""
         if self._notifier is not None:
             self._notifier.ready(f"publishing idcmm/{self.settings.arm}/tip")
         log.info("first tip published on idcmm/%s/tip", self.settings.arm)
@@ -335,8 +331,8 @@ class Service:
             changed = self._reload_calibration()
         if now >= self._file_due:
             self._file_due = now + FILE_POLL_S
+        self._clock.resync()
         if now >= self._status_due:
-            self._clock_offset = time.time() - time.monotonic()
             self._publish_status(now)
         return changed
 
@@ -356,9 +352,7 @@ class Service:
         except FileFormatError as exc:
             self._cal_error = str(exc)
             # remember the refused version so a bad file is reported once, not every second
-            self._cal = Calibration(
-                cal.model, cal.source, cal.document, cal.loaded_t_ns, cal.path, _stamp(cal.path)
-            )
+            self._cal = replace(cal, stamp=_stamp(cal.path))
             log.error("calibration refused, keeping %s in force: %s", cal.digest, exc)
             self._publish_status()
             return False
@@ -366,13 +360,17 @@ class Service:
         log.info("calibration %s from %s in force", new.digest, new.source)
         return True
 
-    def _install(self, cal: Calibration) -> None:
+    def _install(self, cal: Calibration, *, publish: bool = True) -> None:
+        """Put ``cal`` in force: listeners, the calibration queryable, the status."""
         self._cal = cal
         self._cal_error = None
-        self._encoder = TipEncoder(cal.digest)
+        digest = cal.digest
+        for listener in self.listeners:
+            listener.on_calibration(digest)
         self._channels.set_calibration(cal.document)
         self._check_identity()
-        self._publish_status()
+        if publish:
+            self._publish_status()
 
     def _check_identity(self) -> None:
         cal, dev = self._cal, self._device
@@ -380,116 +378,113 @@ class Service:
         if cal is None or dev is None or not cal.model.arm or cal.source.startswith("preset:"):
             return  # a shipped preset belongs to no particular arm
         want = cal.model.arm.get("serial")
-        if want and dev["serial"] and want != dev["serial"]:
+        if want and dev.serial and want != dev.serial:
             self._cal_warning = (
-                f"the calibration is for serial {want}, the connected arm is {dev['serial']}"
+                f"the calibration is for serial {want}, the connected arm is {dev.serial}"
             )
             log.warning("%s", self._cal_warning)
 
     # ----------------------------------------------------------------- faults
     def _fault(self, exc: BaseException) -> None:
         text = f"{type(exc).__name__}: {exc}"
-        if text != self._last_error or self._state != "disconnected":
+        if text != self._last_error or self._state is not State.DISCONNECTED:
             log.warning("arm on %s: %s", self._port_label, text)
         self._last_error = text
-        self._set_state("disconnected")
-
-    # ----------------------------------------------------------------- points
-    def _emit_point(self, p: Point) -> None:
-        cal = self._cal
-        if not p.still or cal is None:
-            self._points_rejected += 1
-            log.info(
-                "pedal %s: only %d of %d samples still within %.3g mm; no point",
-                PEDALS[p.button & 1],
-                p.n,
-                p.window,
-                self.settings.points.still_mm,
-            )
-            return
-        self._points_sent += 1
-        msg = PointMessage(
-            seq=self._points_sent,
-            t_ns=int((p.t + self._clock_offset) * 1e9),
-            pedal=PEDALS[p.button & 1],
-            button=p.button,
-            tip_mm=list(p.tip_mm),
-            std_mm=list(p.std_mm),
-            axis=list(p.axis),
-            n=p.n,
-            window_s=self.settings.points.window_s,
-            calibration=cal.digest,
-        )
-        self._channels.point.put(msg.model_dump_json().encode())
+        self._set_state(State.DISCONNECTED)
 
     # ----------------------------------------------------------------- status
-    def _set_state(self, state: str) -> None:
-        if state != self._state:
+    def _set_state(self, state: State) -> None:
+        if state is not self._state:
             self._state = state
             if self._notifier is not None:
-                self._notifier.status(state)
+                self._notifier.status(state.value)
             self._publish_status()
 
-    def status(self, now: float | None = None) -> dict[str, Any]:
-        """The status message as a dict; reads only, so Zenoh's thread may call it."""
+    def status_message(self, now: float | None = None) -> StatusMessage:
+        """The status as its model; reads only, so Zenoh's thread may call it."""
         now = time.monotonic() if now is None else now
-        cal = self._cal
-        arm = self._arm
-        implausible = dict(self._implausible_closed)
-        for reason, n in (_implausible(arm) if arm else {}).items():
-            implausible[reason] = implausible.get(reason, 0) + n
-        return {
-            "arm": self.settings.arm,
-            "state": self._state,
-            "port": self._port_label,
-            "device": self._device if self._state == "connected" else None,
-            "homed": self._homed,
-            "home_reference": "home_pos" if self._homed else "power-on",
-            "packet_rate_hz": round(self._rate, 2) if self._state == "connected" else 0.0,
-            "packets": self._packets,
-            "decode_errors": self._decode_errors_closed + (_decode_errors(arm) if arm else 0),
-            "implausible": sum(implausible.values()),
-            "implausible_by": implausible,
-            "reconnects": max(0, self._connections - 1),
-            "points": self._points_sent,
-            "points_rejected": self._points_rejected,
-            "uptime_s": round(now - self._t0, 3),
-            "last_error": self._last_error,
-            "calibration": None
+        cal, arm = self._cal, self._arm
+        connected = self._state is State.CONNECTED
+        counts = self._closed.plus(arm.stats if arm is not None else None)
+        return StatusMessage(
+            arm=self.settings.arm,
+            state=self._state,
+            port=self._port_label,
+            device=self._device if connected else None,
+            homed=self._homed,
+            home_reference="home_pos" if self._homed else "power-on",
+            packet_rate_hz=round(self._counters.rate_hz, 2) if connected else 0.0,
+            packets=self._counters.packets,
+            decode_errors=counts.decode_errors,
+            implausible=sum(counts.implausible_by.values()),
+            implausible_by=counts.implausible_by,
+            reconnects=max(0, self._connections - 1),
+            points=self._points.sent,
+            points_rejected=self._points.rejected,
+            uptime_s=round(now - self._t0, 3),
+            last_error=self._last_error,
+            calibration=None
             if cal is None
-            else {
-                "digest": cal.digest,
-                "source": cal.source,
-                "loaded_t_ns": cal.loaded_t_ns,
-                "error": self._cal_error,
-                "warning": self._cal_warning,
-            },
-            "version": __version__,
-            "t_ns": time.time_ns(),
-        }
+            else CalibrationInfo(
+                digest=cal.digest,
+                source=cal.source,
+                loaded_t_ns=cal.loaded_t_ns,
+                error=self._cal_error,
+                warning=self._cal_warning,
+            ),
+            version=__version__,
+            t_ns=time.time_ns(),
+        )
+
+    def status(self, now: float | None = None) -> dict[str, Any]:
+        """The status message as JSON-ready data."""
+        return self.status_message(now).model_dump(mode="json")
 
     def status_bytes(self) -> bytes:
-        return json.dumps(self.status()).encode()
+        return self.status_message().model_dump_json().encode()
 
     def _publish_status(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
-        t_mark, n_mark = self._rate_mark
-        if now - t_mark >= 0.5:
-            self._rate = (self._packets - n_mark) / (now - t_mark)
-            self._rate_mark = (now, self._packets)
+        self._counters.update_rate(now)
         self._status_due = now + self.settings.status_interval_s
-        self._channels.publish_status(json.dumps(self.status(now)).encode())
+        self._channels.publish_status(self.status_message(now).model_dump_json().encode())
 
 
-def _decode_errors(arm: ArmLike) -> int:
-    stats = getattr(arm, "stats", None)
-    return int(getattr(stats, "decode_errors", 0) or 0)
+class Backoff:
+    """Delays between reconnection attempts: ``lo``, doubling up to ``hi``; 0 after a reset."""
+
+    def __init__(self, lo: float, hi: float) -> None:
+        self.lo, self.hi = lo, hi
+        self._next: float = lo
+
+    def reset(self) -> None:
+        """The last connection streamed: try again at once."""
+        self._next = 0.0
+
+    def next(self) -> float:
+        delay = self._next
+        self._next = min(max(2.0 * delay, self.lo), self.hi)
+        return delay
 
 
-def _implausible(arm: ArmLike) -> dict[str, int]:
-    """The driver's refused packets by check (a copy: Zenoh's thread reads status)."""
-    by = getattr(getattr(arm, "stats", None), "implausible_by", None)
-    return dict(by) if isinstance(by, dict) else {}
+@dataclass
+class DriverCounts:
+    """The driver's error counters summed over connections (each ``Arm`` starts at zero)."""
+
+    decode_errors: int = 0
+    implausible_by: dict[str, int] = field(default_factory=dict)
+
+    def add(self, stats: ArmStatsLike) -> None:
+        self.decode_errors += stats.decode_errors
+        for reason, n in dict(stats.implausible_by).items():
+            self.implausible_by[reason] = self.implausible_by.get(reason, 0) + n
+
+    def plus(self, stats: ArmStatsLike | None) -> DriverCounts:
+        """These counts and the open connection's (a copy: Zenoh's thread reads status)."""
+        total = DriverCounts(self.decode_errors, dict(self.implausible_by))
+        if stats is not None:
+            total.add(stats)
+        return total
 
 
 def arm_connector(settings: Settings, url: str) -> Connector:
