@@ -39,7 +39,7 @@ PACKET_BYTES = 16  # 0x23: header, buttons, timer, six encoder fields
 
 def _emulator(link: str, baud: int, conn) -> None:
     """Child process: serve the paper arm until told to stop, then send the journal back."""
-    from idcmm.daemon.cmd_emulate import build_emulator
+    from idcmm.daemon.commands.emulate import build_emulator
 
     journal: list[tuple[float, bytes, tuple[int, ...]]] = []
     emu = build_emulator("paper", seed=1, baudrate=baud)

@@ -453,7 +453,7 @@ def run_soak(
 ) -> dict[str, Any]:
     """Run the soak for ``seconds``; returns the figures (see the module docstring)."""
     from idcmm.calibration.model import load_preset
-    from idcmm.daemon.cmd_emulate import build_emulator
+    from idcmm.daemon.commands.emulate import build_emulator
     from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV
 
     rng = random.Random(seed)

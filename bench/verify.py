@@ -82,7 +82,7 @@ def main() -> None:
     parser.add_argument("--no-emulated", action="store_true")
     args = parser.parse_args()
 
-    from idcmm.daemon.cmd_verify import simulated_calibration
+    from idcmm.daemon.verification_flow import simulated_calibration
 
     truth = load_preset("paper-true")
     nominal = load_preset("paper-nominal")

@@ -1,9 +1,11 @@
-"""The ``idcmmd`` command line: one parser, one plain function per subcommand.
+"""The ``idcmmd`` command line: one parser, one module per subcommand.
 
-Each subcommand lives in a module of its own (``idcmm.daemon.cmd_<name>``)
-that exposes ``register(subparsers)``; the module adds its parser and sets
-``func`` to a function ``(args) -> int``. Importing a module only defines
-things: heavy imports (zenoh, the solvers) happen inside the functions.
+Each subcommand is the module ``idcmm.daemon.commands.<name>``, with
+``register(subparsers)`` (adds its parser and sets ``run``) and
+``run(args) -> int``. Importing a module only defines things: heavy imports
+(zenoh, the solvers) happen inside ``run``, so ``idcmmd --help`` stays fast.
+Exit status of every command: 0 done, 1 failed, 2 bad usage or configuration,
+130 interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
@@ -16,8 +18,8 @@ from collections.abc import Sequence
 
 from . import __version__
 
-#: Subcommand modules, in the order ``--help`` lists them.
-COMMAND_MODULES: tuple[str, ...] = (
+#: Subcommand modules of :mod:`idcmm.daemon.commands`, in the order ``--help`` lists them.
+COMMANDS: tuple[str, ...] = (
     "run",
     "watch",
     "router",
@@ -38,8 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
         "-v", "--verbose", action="count", default=0, help="more log output (repeatable)"
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(f"{__package__}.cmd_{name}").register(sub)
+    for name in COMMANDS:
+        importlib.import_module(f"{__package__}.commands.{name}").register(sub)
     return parser
 
 
@@ -53,12 +55,12 @@ def setup_logging(verbosity: int) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
+    if not getattr(args, "run", None):
         parser.print_help()
         return 2
     setup_logging(args.verbose + getattr(args, "extra_verbosity", 0))
     try:
-        return int(args.func(args) or 0)
+        return int(args.run(args) or 0)
     except KeyboardInterrupt:
         return 130
 

@@ -22,7 +22,7 @@ import pytest
 
 from idcmm.calibration.model import KinematicModel, load_preset
 from idcmm.calibration.session import SessionWriter, read_session
-from idcmm.daemon.calibrate_guided import run_flow
+from idcmm.daemon.calibration_flow import run_flow
 from idcmm.daemon.cli import build_parser, main
 from idcmm.daemon.guide import Display, EmulatedOperator, GuideError, Step
 

@@ -14,7 +14,7 @@ from idcmm.calibration.model import KinematicModel, load_preset
 from idcmm.calibration.session import read_session
 from idcmm.calibration.simulate import VirtualArm, plan_placements, write_session
 from idcmm.calibration.solve import calibrate_session
-from idcmm.daemon.calibrate_guided import install, install_target
+from idcmm.daemon.calibration_flow import install, install_target
 from idcmm.daemon.cli import build_parser
 from idcmm.daemon.guide import Display, GuideError
 

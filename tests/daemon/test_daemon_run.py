@@ -28,7 +28,7 @@ from daemon_helpers import (
 )
 
 from idcmm.calibration.model import load_preset
-from idcmm.daemon.cmd_emulate import build_emulator
+from idcmm.daemon.commands.emulate import build_emulator
 from idcmm.daemon.messages import PointMessage, StatusMessage, TipMessage
 from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV, Emulator
 

@@ -114,7 +114,7 @@ def test_toml_loader_on_arbitrary_documents(doc: dict) -> None:
     check_file(toml_document(doc).encode())
 
 
-#: The keys ``idcmmd run``'s flags override (cmd_run.settings_from, config.zenoh_overrides).
+#: The keys ``idcmmd run``'s flags override (commands.run.settings_from, config.zenoh_overrides).
 FLAG_KEYS = ("port", "emulate", "calibration", "arm", "baudrate", "zenoh.config", "zenoh.mode",
              "zenoh.listen", "zenoh.connect", "zenoh.multicast_scouting")  # fmt: skip
 

@@ -19,8 +19,8 @@ from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.session import SessionWriter, read_session
 from idcmm.calibration.verify import VerificationPlan, length_test, spat_test
 from idcmm.daemon.cli import main
-from idcmm.daemon.cmd_verify import SpatStep, VerifyFlow, VerifyWriter, make_steps
 from idcmm.daemon.guide import Display, Guide, HumanOperator
+from idcmm.daemon.verification_flow import SpatStep, VerifyFlow, VerifyWriter, make_steps
 
 
 def run(*argv: str) -> tuple[int, str, str]:
@@ -134,7 +134,7 @@ def test_mpe_verdicts_and_exit_status_offline(emulated, tmp_path):
     session = emulated["session"]
     cal = session.parent / "simulated-calibration" / "calibration.json"
     rc, out, _ = run("--resume", str(session), "--calibration", str(cal), "--mpe-length", "1e-4")
-    assert rc == 3
+    assert rc == 1  # a failed MPE is "failed" (issue 14: exit codes 0/1/2)
     assert "Verdict for calibrated: FAIL" in out and "MPE 0.0001" in out
     rc, out, _ = run(
         "--resume", str(session), "--calibration", str(cal), "--mpe-length", "5", "--mpe-spat", "5"

@@ -19,9 +19,7 @@ import threading
 import time
 from typing import Any
 
-import zenoh
-
-from .config import (
+from ..config import (
     DEFAULT_ENDPOINT,
     ConfigError,
     ZenohSettings,
@@ -29,7 +27,7 @@ from .config import (
     open_session,
     zenoh_settings_from,
 )
-from .messages import key
+from ..messages import key
 
 REFRESH_S = 0.5
 
@@ -46,7 +44,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--points", action="store_true", help="print digitised points only")
     p.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
     add_zenoh_arguments(p)
-    p.set_defaults(func=watch_command)
+    p.set_defaults(run=run)
 
 
 class _Board:
@@ -80,7 +78,9 @@ def _fmt3(v: Any) -> str:
     return "(" + ", ".join(f"{x:9.3f}" for x in v) + ")" if v else "(no data)"
 
 
-def watch_command(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
     try:
         defaults = ZenohSettings(mode="peer", listen=[], connect=[DEFAULT_ENDPOINT])
         settings = zenoh_settings_from(args, defaults)

@@ -30,7 +30,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--nominal-out", metavar="CAL", help="write the nominal calibration file here")
     p.add_argument("--tip", choices=("point", "ball"), default="point", help="stylus tip (point)")
     p.add_argument("--json", action="store_true", help="print one JSON document instead of text")
-    p.set_defaults(func=info_command)
+    p.set_defaults(run=run)
 
 
 def describe(info: ArmInfo) -> dict[str, Any]:
@@ -81,7 +81,7 @@ def _text(info: ArmInfo) -> str:
     return "\n".join(lines)
 
 
-def info_command(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     from idcmm.calibration.files import FileFormatError
     from idcmm.calibration.sdk import model_from_dh05
     from idcmm.driver.arm import Arm

@@ -43,7 +43,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--preset", choices=PRESETS, default="paper", help="which arm (default paper)")
     p.add_argument("--seed", type=int, help="seed of the virtual arm's motion and the faults")
     p.add_argument("--baud", type=int, default=115200, help="line rate to pace at (default 115200)")
-    p.set_defaults(func=emulate_command)
+    p.set_defaults(run=run)
 
 
 def parse_host_port(text: str) -> tuple[str, int]:
@@ -81,7 +81,7 @@ def build_emulator(preset: str, *, seed: int | None, baudrate: int) -> Any:
     return Emulator(source, identity=identity, dh05=block, baudrate=baudrate, seed=seed)
 
 
-def emulate_command(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     from idcmm.driver.protocol import AUTOBAUD_RATES
 
     if args.baud not in AUTOBAUD_RATES:

@@ -1,4 +1,4 @@
-"""``idcmmd calibrate``: the technician's guided calibration, from the arm to the daemon.
+"""The guided calibration behind ``idcmmd calibrate``, from the arm to the daemon.
 
 1. connect and identify the arm, take the nominal model from its EEPROM (or
    ``--nominal``), make sure it counts from its home pose;
@@ -23,7 +23,6 @@ import argparse
 import logging
 import os
 import signal
-import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -35,10 +34,9 @@ from typing import Any
 import numpy as np
 
 from idcmm.calibration.collect import Insertion
-from idcmm.calibration.files import FileFormatError, atomic_write_text
+from idcmm.calibration.files import atomic_write_text
 from idcmm.calibration.model import KinematicModel, load_preset
 from idcmm.calibration.plan import (
-    DEFAULT_HEIGHTS_MM,
     Plan,
     condition_number,
     describe_placement,
@@ -52,7 +50,6 @@ from .guide import (
     GuideError,
     HumanOperator,
     Operator,
-    OperatorQuit,
     Outcome,
     Step,
     check_homed,
@@ -69,77 +66,6 @@ DEFAULT_HOLE_DISTANCE_MM = 40.05
 DEFAULT_BOUNDS_MM = (39.80, 40.20)
 #: Emulated arms get this serial unless --emulate-serial names another.
 EMULATED_SERIAL = "EMU-PAPER"
-
-
-def register_guided(parser: argparse.ArgumentParser) -> None:
-    """Add the guided flow's options to ``idcmmd calibrate`` and make it its function."""
-    src = parser.add_argument_group("arm")
-    where = src.add_mutually_exclusive_group()
-    where.add_argument("--port", metavar="URL", help="the arm's serial port or pyserial URL")
-    where.add_argument(
-        "--emulate",
-        action="store_true",
-        help="an emulated paper arm whose virtual operator follows the prompts",
-    )
-    src.add_argument("--baud", type=int, default=115200, help="baud rate (115200)")
-    src.add_argument(
-        "--emulate-serial", metavar="SERIAL", help=f"the emulated arm's serial ({EMULATED_SERIAL})"
-    )
-    src.add_argument(
-        "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"
-    )
-    src.add_argument("--nominal", metavar="CAL", help="start from this calibration file")
-    flow = parser.add_argument_group("collection")
-    flow.add_argument("--locations", type=int, default=45, help="training locations (45)")
-    flow.add_argument("--validation", type=int, default=15, help="held-out locations (15)")
-    flow.add_argument("--repeats", type=int, default=16, help="repeated pairs for the noise (16)")
-    files = flow.add_mutually_exclusive_group()
-    files.add_argument("--session", metavar="FILE", help="new session file to record into")
-    files.add_argument("--resume", metavar="FILE", help="continue this session where it stopped")
-    flow.add_argument(
-        "--remeasure",
-        metavar="LOC,...",
-        help="with --resume: measure these locations again (e.g. an outlier of the report)",
-    )
-    flow.add_argument(
-        "--seed", type=int, help="placement plan (and emulation) seed (0; resumed: the session's)"
-    )
-    flow.add_argument(
-        "--hole-distance", type=float, metavar="MM", help="certified D of the fixture (40.05)"
-    )
-    flow.add_argument("--bounds", metavar="LO,HI", help="D's tolerance band in mm (39.80,40.20)")
-    flow.add_argument("--fixture", metavar="NAME", help="the fixture's name or serial number")
-    flow.add_argument(
-        "--heights",
-        default=",".join(f"{h:g}" for h in DEFAULT_HEIGHTS_MM),
-        metavar="MM,MM",
-        help="plate height and spacer-block top above the base, mm (30,80)",
-    )
-    flow.add_argument(
-        "--max-distance-error",
-        type=float,
-        default=3.0,
-        metavar="MM",
-        help="reject an insertion whose hole distance is this far off D under the nominal (3)",
-    )
-    flow.add_argument(
-        "--window-s", type=float, help="still window before a press (0.25; 0.1 emulated)"
-    )
-    flow.add_argument(
-        "--max-spread-deg", type=float, default=0.05, help="largest joint motion in the window"
-    )
-    out = parser.add_argument_group("result")
-    out.add_argument("--out", metavar="CAL", help="calibration file to write (beside the session)")
-    out.add_argument("--no-solve", action="store_true", help="stop after collecting")
-    out.add_argument("--install", action="store_true", help="install where the daemon reads it")
-    out.add_argument("--install-to", metavar="PATH", help="the daemon's calibration file")
-    out.add_argument("--config", metavar="FILE", help="idcmmd.toml naming the daemon's calibration")
-    out.add_argument(
-        "--reload-pid", type=int, metavar="PID", help="SIGHUP this daemon after install"
-    )
-    out.add_argument("--json", action="store_true", help="print the report as JSON")
-    parser.add_argument("--yes", action="store_true", help="answer every question with its default")
-    parser.set_defaults(func=guided_command)
 
 
 # ----------------------------------------------------------------------- options
@@ -682,30 +608,6 @@ def run_flow(args: argparse.Namespace, display: Display) -> int:
     if args.install:
         target = install_target(args, workdir)
         if not install(cal, target, display, reload_pid=args.reload_pid):
-            status = 3
+            status = 1
     display.line(f"total {time.monotonic() - t_start:.1f} s")
     return status
-
-
-def guided_command(args: argparse.Namespace) -> int:
-    if getattr(args, "calibrate_command", None) is None and not (
-        args.port or args.emulate or args.resume
-    ):
-        args.calibrate_parser.print_help()
-        return 2
-    display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
-    try:
-        return run_flow(args, display)
-    except (OperatorQuit, KeyboardInterrupt) as exc:
-        where = getattr(args, "session_path", None)
-        display.line(
-            f"{exc or 'interrupted'}; everything recorded is in {where}: continue with "
-            f"--resume {where}"
-        )
-        return 130
-    except (GuideError, FileFormatError) as exc:
-        print(f"idcmmd calibrate: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:  # the solver's refusals name what is wrong
-        print(f"idcmmd calibrate: {exc}", file=sys.stderr)
-        return 2

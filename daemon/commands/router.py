@@ -14,7 +14,7 @@ import sys
 import threading
 from typing import Any
 
-from .config import (
+from ..config import (
     DEFAULT_ENDPOINT,
     ConfigError,
     ZenohSettings,
@@ -22,7 +22,7 @@ from .config import (
     open_session,
     zenoh_settings_from,
 )
-from .sdnotify import Notifier
+from ..sdnotify import Notifier
 
 
 def register(subparsers: Any) -> None:
@@ -32,10 +32,10 @@ def register(subparsers: Any) -> None:
         description=f"A Zenoh router; listens on {DEFAULT_ENDPOINT} unless told otherwise.",
     )
     add_zenoh_arguments(p)
-    p.set_defaults(func=router_command)
+    p.set_defaults(run=run)
 
 
-def router_command(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     try:
         defaults = ZenohSettings(mode="router", listen=[DEFAULT_ENDPOINT], connect=[])
         settings = zenoh_settings_from(args, defaults)

@@ -1,4 +1,4 @@
-"""``idcmmd verify``: performance verification of the arm, after ISO 10360-12 / ASME B89.4.22.
+"""The verification run behind ``idcmmd verify``, after ISO 10360-12 / ASME B89.4.22.
 
 The length test (the cuboid's certified length at locations spread over
 heights, orientations and out to near the reach limit) and the single-point
@@ -17,8 +17,8 @@ calibration solved, as ``idcmmd calibrate solve`` does, from a simulated
 session of the paper's experiment (45 locations on two heights, the wrist
 turned over at every other one).
 
-Exit status: 0 done (and passed, when MPEs are given), 3 a test failed its
-MPE, 2 bad input or no arm.
+``run_verify`` returns the command's exit status: 0 done (and passed, when
+MPEs are given), 1 a test failed its MPE.
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import tempfile
 import time
 from collections.abc import Sequence
@@ -53,12 +52,11 @@ from idcmm.calibration.verify import (
     verify_session,
 )
 
-from .calibrate_guided import EMULATED_SERIAL, arm_for
+from .calibration_flow import arm_for
 from .guide import (
     Display,
     EmulatedOperator,
     GuideError,
-    OperatorQuit,
     Outcome,
     Step,
     check_homed,
@@ -75,16 +73,6 @@ MAX_SPAT_SPREAD_MM = 25.0
 TESTS = {"length": ("length",), "spat": ("spat",), "all": ("length", "spat")}
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected millimetres, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive value in mm, got {value}")
-    return value
-
-
 def _check_counts(args: argparse.Namespace) -> None:
     for flag, value, least in (
         ("--locations", args.locations, 1),
@@ -93,73 +81,6 @@ def _check_counts(args: argparse.Namespace) -> None:
     ):
         if value < least:
             raise GuideError(f"{flag}: at least {least}, got {value}")
-
-
-def register(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "verify",
-        help="verify the arm: length and articulation tests, nominal vs calibrated",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    where = p.add_mutually_exclusive_group()
-    where.add_argument("--port", metavar="URL", help="the arm's serial port or pyserial URL")
-    where.add_argument(
-        "--emulate", action="store_true", help="an emulated paper arm and its virtual operator"
-    )
-    p.add_argument("--baud", type=int, default=115200, help="baud rate (115200)")
-    p.add_argument(
-        "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"
-    )
-    p.add_argument(
-        "--calibration",
-        metavar="CAL",
-        help="the calibration to verify: a file, preset:NAME, or 'simulated' "
-        "(the default with --emulate: solved from a simulated paper session)",
-    )
-    p.add_argument(
-        "--nominal", metavar="CAL", help="the nominal model (default: the arm's EEPROM block)"
-    )
-    p.add_argument("--test", choices=tuple(TESTS), default="all", help="which tests (all)")
-    p.add_argument("--locations", type=int, default=15, help="length-test locations (15)")
-    p.add_argument("--places", type=int, default=5, help="articulation-test places (5)")
-    p.add_argument("--articulations", type=int, default=5, help="articulations per place (5)")
-    files = p.add_mutually_exclusive_group()
-    files.add_argument("--session", metavar="FILE", help="new session file to record into")
-    files.add_argument(
-        "--resume",
-        metavar="FILE",
-        help="continue this session where it stopped (without --port/--emulate: evaluate it)",
-    )
-    p.add_argument(
-        "--hole-distance",
-        type=_positive,
-        metavar="MM",
-        help=f"certified length D of the cuboid ({PAPER_HOLE_DISTANCE_MM})",
-    )
-    p.add_argument("--mpe-length", type=_positive, metavar="MM", help="MPE of the length error")
-    p.add_argument("--mpe-spat", type=_positive, metavar="MM", help="MPE of the SPAT deviation")
-    p.add_argument("--seed", type=int, help="plan (and emulation) seed (0; resumed: the session's)")
-    p.add_argument(
-        "--window-s", type=float, help="still window before a press (0.25; 0.1 emulated)"
-    )
-    p.add_argument(
-        "--max-spread-deg", type=float, default=0.05, help="largest joint motion in the window"
-    )
-    p.add_argument(
-        "--max-distance-error",
-        type=float,
-        default=3.0,
-        metavar="MM",
-        help="reject a hole pair this far off D under the nominal model (3)",
-    )
-    p.add_argument("--json", action="store_true", help="print the report as JSON (prompts: stderr)")
-    p.add_argument("--plot", metavar="FILE", help="draw per-location errors (PNG, matplotlib)")
-    p.add_argument("--yes", action="store_true", help="answer every question with its default")
-    p.add_argument(
-        "--emulate-serial", metavar="SERIAL", help=f"the emulated arm's serial ({EMULATED_SERIAL})"
-    )
-    p.set_defaults(func=verify_command, operator_hook=VerifyOperator)
 
 
 # ------------------------------------------------------------------ steps, records
@@ -586,7 +507,7 @@ def run_verify(args: argparse.Namespace, display: Display, out: Any) -> int:
     if args.plot:
         plot_verification(verification, args.plot)
         display.line(f"plot written to {args.plot}")
-    return 3 if verification.passed is False else 0
+    return 1 if verification.passed is False else 0
 
 
 def plot_verification(v: Verification, path: str | Path) -> None:
@@ -634,23 +555,3 @@ def plot_verification(v: Verification, path: str | Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-
-
-def verify_command(args: argparse.Namespace) -> int:
-    if not (args.port or args.emulate or args.resume):
-        print(
-            f"{TOOL}: no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
-            "(or --resume FILE to evaluate a complete session)",
-            file=sys.stderr,
-        )
-        return 2
-    stream = sys.stderr if args.json else sys.stdout
-    display = Display(stream, assume_yes=args.yes)
-    try:
-        return run_verify(args, display, sys.stdout)
-    except OperatorQuit as exc:
-        display.line(f"{exc}; continue later with --resume")
-        return 130
-    except (GuideError, FileFormatError, ValueError) as exc:
-        print(f"{TOOL}: {exc}", file=sys.stderr)
-        return 2

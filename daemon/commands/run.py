@@ -22,7 +22,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .config import (
+from ..config import (
     DEFAULT_CONFIG_PATH,
     EMULATE_CALIBRATION,
     ConfigError,
@@ -35,7 +35,7 @@ from .config import (
 )
 
 if TYPE_CHECKING:
-    from .service import Calibration, Service
+    from ..service import Calibration, Service
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +69,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--baud", type=int, dest="baudrate", metavar="B", help="serial baud rate")
     p.add_argument("--seed", type=int, help="seed of the emulated arm (with --emulate)")
     add_zenoh_arguments(p)
-    p.set_defaults(func=run_command)
+    p.set_defaults(run=run)
 
 
 def settings_from(args: argparse.Namespace) -> Settings:
@@ -100,7 +100,7 @@ def resolve_calibration(settings: Settings) -> Calibration | None:
         return None
     from idcmm.calibration.files import FileFormatError
 
-    from .service import load_calibration
+    from ..service import load_calibration
 
     try:
         return load_calibration(spec)
@@ -111,7 +111,7 @@ def resolve_calibration(settings: Settings) -> Calibration | None:
 @contextlib.contextmanager
 def emulated_arm(settings: Settings, seed: int | None) -> Iterator[str]:
     """The paper's arm on a pseudo-terminal: nominal Table 1 in EEPROM, true Table 2 joints."""
-    from .cmd_emulate import build_emulator
+    from .emulate import build_emulator
 
     emu = build_emulator("paper", seed=seed, baudrate=settings.baudrate)
     try:
@@ -184,9 +184,9 @@ def zenoh_logs_to_stderr() -> None:
 
 
 def serve(settings: Settings, calibration: Calibration | None, url: str) -> int:
-    from .publish import Channels
-    from .sdnotify import Notifier
-    from .service import Service, arm_connector
+    from ..publish import Channels
+    from ..sdnotify import Notifier
+    from ..service import Service, arm_connector
 
     notifier = Notifier()
     with Signals() as signals:
@@ -227,7 +227,7 @@ def serve(settings: Settings, calibration: Calibration | None, url: str) -> int:
     return 0
 
 
-def run_command(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1`: where is it stuck?
     try:
         settings = settings_from(args)

@@ -1,0 +1,395 @@
+"""``idcmmd calibrate``: the guided calibration at the bench, and its offline verbs.
+
+``idcmmd calibrate [--port URL | --emulate] ...`` runs the technician's guided
+flow (:mod:`idcmm.daemon.calibration_flow`); ``calibrate simulate`` writes a
+simulated experiment and ``calibrate solve`` solves a recorded session. Only
+argument handling lives here; the solvers are imported when a verb runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+DESCRIPTION = """\
+Calibrate the arm with the two-hole fixture, guided step by step.
+
+Connect the arm (--port) or use an emulated one (--emulate). The prompts say
+where to put the fixture, which wrist posture to use and which hole to touch;
+every still pedal press is checked and saved before the next prompt, so an
+interrupted run continues with --resume SESSION. At the end the session is
+solved, the report printed and the calibration written (--install puts it
+where the daemon reads it).
+
+Offline steps: 'calibrate simulate' writes a simulated experiment,
+'calibrate solve' solves a recorded session.
+"""
+
+SIMULATE_DESCRIPTION = """\
+Simulate the paper's calibration experiment into a folder: the paper's true
+arm (Table 2) takes the readings, its nominal model (Table 1) is the starting
+point, the two-hole cuboid sits on a horizontal plate. Writes nominal.json,
+truth.json, train.jsonl and validate.jsonl, then prints the mean hole-distance
+error of the nominal and of the true model on the validation locations: the
+figure a calibration must reach.
+"""
+
+SOLVE_DESCRIPTION = "Solve a recorded session of fixture insertions into a calibration file."
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "calibrate",
+        help="calibrate the arm with the two-hole fixture (guided), or simulate / solve",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _add_guided_options(parser)
+    parser.set_defaults(run=run, calibrate_parser=parser)
+    verbs = parser.add_subparsers(dest="calibrate_command", metavar="STEP")
+    _register_simulate(verbs)
+    _register_solve(verbs)
+
+
+# --------------------------------------------------------------------- guided
+def _add_guided_options(parser: argparse.ArgumentParser) -> None:
+    src = parser.add_argument_group("arm")
+    where = src.add_mutually_exclusive_group()
+    where.add_argument("--port", metavar="URL", help="the arm's serial port or pyserial URL")
+    where.add_argument(
+        "--emulate",
+        action="store_true",
+        help="an emulated paper arm whose virtual operator follows the prompts",
+    )
+    src.add_argument("--baud", type=int, default=115200, help="baud rate (115200)")
+    src.add_argument(
+        "--emulate-serial", metavar="SERIAL", help="the emulated arm's serial (EMU-PAPER)"
+    )
+    src.add_argument(
+        "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"
+    )
+    src.add_argument("--nominal", metavar="CAL", help="start from this calibration file")
+    flow = parser.add_argument_group("collection")
+    flow.add_argument("--locations", type=int, default=45, help="training locations (45)")
+    flow.add_argument("--validation", type=int, default=15, help="held-out locations (15)")
+    flow.add_argument("--repeats", type=int, default=16, help="repeated pairs for the noise (16)")
+    files = flow.add_mutually_exclusive_group()
+    files.add_argument("--session", metavar="FILE", help="new session file to record into")
+    files.add_argument("--resume", metavar="FILE", help="continue this session where it stopped")
+    flow.add_argument(
+        "--remeasure",
+        metavar="LOC,...",
+        help="with --resume: measure these locations again (e.g. an outlier of the report)",
+    )
+    flow.add_argument(
+        "--seed", type=int, help="placement plan (and emulation) seed (0; resumed: the session's)"
+    )
+    flow.add_argument(
+        "--hole-distance", type=float, metavar="MM", help="certified D of the fixture (40.05)"
+    )
+    flow.add_argument("--bounds", metavar="LO,HI", help="D's tolerance band in mm (39.80,40.20)")
+    flow.add_argument("--fixture", metavar="NAME", help="the fixture's name or serial number")
+    flow.add_argument(
+        "--heights",
+        default="30,80",  # calibration.plan.DEFAULT_HEIGHTS_MM
+        metavar="MM,MM",
+        help="plate height and spacer-block top above the base, mm (30,80)",
+    )
+    flow.add_argument(
+        "--max-distance-error",
+        type=float,
+        default=3.0,
+        metavar="MM",
+        help="reject an insertion whose hole distance is this far off D under the nominal (3)",
+    )
+    flow.add_argument(
+        "--window-s",
+        type=float,
+        metavar="S",
+        help="still window before a press, seconds (0.25; 0.1 emulated)",
+    )
+    flow.add_argument(
+        "--max-spread-deg",
+        type=float,
+        default=0.05,
+        metavar="DEG",
+        help="largest joint motion allowed in the still window, degrees (0.05)",
+    )
+    out = parser.add_argument_group("result")
+    out.add_argument("--out", metavar="CAL", help="calibration file to write (beside the session)")
+    out.add_argument("--no-solve", action="store_true", help="stop after collecting")
+    out.add_argument("--install", action="store_true", help="install where the daemon reads it")
+    out.add_argument("--install-to", metavar="PATH", help="the daemon's calibration file")
+    out.add_argument("--config", metavar="FILE", help="idcmmd.toml naming the daemon's calibration")
+    out.add_argument(
+        "--reload-pid", type=int, metavar="PID", help="SIGHUP this daemon after install"
+    )
+    out.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument("--yes", action="store_true", help="answer every question with its default")
+
+
+def run(args: argparse.Namespace) -> int:
+    """The guided flow; without an arm (and no verb) the command's help."""
+    if getattr(args, "calibrate_command", None) is None and not (
+        args.port or args.emulate or args.resume
+    ):
+        args.calibrate_parser.print_help()
+        return 2
+    from idcmm.calibration.files import FileFormatError
+
+    from ..calibration_flow import run_flow
+    from ..guide import Display, GuideError, OperatorQuit
+
+    display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
+    try:
+        return run_flow(args, display)
+    except (OperatorQuit, KeyboardInterrupt) as exc:
+        where = getattr(args, "session_path", None)
+        display.line(
+            f"{exc or 'interrupted'}; everything recorded is in {where}: continue with "
+            f"--resume {where}"
+        )
+        return 130
+    except (GuideError, FileFormatError) as exc:
+        print(f"idcmmd calibrate: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # the solver's refusals name what is wrong
+        print(f"idcmmd calibrate: {exc}", file=sys.stderr)
+        return 2
+
+
+# ------------------------------------------------------------------- simulate
+def _heights(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated plate heights in mm such as 30,80, got {text!r}"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one plate height, e.g. 30")
+    return values
+
+
+def _count(minimum: int) -> Any:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def _noise(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees, got {text!r}") from None
+    if not 0.0 <= value < 10.0:
+        raise argparse.ArgumentTypeError(f"expected a noise in [0, 10) degrees, got {value}")
+    return value
+
+
+def _register_simulate(verbs: Any) -> None:
+    parser = verbs.add_parser(
+        "simulate",
+        help="simulate the paper's fixture experiment into a folder",
+        description=SIMULATE_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--preset", choices=("paper",), default="paper", help="experiment to simulate"
+    )
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="folder to write")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument(
+        "--locations", type=_count(1), default=45, help="training locations (default 45)"
+    )
+    parser.add_argument(
+        "--validation", type=_count(0), default=15, help="validation locations (default 15)"
+    )
+    parser.add_argument(
+        "--noise-deg",
+        type=_noise,
+        default=None,
+        metavar="S",
+        help="per-insertion joint-reading noise in degrees (default: the preset's, 0.004)",
+    )
+    parser.add_argument(
+        "--heights",
+        type=_heights,
+        default=None,
+        metavar="H[,H...]",
+        help="plate heights in mm above the base, used in turn (default 30)",
+    )
+    parser.add_argument(
+        "--wrist-flip",
+        choices=("none", "alternate"),
+        default="none",
+        help="wrist posture: always the same, or turned over at every other location",
+    )
+    parser.add_argument("--force", action="store_true", help="replace files already in DIR")
+    parser.set_defaults(run=run_simulate)
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from idcmm.calibration.files import FileFormatError
+    from idcmm.calibration.model import KinematicModel
+    from idcmm.calibration.session import read_session
+    from idcmm.calibration.simulate import PRESET_FILES, hole_distance_errors, simulate_preset
+
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        print(f"idcmmd calibrate simulate: {out} exists and is not a folder", file=sys.stderr)
+        return 2
+    if out.is_dir() and any(out.iterdir()) and not args.force:
+        print(
+            f"idcmmd calibrate simulate: {out} already holds files; "
+            "choose an empty folder or pass --force to replace the simulation files",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        paths = simulate_preset(
+            out,
+            preset=args.preset,
+            seed=args.seed,
+            locations=args.locations,
+            validation=args.validation,
+            noise_deg=args.noise_deg,
+            heights_mm=args.heights,
+            wrist_flip="alternate" if args.wrist_flip == "alternate" else False,
+            overwrite=args.force,
+        )
+    except (ValueError, OSError) as exc:
+        print(f"idcmmd calibrate simulate: {exc}", file=sys.stderr)
+        return 1
+    for role in PRESET_FILES:
+        print(f"wrote {paths[role]}  ({role})")
+    if args.validation == 0:
+        return 0
+    try:
+        session = read_session(paths["validate"])
+        q0, q1, _ = session.pairs()
+        d = session.hole_distance_mm
+        for role in ("nominal", "truth"):
+            err = hole_distance_errors(KinematicModel.load(paths[role]), q0, q1, d)
+            print(
+                f"validation |D - |p0 - p1||, {role:7s} model: mean {err.mean():.4f} mm, "
+                f"std {err.std():.4f} mm, max {err.max():.4f} mm ({err.size} locations)"
+            )
+    except FileFormatError as exc:
+        print(
+            f"idcmmd calibrate simulate: cannot read back what was written: {exc}", file=sys.stderr
+        )
+        return 1
+    return 0
+
+
+# ---------------------------------------------------------------------- solve
+def _register_solve(verbs: Any) -> None:
+    p = verbs.add_parser(
+        "solve",
+        help="solve a session of fixture insertions into a calibration file",
+        description=SOLVE_DESCRIPTION,
+    )
+    p.add_argument("session", help="the session file (idcmm-session/1) to solve")
+    p.add_argument("--nominal", required=True, metavar="CAL", help="calibration file to start from")
+    p.add_argument("--out", required=True, metavar="CAL", help="calibration file to write")
+    p.add_argument(
+        "--method",
+        choices=("spsa", "lm", "spsa+lm"),
+        default=None,
+        help="solver: SPSA, Levenberg-Marquardt least squares, or SPSA then least squares "
+        "(default spsa+lm; spsa with --paper)",
+    )
+    p.add_argument(
+        "--paper",
+        action="store_true",
+        help="SPSA exactly as the paper: all 29 free, 700 iterations",
+    )
+    p.add_argument(
+        "--tuned-spsa",
+        action="store_true",
+        help="SPSA with scaling, gain calibration, averaging and blocking",
+    )
+    p.add_argument("--iterations", type=int, default=700, help="SPSA iterations K (700)")
+    p.add_argument("--seed", type=int, default=0, help="seed of SPSA's perturbations (0)")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument(
+        "--holdout", type=int, default=0, metavar="K", help="keep K locations out of training"
+    )
+    group.add_argument("--validate", metavar="SESSION", help="validate on another session")
+    p.add_argument("--fix", default="", metavar="NAME,...", help="hold more parameters at nominal")
+    p.add_argument(
+        "--free-d", action="store_true", help="estimate D too (reports the scale as unobservable)"
+    )
+    p.add_argument(
+        "--hole-distance",
+        type=float,
+        default=None,
+        metavar="MM",
+        help="certified D (default: the session header's)",
+    )
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--plot", metavar="PNG", help="draw cost history and per-location errors")
+    p.set_defaults(run=run_solve)
+
+
+def run_solve(args: argparse.Namespace) -> int:
+    from idcmm.calibration.files import FileFormatError
+    from idcmm.calibration.model import KinematicModel
+    from idcmm.calibration.report import format_table, plot, report_json
+    from idcmm.calibration.session import read_session
+    from idcmm.calibration.solve import calibrate_session
+
+    try:
+        nominal = KinematicModel.load(args.nominal)
+        session = read_session(args.session)
+        validate = read_session(args.validate) if args.validate else None
+    except FileFormatError as exc:
+        print(f"idcmmd calibrate solve: {exc}", file=sys.stderr)
+        return 2
+    method = args.method or ("spsa" if args.paper else "spsa+lm")
+    fix = [f.strip() for f in args.fix.split(",") if f.strip()]
+    try:
+        cal = calibrate_session(
+            session,
+            nominal,
+            method=method,
+            paper=args.paper,
+            tuned=args.tuned_spsa,
+            iterations=args.iterations,
+            seed=args.seed,
+            holdout=args.holdout,
+            validate=validate,
+            fix=fix,
+            free_hole_distance=args.free_d,
+            hole_distance_mm=args.hole_distance,
+        )
+    except ValueError as exc:
+        print(f"idcmmd calibrate solve: {exc}", file=sys.stderr)
+        return 2
+    cal.model.save(args.out)
+    print(report_json(cal) if args.json else format_table(cal))
+    if args.plot:
+        try:
+            plot(cal, args.plot)
+        except ImportError:
+            print(
+                "idcmmd calibrate solve: --plot needs matplotlib (pip install idcmm[plot])",
+                file=sys.stderr,
+            )
+            return 1
+    for w in cal.warnings:
+        log.warning("%s", w)
+    return 0 if cal.result.success else 1

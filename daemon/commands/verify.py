@@ -1,0 +1,146 @@
+"""``idcmmd verify``: the arm's performance verification (length and articulation tests).
+
+Argument handling only; the guided collection and the evaluation live in
+:mod:`idcmm.daemon.verification_flow`, imported when the command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+DESCRIPTION = """\
+Verify the arm after ISO 10360-12 / ASME B89.4.22, guided step by step.
+
+Two tests, each evaluated with the nominal and with the calibrated model from
+the same readings, side by side:
+
+  length test        the cuboid's certified length at locations spread over
+                     heights and orientations, out to near the reach limit;
+  articulation test  the stylus tip in a conical seat, the arm swung through
+                     several articulations at several places (SPAT).
+
+Give maximum permissible errors (--mpe-length, --mpe-spat) for a pass/fail.
+Every still pedal press is checked and saved before the next prompt, so an
+interrupted run continues with --resume SESSION; --resume without an arm
+evaluates a complete session again. With --emulate and no --calibration, the
+calibration verified is solved from a simulated session of the paper's
+experiment.
+
+Exit status: 0 done (and passed, when MPEs are given), 1 a test failed its
+MPE, 2 bad input or no arm, 130 interrupted.
+"""
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected millimetres, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive value in mm, got {value}")
+    return value
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "verify",
+        help="verify the arm: length and articulation tests, nominal vs calibrated",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--port", metavar="URL", help="the arm's serial port or pyserial URL")
+    where.add_argument(
+        "--emulate", action="store_true", help="an emulated paper arm and its virtual operator"
+    )
+    p.add_argument("--baud", type=int, default=115200, help="baud rate (115200)")
+    p.add_argument(
+        "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"
+    )
+    p.add_argument(
+        "--calibration",
+        metavar="CAL",
+        help="the calibration to verify: a file, preset:NAME, or 'simulated' "
+        "(the default with --emulate: solved from a simulated paper session)",
+    )
+    p.add_argument(
+        "--nominal", metavar="CAL", help="the nominal model (default: the arm's EEPROM block)"
+    )
+    p.add_argument(
+        "--test", choices=("length", "spat", "all"), default="all", help="which tests (all)"
+    )
+    p.add_argument("--locations", type=int, default=15, help="length-test locations (15)")
+    p.add_argument("--places", type=int, default=5, help="articulation-test places (5)")
+    p.add_argument("--articulations", type=int, default=5, help="articulations per place (5)")
+    files = p.add_mutually_exclusive_group()
+    files.add_argument("--session", metavar="FILE", help="new session file to record into")
+    files.add_argument(
+        "--resume",
+        metavar="FILE",
+        help="continue this session where it stopped (without --port/--emulate: evaluate it)",
+    )
+    p.add_argument(
+        "--hole-distance",
+        type=_positive,
+        metavar="MM",
+        help="certified length D of the cuboid (40.05)",
+    )
+    p.add_argument("--mpe-length", type=_positive, metavar="MM", help="MPE of the length error")
+    p.add_argument("--mpe-spat", type=_positive, metavar="MM", help="MPE of the SPAT deviation")
+    p.add_argument("--seed", type=int, help="plan (and emulation) seed (0; resumed: the session's)")
+    p.add_argument(
+        "--window-s",
+        type=float,
+        metavar="S",
+        help="still window before a press, seconds (0.25; 0.1 emulated)",
+    )
+    p.add_argument(
+        "--max-spread-deg",
+        type=float,
+        default=0.05,
+        metavar="DEG",
+        help="largest joint motion allowed in the still window, degrees (0.05)",
+    )
+    p.add_argument(
+        "--max-distance-error",
+        type=float,
+        default=3.0,
+        metavar="MM",
+        help="reject a hole pair this far off D under the nominal model (3)",
+    )
+    p.add_argument("--json", action="store_true", help="print the report as JSON (prompts: stderr)")
+    p.add_argument("--plot", metavar="FILE", help="draw per-location errors (PNG, matplotlib)")
+    p.add_argument("--yes", action="store_true", help="answer every question with its default")
+    p.add_argument(
+        "--emulate-serial", metavar="SERIAL", help="the emulated arm's serial (EMU-PAPER)"
+    )
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not (args.port or args.emulate or args.resume):
+        print(
+            "idcmmd verify: no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
+            "(or --resume FILE to evaluate a complete session)",
+            file=sys.stderr,
+        )
+        return 2
+    from idcmm.calibration.files import FileFormatError
+
+    from ..guide import Display, GuideError, OperatorQuit
+    from ..verification_flow import VerifyOperator, run_verify
+
+    if getattr(args, "operator_hook", None) is None:  # the emulated operator also articulates
+        args.operator_hook = VerifyOperator
+    stream = sys.stderr if args.json else sys.stdout
+    display = Display(stream, assume_yes=args.yes)
+    try:
+        return run_verify(args, display, sys.stdout)
+    except OperatorQuit as exc:
+        display.line(f"{exc}; continue later with --resume")
+        return 130
+    except (GuideError, FileFormatError, ValueError) as exc:
+        print(f"idcmmd verify: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,101 @@
+"""Every ``idcmmd`` subcommand in one shape, with help written for users (issue 14).
+
+One module per command in ``idcmm.daemon.commands`` named as the command,
+``register`` and ``run``; building the parser imports no heavy library; every
+option has help, and no help text shows module names or reST markup.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import re
+import subprocess
+import sys
+
+import pytest
+
+from idcmm.daemon import commands
+from idcmm.daemon.cli import COMMANDS, build_parser, main
+
+#: Libraries that ``idcmmd --help`` must not pay for.
+HEAVY = ("zenoh", "scipy", "pyigtl", "rosbags", "matplotlib")
+#: What a user should never read in --help: module paths, reST roles, literals, cross references.
+MARKUP = re.compile(r"``|:mod:|:func:|:class:|idcmm\.(daemon|calibration|driver)|\bcmd_|_command\b")
+
+
+def _parsers(parser: argparse.ArgumentParser, name: str = "idcmmd"):
+    yield name, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub, p in action.choices.items():
+                yield from _parsers(p, f"{name} {sub}")
+
+
+def test_commands_tuple_names_exactly_the_modules_of_the_package():
+    modules = {m.name for m in pkgutil.iter_modules(commands.__path__)}
+    assert set(COMMANDS) == modules
+    assert len(COMMANDS) == len(set(COMMANDS))
+    for name in COMMANDS:
+        module = importlib.import_module(f"idcmm.daemon.commands.{name}")
+        assert callable(module.register) and callable(module.run), name
+
+
+def test_help_lists_the_commands_in_the_tuples_order():
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert tuple(sub.choices) == COMMANDS
+
+
+def test_every_command_and_verb_runs_through_set_defaults_run():
+    parser = build_parser()
+    for name, p in _parsers(parser):
+        if name == "idcmmd":
+            continue
+        assert callable(p.get_default("run")), f"{name} sets no run"
+
+
+def test_every_option_has_help_and_no_help_shows_module_names_or_markup():
+    for name, p in _parsers(build_parser()):
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for choice in action._choices_actions:
+                    assert choice.help and not MARKUP.search(choice.help), (name, choice.dest)
+                continue
+            assert action.help, f"{name}: {action.option_strings or action.dest} has no help"
+        text = p.format_help()
+        bad = MARKUP.search(text)
+        assert bad is None, f"{name} --help shows {bad.group(0)!r}"
+
+
+def test_building_the_parser_imports_no_heavy_library():
+    code = (
+        "import sys\n"
+        "from idcmm.daemon.cli import build_parser\n"
+        "build_parser().format_help()\n"
+        f"print(','.join(m for m in {HEAVY!r} if m in sys.modules))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == ""
+
+
+@pytest.mark.parametrize("argv", [[], ["calibrate"]])
+def test_no_command_prints_help_and_exits_2(argv, capsys):
+    assert main(argv) == 2
+    assert "usage: idcmmd" in capsys.readouterr().out
+
+
+def test_bad_usage_exits_2():
+    with pytest.raises(SystemExit) as exc:
+        main(["verify", "--locations", "many"])
+    assert exc.value.code == 2
+
+
+def test_ctrl_c_in_a_command_exits_130(monkeypatch):
+    from idcmm.daemon.commands import info
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(info, "run", interrupted)
+    assert main(["info", "--port", "loop://"]) == 130
