@@ -80,7 +80,7 @@ class ZenohSettings(_Section):
 
 
 class Settings(_Section):
-    """Everything ``idcmmd run`` reads; see the README for each key."""
+    """Everything ``idcmmd run`` reads; see docs/daemon.md for each key."""
 
     arm: str = Field("arm0", pattern=r"^[A-Za-z0-9_\-.]+$")
     port: str | None = None
