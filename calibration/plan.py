@@ -21,21 +21,32 @@ and the parameters the pooled Jacobian cannot see (rigid motion of the base
 and the stylus-offset duplicates) left out. :func:`condition_number` is what
 the guided flow shows as locations accumulate: infinite until the recorded
 pairs pin down every identifiable parameter, then falling.
+
+The cone-seat step (:func:`plan_cone_seats`) plans where the conical seat
+goes after the hole pairs, and the articulations at each place: the hole
+pairs never tilt the stylus, the articulations do, and a place is worth what
+its articulations tell about the arm beyond a shift of the seat.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .articulation import ArticulationCost
 from .cost import N_TERMS, FixtureCost
 from .identify import PARAMETER_SCALES, analyse
+from .ik import readings_from_gamma
 from .model import INDEX_D, N_PARAMETERS, PARAMETER_NAMES, KinematicModel
 from .simulate import Placement, VirtualArm, plan_placements
+
+if TYPE_CHECKING:  # verify imports this module; the planner imports it at call time
+    from .verify import SpatPlace
 
 #: Plate height above the arm's base (mm) and the spacer block's top.
 DEFAULT_HEIGHTS_MM: tuple[float, float] = (30.0, 80.0)
@@ -288,3 +299,110 @@ def describe_placement(placement: Placement, *, plate_mm: float) -> str:
         f"{on}, centre {radius:.0f} mm from the base axis, {abs(bearing):.0f}° {side} of "
         f"straight ahead, hole 0 → hole 1 pointing {placement.yaw_deg % 360:.0f}°; {wrist}"
     )
+
+
+#: The guided calibration's cone-seat step: places, articulations per place, largest tilt.
+CONE_SEAT_PLACES = 4
+CONE_SEAT_ARTICULATIONS = 8
+CONE_SEAT_TILT_DEG = 30.0
+#: Where a conical seat may go: (distance from the base axis mm, bearing deg), clear of
+#: straight ahead (joint 1's reading wraps there) and of the reach limit.
+CONE_SEAT_SITES: tuple[tuple[float, float], ...] = (
+    (280.0, 30.0),
+    (360.0, -35.0),
+    (330.0, 45.0),
+    (300.0, -25.0),
+    (380.0, 25.0),
+    (260.0, -45.0),
+)
+#: Unknowns that no articulation sees (rigid motion of the base) or that are the fixture's.
+_NOT_ARM = ("d1", "e1", "D")
+
+
+def articulation_information(
+    model: KinematicModel, readings: ArrayLike, *, names: Sequence[str] | None = None
+) -> NDArray[np.float64]:
+    """Information (p, p) one place's articulations give about the arm, the seat's point removed.
+
+    The tip Jacobians of the articulations (scaled by :data:`PARAMETER_SCALES`)
+    minus their mean: a parameter change that moves every tip alike only moves
+    the unknown point and tells nothing. ``names`` default to every unknown
+    but ``d1``, ``e1`` and ``D``.
+    """
+    cols = _columns(names or [n for n in PARAMETER_NAMES if n not in _NOT_ARM])
+    cost = ArticulationCost.build({0: readings}, beta_deg=model.beta_deg)
+    _, dp = cost.residuals_and_jacobian(model.to_vector(), np.zeros((1, 3)))
+    j = dp[:, :, cols] * PARAMETER_SCALES[cols]
+    j = (j - j.mean(axis=0)).reshape(-1, cols.size)
+    return j.T @ j
+
+
+def plan_cone_seats(
+    model: KinematicModel,
+    *,
+    places: int = CONE_SEAT_PLACES,
+    articulations: int = CONE_SEAT_ARTICULATIONS,
+    seed: int = 0,
+    heights_mm: Sequence[float] = DEFAULT_HEIGHTS_MM,
+    max_tilt_deg: float = CONE_SEAT_TILT_DEG,
+    candidates: int = 2,
+) -> tuple[SpatPlace, ...]:
+    """The cone-seat places of a calibration and the ``articulations`` at each, in prompt order.
+
+    ``model`` is the arm as known before calibrating (the nominal; the true
+    arm when emulating, whose joint angles the virtual operator needs).
+    Places take the heights in turn (the plate, then the spacer block, …) so
+    both are seen; for each, ``candidates`` sites of :data:`CONE_SEAT_SITES`
+    (jittered from ``seed``) are planned and the one adding most ``log det``
+    of the articulation information (:func:`articulation_information`) is
+    kept. Each place's articulations tilt the stylus up to ``max_tilt_deg``
+    in several directions, both wrist postures, every joint clear of its
+    reading's wrap (:func:`idcmm.calibration.verify.plan_articulations`).
+    Returns :class:`idcmm.calibration.verify.SpatPlace` objects: ``point_mm``,
+    ``articulations`` (each with ``describe()``), ``describe(plate_mm=...)``.
+    Same arguments ⇒ same plan. Raises ``ValueError`` when a height has no
+    reachable site.
+    """
+    from .verify import SpatPlace, plan_articulations
+
+    if places < 1 or articulations < 2 or candidates < 1:
+        raise ValueError(
+            "`places` must be at least 1, `articulations` at least 2, `candidates` at least 1"
+        )
+    heights = [float(h) for h in heights_mm]
+    if not heights:
+        raise ValueError("`heights_mm` must name at least one height")
+    rng = np.random.default_rng(seed)
+    names = [n for n in PARAMETER_NAMES if n not in _NOT_ARM]
+    info = _RIDGE * np.eye(len(names))
+    chosen: list[SpatPlace] = []
+    site = 0
+    for k in range(places):
+        height = heights[k % len(heights)]
+        best: tuple[float, SpatPlace, NDArray[np.float64]] | None = None
+        tried = 0
+        while tried < candidates and site < (places + 2) * len(CONE_SEAT_SITES):
+            radius, bearing = CONE_SEAT_SITES[site % len(CONE_SEAT_SITES)]
+            site += 1
+            r = radius + rng.uniform(-10.0, 10.0)
+            b = math.radians(bearing + rng.uniform(-5.0, 5.0))
+            point = (r * math.cos(b), r * math.sin(b), height)
+            try:
+                arts = plan_articulations(
+                    point, articulations, rng, model, max_tilt_deg=max_tilt_deg
+                )
+            except ValueError:
+                continue
+            tried += 1
+            theta = readings_from_gamma(model, np.array([a.gamma_deg for a in arts]))
+            gain = articulation_information(model, theta, names=names)
+            score = float(np.linalg.slogdet(info + gain)[1])
+            if best is None or score > best[0]:
+                best = (score, SpatPlace(point, arts), gain)
+        if best is None:
+            raise ValueError(
+                f"no reachable cone-seat place at height {height} mm: check `heights_mm`"
+            )
+        chosen.append(best[1])
+        info = info + best[2]
+    return tuple(chosen)
