@@ -1,9 +1,10 @@
 """``idcmmd run``: the measurement daemon.
 
-Settings come from the TOML file, flags override them; the function only
-resolves them and wires the parts (arm connector, Zenoh channels, service
-loop, signals). The parts are imported when the command runs, not when the
-parser is built, so ``idcmmd --help`` stays fast. Exit status: 0 after
+Settings come from the TOML file, flags override them; this module only
+resolves them and hands them to :func:`idcmm.daemon.serving.serve`, which
+wires the parts (arm connector, Zenoh channels, service loop, signals). The
+parts are imported when the command runs, not when the parser is built, so
+``idcmmd --help`` stays fast. Exit status: 0 after
 SIGTERM/SIGINT, 2 on a configuration error (with one clear line on stderr);
 device faults never end it.
 """
@@ -11,14 +12,10 @@ device faults never end it.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import faulthandler
 import logging
-import os
 import signal
 import sys
-import threading
-from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -27,15 +24,13 @@ from ..config import (
     EMULATE_CALIBRATION,
     ConfigError,
     Settings,
-    ZenohUnreachable,
     add_zenoh_arguments,
     load_settings,
-    open_session,
     zenoh_overrides,
 )
 
 if TYPE_CHECKING:
-    from ..service import Calibration, Service
+    from ..service import Calibration
 
 log = logging.getLogger(__name__)
 
@@ -108,123 +103,17 @@ def resolve_calibration(settings: Settings) -> Calibration | None:
         raise ConfigError(f"calibration refused: {exc}") from None
 
 
-@contextlib.contextmanager
-def emulated_arm(settings: Settings, seed: int | None) -> Iterator[str]:
-    """The paper's arm on a pseudo-terminal: nominal Table 1 in EEPROM, true Table 2 joints."""
-    from .emulate import build_emulator
-
-    emu = build_emulator("paper", seed=seed, baudrate=settings.baudrate)
-    try:
-        path = emu.serve_pty()
-        log.info("emulated arm on %s", path)
-        yield path
-    finally:
-        emu.stop()
-
-
-class Signals:
-    """SIGTERM/SIGINT stop, SIGHUP reloads; forwarded to the service once there is one.
-
-    Installed before the Zenoh session is opened, so a daemon still waiting
-    for its router stops as promptly as a running one. Restored on exit.
-    """
-
-    def __init__(self) -> None:
-        self.stop = threading.Event()
-        self.service: Service | None = None
-        self._old: dict[int, Any] = {}
-
-    def _on_stop(self, *_: object) -> None:
-        self.stop.set()
-        if self.service is not None:
-            self.service.request_stop()
-
-    def _on_hup(self, *_: object) -> None:
-        if self.service is not None:
-            self.service.request_reload()
-
-    def __enter__(self) -> Signals:
-        for sig, h in ((signal.SIGTERM, self._on_stop), (signal.SIGINT, self._on_stop),
-                       (signal.SIGHUP, self._on_hup)):  # fmt: skip
-            self._old[sig] = signal.signal(sig, h)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, h in self._old.items():
-            signal.signal(sig, h)
-
-
-def open_when_reachable(settings: Settings, signals: Signals, notifier: Any) -> Any:
-    """Open the Zenoh session; in client mode, wait (with backoff) for the router.
-
-    A router that is down is not a configuration error: the daemon waits for
-    it as it waits for an unplugged arm. Returns None if stopped meanwhile.
-    """
-    delay = 0.5
-    while True:
-        try:
-            return open_session(settings.zenoh)
-        except ZenohUnreachable as exc:
-            log.warning("%s; retrying in %.1f s", exc, delay)
-        if notifier.watchdog_interval:
-            notifier.watchdog()
-        if signals.stop.wait(delay):
-            return None
-        delay = min(2 * delay, 5.0)
-
-
-def zenoh_logs_to_stderr() -> None:
-    """Zenoh's Rust logger writes to stdout; the daemon has no use for stdout, so point
-    it at stderr, where the service's own log (and the journal) is."""
-    import zenoh
-
-    sys.stdout.flush()
-    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
-    zenoh.init_log_from_env_or("error")
-
-
-def serve(settings: Settings, calibration: Calibration | None, url: str) -> int:
-    from ..publish import Channels
-    from ..sdnotify import Notifier
-    from ..service import Service, arm_connector
-
-    notifier = Notifier()
-    with Signals() as signals:
-        session = open_when_reachable(settings, signals, notifier)
-        if session is None:
-            notifier.close()
-            return 0
-        try:
-            channels = Channels(session, settings.arm)
-            try:
-                service = Service(
-                    settings,
-                    arm_connector(settings, url),
-                    channels,
-                    calibration=calibration,
-                    port_label=url,
-                    notifier=notifier,
-                )
-                z = settings.zenoh
-                where = ", ".join(z.listen if z.mode != "client" else z.connect) or "-"
-                print(
-                    f"idcmmd run: arm {url}, calibration "
-                    f"{calibration.source if calibration else 'from the arm'}, "
-                    f"publishing idcmm/{settings.arm}/ (zenoh {z.mode} on {where})",
-                    file=sys.stderr,
-                    flush=True,
-                )
-                signals.service = service
-                if signals.stop.is_set():
-                    service.request_stop()
-                service.run()
-            finally:
-                channels.close()
-        finally:
-            session.close()
-            notifier.close()
-    log.info("stopped")
-    return 0
+def banner(settings: Settings, calibration: Calibration | None, url: str) -> None:
+    """One line on stderr once the daemon serves: which arm, which calibration, where."""
+    z = settings.zenoh
+    where = ", ".join(z.listen if z.mode != "client" else z.connect) or "-"
+    print(
+        f"idcmmd run: arm {url}, calibration "
+        f"{calibration.source if calibration else 'from the arm'}, "
+        f"publishing idcmm/{settings.arm}/ (zenoh {z.mode} on {where})",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -234,11 +123,16 @@ def run(args: argparse.Namespace) -> int:
         calibration = resolve_calibration(settings)
         if not settings.emulate and not settings.port:
             raise ConfigError("no arm: set `port` in idcmmd.toml, or pass --port URL or --emulate")
+        from ..serving import emulated_arm, serve, zenoh_logs_to_stderr
+
         zenoh_logs_to_stderr()
         if settings.emulate:
             with emulated_arm(settings, args.seed) as path:
-                return serve(settings, calibration, path)
-        return serve(settings, calibration, settings.port or "")
+                return serve(
+                    settings, calibration, path, lambda: banner(settings, calibration, path)
+                )
+        url = settings.port or ""
+        return serve(settings, calibration, url, lambda: banner(settings, calibration, url))
     except ConfigError as exc:
         print(f"idcmmd run: {exc}", file=sys.stderr)
         return 2
