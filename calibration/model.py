@@ -7,6 +7,16 @@ chain ``T = T_1 · … · T_5`` (Eq. 2, each ``T_i`` as Eq. 1) carries the stylu
 frame, whose z column is the stylus axis (Eq. 3) and which holds the tip at
 ``h = (hx, hy, hz)`` (Eq. 4).
 
+Two meanings of "axis" are kept apart on purpose. The *frame axis* is the
+last frame's z column, as the paper and the calibration cost use it: its sign
+depends on how the arm's DH convention points that frame (the paper's arm
+holds the tip at hz = +134 mm, a 3DX's EEPROM at hz = −134 mm). The *stylus*
+is what everything a user sees means by the axis: the unit vector from the
+handle towards the tip (into the material when probing), on every arm, i.e.
+the frame axis times the sign of ``hz``. :meth:`KinematicModel.tip_and_axis`
+returns the former, :meth:`KinematicModel.tip_and_stylus` the latter (the
+daemon publishes it).
+
 One extension beyond the paper: joint ``i`` may carry ``beta_i`` (deg), a
 rotation about the joint frame's y axis applied after Eq. 1
 (``T_i = Eq.1 · Ry(beta_i)``). Real firmware keeps such an angle on the elbow
@@ -114,8 +124,9 @@ def forward(
     beta_deg: NDArray[np.float64],
     tip_mm: NDArray[np.float64],
     joint_deg: NDArray[np.float64],
+    axis_sign: float = 1.0,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Tip (N, 3) and unit stylus axis (N, 3) for sensor readings ``joint_deg`` (N, 5).
+    """Tip (N, 3) and unit frame axis times ``axis_sign`` (N, 3) for readings ``joint_deg`` (N, 5).
 
     The numerical core behind :meth:`KinematicModel.tip_and_axis`, exposed so
     that solvers can evaluate many parameter sets without building models.
@@ -126,7 +137,7 @@ def forward(
     c = _constant_rotations(np.deg2rad(alpha_deg), np.deg2rad(beta_deg))
     n = q.shape[0]
     p = np.broadcast_to(np.asarray(tip_mm, dtype=np.float64), (n, 3))
-    z = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (n, 3))
+    z = np.broadcast_to(np.array([0.0, 0.0, axis_sign]), (n, 3))
     for i in range(N_JOINTS - 1, -1, -1):
         ci = c[i]
         wp = p @ ci.T
@@ -238,12 +249,46 @@ class KinematicModel:
         return KinematicModel(**fields)
 
     # ------------------------------------------------------------------- kinematics
+    @property
+    def stylus_sign(self) -> float:
+        """+1 when the frame axis points from the handle to the tip (``hz`` ≥ 0), else −1."""
+        return 1.0 if self.tip_mm[2] >= 0.0 else -1.0
+
     def tip_and_axis(self, joint_deg: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Tip positions (N, 3) in mm and unit stylus axes (N, 3) in the base frame.
+        """Tip positions (N, 3) in mm and unit frame axes z (N, 3) in the base frame.
 
         ``joint_deg`` holds sensor readings θ (before the Eq. 11 correction), of
-        shape (N, 5) or (5,); the result is always two-dimensional.
+        shape (N, 5) or (5,); the result is always two-dimensional. The axis is
+        the last frame's z column (the calibration cost's); for the handle→tip
+        direction use :meth:`tip_and_stylus`.
         """
+        return self._batch(joint_deg, 1.0)
+
+    def tip_and_stylus(
+        self, joint_deg: ArrayLike
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Tip positions (N, 3) in mm and unit handle→tip stylus directions (N, 3)."""
+        return self._batch(joint_deg, self.stylus_sign)
+
+    def stylus_frames(
+        self, joint_deg: ArrayLike
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Rotation (N, 3, 3) and origin (N, 3, mm) of the last frame at each reading.
+
+        The tip is affine in ``tip_mm`` (``R h + p``), so the chain evaluated with
+        the tip at the origin and at the three unit vectors gives ``p`` and the
+        columns of ``R`` exactly: what a pivot needs to estimate a new tip.
+        """
+        q = _as_batch(joint_deg)
+        units = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+        probes = [self.replace(tip_mm=t).tip_and_axis(q)[0] for t in units]
+        origin = probes[0]
+        rotation = np.stack([probes[k] - origin for k in (1, 2, 3)], axis=2)
+        return rotation, origin
+
+    def _batch(
+        self, joint_deg: ArrayLike, axis_sign: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         j = self.joints
         return forward(
             np.array([x.a_mm for x in j]),
@@ -254,6 +299,7 @@ class KinematicModel:
             np.array([x.beta_deg for x in j]),
             np.array(self.tip_mm),
             _as_batch(joint_deg),
+            axis_sign,
         )
 
     def _fast_constants(self) -> tuple[Any, ...]:
@@ -277,14 +323,25 @@ class KinematicModel:
     def tip_and_axis_one(
         self, joint_deg: Sequence[float]
     ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        """One reading's tip and axis as plain tuples: the per-packet fast path.
+        """One reading's tip and frame axis as plain tuples.
 
         Agrees with :meth:`tip_and_axis` to 1e-12; about ten times faster for a
         single reading because it never touches numpy.
         """
+        return self._one(joint_deg, 1.0)
+
+    def tip_and_stylus_one(
+        self, joint_deg: Sequence[float]
+    ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """One reading's tip and handle→tip stylus direction: the daemon's per-packet path."""
+        return self._one(joint_deg, self.stylus_sign)
+
+    def _one(
+        self, joint_deg: Sequence[float], axis_sign: float
+    ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         cos, sin = math.cos, math.sin
         px, py, pz = self.tip_mm
-        zx, zy, zz = 0.0, 0.0, 1.0
+        zx, zy, zz = 0.0, 0.0, axis_sign
         i = N_JOINTS
         for c00, c01, c02, c10, c11, c12, c20, c21, c22, a, d, f, e in self._fast:
             i -= 1

@@ -42,7 +42,11 @@ class TipMessage(_Message):
     t_ns: int = Field(description="host wall clock at the packet's arrival, ns since the epoch")
     t_device: int | None = Field(description="the arm's 14-bit timer ticks, when streamed")
     tip_mm: Vec3 = Field(min_length=3, max_length=3, description="tip in the base frame, mm")
-    axis: Vec3 = Field(min_length=3, max_length=3, description="unit stylus axis, base frame")
+    axis: Vec3 = Field(
+        min_length=3,
+        max_length=3,
+        description="unit vector from the handle towards the tip (into the material), base frame",
+    )
     joint_deg: list[float] = Field(
         min_length=5, max_length=5, description="joint sensor readings θ, degrees"
     )
@@ -61,7 +65,11 @@ class PointMessage(_Message):
     std_mm: Vec3 = Field(
         min_length=3, max_length=3, description="sample standard deviation per axis, mm"
     )
-    axis: Vec3 = Field(min_length=3, max_length=3, description="mean stylus axis, normalised")
+    axis: Vec3 = Field(
+        min_length=3,
+        max_length=3,
+        description="mean handle→tip stylus direction of the still samples, normalised",
+    )
     n: int = Field(ge=1, description="number of still samples averaged")
     window_s: float = Field(description="half-width of the window around the press, s")
     calibration: str = Field(description="digest of the calibration in force")

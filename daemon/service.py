@@ -275,7 +275,7 @@ class Service:
                 ev = next_event(EVENT_TIMEOUT_S)
                 if type(ev) is JointReading:
                     t = ev.t
-                    tip, axis = model.tip_and_axis_one(ev.joint_deg)
+                    tip, axis = model.tip_and_stylus_one(ev.joint_deg)
                     n += 1
                     point = points.add(t, tip, axis)
                     if point is not None:

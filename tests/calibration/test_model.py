@@ -191,3 +191,40 @@ def test_presets_hold_the_papers_tables():
     assert true.joints[1].scale == 1.009 and true.joints[3].offset_deg == 0.917
     assert true.tip_mm == (0.0008, 0.0012, 133.985)
     assert nominal.hole_distance_mm == true.hole_distance_mm == 40.05
+
+
+def _preset_models() -> dict[str, KinematicModel]:
+    from idcmm.calibration.sdk import model_from_dh05
+    from idcmm.driver.params import DAN_3DX_BLOCK as b
+
+    return {
+        "paper": load_preset("paper-true"),
+        "3dx": model_from_dh05(b.alpha_raw, b.a_mils, b.d_mils, b.beta_raw),
+    }
+
+
+@pytest.mark.parametrize("preset", ["paper", "3dx"])
+def test_stylus_points_from_the_handle_to_the_tip_on_both_presets(preset):
+    # The handle end of the stylus is the last joint's origin: the same chain with the
+    # tip at the origin of the stylus frame. The published direction must point from
+    # there to the tip, whatever the sign of hz (+134 mm paper, -134 mm on a 3DX).
+    model = _preset_models()[preset]
+    assert abs(model.tip_mm[2]) > 100.0
+    q = np.random.default_rng(5).uniform(-90, 90, (40, 5))
+    tip, stylus = model.tip_and_stylus(q)
+    handle, _ = model.replace(tip_mm=(0.0, 0.0, 0.0)).tip_and_axis(q)
+    along = (tip - handle) / np.linalg.norm(tip - handle, axis=1, keepdims=True)
+    assert np.all(np.einsum("ij,ij->i", along, stylus) > 0.99)
+    np.testing.assert_allclose(np.linalg.norm(stylus, axis=1), 1.0, atol=1e-12)
+    _, frame_z = model.tip_and_axis(q)
+    np.testing.assert_allclose(stylus, frame_z * np.sign(model.tip_mm[2]), atol=1e-15)
+    for i in range(len(q)):
+        t1, s1 = model.tip_and_stylus_one(q[i].tolist())
+        np.testing.assert_allclose(t1, tip[i], atol=1e-9)
+        np.testing.assert_allclose(s1, stylus[i], atol=1e-12)
+
+
+def test_the_two_presets_disagree_in_frame_axis_sign():
+    # Guards the test above: were both presets' hz of one sign, it would not test the flip.
+    signs = {name: m.stylus_sign for name, m in _preset_models().items()}
+    assert signs == {"paper": 1.0, "3dx": -1.0}

@@ -223,6 +223,31 @@ def test_tips_are_the_calibrated_model_of_every_reading(bus: Bus):
     assert all(t.t_device == (t.seq - 1) % 16384 for t in tips)
 
 
+def test_published_axis_points_from_handle_to_tip_on_a_3dx(bus: Bus):
+    # A 3DX's EEPROM holds the tip at hz = -134 mm: its frame z points from the tip to
+    # the handle. The published axis must still point towards the tip (the handle end of
+    # the stylus is the last joint's origin, computed here with the tip moved there).
+    import dataclasses
+
+    from idcmm.daemon.service import calibration_from_arm
+    from idcmm.driver.params import DAN_3DX_BLOCK
+
+    cal = calibration_from_arm(dataclasses.replace(INFO, dh05=DAN_3DX_BLOCK))
+    assert cal.model.tip_mm[2] < -100.0
+    thetas = np.random.default_rng(8).uniform(-60.0, 60.0, size=(50, 5))
+    run = Running(bus, Script(readings(map(tuple, thetas))), _settings(), cal)
+    try:
+        wait_for(lambda: len(run.tips) >= 40, what="40 tips")
+    finally:
+        run.stop()
+    tips = [TipMessage.model_validate(t) for t in run.tips]
+    q = thetas[np.array([t.seq for t in tips]) - 1]
+    tip, _ = cal.model.tip_and_axis(q)
+    handle, _ = cal.model.replace(tip_mm=(0.0, 0.0, 0.0)).tip_and_axis(q)
+    along = (tip - handle) / np.linalg.norm(tip - handle, axis=1, keepdims=True)
+    np.testing.assert_allclose([t.axis for t in tips], along, atol=1e-6)
+
+
 def test_decimation_to_tip_rate(bus: Bus):
     thetas = [(10.0, 20.0, 30.0, 40.0, 50.0)] * 300  # 3 s at 100 Hz
     cal = load_calibration("preset:paper-true")
