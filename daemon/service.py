@@ -287,14 +287,14 @@ class Service:
         one ``put`` among them); the rest runs at most every ``HOUSEKEEPING_S``.
         """
         next_event = arm.next_event
-        tip_and_axis = self._cal.model.tip_and_axis_one  # type: ignore[union-attr]
+        tip_and_stylus = self._cal.model.tip_and_stylus_one  # type: ignore[union-attr]
         on_tip = tuple(listener.on_tip for listener in self.listeners)
         on_button = tuple(listener.on_button for listener in self.listeners)
         due = 0.0
         while True:
             ev = next_event(EVENT_TIMEOUT_S)
             if type(ev) is JointReading:
-                tip, axis = tip_and_axis(ev.joint_deg)
+                tip, axis = tip_and_stylus(ev.joint_deg)
                 for f in on_tip:
                     f(ev, tip, axis)
                 if ev.t < due:
@@ -308,7 +308,7 @@ class Service:
             if self._stop.is_set():
                 return
             if self._housekeeping(now):
-                tip_and_axis = self._cal.model.tip_and_axis_one  # type: ignore[union-attr]
+                tip_and_stylus = self._cal.model.tip_and_stylus_one  # type: ignore[union-attr]
 
     def _ready(self) -> None:
         """The first tip of the process is out: tell systemd (Type=notify) and the log."""
