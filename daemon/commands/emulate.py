@@ -17,8 +17,6 @@ import sys
 import threading
 from typing import Any
 
-from idcmm.daemon.emulated import build_emulator
-
 log = logging.getLogger(__name__)
 
 PRESETS = ("paper", "3dx")
@@ -42,7 +40,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--preset", choices=PRESETS, default="paper", help="which arm (default paper)")
     p.add_argument("--seed", type=int, help="seed of the virtual arm's motion and the faults")
     p.add_argument("--baud", type=int, default=115200, help="line rate to pace at (default 115200)")
-    p.set_defaults(func=emulate_command)
+    p.set_defaults(run=run)
 
 
 def parse_host_port(text: str) -> tuple[str, int]:
@@ -53,7 +51,8 @@ def parse_host_port(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
-def emulate_command(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
+    from idcmm.daemon.emulated import build_emulator
     from idcmm.driver.protocol import AUTOBAUD_RATES
 
     if args.baud not in AUTOBAUD_RATES:
