@@ -24,6 +24,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from idcmm.calibration.files import FileFormatError, problems_from
+from idcmm.driver.stream import StreamSettings as DriverStreamSettings
 
 DEFAULT_CONFIG_PATH = Path("/etc/idcmmd/idcmmd.toml")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -55,6 +56,12 @@ class StreamSettings(_Section):
     plausibility: bool = True
     #: the spike check's limit: the fastest a hand turns a joint, degrees per second
     max_joint_speed_dps: float = Field(720.0, gt=0.0, le=100000.0)
+
+    def driver_stream(self) -> DriverStreamSettings:
+        """The REPORT_MOTION part, as the driver takes it."""
+        return DriverStreamSettings(
+            delay_ms=self.delay_ms, timer=self.timer, min_change_counts=self.min_change_counts
+        )
 
 
 class PointSettings(_Section):

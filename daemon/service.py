@@ -505,9 +505,7 @@ def arm_connector(settings: Settings, url: str) -> Connector:
             arm.open()
             if settings.home_on_connect:
                 arm.home()
-            arm.start_stream(
-                delay_ms=s.delay_ms, timer=s.timer, min_change_counts=s.min_change_counts
-            )
+            arm.start_stream(s.driver_stream())
         except BaseException:
             arm.close()
             raise

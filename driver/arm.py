@@ -10,20 +10,19 @@ sequence follows the facts sheet (``shared/protocol/HCI.md`` §1–4):
    and, when the comment says "Beta", GET_EXT_PARAMS;
 3. samples (``0x23``: timer and six encoder fields) or REPORT_MOTION streams.
 
-Streamed packets pass plausibility checks before they become readings (HCI
-packets carry no checksum, so a damaged packet can be well formed): the byte
-after a packet must be a header (*framing*), no button the arm lacks may be
-pressed (*buttons*), the device timer may not run ahead of the host's clock
-(*timer*), and no joint may move farther than a hand can turn it since the
-previous packet received (*spike*). Refused packets are counted in
-``stats.implausible`` by reason. A flip in the low bits of a count that stays
-within one packet's plausible motion cannot be told from motion.
+Streamed packets pass :class:`~.plausibility.PlausibilityFilter` before they
+become readings (HCI packets carry no checksum, so a damaged packet can be well
+formed); refused packets are counted in ``stats.implausible`` by reason. The
+only I/O the checks need is the driver's: when a packet ends the bytes read so
+far and was completed by a later read, the driver waits a few byte times for
+the byte after it, so the filter can be told whether the packet was framed.
 
 Faults come out typed (:mod:`.errors`). When a request goes unanswered the
 driver probes once: a device that answers ``IMMC`` again has been power-cycled
 (:class:`ArmResetError`), one that stays silent has stopped answering
-(:class:`ArmTimeoutError`). :meth:`Arm.reconnect` closes, reopens with backoff
-and resumes a stream that was running.
+(:class:`ArmTimeoutError`). Recovering is the owner's business (the daemon has
+one reconnect policy): :meth:`Arm.close`, then :meth:`Arm.open` again, and
+:meth:`Arm.start_stream` with the settings it had (``arm.stream_settings``).
 
 Lifetime after python-can: a context manager, :meth:`Arm.close` idempotent,
 ``__del__`` warns about an arm that was opened and never closed. One thread
@@ -32,7 +31,6 @@ owns an ``Arm``; it is not thread-safe.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import time
 import warnings
@@ -66,6 +64,8 @@ from .events import (
     StringReply,
 )
 from .params import DH05_BLOCK_SIZE, DH05Block
+from .plausibility import MAX_JOINT_SPEED_DPS, PlausibilityFilter
+from .stream import StreamSettings
 from .transport import SerialTransport
 
 log = logging.getLogger(__name__)
@@ -79,21 +79,6 @@ SIGNON_TIMEOUT = 3.0
 PROBE_TIMEOUT = 0.4
 #: The sample command: timer and six encoder fields (a 5-DOF arm reports six).
 SAMPLE_COMMAND = 0x23
-STREAM_COMMAND_TIMER = 0x23
-STREAM_COMMAND = 0x03
-#: The fastest a hand turns any joint of the arm: two turns a second, a flick of
-#: the stylus (base and shoulder move far slower). One packet time (1.39 ms) at
-#: that speed is 1.0°: 45.5 counts at 16384 counts/rev, 22.8 at 8192, 11.4 at 4096.
-MAX_JOINT_SPEED_DPS = 720.0
-#: Counts a joint may move beyond that speed (the encoder's rounding).
-SPIKE_MARGIN_COUNTS = 1
-#: How far the device timer may run ahead of the host's clock between two packets:
-#: the host stamps a packet when it reads it, so one read late shortens the next
-#: interval by that lateness. 20 ms = 18 ticks; a flip of timer bit 5 or above shows.
-TIMER_SLACK_S = 0.02
-#: One tick of the 14-bit device timer (900 Hz, facts sheet §2), and its wrap (18.2 s).
-TIMER_TICK_S = 1.0 / 900.0
-TIMER_WRAP_S = 0x4000 * TIMER_TICK_S
 #: A packet that ends the bytes read so far, and was completed by a later read,
 #: waits this many byte times for the byte after it (87 µs a byte at 115200 baud).
 FRAMING_WAIT_BYTES = 4
@@ -154,12 +139,11 @@ class ArmInfo:
 
 @dataclass(slots=True)
 class ArmStats:
-    """Counters since the ``Arm`` was made (they survive reconnects)."""
+    """Counters since the ``Arm`` was made (they survive closing and opening again)."""
 
     packets: int = 0
     decode_errors: int = 0
     bytes_in: int = 0
-    reconnects: int = 0
     #: streamed packets refused as implausible, and by reason
     #: (``framing``, ``buttons``, ``timer``, ``spike``)
     implausible: int = 0
@@ -192,6 +176,7 @@ class Arm:
             raise ValueError("timeout and signon_timeout must be positive")
         if not max_joint_speed_dps > 0:
             raise ValueError(f"max_joint_speed_dps must be positive, got {max_joint_speed_dps}")
+        #: check streamed packets (switch off to publish every well-formed packet)
         self.plausibility = plausibility
         self.max_joint_speed_dps = float(max_joint_speed_dps)
         self.url = url
@@ -204,8 +189,8 @@ class Arm:
         self._conn = P.HostConnection()
         self._errors_before = 0  # decode errors of earlier connections
         self._pending: deque[JointReading | ButtonEvent] = deque()
-        self._stream: dict[str, Any] | None = None
-        self._stream_fixed_rate = True
+        self._stream: StreamSettings | None = None
+        self._header = 0  # the streamed packets' header byte
         self._last_packet = 0.0
         self._rx_time = 0.0
         self._buttons = 0
@@ -213,9 +198,7 @@ class Arm:
         self._marker = 0
         self._angle = ((0, 0.0),) * 5
         self._fed_onto = 0  # bytes already buffered when the last read arrived
-        self._ref: tuple[float, int | None, tuple[int, ...]] | None = None  # (t, timer, counts)
-        self._rates: tuple[float, ...] = ()  # plausible counts per second, per joint
-        self._buttons_ok = 0x7F
+        self._filter: PlausibilityFilter | None = None  # made at sign-on, from GET_MAXES
 
     # ------------------------------------------------------------------ lifetime
     def __enter__(self) -> Arm:
@@ -243,6 +226,11 @@ class Arm:
     def streaming(self) -> bool:
         return self._stream is not None
 
+    @property
+    def stream_settings(self) -> StreamSettings | None:
+        """The stream running now (``None``: none)."""
+        return self._stream
+
     def open(self) -> ArmInfo:
         """Open the port, sign on and read the arm's identity and parameters."""
         if self._transport is not None:
@@ -269,9 +257,7 @@ class Arm:
         self._angle = tuple(
             (cpr[i] - 1, 360.0 / cpr[i]) if i < len(cpr) and cpr[i] else (0, 0.0) for i in range(5)
         )
-        speed = self.max_joint_speed_dps / 360.0
-        self._rates = tuple(speed * c for c in cpr[:5])
-        self._buttons_ok = info.supported_buttons or 0x7F  # no mask reported: any button
+        self._make_filter()
         log.info(
             "%s: %s %s serial %s (%s), counts/rev %s",
             self.url,
@@ -282,6 +268,16 @@ class Arm:
             list(cpr),
         )
         return info
+
+    def _make_filter(self) -> None:
+        info = self.info
+        assert info is not None
+        self._filter = PlausibilityFilter(
+            info.counts_per_rev,
+            supported_buttons=info.supported_buttons,  # no mask reported: any button
+            baudrate=self.baudrate,
+            max_joint_speed_dps=self.max_joint_speed_dps,
+        )
 
     def close(self) -> None:
         """Stop streaming, END_SESSION, close the port; idempotent, never raises."""
@@ -300,47 +296,6 @@ class Arm:
             self._transport.close()
             self._transport = None
         self._pending.clear()
-
-    def reconnect(
-        self, *, max_wait: float | None = None, backoff: tuple[float, float] = (0.1, 2.0)
-    ) -> ArmInfo:
-        """Close, reopen and sign on again, with exponential backoff; resume a stream.
-
-        Retries until a session opens or ``max_wait`` seconds pass (``None``:
-        forever), then re-raises the last error.
-        """
-        stream = self._stream
-        if self._transport is not None and self._transport.is_open:
-            with contextlib.suppress(ArmError):
-                self._transport.write(self._conn.send(P.command_request(P.END_SESSION)))
-        self._close_port()
-        self._stream = None
-        self._is_shutdown = False
-        deadline = None if max_wait is None else time.monotonic() + max_wait
-        delay = backoff[0]
-        attempt = 0
-        while True:
-            attempt += 1
-            try:
-                info = self._open_session()
-                break
-            except ArmError as exc:
-                self._close_port()
-                now = time.monotonic()
-                if deadline is not None and now + delay > deadline:
-                    self._stream = stream  # still wanted: the next reconnect resumes it
-                    raise
-                log.warning("%s: reconnect attempt %d failed: %s", self.url, attempt, exc)
-                time.sleep(delay)
-                delay = min(delay * 2.0, backoff[1])
-        self.stats.reconnects += 1
-        if stream is not None:
-            try:
-                self.start_stream(**stream)
-            except ArmError:
-                self._stream = stream
-                raise
-        return info
 
     # ------------------------------------------------------------------ sign-on
     def _signon(self) -> None:
@@ -438,15 +393,23 @@ class Arm:
         return self._transport
 
     def _feed(self, max_wait: float) -> bool:
-        """Read once (up to ``max_wait`` s) into the codec; True if bytes arrived."""
-        self._fed_onto = self._conn.buffered
+        """Read once (up to ``max_wait`` s) into the codec; True if bytes arrived.
+
+        Everything per chunk rather than per packet happens here: the read
+        time that stamps every packet the chunk completes, the byte and
+        decode-error counters.
+        """
+        conn = self._conn
+        stats = self.stats
+        stats.decode_errors = self._errors_before + conn.decode_errors
+        self._fed_onto = conn.buffered
         data = self._require().read(max_wait)
         if not data:
             return False
         self._rx_time = time.monotonic()
-        self.stats.bytes_in += len(data)
-        self._conn.receive_data(data)
-        self.stats.decode_errors = self._errors_before + self._conn.decode_errors
+        stats.bytes_in += len(data)
+        conn.receive_data(data)
+        stats.decode_errors = self._errors_before + conn.decode_errors
         return True
 
     def _sync_errors(self) -> None:
@@ -546,6 +509,7 @@ class Arm:
         time.sleep(END_PAUSE)
         self._require().set_baudrate(baudrate)
         self.baudrate = baudrate
+        self._make_filter()  # a packet's wire time changed
 
     def insert_marker(self, marker: int) -> None:
         """INSERT_MARKER: a round trip that proves the line is alive (ends a stream)."""
@@ -573,45 +537,31 @@ class Arm:
         return reading
 
     # ----------------------------------------------------------------- streaming
-    def start_stream(
-        self,
-        *,
-        delay_ms: int = 0,
-        timer: bool = True,
-        min_change_counts: int = 0,
-        button_mask: int = 0x03,
-    ) -> None:
-        """REPORT_MOTION: packets at a fixed rate, or on change.
+    def start_stream(self, settings: StreamSettings | None = None, **fields: Any) -> None:
+        """REPORT_MOTION with ``settings`` (or :class:`StreamSettings` of ``fields``).
 
-        With ``min_change_counts`` 0 the device streams at a fixed rate (one
-        packet per ``delay_ms``, or as fast as the line allows when 0) and the
-        button mask is not sent, because any non-zero trigger byte turns
-        fixed-rate mode off; every packet carries the buttons anyway. With
-        ``min_change_counts`` > 0 a packet follows a change of that many counts
-        on any of the five joints, or a click of a button in ``button_mask``.
+        ``start_stream()`` streams at a fixed rate at line speed with the timer;
+        ``start_stream(min_change_counts=50)`` on change (see :class:`StreamSettings`).
         """
-        if not 0 <= min_change_counts <= 0xFFFF:
-            raise ValueError(f"min_change_counts must be 0…65535, got {min_change_counts}")
+        if settings is None:
+            settings = StreamSettings(**fields)
+        elif fields:
+            raise TypeError("start_stream() takes StreamSettings or its fields, not both")
         if self._stream is not None:
             self.stop_stream()
-        command = STREAM_COMMAND_TIMER if timer else STREAM_COMMAND
-        fixed = min_change_counts == 0
+        n = settings.min_change_counts
         request = P.report_motion_request(
-            delay=delay_ms,
-            command=command,
-            button_mask=0 if fixed else button_mask,
-            encoder_thresholds=(min_change_counts,) * 5 + (0,),
+            delay=settings.delay_ms,
+            command=settings.command,
+            button_mask=0 if settings.fixed_rate else settings.button_mask,
+            encoder_thresholds=(n,) * 5 + (0,),
         )
         self._request(request, MotionStarted, "the REPORT_MOTION echo")
-        self._stream = {
-            "delay_ms": delay_ms,
-            "timer": timer,
-            "min_change_counts": min_change_counts,
-            "button_mask": button_mask,
-        }
-        self._stream_fixed_rate = fixed
+        self._stream = settings
+        self._header = settings.command | P.PACKET_MARKER
         self._last_packet = time.monotonic()
-        self._ref = None
+        if self._filter is not None:
+            self._filter.reset()
 
     def stop_stream(self) -> None:
         """Cancel streaming the SDK's way (a 0x00 request) and drop packets in flight."""
@@ -637,19 +587,19 @@ class Arm:
         pending = self._pending
         if pending:
             return pending.popleft()
-        if self._stream is None:
+        stream = self._stream
+        if stream is None:
             raise ArmError("next_event() without start_stream()")
         conn = self._conn
-        header = (
-            STREAM_COMMAND_TIMER if self._stream["timer"] else STREAM_COMMAND
-        ) | P.PACKET_MARKER
+        header = self._header
+        check = self._filter.check if self.plausibility and self._filter is not None else None
+        limit = self.timeout if stream.fixed_rate else 2.0 * self.timeout
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             ev = conn.next_event()
             if ev is P.NEED_DATA:
                 now = time.monotonic()
                 silent = now - self._last_packet
-                limit = self.timeout if self._stream_fixed_rate else 2.0 * self.timeout
                 if silent > limit:
                     self._stream_silent()
                     continue
@@ -666,8 +616,8 @@ class Arm:
                 continue
             if type(ev) is StandardPacket and ev.command == header:
                 self._last_packet = t = self._rx_time
-                if self.plausibility:
-                    reason = self._implausible(ev, t)
+                if check is not None:
+                    reason = check(header, ev.buttons, ev.timer, ev.encoders, t, self._framed())
                     if reason is not None:
                         self._refuse(ev, reason)
                         continue
@@ -679,7 +629,6 @@ class Arm:
                     return events[0]
                 return reading
 
-    # -------------------------------------------------------------- plausibility
     def _framed(self) -> bool:
         """Is the byte after the packet just decoded a header (or is there none)?
 
@@ -702,35 +651,6 @@ class Arm:
                 return True
         return nxt >= P.PACKET_MARKER
 
-    def _implausible(self, ev: StandardPacket, t: float) -> str | None:
-        """Why a streamed packet cannot be what the arm sent, or None."""
-        if not self._framed():
-            return "framing"  # bytes of two packets: not a reference for the next one
-        ref = self._ref
-        counts = ev.encoders
-        self._ref = (t, ev.timer, counts)  # the previous *received* packet, refused or not
-        if ev.buttons & ~self._buttons_ok:
-            return "buttons"
-        if ref is None:
-            return None
-        t0, timer0, counts0 = ref
-        dt = P.packet_size(ev.command) * 10.0 / self.baudrate  # the wire time: a minimum
-        if t - t0 > TIMER_WRAP_S / 2:  # a quiet stream: the timer may have wrapped
-            dt = t - t0
-        elif ev.timer is not None and timer0 is not None:
-            ticks = (ev.timer - timer0) & 0x3FFF
-            elapsed = ticks * TIMER_TICK_S
-            if elapsed > (t - t0) + TIMER_SLACK_S:
-                return "timer"
-            dt = max(dt, elapsed)
-        else:
-            dt = max(dt, t - t0)
-        for c, c0, rate in zip(counts, counts0, self._rates, strict=False):  # 6 fields, 5 rates
-            d = (c - c0) & 0x3FFF
-            if min(d, 0x4000 - d) > rate * dt + SPIKE_MARGIN_COUNTS:
-                return "spike"
-        return None
-
     def _refuse(self, ev: StandardPacket, reason: str) -> None:
         stats = self.stats
         stats.implausible += 1
@@ -738,18 +658,18 @@ class Arm:
         log.debug("%s: refused a %s-implausible packet %s", self.url, reason, ev)
 
     def _stream_silent(self) -> None:
-        if self._stream_fixed_rate:
-            self._sync_errors()
-            raise self._silence_error("stream packet", True)
         stream = self._stream
         assert stream is not None
+        if stream.fixed_rate:
+            self._sync_errors()
+            raise self._silence_error("stream packet", True)
         self._marker = (self._marker + 1) & 0x7F
         try:
             self.insert_marker(self._marker)  # raises when the device is gone
         except ArmError:
-            self._stream = stream  # still wanted: reconnect() resumes it
+            self._stream = stream  # still the one wanted: stream_settings says which
             raise
-        self.start_stream(**stream)
+        self.start_stream(stream)
 
     # ------------------------------------------------------------------ readings
     def _reading(self, ev: StandardPacket, t: float | None = None) -> JointReading:

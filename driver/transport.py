@@ -1,21 +1,26 @@
 """The serial line under the driver: one pyserial port opened by URL.
 
 ``serial.serial_for_url`` makes ``/dev/ttyUSB0``, a pseudo-terminal,
-``socket://host:port`` and ``rfc2217://…`` one call. The port is opened
-non-blocking; :meth:`SerialTransport.read` waits with ``select`` on the port's
-file descriptor for exactly as long as asked (reconfiguring pyserial's timeout
-would cost a ``tcsetattr`` per call) and returns what has arrived, which may be
-nothing or several packets: short reads are normal, the codec reassembles.
+``socket://host:port``, ``emulator://`` and ``rfc2217://…`` one call, and
+pyserial keeps doing what it is good at: opening and configuring the port.
+Reading bypasses it where the port has a file descriptor: one ``poll`` for as
+long as asked, then one ``os.read`` of everything that has arrived (pyserial's
+``in_waiting`` ioctl and its own ``select`` inside ``read`` would be two more
+system calls per wake-up, per packet at line rate). Short reads are normal;
+the codec reassembles.
 
 Every pyserial or OS error becomes :class:`ArmConnectionError`, raised from the
 original, because a port that fails mid-session means the cable (or the
-emulator's pty) is gone.
+emulator's pty) is gone. A port that cannot be opened says why: missing,
+busy, or a permission problem (the ``dialout`` group).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
+import os
 import select
 import time
 
@@ -32,6 +37,28 @@ if __package__ and _HANDLERS not in serial.protocol_handler_packages:
 
 #: Slice of a blocking wait on ports without a file descriptor (rfc2217://).
 _FALLBACK_POLL = 0.02
+#: The most one read takes: far more than a wake-up ever finds (a second at 115 200 baud).
+READ_SIZE = 65536
+_POLL_IN = select.POLLIN | select.POLLPRI
+
+
+def open_error(url: str, exc: BaseException) -> str:
+    """Why ``url`` cannot be opened, in words an operator can act on."""
+    code = getattr(exc, "errno", None)  # pyserial passes the OSError's errno first
+    if code is None and exc.args and isinstance(exc.args[0], int):
+        code = exc.args[0]
+    if code in (errno.ENOENT, errno.ENODEV, errno.ENXIO):
+        why = "no such port (is the arm plugged in? check the path)"
+    elif code in (errno.EACCES, errno.EPERM):
+        why = (
+            "permission denied (add the user to the 'dialout' group: "
+            "sudo usermod -aG dialout $USER, then log in again)"
+        )
+    elif code in (errno.EBUSY, errno.EAGAIN):
+        why = "the port is busy (another program has it open)"
+    else:
+        why = str(exc)
+    return f"cannot open {url!r}: {why}"
 
 
 class SerialTransport:
@@ -43,6 +70,7 @@ class SerialTransport:
         self.write_timeout = write_timeout
         self._port: serial.SerialBase | None = None
         self._fd: int | None = None
+        self._poll: select.poll | None = None
 
     @property
     def is_open(self) -> bool:
@@ -62,15 +90,19 @@ class SerialTransport:
                 dsrdtr=False,
                 timeout=0,
                 write_timeout=self.write_timeout,
+                exclusive=True,  # a second program on the arm's line would garble both
             )
         except (serial.SerialException, OSError, ValueError) as exc:
-            raise ArmConnectionError(f"cannot open {self.url!r}: {exc}") from exc
+            raise ArmConnectionError(open_error(self.url, exc)) from exc
         self._port = port
         try:
             self._fd = port.fileno()
         except (AttributeError, NotImplementedError, OSError, serial.SerialException):
             self._fd = None
             port.timeout = _FALLBACK_POLL
+        else:
+            self._poll = select.poll()
+            self._poll.register(self._fd, _POLL_IN)
         log.debug("opened %s at %d baud", self.url, self.baudrate)
 
     def _require(self) -> serial.SerialBase:
@@ -87,6 +119,30 @@ class SerialTransport:
 
     def read(self, max_wait: float) -> bytes:
         """What has arrived, waiting up to ``max_wait`` seconds for the first byte."""
+        poll = self._poll
+        if poll is None:
+            return self._read_without_fd(max_wait)
+        fd = self._fd
+        assert fd is not None
+        try:
+            ready = poll.poll(max(0.0, max_wait) * 1000.0)
+            if not ready:
+                return b""
+            data = os.read(fd, READ_SIZE)
+        except BlockingIOError:
+            return b""  # woken for nothing (a signal, a flushed buffer)
+        except OSError as exc:
+            raise ArmConnectionError(f"reading {self.url!r} failed: {exc}") from exc
+        if not data:
+            # readable but nothing came: a hung-up pty or a closed socket
+            events = ready[0][1]
+            raise ArmConnectionError(
+                f"{self.url!r} reports data but returned none (disconnected)"
+            ) from EOFError(f"end of file on fd {fd}, poll events 0x{events:x}")
+        return data
+
+    def _read_without_fd(self, max_wait: float) -> bytes:
+        """Ports with no descriptor to wait on (rfc2217://): pyserial's reads, in short slices."""
         port = self._require()
         try:
             n = port.in_waiting
@@ -94,22 +150,13 @@ class SerialTransport:
                 return port.read(n)
             if max_wait <= 0:
                 return b""
-            if self._fd is None:  # no descriptor to wait on: poll in short slices
-                deadline = time.monotonic() + max_wait
-                while True:
-                    first = port.read(1)
-                    if first or time.monotonic() >= deadline:
-                        return first + port.read(port.in_waiting) if first else b""
-            ready, _, _ = select.select([self._fd], [], [], max_wait)
-            if not ready:
-                return b""
-            data = port.read(port.in_waiting or 1)
+            deadline = time.monotonic() + max_wait
+            while True:
+                first = port.read(1)
+                if first or time.monotonic() >= deadline:
+                    return first + port.read(port.in_waiting) if first else b""
         except (serial.SerialException, OSError, ValueError) as exc:
             raise ArmConnectionError(f"reading {self.url!r} failed: {exc}") from exc
-        if not data:
-            # select said readable but nothing came: a hung-up pty or a closed socket
-            raise ArmConnectionError(f"{self.url!r} reports data but returned none (disconnected)")
-        return data
 
     def flush_input(self) -> None:
         """Drop whatever the operating system has buffered from the arm."""
@@ -129,7 +176,7 @@ class SerialTransport:
 
     def close(self) -> None:
         """Close the port; idempotent, never raises."""
-        port, self._port, self._fd = self._port, None, None
+        port, self._port, self._fd, self._poll = self._port, None, None, None
         if port is not None:
             with contextlib.suppress(Exception):
                 port.close()

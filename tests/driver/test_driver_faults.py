@@ -1,8 +1,12 @@
-"""Device faults over a real pty: typed errors, and reconnect() brings the session back."""
+"""Device faults over a real pty: typed errors, and closing and opening again brings it back.
+
+The driver has no reconnect loop of its own (the daemon's policy is the one);
+:func:`reopen` is what an owner does after a fault: close, open, restart the
+stream it had.
+"""
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -33,6 +37,15 @@ def arm(emulator: Emulator, link: str) -> Iterator[Arm]:
     a.close()
 
 
+def reopen(arm: Arm) -> None:
+    """Close, open again and resume the stream that was running (an owner's recovery)."""
+    stream = arm.stream_settings
+    arm.close()
+    arm.open()
+    if stream is not None:
+        arm.start_stream(stream)
+
+
 def _until_error(arm: Arm, limit: float = 5.0) -> ArmError:
     t0 = time.monotonic()
     while time.monotonic() - t0 < limit:
@@ -43,7 +56,7 @@ def _until_error(arm: Arm, limit: float = 5.0) -> ArmError:
     raise AssertionError("no error raised")
 
 
-def test_unplug_is_a_connection_error_and_reconnect_waits_for_replug(
+def test_unplug_is_a_connection_error_and_open_again_after_replug(
     arm: Arm, emulator: Emulator, link: str
 ) -> None:
     arm.start_stream()
@@ -53,18 +66,16 @@ def test_unplug_is_a_connection_error_and_reconnect_waits_for_replug(
     err = _until_error(arm)
     assert isinstance(err, ArmConnectionError)
     assert err.__cause__ is not None
-    with pytest.raises(ArmConnectionError, match="cannot open"):
-        arm.reconnect(max_wait=0.2, backoff=(0.05, 0.1))
-    timer = threading.Timer(0.3, emulator.faults.replug)
-    timer.start()
-    t0 = time.monotonic()
-    info = arm.reconnect(max_wait=5.0, backoff=(0.05, 0.2))
-    timer.join()
-    assert time.monotonic() - t0 >= 0.25
+    stream = arm.stream_settings
+    arm.close()
+    with pytest.raises(ArmConnectionError, match=r"cannot open .*: no such port"):
+        arm.open()
+    emulator.faults.replug()
+    info = arm.open()
     assert info.serial == "40937"
-    assert arm.streaming  # the stream resumed by itself
+    assert stream is not None
+    arm.start_stream(stream)
     assert isinstance(arm.next_event(0.5), JointReading)
-    assert arm.stats.reconnects == 1
 
 
 def test_power_cycle_is_a_reset_error_then_re_signon(arm: Arm, emulator: Emulator) -> None:
@@ -74,7 +85,7 @@ def test_power_cycle_is_a_reset_error_then_re_signon(arm: Arm, emulator: Emulato
     err = _until_error(arm)
     assert isinstance(err, ArmResetError)
     assert "power-cycled" in str(err)
-    arm.reconnect(max_wait=3.0)
+    reopen(arm)
     assert isinstance(arm.next_event(0.5), JointReading)
 
 
@@ -83,7 +94,7 @@ def test_power_cycle_during_single_samples(arm: Arm, emulator: Emulator) -> None
     emulator.faults.power_cycle()
     with pytest.raises(ArmResetError):
         arm.read()
-    arm.reconnect(max_wait=3.0)
+    reopen(arm)
     assert arm.read().counts[5] == 8416
 
 
@@ -94,7 +105,7 @@ def test_stall_is_a_timeout_error(arm: Arm, emulator: Emulator) -> None:
         arm.read()
     assert isinstance(err.value, TimeoutError)
     time.sleep(1.0)
-    arm.reconnect(max_wait=3.0)
+    reopen(arm)
     assert isinstance(arm.read(), JointReading)
 
 
@@ -139,7 +150,7 @@ def test_change_triggered_keepalive_detects_a_dead_device(arm: Arm, emulator: Em
     assert arm.streaming
     emulator.faults.power_cycle()
     assert isinstance(_until_error(arm), ArmResetError)
-    arm.reconnect(max_wait=3.0)
+    reopen(arm)
     assert arm.streaming
     assert arm.next_event(0.2) is None  # change-triggered again: still arm, no packets
 
@@ -154,7 +165,7 @@ def test_tcp_unplug_and_replug(emulator: Emulator) -> None:
         emulator.faults.unplug()
         assert isinstance(_until_error(arm), ArmConnectionError)
         emulator.faults.replug()
-        arm.reconnect(max_wait=3.0)
+        reopen(arm)
         assert isinstance(arm.next_event(0.5), JointReading)
     finally:
         arm.close()
