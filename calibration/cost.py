@@ -287,24 +287,25 @@ class FixtureCost:
         v = np.asarray(xs, dtype=np.float64)
         if v.ndim != 2 or v.shape[1] != N_PARAMETERS:
             raise ValueError(f"`xs` must have shape (P, {N_PARAMETERS}), got {v.shape}")
+        t = self.terms_many(v)
+        return np.einsum("pmk,pmk,k->p", t, t, self.weights)
+
+    def terms_many(self, xs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Unweighted terms (P, M, 5) for P parameter vectors (P, 29): the batched path."""
         m = self.n_locations
-        p, z = kinematics_many(v, self._both, self.beta_deg)
+        p, z = kinematics_many(xs, self._both, self.beta_deg)
         u = p[:, :m] - p[:, m:]
-        dist = v[:, INDEX_D, None] - np.sqrt((u * u).sum(axis=2))
+        out = np.empty((xs.shape[0], m, N_TERMS))
+        out[:, :, 0] = xs[:, INDEX_D, None] - np.sqrt((u * u).sum(axis=2))
         z0, z1 = z[:, :m], z[:, m:]
-        dot = 1.0 - (z0 * z1).sum(axis=2)
+        out[:, :, 1] = 1.0 - (z0 * z1).sum(axis=2)
         # z0 x z1 component by component (np.cross costs more than the rest together)
         ax, ay, az = z0[..., 0], z0[..., 1], z0[..., 2]
         bx, by, bz = z1[..., 0], z1[..., 1], z1[..., 2]
-        cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
-        w = self.weights
-        return (
-            w[0] * (dist * dist).sum(axis=1)
-            + w[1] * (dot * dot).sum(axis=1)
-            + w[2] * (cx * cx).sum(axis=1)
-            + w[3] * (cy * cy).sum(axis=1)
-            + w[4] * (cz * cz).sum(axis=1)
-        )
+        out[:, :, 2] = ay * bz - az * by
+        out[:, :, 3] = az * bx - ax * bz
+        out[:, :, 4] = ax * by - ay * bx
+        return out
 
     def residuals_and_jacobian(
         self, x: ArrayLike, *, structural: bool = False

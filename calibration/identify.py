@@ -158,7 +158,15 @@ def analyse(
     directions: list[Direction] = []
     if k:
         _, _, piv = scipy.linalg.qr(basis.T, pivoting=True)
-        order = [names.index(p) for p in PREFER_TO_FIX if p in names]
+        # a preferred parameter only where it is a real part of the null space: hz
+        # is a 0.002 part of d5 + hy when alpha5 is 0.09° off a right angle, and
+        # holding it would hold a parameter the articulations see
+        weight = np.linalg.norm(basis, axis=1)
+        order = [
+            names.index(p)
+            for p in PREFER_TO_FIX
+            if p in names and weight[names.index(p)] >= 0.1 * weight.max()
+        ]
         order += [int(i) for i in piv if int(i) not in order]
         chosen: list[int] = []
         for i in order:  # greedy: a parameter is fixed if it removes one more direction

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -391,6 +391,7 @@ def write_session(
     samples: int = 40,
     joint_std_deg: tuple[ArrayLike, ArrayLike] | None = None,
     rng: np.random.Generator | None = None,
+    spat: Mapping[int, ArrayLike] | None = None,
 ) -> None:
     """Write an ``idcmm-session/1`` file: one location per placement, holes 0 and 1.
 
@@ -399,7 +400,9 @@ def write_session(
     not given, the spread of ``samples`` simulated readings jittering by
     :data:`PAPER_NOISE_DEG` (drawn from ``rng``). ``repeats`` = (r0, r1), each
     (K, 5), adds K repeat pairs (records of kind ``repeat``, location = the
-    repetition index). The header's ``meta`` gets the placements.
+    repetition index); ``spat`` adds the articulation readings (n, 5) of each
+    cone-seat place (records of kind ``spat``). The header's ``meta`` gets
+    the placements.
     Refuses to overwrite an existing file (``FileExistsError``).
     """
     a0 = np.atleast_2d(np.asarray(q0, dtype=np.float64))
@@ -430,6 +433,17 @@ def write_session(
             k = r0.shape[0]
             stds = tuple(_sample_stds(gen, k, samples, PAPER_NOISE_DEG) for _ in range(2))
             _write_pairs(writer, (r0, r1), stds, samples, kind="repeat")
+        for place, readings in sorted((spat or {}).items()):
+            q = np.atleast_2d(np.asarray(readings, dtype=np.float64))
+            stds_a = _sample_stds(gen, q.shape[0], samples, PAPER_NOISE_DEG)
+            for k in range(q.shape[0]):
+                writer.spat(
+                    place=int(place),
+                    articulation=k,
+                    joint_deg=q[k],
+                    joint_std_deg=stds_a[k],
+                    samples=samples,
+                )
 
 
 def _write_pairs(
@@ -461,36 +475,67 @@ PRESET_FILES = {
 }
 
 
+#: Simulated designs: the guided flow's (the default of ``idcmmd calibrate simulate``)
+#: and the paper's one-plate experiment.
+DESIGNS: tuple[str, ...] = ("guided", "paper")
+#: The guided design: plate and spacer-block heights (mm), cone-seat places for
+#: training (4 × 8 as the guided flow) and held-out places at other heights.
+GUIDED_HEIGHTS_MM: tuple[float, ...] = (30.0, 80.0)
+GUIDED_HELD_OUT_HEIGHTS_MM: tuple[float, ...] = (55.0, 110.0, 30.0)
+
+
 def simulate_preset(
     out_dir: str | Path,
     *,
     preset: str = "paper",
+    design: str = "paper",
     seed: int = 0,
     locations: int = 45,
     validation: int = 15,
     noise_deg: float | None = None,
     heights_mm: Sequence[float] | None = None,
     wrist_flip: bool | Literal["alternate"] | None = None,
+    places: int | None = None,
+    held_out_places: int | None = None,
+    articulations: int = 8,
     overwrite: bool = False,
 ) -> dict[str, Path]:
-    """Simulate the paper's experiment into ``out_dir``; returns the paths by role.
+    """Simulate a calibration experiment into ``out_dir``; returns the paths by role.
 
     Writes ``nominal.json`` (Table 1), ``truth.json`` (Table 2, the simulated
     arm), ``train.jsonl`` (``locations`` placements plus :data:`REPEATS`
-    repeat pairs of one fixed placement) and ``validate.jsonl`` (``validation``
-    placements marked as validation). Defaults follow the paper: one plate
-    30 mm up, one wrist posture, :data:`PAPER_NOISE_DEG`. Everything random
-    comes from ``np.random.default_rng(seed)``, so the same seed writes the
-    same files apart from their timestamps. Refuses to replace existing files
-    unless ``overwrite``.
+    repeat pairs of one fixed placement, and ``places`` cone-seat places of
+    ``articulations`` each) and ``validate.jsonl`` (``validation`` placements
+    marked as validation, and ``held_out_places`` cone-seat places).
+    ``design="paper"`` follows the paper: one plate 30 mm up, one wrist
+    posture, no cone seat. ``design="guided"`` is the guided flow's: plates at
+    :data:`GUIDED_HEIGHTS_MM`, the wrist turned over at every other location,
+    4 cone-seat places planned by :func:`.plan.plan_cone_seats` and 3
+    held-out ones at :data:`GUIDED_HELD_OUT_HEIGHTS_MM`. The keyword
+    arguments override the design's choices. Noise :data:`PAPER_NOISE_DEG`
+    by default. Everything random comes from ``np.random.default_rng(seed)``,
+    so the same seed writes the same files apart from their timestamps.
+    Refuses to replace existing files unless ``overwrite``.
     """
+    from .plan import plan_cone_seats
+
     if preset != "paper":
         raise ValueError(f"unknown preset {preset!r}; available: paper")
+    if design not in DESIGNS:
+        raise ValueError(f"unknown design {design!r}; available: {', '.join(DESIGNS)}")
     if locations < 1 or validation < 0:
         raise ValueError("`locations` must be at least 1 and `validation` non-negative")
+    guided = design == "guided"
     noise = PAPER_NOISE_DEG if noise_deg is None else float(noise_deg)
-    heights = (30.0,) if heights_mm is None else tuple(float(h) for h in heights_mm)
-    flip: bool | Literal["alternate"] = False if wrist_flip is None else wrist_flip
+    default_heights = GUIDED_HEIGHTS_MM if guided else (30.0,)
+    heights = default_heights if heights_mm is None else tuple(float(h) for h in heights_mm)
+    flip: bool | Literal["alternate"] = (
+        ("alternate" if guided else False) if wrist_flip is None else wrist_flip
+    )
+    n_places = (4 if guided else 0) if places is None else int(places)
+    n_held = (3 if guided else 0) if held_out_places is None else int(held_out_places)
+    if n_places < 0 or n_held < 0:
+        raise ValueError("`places` and `held_out_places` must be non-negative")
     out = Path(out_dir)
     paths = {role: out / name for role, name in PRESET_FILES.items()}
     existing = [p for p in paths.values() if p.exists()]
@@ -512,6 +557,24 @@ def simulate_preset(
     q0, q1 = arm.insert(train)
     v0, v1 = arm.insert(held_out)
     r0, r1 = arm.insert([fixed] * REPEATS)
+    seats = {
+        role: plan_cone_seats(
+            truth, places=n, articulations=articulations, seed=seed + offset, heights_mm=hs
+        )
+        if n
+        else ()
+        for role, n, offset, hs in (
+            ("train", n_places, 0, heights),
+            ("validate", n_held, 7, GUIDED_HELD_OUT_HEIGHTS_MM),
+        )
+    }
+    spat = {
+        role: {
+            k: arm.readings(np.array([a.gamma_deg for a in p.articulations]))
+            for k, p in enumerate(places_)
+        }
+        for role, places_ in seats.items()
+    }
     out.mkdir(parents=True, exist_ok=True)
     for p in existing:
         os.unlink(p)
@@ -520,6 +583,7 @@ def simulate_preset(
     settings = {
         "simulator": "idcmm.calibration.simulate",
         "preset": preset,
+        "design": design,
         "seed": seed,
         "noise_deg": noise,
         "heights_mm": list(heights),
@@ -527,29 +591,30 @@ def simulate_preset(
         "true_model_digest": truth.digest(),
     }
     arm_id = {"product": "simulated", "model": "paper-true"}
-    write_session(
-        paths["train"],
-        train,
-        q0,
-        q1,
-        hole_distance_mm=truth.hole_distance_mm,
-        arm=arm_id,
-        meta={**settings, "repeat_placement": fixed.to_json()},
-        repeats=(r0, r1),
-        rng=rng,
-    )
-    write_session(
-        paths["validate"],
-        held_out,
-        v0,
-        v1,
-        hole_distance_mm=truth.hole_distance_mm,
-        arm=arm_id,
-        meta=settings,
-        validation=True,
-        rng=rng,
-    )
+    for role, placements, pair, extra in (
+        ("train", train, (q0, q1), {"repeats": (r0, r1)}),
+        ("validate", held_out, (v0, v1), {"validation": True}),
+    ):
+        meta = {**settings, "cone_seats": [p.to_json() for p in seats[role]]}
+        if role == "train":
+            meta["repeat_placement"] = fixed.to_json()
+        write_session(
+            paths[role],
+            placements,
+            *pair,
+            hole_distance_mm=truth.hole_distance_mm,
+            arm=arm_id,
+            meta=meta,
+            rng=rng,
+            spat=spat[role],
+            **extra,
+        )
     log.info(
-        "simulated %d training and %d validation locations into %s", locations, validation, out
+        "simulated %d training and %d validation locations, %d + %d cone-seat places into %s",
+        locations,
+        validation,
+        n_places,
+        n_held,
+        out,
     )
     return paths

@@ -36,7 +36,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import OptimizeResult, least_squares
 
+from .articulation import ArticulationCost
 from .cost import FixtureCost, hole_distance_errors
 from .identify import (
     NULL_TOL,
@@ -58,7 +59,10 @@ from .identify import (
 )
 from .model import INDEX_D, N_PARAMETERS, PARAMETER_NAMES, KinematicModel
 from .session import Session
-from .spsa import minimize_spsa
+from .simulate import PAPER_NOISE_DEG
+from .spsa import ALPHA, minimize_spsa
+from .verify import spat_test
+from .weighted import Problem, inverse_sqrt, propagate
 
 log = logging.getLogger(__name__)
 
@@ -100,11 +104,7 @@ class TermNoise:
         m = cost.n_locations
         if self.joint_deg is None:
             return np.broadcast_to(np.diag(1.0 / self.sigmas()), (m, 5, 5))
-        g = cost.reading_jacobian(x) * np.tile(np.asarray(self.joint_deg), 2)
-        w, v = np.linalg.eigh(g @ np.transpose(g, (0, 2, 1)))
-        keep = w > w[:, -1:] * 1e-8
-        inv_sqrt = np.where(keep, 1.0 / np.sqrt(np.where(keep, w, 1.0)), 0.0)
-        return np.transpose(v, (0, 2, 1)) * inv_sqrt[:, :, None]
+        return inverse_sqrt(propagate(cost.reading_jacobian(x), self.joint_deg))
 
     def sigmas(self) -> NDArray[np.float64]:
         return np.array([self.distance_mm, self.dot, self.cross, self.cross, self.cross])
@@ -177,27 +177,65 @@ class Stage:
         }
 
 
+#: Held by construction: no fixture sees a rigid motion of the base frame.
+RIGID_MOTION: tuple[str, ...] = ("d1", "e1")
+#: Why a parameter is held before any analysis (for reports).
+HELD_REASONS: dict[str, str] = {
+    "d1": REASONS["d1"],
+    "e1": REASONS["e1"],
+    "hz": "the tip sliding along the stylus: the holes are parallel and the session has "
+    "no articulations (cone-seat records) that would tilt the stylus",
+    "D": "the fixture's certified hole distance",
+}
+
+#: SPSA in the whitened Gauss–Newton coordinates (see :func:`run_spsa_whitened`): the
+#: first step's gain r_1, the perturbation C and the stability constant B of
+#: r_k = R / (B + k)^0.602 (R follows from r_1). Chosen on sessions of seeds 100–101,
+#: not on the benchmark's.
+WHITENED_SPSA_GAINS: dict[str, float] = {"first_gain": 0.03, "C": 0.5, "B": 500.0}
+#: Eq. 16's box in those coordinates: each direction within this many prior scales
+#: (mm, degrees, 0.01) of the start. SPSA's gradient noise grows with the distance
+#: to the optimum and spreads over every direction; unbounded, it throws the
+#: directions the data sees least tens of degrees out, where the arm is nothing
+#: like the nominal and the run never comes back.
+WHITENED_SPSA_BOX = 3.0
+
+#: Least squares stops when a step changes the cost by less than this fraction of
+#: itself (with χ² ≈ the degrees of freedom, far below the noise's own ±√(2·dof)).
+LM_TOLERANCE = 1e-8
+LM_MAX_EVALUATIONS = 100
+
+
 def choose_free(
     cost: FixtureCost,
     x_nominal: NDArray[np.float64],
     *,
     fix: Sequence[str] = (),
     free_hole_distance: bool = False,
-) -> tuple[list[int], Identifiability]:
-    """The unknowns to estimate: all but the unidentifiable ones, D and ``fix``."""
+    arts: ArticulationCost | None = None,
+) -> tuple[list[int], Identifiability, list[str]]:
+    """The unknowns to estimate, the analysis, and what was held by construction.
+
+    Held before any analysis: the rigid motions ``d1`` and ``e1``, ``hz``
+    while there are no articulations, D unless ``free_hole_distance``, and
+    ``fix``. The SVD analysis then holds what else the data cannot see.
+    """
     unknown = [f for f in fix if f not in PARAMETER_NAMES]
     if unknown:
         raise ValueError(
             f"`fix`: unknown parameter name(s) {', '.join(unknown)}; "
             f"expected names from {', '.join(PARAMETER_NAMES)}"
         )
-    held = set(fix)
+    by_construction = [*RIGID_MOTION]
+    if arts is None:
+        by_construction.append("hz")
     if not free_hole_distance:
-        held.add("D")
+        by_construction.append("D")
+    held = set(fix) | set(by_construction)
     candidates = [i for i, n in enumerate(PARAMETER_NAMES) if n not in held]
-    ident = identifiability(cost, x_nominal, candidates)
+    ident = identifiability(cost, x_nominal, candidates, arts=arts)
     free = [i for i in candidates if PARAMETER_NAMES[i] not in ident.to_fix]
-    return free, ident
+    return free, ident, by_construction
 
 
 def identifiability(
@@ -206,15 +244,24 @@ def identifiability(
     candidates: Sequence[int],
     *,
     null_tol: float = NULL_TOL,
+    arts: ArticulationCost | None = None,
 ) -> Identifiability:
     """SVD analysis of the structural Jacobian at ``x``, on readings ``x`` fits perfectly.
 
     See :func:`.identify.perfect_fit_partner`: the session's placements, the
     misfit removed, so that invariances are exact nulls and not noise-sized.
+    Articulations add their tip Jacobians less each place's mean (what moves
+    every tip of a place alike only moves its unknown point), in mm.
     """
     q1 = perfect_fit_partner(x, cost.q0, cost.q1, cost.beta_deg)
     ideal = FixtureCost.build(cost.q0, q1, weights=cost.weights, beta_deg=cost.beta_deg)
     _, jac = ideal.residuals_and_jacobian(x, structural=True)
+    if arts is not None:
+        _, dp = arts.residuals_and_jacobian(x, np.zeros((arts.n_places, 3)))
+        mean = np.zeros((arts.n_places, 3, N_PARAMETERS))
+        np.add.at(mean, arts.place, dp)
+        mean /= np.bincount(arts.place)[:, None, None]
+        jac = np.vstack((jac, (dp - mean[arts.place]).reshape(-1, N_PARAMETERS)))
     return analyse(jac, candidates, null_tol=null_tol)
 
 
@@ -276,114 +323,140 @@ def run_spsa(
 
 
 def run_lm(
-    cost: FixtureCost,
+    problem: Problem,
     x_start: NDArray[np.float64],
-    x_nominal: NDArray[np.float64],
-    free: Sequence[int],
-    noise: TermNoise,
     *,
-    prior_weight: float = 1.0,
     d_bounds: tuple[float, float] | None = None,
-    max_nfev: int = 200,
+    max_nfev: int = LM_MAX_EVALUATIONS,
 ) -> OptimizeResult:
-    """Least squares on noise-whitened residuals and the weak prior (see the module doc).
+    """Least squares on the whitened residuals of ``problem`` (:mod:`.weighted`), from ``x_start``.
 
-    Each location's five terms are multiplied by :meth:`TermNoise.whitening`,
-    taken at the start and once more at the first solution (the noise's reach
-    depends on the geometry a little), so the data part is a χ² in the
-    measured noise. Works in scaled unknowns
-    ``y = (x − x_nominal) / PARAMETER_SCALES``; the result carries ``x`` (29),
-    the data χ², the covariance of ``x[free]`` and ``residual_variance``
-    (χ² per degree of freedom).
+    The unknowns are the free parameters (scaled) and every place's point;
+    the points start at their best for ``x_start``, so the run starts at
+    ``problem.cost(x_start)`` and, accepting only steps that lower it, ends
+    at or below it. It stops at the noise level (:data:`LM_TOLERANCE`).
+    The result carries ``x`` (29), ``fun`` (the objective), ``chi2`` (data
+    part), ``covariance`` of ``x[free]`` (points marginalised) and
+    ``residual_variance`` (χ² per degree of freedom, points counted).
     """
-    first = _lm_pass(cost, x_start, x_nominal, free, noise, prior_weight, d_bounds, max_nfev)
-    if noise.joint_deg is None:
-        return first
-    second = _lm_pass(cost, first.x, x_nominal, free, noise, prior_weight, d_bounds, max_nfev)
-    second.nfev += first.nfev
-    second.nit += first.nit
-    return second
-
-
-def _lm_pass(
-    cost: FixtureCost,
-    x_start: NDArray[np.float64],
-    x_nominal: NDArray[np.float64],
-    free: Sequence[int],
-    noise: TermNoise,
-    prior_weight: float,
-    d_bounds: tuple[float, float] | None,
-    max_nfev: int,
-) -> OptimizeResult:
-    idx = np.array(free, dtype=np.int64)
-    sc = PARAMETER_SCALES[idx]
-    unit = cost.with_weights(np.ones(5))
-    white = noise.whitening(unit, x_start)
-    base = x_nominal.copy()
-    base[np.setdiff1d(np.arange(N_PARAMETERS), idx)] = x_start[
-        np.setdiff1d(np.arange(N_PARAMETERS), idx)
-    ]
+    n = problem.n_free
     cache: dict[bytes, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
 
-    def unpack(y: NDArray[np.float64]) -> NDArray[np.float64]:
-        x = base.copy()
-        x[idx] = x_nominal[idx] + y * sc
-        return x
-
-    def evaluate(y: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        key = y.tobytes()
+    def evaluate(theta: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        key = theta.tobytes()
         if key not in cache:
             cache.clear()
-            r, j = unit.residuals_and_jacobian(unpack(y))
-            m = unit.n_locations
-            rw = np.einsum("mij,mj->mi", white, r.reshape(m, 5)).ravel()
-            jw = np.einsum("mij,mjk->mik", white, j.reshape(m, 5, -1)[:, :, idx] * sc)
-            cache[key] = (rw, jw.reshape(m * 5, idx.size))
+            cache[key] = problem.residuals_and_jacobian(theta)
         return cache[key]
 
-    n = idx.size
-
-    def fun(y: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.concatenate((evaluate(y)[0], prior_weight * y))
-
-    def jac(y: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.vstack((evaluate(y)[1], prior_weight * np.eye(n)))
-
-    y0 = (x_start[idx] - x_nominal[idx]) / sc
+    theta0 = problem.theta_of(x_start)
     kwargs: dict[str, Any] = {"method": "lm"}
-    d_pos = np.flatnonzero(idx == INDEX_D)
+    d_pos = np.flatnonzero(problem.free == INDEX_D)
     if d_bounds is not None and d_pos.size:
-        lo = np.full(n, -np.inf)
-        hi = np.full(n, np.inf)
+        lo = np.full(theta0.size, -np.inf)
+        hi = np.full(theta0.size, np.inf)
         k = int(d_pos[0])
-        lo[k] = (d_bounds[0] - x_nominal[INDEX_D]) / sc[k]
-        hi[k] = (d_bounds[1] - x_nominal[INDEX_D]) / sc[k]
-        y0[k] = np.clip(y0[k], lo[k], hi[k])
+        sc = problem.scales[k]
+        lo[k] = (d_bounds[0] - problem.x_nominal[INDEX_D]) / sc
+        hi[k] = (d_bounds[1] - problem.x_nominal[INDEX_D]) / sc
+        theta0[k] = np.clip(theta0[k], lo[k], hi[k])
         kwargs = {"method": "trf", "bounds": (lo, hi)}
     res = least_squares(
-        fun, y0, jac=jac, xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=max_nfev, **kwargs
+        lambda t: evaluate(t)[0],
+        theta0,
+        jac=lambda t: evaluate(t)[1],
+        xtol=LM_TOLERANCE,
+        ftol=LM_TOLERANCE,
+        gtol=LM_TOLERANCE,
+        max_nfev=max_nfev,
+        **kwargs,
     )
-    r_data, j_data = evaluate(res.x)
-    m = int(np.count_nonzero(np.any(white != 0.0, axis=2)))  # whitened rows that carry data
-    chi2 = float(r_data @ r_data)
-    dof = max(m - n, 1)
-    variance = chi2 / dof
-    cov_y = covariance(np.vstack((j_data, prior_weight * np.eye(n))), variance)
-    out = OptimizeResult(
-        x=unpack(res.x),
-        fun=chi2,
+    x = problem.x_of(res.x[:n])
+    r, j = evaluate(res.x)
+    chi2 = float(r[: r.size - n] @ r[: r.size - n])
+    variance = chi2 / problem.dof
+    cov = covariance(j, variance)[:n, :n]
+    return OptimizeResult(
+        x=x,
+        fun=problem.cost(x),
+        chi2=chi2,
         nit=int(res.nfev),
         nfev=int(res.nfev),
         njev=int(res.njev or 0),
         status=int(res.status),
-        success=bool(res.success),
+        success=bool(res.status > 0),
         message=str(res.message),
         residual_variance=variance,
-        covariance=cov_y * np.outer(sc, sc),
-        free=idx,
-        settings={"method": "lm", "prior_weight": prior_weight, "noise": noise.as_dict()},
+        covariance=cov * np.outer(problem.scales, problem.scales),
+        free=problem.free,
+        centres_mm=res.x[n:].reshape(-1, 3),
+        settings={
+            "method": "lm",
+            "prior_weight": problem.prior_weight,
+            "tolerance": LM_TOLERANCE,
+            "joint_noise_deg": problem.sigma_deg.tolist(),
+        },
     )
-    return out
+
+
+def gauss_newton_coordinates(
+    problem: Problem, x: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(V, s): the whitened, scaled coordinates z = diag(s) Vᵀ (y − y(x)) at ``x``.
+
+    From the Gauss–Newton matrix of the free parameters with every place's
+    point eliminated (its Schur complement): in z the objective's curvature is
+    the identity in every direction, prior included, so one gain fits all.
+    """
+    n = problem.n_free
+    _, j = problem.residuals_and_jacobian(problem.theta_of(x))
+    h = j.T @ j
+    hyy = h[:n, :n]
+    if problem.n_centres:
+        hyc, hcc = h[:n, n:], h[n:, n:]
+        hyy = hyy - hyc @ np.linalg.solve(hcc, hyc.T)
+    w, v = np.linalg.eigh(0.5 * (hyy + hyy.T))
+    return v, np.sqrt(np.maximum(w, problem.prior_weight**2 or 1e-12))
+
+
+def run_spsa_whitened(
+    problem: Problem,
+    x_start: NDArray[np.float64],
+    *,
+    iterations: int = PAPER_ITERATIONS,
+    rng: np.random.Generator | None = None,
+    gains: dict[str, float] | None = None,
+) -> OptimizeResult:
+    """SPSA on ``problem.cost`` in the Gauss–Newton coordinates at ``x_start``; keeps its best.
+
+    The paper's recursion (Eqs. 6–10, 15) with :data:`WHITENED_SPSA_GAINS`,
+    on z (:func:`gauss_newton_coordinates`), where a unit step means the same
+    in every direction. Returns the best iterate seen (never worse than the
+    start), with ``history`` the cost at each iteration.
+    """
+    v, s = gauss_newton_coordinates(problem, x_start)
+    y0 = problem.y_of(x_start)
+
+    def many(zs: NDArray[np.float64]) -> Any:
+        return problem.cost_many(problem.xs_of(y0 + (zs / s) @ v.T))
+
+    opts = {**WHITENED_SPSA_GAINS, **(gains or {})}
+    first = opts.pop("first_gain")
+    opts["R"] = first * (opts["B"] + 1.0) ** ALPHA
+    res = minimize_spsa(
+        many,
+        np.zeros(problem.n_free),
+        iterations=iterations,
+        rng=rng,
+        vectorized=True,
+        bounds=[(-WHITENED_SPSA_BOX * v_, WHITENED_SPSA_BOX * v_) for v_ in s],
+        **opts,
+    )
+    x = problem.x_of(y0 + (res.x_best / s) @ v.T)
+    res.x = x
+    res.fun = problem.cost(x)
+    res.settings.update({"coordinates": "whitened Gauss-Newton at the start", "kept": "best"})
+    return res
 
 
 def fit(
@@ -391,6 +464,7 @@ def fit(
     q1: ArrayLike,
     nominal: KinematicModel,
     *,
+    spat: Mapping[int, ArrayLike] | None = None,
     method: str = "spsa+lm",
     paper: bool = False,
     tuned: bool = False,
@@ -404,17 +478,22 @@ def fit(
     prior_weight: float = 1.0,
     rng: np.random.Generator | int | None = None,
 ) -> OptimizeResult:
-    """Calibrate ``nominal`` to the paired readings ``q0``, ``q1`` (M, 5).
+    """Calibrate ``nominal`` to the paired readings ``q0``, ``q1`` (M, 5) and articulations.
 
+    ``spat`` holds articulation readings (n, 5) per cone-seat place: every
+    articulation of a place puts the tip at one unknown point.
     ``hole_distance_mm`` is the fixture's certified D (default: the
-    nominal's); ``bounds_mm`` bound D when it is estimated. ``spsa_C`` is
-    SPSA's C (default: the noise's distance standard deviation). Returns an
-    ``OptimizeResult`` with ``x`` (29), ``model``, ``stages`` (one
-    :class:`Stage` per optimiser), ``free``/``fixed`` (names),
-    ``identifiability`` (at the nominal), ``identifiability_at_solution``
-    (numerically singular directions there), ``uncertainty`` (standard
-    uncertainty per free unknown), ``predicted_distance_sd_mm`` and
-    ``normalised_residuals`` (M, 5).
+    nominal's); ``bounds_mm`` bound D when it is estimated. ``noise`` gives
+    the joint noise (from repeats); without its ``joint_deg`` the noise is
+    estimated from the residuals. ``spsa_C`` is the paper SPSA's C (default:
+    the noise's distance standard deviation). Returns an ``OptimizeResult``
+    with ``x`` (29), ``model``, ``stages`` (one :class:`Stage` per optimiser),
+    ``free``/``fixed`` (names), ``held_by_construction``, ``identifiability``
+    (at the nominal), ``identifiability_at_solution`` (numerically singular
+    directions there), ``uncertainty`` (standard uncertainty per free
+    unknown), ``predicted_distance_sd_mm``, ``joint_noise`` and
+    ``normalised_residuals`` (M, 5). ``success`` is true when every stage
+    converged (SPSA: ran its iterations; least squares: met its tolerance).
     """
     if method not in METHODS:
         raise ValueError(f"`method` must be one of {', '.join(METHODS)}, got {method!r}")
@@ -438,103 +517,98 @@ def fit(
         raise ValueError(
             f"`q0`/`q1`: need at least 2 complete fixture locations, got {cost.n_locations}"
         )
+    arts = ArticulationCost.build(spat, beta_deg=nominal.beta_deg) if spat else None
     noise = noise or DEFAULT_NOISE
     c_value = float(spsa_C) if spsa_C is not None else noise.distance_mm
-    free, ident = choose_free(cost, x_nom, fix=fix, free_hole_distance=free_hole_distance)
+    free, ident, by_construction = choose_free(
+        cost, x_nom, fix=fix, free_hole_distance=free_hole_distance, arts=arts
+    )
     d_bounds = bounds_mm if free_hole_distance else None
+    lm_free = sorted(free + ([INDEX_D] if free_hole_distance and INDEX_D not in free else []))
+    problem, joint_noise = _weighted_problem(cost, arts, x_nom, lm_free, noise, prior_weight)
     stages: list[Stage] = []
     x = x_nom.copy()
     spsa_res: OptimizeResult | None = None
     if method in ("spsa", "spsa+lm"):
-        spsa_free = list(range(N_PARAMETERS)) if paper else free
-        bounds = None
-        d_free = INDEX_D in spsa_free
-        if d_free and bounds_mm is not None:
-            bounds = [(None, None)] * len(spsa_free)
-            bounds[spsa_free.index(INDEX_D)] = (bounds_mm[0], bounds_mm[1])
         t0 = time.perf_counter()
-        spsa_res = run_spsa(
-            cost,
-            x,
-            spsa_free,
-            iterations=iterations,
-            C=c_value,
-            bounds=bounds,
-            tuned=tuned,
-            noise=noise,
-            rng=gen,
-        )
-        wall = time.perf_counter() - t0
-        name = "spsa (paper)" if paper else "spsa (tuned)" if tuned else "spsa"
-        spsa_res.settings["free"] = [PARAMETER_NAMES[i] for i in spsa_free]
+        if paper or tuned:
+            spsa_free = list(range(N_PARAMETERS)) if paper else free
+            bounds = None
+            if INDEX_D in spsa_free and bounds_mm is not None:
+                bounds = [(None, None)] * len(spsa_free)
+                bounds[spsa_free.index(INDEX_D)] = (bounds_mm[0], bounds_mm[1])
+            spsa_res = run_spsa(
+                cost,
+                x,
+                spsa_free,
+                iterations=iterations,
+                C=c_value,
+                bounds=bounds,
+                tuned=tuned,
+                noise=noise,
+                rng=gen,
+            )
+            spsa_res.settings["free"] = [PARAMETER_NAMES[i] for i in spsa_free]
+            name = "spsa (paper)" if paper else "spsa (tuned)"
+            own = cost if paper else cost.with_weights(noise.weights())
+            before, after = own(x), own(spsa_res.x)
+            objective = "Eq. 13, the paper's weights" if paper else "Eq. 13 / noise"
+        else:
+            spsa_res = run_spsa_whitened(problem, x, iterations=iterations, rng=gen)
+            name, objective = "spsa", OBJECTIVE
+            before, after = problem.cost(x), spsa_res.fun
         stages.append(
             Stage(
                 name,
-                cost(x),
-                cost(spsa_res.x),
+                before,
+                after,
                 spsa_res.nit,
                 spsa_res.nfev,
-                wall,
+                time.perf_counter() - t0,
                 spsa_res.success,
                 spsa_res.message,
                 [float(v) for v in spsa_res.history],
-                spsa_res.settings,
+                {**spsa_res.settings, "objective": objective},
             )
         )
         x = spsa_res.x
     lm_res: OptimizeResult | None = None
     if method in ("lm", "spsa+lm"):
         t0 = time.perf_counter()
-        lm_free = free + ([INDEX_D] if free_hole_distance and INDEX_D not in free else [])
-        lm_res = run_lm(
-            cost, x, x_nom, sorted(lm_free), noise, prior_weight=prior_weight, d_bounds=d_bounds
-        )
-        wall = time.perf_counter() - t0
+        lm_res = run_lm(problem, x, d_bounds=d_bounds)
         stages.append(
             Stage(
                 "lm",
-                cost(x),
-                cost(lm_res.x),
+                problem.cost(x),
+                lm_res.fun,
                 lm_res.nit,
                 lm_res.nfev,
-                wall,
+                time.perf_counter() - t0,
                 lm_res.success,
                 lm_res.message,
                 [],
-                lm_res.settings,
+                {**lm_res.settings, "objective": OBJECTIVE},
             )
         )
         x = lm_res.x
     if paper and lm_res is None:
         final_free = list(PARAMETER_NAMES)
-    elif lm_res is not None:
-        final_free = [PARAMETER_NAMES[i] for i in lm_res.free]
     else:
-        final_free = [PARAMETER_NAMES[i] for i in free]
-    uncertainty: dict[str, float] = {}
-    predicted = float("nan")
-    normed = cost.with_weights(noise.weights())
+        final_free = [PARAMETER_NAMES[i] for i in lm_free]
+    idx = np.array([i for i in range(N_PARAMETERS) if PARAMETER_NAMES[i] in final_free])
     if lm_res is not None:
         cov = lm_res.covariance
-        idx = lm_res.free
-        uncertainty = {PARAMETER_NAMES[i]: float(np.sqrt(cov[k, k])) for k, i in enumerate(idx)}
-        predicted = predicted_distance_sd(cost, x, idx, cov)
-    else:
-        # SPSA gives no curvature; take it from the Jacobian at its result
-        idx = np.array([i for i in range(N_PARAMETERS) if PARAMETER_NAMES[i] in final_free])
-        r, j = normed.residuals_and_jacobian(x)
-        jj = j[:, idx] * PARAMETER_SCALES[idx]
-        n = idx.size
-        variance = float(r @ r) / max(r.size - n, 1)
-        cov_y = covariance(np.vstack((jj, prior_weight * np.eye(n))), variance)
-        cov = cov_y * np.outer(PARAMETER_SCALES[idx], PARAMETER_SCALES[idx])
-        uncertainty = {PARAMETER_NAMES[i]: float(np.sqrt(cov[k, k])) for k, i in enumerate(idx)}
-        predicted = predicted_distance_sd(cost, x, idx, cov)
+    else:  # SPSA gives no curvature; take it from the Jacobian at its result
+        at = problem if not paper else _weighted_problem(cost, arts, x_nom, idx, noise, 1.0)[0]
+        cov = _covariance_at(at, x)
+    uncertainty = {PARAMETER_NAMES[i]: float(np.sqrt(cov[k, k])) for k, i in enumerate(idx)}
+    predicted = predicted_distance_sd(cost, x, idx, cov)
+    normed = cost.with_weights(noise.weights())
     # Near-parallel axes (joints 2 and 3) can be far more parallel on the real arm
     # than on the nominal one: look again at the solution and name what is
     # numerically singular there. Not held: the prior already keeps it in place,
     # and holding it at nominal would bias the directions it couples to.
-    at_solution = identifiability(normed, x, list(idx), null_tol=NUMERIC_TOL)
+    at_solution = identifiability(normed, x, list(idx), null_tol=NUMERIC_TOL, arts=arts)
     scale_sv = None
     if free_hole_distance:
         _, jac_after = normed.residuals_and_jacobian(x, structural=True)
@@ -556,14 +630,63 @@ def fit(
         paper=paper,
         free=final_free,
         fixed=[n for n in PARAMETER_NAMES if n not in final_free],
+        held_by_construction=by_construction,
         identifiability=ident,
         identifiability_at_solution=at_solution,
         scale_relative_singular_value=scale_sv,
         uncertainty=uncertainty,
         predicted_distance_sd_mm=predicted,
         noise=noise,
+        joint_noise=joint_noise,
+        articulation_places=arts.n_places if arts is not None else 0,
+        articulation_readings=arts.n_readings if arts is not None else 0,
+        chi2_split=dict(zip(("holes", "articulations", "prior"), problem.split(x), strict=True)),
+        dof=problem.dof,
         normalised_residuals=normed.terms(x) / noise.sigmas(),
     )
+
+
+#: What the default stages minimise (their cost_before / cost_after), for reports.
+OBJECTIVE = "chi-squared of the noise-weighted residuals plus the prior"
+
+
+def _weighted_problem(
+    cost: FixtureCost,
+    arts: ArticulationCost | None,
+    x_nom: NDArray[np.float64],
+    free: Sequence[int],
+    noise: TermNoise,
+    prior_weight: float,
+) -> tuple[Problem, dict[str, Any]]:
+    """The weighted problem and where its joint noise came from.
+
+    From repeats when the session has them; otherwise a first least-squares
+    fit with the paper's noise level gives χ²/dof, and the noise is scaled so
+    that the fit's residuals are what the noise explains.
+    """
+    if noise.joint_deg is not None:
+        problem = Problem.build(
+            cost, arts, x_nom, x_nom, free, noise.joint_deg, prior_weight=prior_weight
+        )
+        return problem, {"joint_deg": list(noise.joint_deg), "source": noise.source}
+    guess = (PAPER_NOISE_DEG,) * 5
+    problem = Problem.build(cost, arts, x_nom, x_nom, free, guess, prior_weight=prior_weight)
+    first = run_lm(problem, x_nom)
+    factor = float(np.sqrt(max(first.residual_variance, 1e-12)))
+    problem = problem.rescaled(factor)
+    return problem, {
+        "joint_deg": problem.sigma_deg.tolist(),
+        "source": f"estimated from the residuals of a first fit ({problem.dof} degrees of freedom)",
+    }
+
+
+def _covariance_at(problem: Problem, x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Covariance of ``x[free]`` from the Jacobian at ``x`` (points marginalised)."""
+    r, j = problem.residuals_and_jacobian(problem.theta_of(x))
+    n = problem.n_free
+    chi2 = float(r[: r.size - n] @ r[: r.size - n])
+    cov = covariance(j, chi2 / problem.dof)[:n, :n]
+    return cov * np.outer(problem.scales, problem.scales)
 
 
 def predicted_distance_sd(
@@ -656,6 +779,11 @@ class Calibration:
     outliers: list[dict[str, Any]]
     session_digest: str
     warnings: list[str]
+    #: Articulation spread (the single-point articulation test's figures) on the
+    #: held-out cone-seat places, nominal and calibrated, and on the training places.
+    articulation_before: dict[str, Any] | None = None
+    articulation_after: dict[str, Any] | None = None
+    articulation_training: dict[str, Any] | None = None
 
     def summary(self) -> dict[str, Any]:
         """Everything a report or the file's provenance needs, JSON-ready."""
@@ -699,15 +827,61 @@ class Calibration:
             "predicted_distance_sd_mm": r.predicted_distance_sd_mm,
             "validation_before": _brief(self.validation_before),
             "validation_after": _brief(self.validation_after),
+            "articulation_before": _brief(self.articulation_before),
+            "articulation_after": _brief(self.articulation_after),
+            "articulation_training": _brief(self.articulation_training),
+            "tip_offset_along_stylus": self.tip_offset_note(),
+            "held_by_construction": [
+                {"parameter": p, "reason": HELD_REASONS[p]} for p in r.held_by_construction
+            ],
+            "joint_noise": r.joint_noise,
+            "chi2": {**r.chi2_split, "degrees_of_freedom": r.dof},
             "outliers": self.outliers,
             "warnings": self.warnings,
+        }
+
+    def tip_offset_note(self) -> dict[str, Any]:
+        """Whether hz (the tip along the stylus) was seen, in words and numbers."""
+        r = self.result
+        if "hz" in r.free:
+            return {
+                "identified": True,
+                "uncertainty_mm": r.uncertainty.get("hz"),
+                "message": f"hz is identified by the articulations at {r.articulation_places} "
+                f"cone-seat places ({r.articulation_readings} articulations)",
+            }
+        return {
+            "identified": False,
+            "uncertainty_mm": None,
+            "message": "hz held at nominal: " + HELD_REASONS["hz"]
+            if "hz" in r.held_by_construction
+            else "hz held at nominal",
         }
 
 
 def _brief(v: dict[str, Any] | None) -> dict[str, Any] | None:
     if v is None:
         return None
-    return {k: val for k, val in v.items() if k != "per_location_mm"}
+    return {k: val for k, val in v.items() if k not in ("per_location_mm", "per_place_max_mm")}
+
+
+def articulation_spread(
+    x: NDArray[np.float64], readings: Mapping[int, ArrayLike], beta_deg: Sequence[float]
+) -> dict[str, Any]:
+    """The single-point articulation test's figures of the model ``x`` on these places.
+
+    ``max_mm``: the largest tip deviation from its place's mean; ``two_sigma_mm``:
+    2σ pooled over the places (as ``idcmmd verify``); per place the largest.
+    """
+    model = KinematicModel.from_vector(x, beta_deg=beta_deg)
+    res = spat_test(model, readings)
+    return {
+        "places": len(res.places),
+        "articulations": res.n,
+        "max_mm": res.max_mm,
+        "two_sigma_mm": res.two_sigma_mm,
+        "per_place_max_mm": [p.max_mm for p in res.places],
+    }
 
 
 def calibrate_session(
@@ -782,10 +956,12 @@ def calibrate_session(
             f"(distance {DEFAULT_NOISE.distance_mm} mm) for weights and SPSA's C"
         )
     q0, q1, locs = session.pairs(train)
+    spat = _usable_places(session, warnings)
     result = fit(
         q0,
         q1,
         nominal,
+        spat=spat,
         method=method,
         paper=paper,
         tuned=tuned,
@@ -827,6 +1003,13 @@ def calibrate_session(
         a, b = np.vstack(vq0), np.vstack(vq1)
         before = validation_errors(x_nom, a, b, d_cert, nominal.beta_deg)
         after = validation_errors(result.x, a, b, d_cert, nominal.beta_deg)
+    held_places = _usable_places(validate, warnings) if validate is not None else {}
+    art_before = art_after = art_train = None
+    if held_places:
+        art_before = articulation_spread(x_nom, held_places, nominal.beta_deg)
+        art_after = articulation_spread(result.x, held_places, nominal.beta_deg)
+    if spat:
+        art_train = articulation_spread(result.x, spat, nominal.beta_deg)
     cal = Calibration(
         result=result,
         model=result.model,
@@ -837,6 +1020,9 @@ def calibrate_session(
         outliers=outliers,
         session_digest=session.digest,
         warnings=warnings,
+        articulation_before=art_before,
+        articulation_after=art_after,
+        articulation_training=art_train,
     )
     provenance = {
         "method": method if not paper else f"{method} (paper)",
@@ -863,6 +1049,12 @@ def calibrate_session(
                 "validation_locations",
                 "validation_before",
                 "validation_after",
+                "articulation_before",
+                "articulation_after",
+                "articulation_training",
+                "tip_offset_along_stylus",
+                "held_by_construction",
+                "joint_noise",
                 "predicted_distance_sd_mm",
                 "uncertainty",
                 "noise",
@@ -878,6 +1070,20 @@ def calibrate_session(
     )
     cal.model = model
     return cal
+
+
+def _usable_places(session: Session, warnings: list[str]) -> dict[int, NDArray[np.float64]]:
+    """The session's cone-seat places with at least 2 articulations; the others are named."""
+    out = {}
+    for place, (_, q) in session.spat_readings().items():
+        if q.shape[0] >= 2:
+            out[place] = q
+        else:
+            warnings.append(
+                f"{session.path}: cone-seat place {place} has only {q.shape[0]} articulation; "
+                "left out (a place needs at least 2)"
+            )
+    return out
 
 
 def _jsonable(obj: Any) -> Any:
