@@ -14,6 +14,7 @@ Key expressions, under ``idcmm/<arm>/``: ``tip`` (every reading), ``point``
 from __future__ import annotations
 
 import json
+from enum import StrEnum
 from pathlib import Path
 from typing import Literal
 
@@ -42,7 +43,11 @@ class TipMessage(_Message):
     t_ns: int = Field(description="host wall clock at the packet's arrival, ns since the epoch")
     t_device: int | None = Field(description="the arm's 14-bit timer ticks, when streamed")
     tip_mm: Vec3 = Field(min_length=3, max_length=3, description="tip in the base frame, mm")
-    axis: Vec3 = Field(min_length=3, max_length=3, description="unit stylus axis, base frame")
+    axis: Vec3 = Field(
+        min_length=3,
+        max_length=3,
+        description="unit vector from the handle towards the tip (into the material), base frame",
+    )
     joint_deg: list[float] = Field(
         min_length=5, max_length=5, description="joint sensor readings θ, degrees"
     )
@@ -61,7 +66,11 @@ class PointMessage(_Message):
     std_mm: Vec3 = Field(
         min_length=3, max_length=3, description="sample standard deviation per axis, mm"
     )
-    axis: Vec3 = Field(min_length=3, max_length=3, description="mean stylus axis, normalised")
+    axis: Vec3 = Field(
+        min_length=3,
+        max_length=3,
+        description="mean handle→tip stylus direction of the still samples, normalised",
+    )
     n: int = Field(ge=1, description="number of still samples averaged")
     window_s: float = Field(description="half-width of the window around the press, s")
     calibration: str = Field(description="digest of the calibration in force")
@@ -86,11 +95,21 @@ class CalibrationInfo(_Message):
     warning: str | None = Field(None, description="e.g. the file names another arm's serial")
 
 
+class State(StrEnum):
+    """The daemon's connection to its arm, as ``status.state`` says it on the wire."""
+
+    STARTING = "starting"  # the process is up, nothing tried yet
+    SIGNING_ON = "signing-on"  # opening the port, signing on, reading the arm's identity
+    CONNECTED = "connected"  # streaming: tips are being published
+    DISCONNECTED = "disconnected"  # a fault; reconnecting with backoff (last_error says why)
+    STOPPING = "stopping"  # SIGTERM/SIGINT: the last status before the process exits
+
+
 class StatusMessage(_Message):
     """``idcmm/<arm>/status``: published on every change of state and every status interval."""
 
     arm: str
-    state: Literal["starting", "signing-on", "connected", "disconnected", "stopping"]
+    state: State = Field(description="the connection to the arm (see State)")
     port: str = Field(description="the serial URL the daemon opens")
     device: DeviceInfo | None = Field(description="identity of the connected arm, if any")
     homed: bool = Field(description="HOME_POS was sent on this connection (home_on_connect)")
