@@ -292,20 +292,8 @@ class FixtureCost:
 
     def terms_many(self, xs: NDArray[np.float64]) -> NDArray[np.float64]:
         """Unweighted terms (P, M, 5) for P parameter vectors (P, 29): the batched path."""
-        m = self.n_locations
         p, z = kinematics_many(xs, self._both, self.beta_deg)
-        u = p[:, :m] - p[:, m:]
-        out = np.empty((xs.shape[0], m, N_TERMS))
-        out[:, :, 0] = xs[:, INDEX_D, None] - np.sqrt((u * u).sum(axis=2))
-        z0, z1 = z[:, :m], z[:, m:]
-        out[:, :, 1] = 1.0 - (z0 * z1).sum(axis=2)
-        # z0 x z1 component by component (np.cross costs more than the rest together)
-        ax, ay, az = z0[..., 0], z0[..., 1], z0[..., 2]
-        bx, by, bz = z1[..., 0], z1[..., 1], z1[..., 2]
-        out[:, :, 2] = ay * bz - az * by
-        out[:, :, 3] = az * bx - ax * bz
-        out[:, :, 4] = ax * by - ay * bx
-        return out
+        return terms_many(xs[:, INDEX_D], p, z)
 
     def residuals_and_jacobian(
         self, x: ArrayLike, *, structural: bool = False
@@ -368,6 +356,25 @@ class FixtureCost:
         g[:, 2:, :N_JOINTS] = _cross(dzq[:m], z1[:, :, None])
         g[:, 2:, N_JOINTS:] = _cross(z0[:, :, None], dzq[m:])
         return g
+
+
+def terms_many(
+    hole_distance: NDArray[np.float64], p: NDArray[np.float64], z: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Terms (P, M, 5) from tips and axes (P, 2M, 3): hole 0's readings first, then hole 1's."""
+    m = p.shape[1] // 2
+    u = p[:, :m] - p[:, m:]
+    out = np.empty((p.shape[0], m, N_TERMS))
+    out[:, :, 0] = hole_distance[:, None] - np.sqrt((u * u).sum(axis=2))
+    z0, z1 = z[:, :m], z[:, m:]
+    out[:, :, 1] = 1.0 - (z0 * z1).sum(axis=2)
+    # z0 x z1 component by component (np.cross costs more than the rest together)
+    ax, ay, az = z0[..., 0], z0[..., 1], z0[..., 2]
+    bx, by, bz = z1[..., 0], z1[..., 1], z1[..., 2]
+    out[:, :, 2] = ay * bz - az * by
+    out[:, :, 3] = az * bx - ax * bz
+    out[:, :, 4] = ax * by - ay * bx
+    return out
 
 
 def _terms(

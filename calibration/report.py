@@ -49,7 +49,9 @@ def format_table(cal: Calibration) -> str:
             f"{st['method']:<16}{st['cost_before']:>14.6g}{st['cost_after']:>14.6g}"
             f"{st['iterations']:>7}{st['evaluations']:>8}{st['wall_s']:>9.3f}"
         )
-    lines.append("(cost: Eq. 13 with the default weights)")
+    objectives = sorted({st["settings"].get("objective", "") for st in s["stages"]} - {""})
+    lines.append(f"(cost: {'; '.join(objectives)})")
+    lines.append(_contributions(s["stages"]))
     vb, va = s["validation_before"], s["validation_after"]
     if vb and va:
         lines += [
@@ -63,9 +65,34 @@ def format_table(cal: Calibration) -> str:
         ]
     else:
         lines += ["", "no held-out data: use --holdout K or --validate SESSION for before/after"]
+    ab, aa = s["articulation_before"], s["articulation_after"]
+    if ab and aa:
+        lines += [
+            f"held-out articulation over {aa['places']} cone-seat places, "
+            f"{aa['articulations']} articulations (mm)   before    after",
+            f"  largest deviation from the place's mean{'':<10}{ab['max_mm']:>9.4f}"
+            f"{aa['max_mm']:>9.4f}",
+            f"  2 sigma, pooled{'':<34}{ab['two_sigma_mm']:>9.4f}{aa['two_sigma_mm']:>9.4f}",
+        ]
+    elif s["articulation_training"]:
+        lines.append("no held-out cone-seat places: --validate SESSION with cone-seat records")
+    if s["articulation_training"]:
+        at = s["articulation_training"]
+        lines.append(
+            f"training articulation after: largest deviation {at['max_mm']:.4f} mm, "
+            f"2 sigma {at['two_sigma_mm']:.4f} mm over {at['places']} places"
+        )
     lines.append(
         f"predicted hole-distance standard uncertainty: {_fmt(s['predicted_distance_sd_mm'])} mm"
     )
+    noise = s["joint_noise"]
+    lines.append(
+        "joint noise (deg): "
+        + ", ".join(f"{v:.4f}" for v in noise["joint_deg"])
+        + f" ({noise['source']}); chi-squared {s['chi2']['holes'] + s['chi2']['articulations']:.1f}"
+        f" on {s['chi2']['degrees_of_freedom']} degrees of freedom"
+    )
+    lines.append(s["tip_offset_along_stylus"]["message"])
     lines += ["", f"{'parameter':<10}{'value':>14}{'± std':>11}  unit"]
     for i, name in enumerate(PARAMETER_NAMES):
         unc = s["uncertainty"].get(name)
@@ -73,6 +100,8 @@ def format_table(cal: Calibration) -> str:
         lines.append(
             f"{name:<10}{cal.result.x[i]:>14.5f}{_fmt(unc, 5):>11}  {PARAMETER_UNITS[name]}{note}"
         )
+    lines += ["", "held by construction (no fixture can see them):"]
+    lines += [f"  {h['parameter']:<24} {h['reason']}" for h in s["held_by_construction"]]
     if s["unidentifiable"]:
         lines += ["", "not identifiable from this fixture (held at nominal):"]
         lines += [f"  {u['direction']:<24} {u['reason']}" for u in s["unidentifiable"]]
@@ -94,6 +123,16 @@ def format_table(cal: Calibration) -> str:
     return "\n".join(lines)
 
 
+def _contributions(stages: list[dict[str, Any]]) -> str:
+    """One line: what each stage did to the cost it started from."""
+    parts = []
+    for st in stages:
+        before, after = st["cost_before"], st["cost_after"]
+        share = (1.0 - after / before) * 100.0 if before > 0 else 0.0
+        parts.append(f"{st['method']} {before:.6g} -> {after:.6g} ({share:.1f}% of its start)")
+    return "stages: " + "; ".join(parts)
+
+
 def plot(cal: Calibration, path: str | Path) -> None:
     """Cost history per stage (the paper's Fig. 5) and per-location errors (Fig. 6)."""
     import matplotlib
@@ -101,7 +140,7 @@ def plot(cal: Calibration, path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4))
     end = 0
     for st in cal.result.stages:
         if st.history:
@@ -113,19 +152,25 @@ def plot(cal: Calibration, path: str | Path) -> None:
             )
             end += st.nit
     ax1.set_xlabel("iteration")
-    ax1.set_ylabel("cost F (Eq. 13)")
+    ax1.set_ylabel("cost (see the report)")
     ax1.set_title("cost history")
     if ax1.lines:
         ax1.legend()
-    vb, va = cal.validation_before, cal.validation_after
-    if vb and va:
-        k = range(len(vb["per_location_mm"]))
-        ax2.plot(k, vb["per_location_mm"], "o-", label="before")
-        ax2.plot(k, va["per_location_mm"], "s-", label="after")
-        ax2.legend()
-    ax2.set_xlabel("held-out location")
-    ax2.set_ylabel("|D - |p0 - p1|| (mm)")
-    ax2.set_title("measurement error")
+    panels = (
+        (ax2, cal.validation_before, cal.validation_after, "per_location_mm", "held-out location",
+         "|D - |p0 - p1|| (mm)", "measurement error"),
+        (ax3, cal.articulation_before, cal.articulation_after, "per_place_max_mm",
+         "held-out cone-seat place", "largest tip deviation (mm)", "articulation spread"),
+    )  # fmt: skip
+    for ax, before, after, key, xlabel, ylabel, title in panels:
+        if before and after:
+            k = range(len(before[key]))
+            ax.plot(k, before[key], "o-", label="before")
+            ax.plot(k, after[key], "s-", label="after")
+            ax.legend()
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

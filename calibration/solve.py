@@ -327,7 +327,7 @@ def run_lm(
     x_start: NDArray[np.float64],
     *,
     d_bounds: tuple[float, float] | None = None,
-    max_nfev: int = LM_MAX_EVALUATIONS,
+    max_nfev: int | None = None,
 ) -> OptimizeResult:
     """Least squares on the whitened residuals of ``problem`` (:mod:`.weighted`), from ``x_start``.
 
@@ -368,7 +368,7 @@ def run_lm(
         xtol=LM_TOLERANCE,
         ftol=LM_TOLERANCE,
         gtol=LM_TOLERANCE,
-        max_nfev=max_nfev,
+        max_nfev=max_nfev or LM_MAX_EVALUATIONS,
         **kwargs,
     )
     x = problem.x_of(res.x[:n])

@@ -27,6 +27,7 @@ prior keeps those at the nominal instead of amplifying noise into them.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -34,9 +35,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .articulation import ArticulationCost
-from .cost import N_TERMS, FixtureCost
+from .cost import N_TERMS, FixtureCost, kinematics_many, terms_many
 from .identify import PARAMETER_SCALES
-from .model import N_JOINTS
+from .model import INDEX_D, N_JOINTS
 
 #: Relative eigenvalue of a residual covariance below which the noise does not reach.
 _REACH = 1e-8
@@ -185,16 +186,35 @@ class Problem:
         """The objective every stage is judged by: data χ² plus the prior, points at their best."""
         return float(sum(self.split(x)))
 
+    @functools.cached_property
+    def _batch(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Every reading in one array (hole 0s, hole 1s, articulations), and Q.
+
+        Q (3N, 3N) maps the articulations' tips to their whitened residuals with
+        every place's point at its best: r = W (p − c(p)) is linear in p.
+        """
+        q = self.holes.q0, self.holes.q1
+        if self.arts is None:
+            return np.vstack(q), np.zeros((0, 0))
+        n = self.arts.n_readings
+        basis = np.eye(3 * n).reshape(3 * n, n, 3)  # every unit tip displacement
+        info = self._info()
+        c = self.arts.centres_many(basis, info)  # (3N, K, 3)
+        moved = basis - c[:, self.arts.place]  # residuals of each unit displacement
+        white = np.einsum("nij,bnj->bni", self.w_arts, moved).reshape(3 * n, 3 * n)
+        return np.vstack((*q, self.arts.q)), white.T
+
     def cost_many(self, xs: NDArray[np.float64]) -> NDArray[np.float64]:
         """:meth:`cost` for P parameter vectors (P, 29) in one batched evaluation."""
-        t = self.holes.terms_many(xs)
+        q, white = self._batch
+        p, z = kinematics_many(xs, q, self.holes.beta_deg)
+        m2 = 2 * self.holes.n_locations
+        t = terms_many(xs[:, INDEX_D], p[:, :m2], z[:, :m2])
         rh = np.einsum("mij,pmj->pmi", self.w_holes, t)
         out = np.einsum("pmi,pmi->p", rh, rh)
         if self.arts is not None:
-            p = self.arts.points_many(xs)
-            c = self.arts.centres_many(p, self._info())
-            wa = np.einsum("nij,pnj->pni", self.w_arts, p - c[:, self.arts.place])
-            out = out + np.einsum("pni,pni->p", wa, wa)
+            ra = p[:, m2:].reshape(xs.shape[0], -1) @ white.T
+            out = out + np.einsum("pi,pi->p", ra, ra)
         y = (xs[:, self.free] - self.x_nominal[self.free]) / self.scales
         return out + self.prior_weight**2 * np.einsum("pi,pi->p", y, y)
 

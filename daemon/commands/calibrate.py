@@ -31,12 +31,17 @@ Offline steps: 'calibrate simulate' writes a simulated experiment,
 """
 
 SIMULATE_DESCRIPTION = """\
-Simulate the paper's calibration experiment into a folder: the paper's true
-arm (Table 2) takes the readings, its nominal model (Table 1) is the starting
-point, the two-hole cuboid sits on a horizontal plate. Writes nominal.json,
-truth.json, train.jsonl and validate.jsonl, then prints the mean hole-distance
-error of the nominal and of the true model on the validation locations: the
-figure a calibration must reach.
+Simulate a calibration experiment into a folder: the paper's true arm
+(Table 2) takes the readings, its nominal model (Table 1) is the starting
+point. The default design is the guided calibration's: the two-hole cuboid on
+the plate and on the spacer block (30 and 80 mm), the wrist turned over at
+every other location, and 4 cone-seat places of 8 articulations each (the
+stylus tilted up to 30 degrees in several directions, both wrist postures);
+3 more cone-seat places at other heights are held out for validation.
+--design paper gives the paper's experiment: one plate, one wrist posture, no
+cone seat. Writes nominal.json, truth.json, train.jsonl and validate.jsonl,
+then prints the validation figures of the nominal and of the true model: the
+figures a calibration must reach.
 """
 
 SOLVE_DESCRIPTION = "Solve a recorded session of fixture insertions into a calibration file."
@@ -199,15 +204,26 @@ def _noise(text: str) -> float:
     return value
 
 
+def _wrist_flip(choice: str) -> str | bool:
+    return "alternate" if choice == "alternate" else False
+
+
 def _register_simulate(verbs: Any) -> None:
     parser = verbs.add_parser(
         "simulate",
-        help="simulate the paper's fixture experiment into a folder",
+        help="simulate a calibration experiment (the guided design or the paper's) into a folder",
         description=SIMULATE_DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
         "--preset", choices=("paper",), default="paper", help="experiment to simulate"
+    )
+    parser.add_argument(
+        "--design",
+        choices=("guided", "paper"),
+        default="guided",
+        help="placements: the guided calibration's (two heights, wrist turned over, cone-seat "
+        "articulations; the default) or the paper's (one plate, one wrist posture)",
     )
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="folder to write")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -229,13 +245,27 @@ def _register_simulate(verbs: Any) -> None:
         type=_heights,
         default=None,
         metavar="H[,H...]",
-        help="plate heights in mm above the base, used in turn (default 30)",
+        help="plate heights in mm above the base, used in turn (default: the design's, "
+        "30,80 guided, 30 paper)",
     )
     parser.add_argument(
         "--wrist-flip",
         choices=("none", "alternate"),
-        default="none",
-        help="wrist posture: always the same, or turned over at every other location",
+        default=None,
+        help="wrist posture: always the same, or turned over at every other location "
+        "(default: the design's, alternate guided, none paper)",
+    )
+    parser.add_argument(
+        "--places",
+        type=_count(0),
+        default=None,
+        help="cone-seat places for training, 8 articulations each (default: 4 guided, 0 paper)",
+    )
+    parser.add_argument(
+        "--held-out-places",
+        type=_count(0),
+        default=None,
+        help="cone-seat places kept for validation (default: 3 guided, 0 paper)",
     )
     parser.add_argument("--force", action="store_true", help="replace files already in DIR")
     parser.set_defaults(run=run_simulate)
@@ -246,6 +276,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     from idcmm.calibration.model import KinematicModel
     from idcmm.calibration.session import read_session
     from idcmm.calibration.simulate import PRESET_FILES, hole_distance_errors, simulate_preset
+    from idcmm.calibration.verify import spat_test
 
     out: Path = args.out
     if out.exists() and not out.is_dir():
@@ -262,12 +293,15 @@ def run_simulate(args: argparse.Namespace) -> int:
         paths = simulate_preset(
             out,
             preset=args.preset,
+            design=args.design,
             seed=args.seed,
             locations=args.locations,
             validation=args.validation,
             noise_deg=args.noise_deg,
             heights_mm=args.heights,
-            wrist_flip="alternate" if args.wrist_flip == "alternate" else False,
+            wrist_flip=None if args.wrist_flip is None else _wrist_flip(args.wrist_flip),
+            places=args.places,
+            held_out_places=args.held_out_places,
             overwrite=args.force,
         )
     except (ValueError, OSError) as exc:
@@ -275,18 +309,26 @@ def run_simulate(args: argparse.Namespace) -> int:
         return 1
     for role in PRESET_FILES:
         print(f"wrote {paths[role]}  ({role})")
-    if args.validation == 0:
-        return 0
     try:
         session = read_session(paths["validate"])
         q0, q1, _ = session.pairs()
         d = session.hole_distance_mm
+        places = {p: q for p, (_, q) in session.spat_readings().items()}
         for role in ("nominal", "truth"):
-            err = hole_distance_errors(KinematicModel.load(paths[role]), q0, q1, d)
-            print(
-                f"validation |D - |p0 - p1||, {role:7s} model: mean {err.mean():.4f} mm, "
-                f"std {err.std():.4f} mm, max {err.max():.4f} mm ({err.size} locations)"
-            )
+            model = KinematicModel.load(paths[role])
+            if q0.shape[0]:
+                err = hole_distance_errors(model, q0, q1, d)
+                print(
+                    f"validation |D - |p0 - p1||, {role:7s} model: mean {err.mean():.4f} mm, "
+                    f"std {err.std():.4f} mm, max {err.max():.4f} mm ({err.size} locations)"
+                )
+            if places:
+                spat = spat_test(model, places)
+                print(
+                    f"validation articulation, {role:7s} model: largest deviation "
+                    f"{spat.max_mm:.4f} mm, 2 sigma {spat.two_sigma_mm:.4f} mm "
+                    f"({len(places)} cone-seat places)"
+                )
     except FileFormatError as exc:
         print(
             f"idcmmd calibrate simulate: cannot read back what was written: {exc}", file=sys.stderr
@@ -379,17 +421,26 @@ def run_solve(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"idcmmd calibrate solve: {exc}", file=sys.stderr)
         return 2
-    cal.model.save(args.out)
     print(report_json(cal) if args.json else format_table(cal))
+    if not cal.result.success:
+        # a calibration that did not converge is no calibration: nothing new at --out
+        print(
+            f"idcmmd calibrate solve: the solve did not converge ({cal.result.message}); "
+            f"{args.out} not written",
+            file=sys.stderr,
+        )
+        return 1
     if args.plot:
         try:
             plot(cal, args.plot)
         except ImportError:
             print(
-                "idcmmd calibrate solve: --plot needs matplotlib (pip install idcmm[plot])",
+                "idcmmd calibrate solve: --plot needs matplotlib (pip install idcmm[plot]); "
+                f"{args.out} not written",
                 file=sys.stderr,
             )
             return 1
+    cal.model.save(args.out)
     for w in cal.warnings:
         log.warning("%s", w)
-    return 0 if cal.result.success else 1
+    return 0

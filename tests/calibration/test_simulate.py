@@ -22,6 +22,7 @@ from idcmm.calibration.simulate import (
     simulate_preset,
     write_session,
 )
+from idcmm.calibration.verify import spat_test
 from idcmm.daemon.cli import main
 
 D = 40.05
@@ -246,12 +247,40 @@ def test_cli_writes_four_loadable_files(tmp_path: Path, capsys: pytest.CaptureFi
     KinematicModel.load(out / "truth.json")
     read_session(out / "train.jsonl")
     read_session(out / "validate.jsonl")
-    lines = [ln for ln in text.splitlines() if ln.startswith("validation")]
+    lines = [ln for ln in text.splitlines() if ln.startswith("validation |D")]
     assert len(lines) == 2 and "nominal" in lines[0] and "truth" in lines[1]
     # The printed figures are those of the files.
-    q0, q1, _ = read_session(out / "validate.jsonl").pairs()
-    mean = hole_distance_errors(KinematicModel.load(out / "truth.json"), q0, q1).mean()
+    val = read_session(out / "validate.jsonl")
+    q0, q1, _ = val.pairs()
+    truth = KinematicModel.load(out / "truth.json")
+    mean = hole_distance_errors(truth, q0, q1).mean()
     assert f"mean {mean:.4f} mm" in lines[1]
+    # The default design is the guided calibration's: two heights, the wrist turned
+    # over, 4 cone-seat places of 8 articulations to train on and 3 held out.
+    train = read_session(out / "train.jsonl")
+    assert train.header.meta["design"] == "guided"
+    assert train.header.meta["heights_mm"] == [30.0, 80.0]
+    assert train.header.meta["wrist_flip"] == "alternate"
+    assert sorted({p for p, _ in train.spat}) == [0, 1, 2, 3] and len(train.spat) == 32
+    assert sorted({p for p, _ in val.spat}) == [0, 1, 2] and len(val.spat) == 24
+    spat = spat_test(truth, {p: q for p, (_, q) in val.spat_readings().items()})
+    arts = [ln for ln in text.splitlines() if ln.startswith("validation articulation")]
+    assert len(arts) == 2 and "truth" in arts[1]
+    assert f"largest deviation {spat.max_mm:.4f} mm" in arts[1]
+    # the true arm puts every articulation of a place on one point, within the noise
+    assert spat.max_mm < 0.15
+
+
+def test_cli_paper_design_has_no_cone_seat(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "paper"
+    args = ["calibrate", "simulate", "--design", "paper", "--out", str(out), "--locations", "5"]
+    rc, text, _ = _cli(args, capsys)
+    assert rc == 0 and "articulation" not in text
+    train = read_session(out / "train.jsonl")
+    assert train.header.meta["heights_mm"] == [30.0] and train.header.meta["wrist_flip"] is False
+    assert train.spat == {} and read_session(out / "validate.jsonl").spat == {}
 
 
 def test_cli_options_and_refusals(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
