@@ -1,0 +1,121 @@
+"""``idcmmd igtl``: serve one daemon's stylus to 3D Slicer, PLUS or MITK over OpenIGTLink."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+from idcmm.daemon.config import (
+    DEFAULT_ENDPOINT,
+    ConfigError,
+    ZenohSettings,
+    add_zenoh_arguments,
+    open_session,
+    zenoh_settings_from,
+)
+
+DEFAULT_LISTEN = "127.0.0.1:18944"
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "igtl",
+        help="serve the stylus as an OpenIGTLink tracker (3D Slicer, PLUS)",
+        description=(
+            "Subscribe to a running daemon over Zenoh (connects to "
+            f"{DEFAULT_ENDPOINT} by default) and serve OpenIGTLink to any number of "
+            "clients: TRANSFORM StylusTipToTracker at --rate, POINT Points (every pedal "
+            "point so far, resent whole), STRING Pedal on each press and STRING Status. "
+            "In 3D Slicer: OpenIGTLinkIF, a client connection to localhost port 18944."
+        ),
+        conflict_handler="resolve",  # our --listen is the OpenIGTLink address, not Zenoh's
+    )
+    add_zenoh_arguments(p)
+    p.add_argument("--arm", default="arm0", metavar="NAME", help="arm name (default arm0)")
+    p.add_argument(
+        "--listen",
+        dest="igtl_listen",
+        default=DEFAULT_LISTEN,
+        metavar="HOST:PORT",
+        help=f"OpenIGTLink address to listen on (default {DEFAULT_LISTEN}; 0.0.0.0 for the lab)",
+    )
+    p.add_argument(
+        "--rate", type=float, default=60.0, metavar="HZ", help="transforms per second (60)"
+    )
+    p.add_argument(
+        "--transform-name",
+        default="StylusTipToTracker",
+        metavar="NAME",
+        help="device name of the TRANSFORM (StylusTipToTracker)",
+    )
+    p.add_argument("--points-name", default="Points", metavar="NAME", help="POINT name (Points)")
+    p.add_argument("--pedal-name", default="Pedal", metavar="NAME", help="pedal STRING (Pedal)")
+    p.add_argument(
+        "--status-name", default="Status", metavar="NAME", help="status STRING name (Status)"
+    )
+    p.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
+    p.set_defaults(run=run)
+
+
+def parse_host_port(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` or ``[V6]:PORT``."""
+    host, sep, port = text.rpartition(":")
+    host = host.removeprefix("[").removesuffix("]")
+    if not sep or not host or not port.isdigit() or int(port) > 65535:
+        raise ValueError(f"--listen expects HOST:PORT, e.g. {DEFAULT_LISTEN}, got {text!r}")
+    return host, int(port)
+
+
+def run(args: argparse.Namespace) -> int:
+    from idcmm.daemon.bridge_igtl import IgtlBridge, IgtlNames
+    from idcmm.daemon.fanout import FanOutServer
+
+    try:
+        host, port = parse_host_port(args.igtl_listen)
+        names = IgtlNames(args.transform_name, args.points_name, args.pedal_name, args.status_name)
+        if not 0 < args.rate <= 1000:
+            raise ValueError(f"--rate must be in (0, 1000] Hz, got {args.rate}")
+        defaults = ZenohSettings(mode="peer", listen=[], connect=[DEFAULT_ENDPOINT])
+        settings = zenoh_settings_from(args, defaults)
+    except (ValueError, ConfigError) as exc:
+        print(f"idcmmd igtl: {exc}", file=sys.stderr)
+        return 2
+    try:
+        server = FanOutServer(host, port)
+    except OSError as exc:
+        print(f"idcmmd igtl: cannot listen on {host}:{port}: {exc.strerror or exc}",
+              file=sys.stderr)  # fmt: skip
+        return 1
+    try:
+        session = open_session(settings)
+    except ConfigError as exc:
+        server.close()
+        print(f"idcmmd igtl: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    bridge = None
+    try:
+        server.start()
+        bridge = IgtlBridge(session, args.arm, server, rate_hz=args.rate, names=names)
+        h, p = server.address
+        print(f"OpenIGTLink on {h}:{p} for arm {args.arm} ({bridge.feed.why})", flush=True)
+        deadline = time.monotonic() + args.seconds if args.seconds else None
+        while not stop.wait(0.5):
+            if server.exception is not None:
+                print(f"idcmmd igtl: server failed: {server.exception!r}", file=sys.stderr)
+                return 1
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+        return 0
+    finally:
+        if bridge is not None:
+            bridge.close()
+        server.close()
+        session.close()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
