@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -164,3 +167,37 @@ class DaemonFeed:
                 entity.undeclare()
             except Exception as exc:  # the session may already be closed
                 log.debug("undeclare %r: %s", entity, exc)
+
+
+# ------------------------------------------------------------- running a bridge
+def bridge_zenoh_settings(args: Any) -> Any:
+    """A bridge's Zenoh settings: a peer that connects to the daemon on the loopback,
+    listens nowhere, unless the shared Zenoh flags say otherwise."""
+    from .config import DEFAULT_ENDPOINT, ZenohSettings, zenoh_settings_from
+
+    return zenoh_settings_from(
+        args, ZenohSettings(mode="peer", listen=[], connect=[DEFAULT_ENDPOINT])
+    )
+
+
+def run_until_stopped(
+    seconds: float | None, failed: Callable[[], str | None] | None = None
+) -> str | None:
+    """Block until SIGTERM or SIGINT, ``seconds`` (if given) or a reason from ``failed()``.
+
+    Returns that reason, or None for a normal stop. Signal handlers are restored.
+    """
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        deadline = time.monotonic() + seconds if seconds else None
+        while not stop.wait(0.5):
+            why = failed() if failed is not None else None
+            if why:
+                return why
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+        return None
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)

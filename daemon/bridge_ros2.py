@@ -160,7 +160,7 @@ class Ros2Bridge:
         self.points.publish(msg)
 
     def on_state(self, live: bool, why: str) -> None:
-        log.info("arm %s", why)
+        log.debug("arm %s: live=%s", why, live)
 
     def close(self) -> None:
         self.feed.close()

@@ -25,6 +25,8 @@ COMMANDS: tuple[str, ...] = (
     "router",
     "calibrate",
     "verify",
+    "igtl",
+    "ros2",
     "emulate",
     "info",
 )

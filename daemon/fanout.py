@@ -11,8 +11,9 @@ One thread runs a ``selectors`` loop over non-blocking sockets. Each client
 has its own pending messages; a message sent with a *key* replaces the pending
 (not yet started) message of the same key, so a slow client gets the newest
 transform instead of a growing backlog, while keyless messages (pedal strings)
-queue in order. A client whose pending bytes still exceed ``max_backlog_bytes``
-is disconnected with a warning; a client that hangs up or resets is dropped.
+queue in order. A client that holds more than ``max_backlog_bytes`` and has
+taken nothing for ``stall_s`` is disconnected with a warning (a burst to a client
+that keeps reading is not a stall); a client that hangs up or resets is dropped.
 Bytes clients send are read and discarded (Slicer may send its own messages).
 """
 
@@ -24,16 +25,18 @@ import logging
 import selectors
 import socket
 import threading
+import time
 from collections.abc import Callable, Hashable
 
 log = logging.getLogger(__name__)
 
 DEFAULT_MAX_BACKLOG = 4 * 1024 * 1024
+DEFAULT_STALL_S = 5.0
 _READ_CHUNK = 65536
 
 
 class _Client:
-    __slots__ = ("backlog", "current", "name", "pending", "sock")
+    __slots__ = ("backlog", "current", "name", "pending", "progress_t", "sock")
 
     def __init__(self, sock: socket.socket, name: str) -> None:
         self.sock = sock
@@ -41,8 +44,12 @@ class _Client:
         self.current = memoryview(b"")
         self.pending: dict[Hashable, bytes] = {}
         self.backlog = 0
+        #: when the client last took bytes (or last had nothing to take)
+        self.progress_t = time.monotonic()
 
     def add(self, key: Hashable, data: bytes) -> None:
+        if not self.pending and not self.current:
+            self.progress_t = time.monotonic()
         old = self.pending.pop(key, None)
         if old is not None:
             self.backlog -= len(old)
@@ -64,11 +71,13 @@ class FanOutServer:
         *,
         greeting: Callable[[], list[tuple[Hashable | None, bytes]]] | None = None,
         max_backlog_bytes: int = DEFAULT_MAX_BACKLOG,
+        stall_s: float = DEFAULT_STALL_S,
         send_buffer_bytes: int | None = None,
     ) -> None:
         #: called for each new client (settable after construction, e.g. by the bridge)
         self.greeting = greeting
         self._max_backlog = max_backlog_bytes
+        self._stall_s = stall_s
         self._sndbuf = send_buffer_bytes
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._listener = socket.socket(family, socket.SOCK_STREAM)
@@ -159,9 +168,21 @@ class FanOutServer:
             log.exception("OpenIGTLink server loop failed")
 
     def _update_interest(self) -> None:
+        now = time.monotonic()
         with self._lock:
             clients = list(self._clients.values())
         for c in clients:
+            if c.backlog > self._max_backlog and now - c.progress_t > self._stall_s:
+                log.warning(
+                    "OpenIGTLink client %s took nothing for %.1f s (%d bytes waiting): "
+                    "disconnected",
+                    c.name,
+                    now - c.progress_t,
+                    c.backlog,
+                )
+                self.dropped_slow += 1
+                self._drop(c, "dropped")
+                continue
             want = selectors.EVENT_READ
             if c.current or c.pending:
                 want |= selectors.EVENT_WRITE
@@ -216,20 +237,6 @@ class FanOutServer:
             self._drop(client, "disconnected")
 
     def _write(self, client: _Client) -> None:
-        with self._lock:
-            if client.backlog > self._max_backlog:
-                self.dropped_slow += 1
-                backlog = client.backlog
-            else:
-                backlog = 0
-        if backlog:
-            log.warning(
-                "OpenIGTLink client %s is not reading (%d bytes waiting): disconnected",
-                client.name,
-                backlog,
-            )
-            self._drop(client, "dropped")
-            return
         while True:
             if not client.current:
                 with self._lock:
@@ -247,3 +254,4 @@ class FanOutServer:
                 self._drop(client, f"lost: {exc.strerror or exc}")
                 return
             client.current = client.current[n:]
+            client.progress_t = time.monotonic()

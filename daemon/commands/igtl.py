@@ -3,20 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
-import time
 from typing import Any
 
-from idcmm.daemon.config import (
-    DEFAULT_ENDPOINT,
-    ConfigError,
-    ZenohSettings,
-    add_zenoh_arguments,
-    open_session,
-    zenoh_settings_from,
-)
+from idcmm.daemon.config import DEFAULT_ENDPOINT, ConfigError, add_zenoh_arguments, open_session
 
 DEFAULT_LISTEN = "127.0.0.1:18944"
 
@@ -71,6 +61,7 @@ def parse_host_port(text: str) -> tuple[str, int]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from idcmm.daemon.bridge_feed import bridge_zenoh_settings, run_until_stopped
     from idcmm.daemon.bridge_igtl import IgtlBridge, IgtlNames
     from idcmm.daemon.fanout import FanOutServer
 
@@ -79,8 +70,7 @@ def run(args: argparse.Namespace) -> int:
         names = IgtlNames(args.transform_name, args.points_name, args.pedal_name, args.status_name)
         if not 0 < args.rate <= 1000:
             raise ValueError(f"--rate must be in (0, 1000] Hz, got {args.rate}")
-        defaults = ZenohSettings(mode="peer", listen=[], connect=[DEFAULT_ENDPOINT])
-        settings = zenoh_settings_from(args, defaults)
+        settings = bridge_zenoh_settings(args)
     except (ValueError, ConfigError) as exc:
         print(f"idcmmd igtl: {exc}", file=sys.stderr)
         return 2
@@ -96,26 +86,23 @@ def run(args: argparse.Namespace) -> int:
         server.close()
         print(f"idcmmd igtl: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
     bridge = None
     try:
         server.start()
         bridge = IgtlBridge(session, args.arm, server, rate_hz=args.rate, names=names)
-        h, p = server.address
-        print(f"OpenIGTLink on {h}:{p} for arm {args.arm} ({bridge.feed.why})", flush=True)
-        deadline = time.monotonic() + args.seconds if args.seconds else None
-        while not stop.wait(0.5):
-            if server.exception is not None:
-                print(f"idcmmd igtl: server failed: {server.exception!r}", file=sys.stderr)
-                return 1
-            if deadline is not None and time.monotonic() >= deadline:
-                break
+        host, port = server.address
+        print(f"OpenIGTLink on {host}:{port} for arm {args.arm} ({bridge.feed.why})", flush=True)
+
+        def failed() -> str | None:
+            return f"server failed: {server.exception!r}" if server.exception else None
+
+        why = run_until_stopped(args.seconds, failed)
+        if why:
+            print(f"idcmmd igtl: {why}", file=sys.stderr)
+            return 1
         return 0
     finally:
         if bridge is not None:
             bridge.close()
         server.close()
         session.close()
-        for sig, handler in old.items():
-            signal.signal(sig, handler)

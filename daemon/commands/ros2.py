@@ -4,20 +4,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
-import threading
-import time
 from typing import Any
 
-from idcmm.daemon.config import (
-    DEFAULT_ENDPOINT,
-    ConfigError,
-    ZenohSettings,
-    add_zenoh_arguments,
-    open_session,
-    zenoh_settings_from,
-)
+from idcmm.daemon.config import DEFAULT_ENDPOINT, ConfigError, add_zenoh_arguments, open_session
 
 
 def register(subparsers: Any) -> None:
@@ -62,6 +52,7 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from idcmm.daemon.bridge_feed import bridge_zenoh_settings, run_until_stopped
     from idcmm.daemon.bridge_ros2 import Ros2Bridge, Ros2Names
 
     try:
@@ -74,14 +65,11 @@ def run(args: argparse.Namespace) -> int:
         names = Ros2Names(domain, args.namespace, args.node, args.frame_id)
         if args.rate < 0:
             raise ValueError(f"--rate must not be negative, got {args.rate}")
-        defaults = ZenohSettings(mode="peer", listen=[], connect=[DEFAULT_ENDPOINT])
-        settings = zenoh_settings_from(args, defaults)
+        settings = bridge_zenoh_settings(args)
         session = open_session(settings)
     except (ValueError, ConfigError) as exc:
         print(f"idcmmd ros2: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
     bridge = None
     try:
         bridge = Ros2Bridge(session, args.arm, names, rate_hz=args.rate)
@@ -91,14 +79,9 @@ def run(args: argparse.Namespace) -> int:
             f"({bridge.feed.why})",
             flush=True,
         )
-        deadline = time.monotonic() + args.seconds if args.seconds else None
-        while not stop.wait(0.5):
-            if deadline is not None and time.monotonic() >= deadline:
-                break
+        run_until_stopped(args.seconds)
         return 0
     finally:
         if bridge is not None:
             bridge.close()
         session.close()
-        for sig, handler in old.items():
-            signal.signal(sig, handler)

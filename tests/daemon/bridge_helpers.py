@@ -40,13 +40,11 @@ class Recorder:
         with self.lock:
             {"tip": self.tips, "point": self.points, "status": self.statuses}[leaf].append(msg)
 
-    def tip_at(self, t_ns: int, tol_ns: int = 2000) -> dict | None:
-        """The recorded tip whose ``t_ns`` is within ``tol_ns`` of ``t_ns``."""
+    def tips_at(self, t_ns: int, tol_ns: int = 1000) -> list[dict]:
+        """The recorded tips whose ``t_ns`` is within ``tol_ns`` of ``t_ns`` (packets read
+        in one go can share an arrival time, so there may be more than one)."""
         with self.lock:
-            for tip in reversed(self.tips):
-                if abs(tip["t_ns"] - t_ns) <= tol_ns:
-                    return tip
-        return None
+            return [tip for tip in self.tips if abs(tip["t_ns"] - t_ns) <= tol_ns]
 
     def state(self) -> str | None:
         with self.lock:
@@ -97,3 +95,68 @@ def running_daemon(tmp: Path, arm: str = ARM) -> Iterator[Daemon]:
         rc = child.stop()
         emu.stop()
         assert rc == 0, child.stderr
+
+
+class IgtlReader:
+    """A TCP client that decodes every OpenIGTLink message with pyigtl's own classes.
+
+    (pyigtl's ``OpenIGTLinkClient`` keeps only the newest message per device name,
+    which is right for an application and wrong for counting.)
+    """
+
+    def __init__(self, port: int, *, read: bool = True, rcvbuf: int | None = None) -> None:
+        import socket
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        if rcvbuf:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        self.sock.connect(("127.0.0.1", port))
+        self.messages: list[tuple[float, Any]] = []  # (monotonic arrival, message)
+        self.lock = threading.Lock()
+        self.closed = False
+        self._thread = threading.Thread(target=self._run, daemon=True) if read else None
+        if self._thread:
+            self._thread.start()
+
+    def _recv_exactly(self, n: int) -> bytes:
+        buf = b""
+        while len(buf) < n:
+            chunk = self.sock.recv(n - len(buf))
+            if not chunk:
+                raise EOFError
+            buf += chunk
+        return buf
+
+    def _run(self) -> None:
+        import time
+
+        from pyigtl.messages import MessageBase
+
+        try:
+            while True:
+                header = self._recv_exactly(MessageBase.IGTL_HEADER_SIZE)
+                fields = MessageBase.parse_header(header)
+                body = self._recv_exactly(fields["body_size"])
+                msg = MessageBase.create_message(fields["message_type"])
+                msg.unpack(fields, body)
+                with self.lock:
+                    self.messages.append((time.monotonic(), msg))
+        except (EOFError, OSError):
+            self.closed = True
+
+    def of(self, kind: str, name: str | None = None) -> list[Any]:
+        with self.lock:
+            return [
+                m
+                for _, m in self.messages
+                if m._message_type == kind and (name is None or m.device_name == name)
+            ]
+
+    def count_since(self, t0: float, kind: str = "TRANSFORM") -> int:
+        with self.lock:
+            return sum(1 for t, m in self.messages if t >= t0 and m._message_type == kind)
+
+    def close(self) -> None:
+        self.sock.close()
+        if self._thread:
+            self._thread.join(2)
