@@ -17,7 +17,7 @@ from daemon_helpers import Child, endpoint, free_port, idcmmd, session, wait_for
 
 from idcmm.calibration.joint_sources import DemoArm
 from idcmm.calibration.model import load_preset
-from idcmm.daemon.commands.emulate import build_emulator
+from idcmm.daemon.emulated import build_emulator
 from idcmm.driver.emulator import Emulator
 
 #: unique per test process: another run's daemon on the machine is not ours
