@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 @contextlib.contextmanager
 def emulated_arm(settings: Settings, seed: int | None) -> Iterator[str]:
     """The paper's arm on a pseudo-terminal: nominal Table 1 in EEPROM, true Table 2 joints."""
-    from .commands.emulate import build_emulator
+    from .emulated import build_emulator
 
     emu = build_emulator("paper", seed=seed, baudrate=settings.baudrate)
     try:
