@@ -12,8 +12,8 @@ from idcmm.calibration.cost import FixtureCost
 from idcmm.calibration.identify import PARAMETER_SCALES, analyse
 from idcmm.calibration.model import INDEX_D, PARAMETER_NAMES, KinematicModel, load_preset
 from idcmm.calibration.session import Session, SessionWriter, read_session
-from idcmm.calibration.simulate import simulate_preset
-from idcmm.calibration.solve import calibrate_session, fit, validation_errors
+from idcmm.calibration.simulate import VirtualArm, plan_placements, simulate_preset
+from idcmm.calibration.solve import articulation_spread, calibrate_session, fit, validation_errors
 from idcmm.daemon.cli import main
 
 
@@ -250,3 +250,144 @@ def test_whitening_turns_the_propagated_covariance_into_the_identity(
         kept = np.any(w[k] != 0, axis=1)
         assert kept.sum() == 3  # distance and the two cross components across the axis
         np.testing.assert_allclose(white[k][np.ix_(kept, kept)], np.eye(3), atol=1e-6)
+
+
+# ------------------------------------------------------------ articulations, weights, stages
+@pytest.fixture(scope="module")
+def guided(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    return simulate_preset(tmp_path_factory.mktemp("guided"), seed=31, design="guided")
+
+
+def test_a_session_without_articulations_holds_hz_and_says_so(noisy: dict[str, Path]) -> None:
+    from idcmm.calibration.report import format_table
+
+    cal = calibrate_session(read_session(noisy["train"]), load_preset("paper-nominal"), method="lm")
+    assert "hz" in cal.result.fixed and "hz" in cal.result.held_by_construction
+    assert {"d1", "e1"} <= set(cal.result.held_by_construction)
+    note = cal.summary()["tip_offset_along_stylus"]
+    assert note["identified"] is False and "no articulations" in note["message"]
+    table = format_table(cal)
+    assert "hz held at nominal" in table and "no articulations" in table
+    assert cal.model.tip_mm[2] == load_preset("paper-nominal").tip_mm[2]
+
+
+def test_articulations_make_hz_identifiable() -> None:
+    # Another true arm: the paper's, its stylus 0.5 mm longer, and a5, d5 (which
+    # duplicate hx, hy and are held) at their nominal values so that the truth is
+    # one of the models the solve can express. Noise-free, no prior: least squares
+    # must land on its hz, which the hole pairs alone never see.
+    from idcmm.calibration.plan import plan_cone_seats
+
+    nominal = load_preset("paper-nominal")
+    x = load_preset("paper-true").to_vector()
+    for name in ("a5", "d5"):
+        x[PARAMETER_NAMES.index(name)] = nominal.to_vector()[PARAMETER_NAMES.index(name)]
+    x[PARAMETER_NAMES.index("hz")] += 0.5
+    truth = KinematicModel.from_vector(x)
+    rng = np.random.default_rng(8)
+    arm = VirtualArm(truth, noise_deg=0.0)
+    placements = plan_placements(
+        30, rng, heights_mm=(30.0, 80.0), wrist_flip="alternate", true_model=truth
+    )
+    q0, q1 = arm.insert(placements, noise=False)
+    seats = plan_cone_seats(truth, places=4, articulations=8, seed=2)
+    spat = {
+        k: arm.readings(np.array([a.gamma_deg for a in p.articulations]), noise=False)
+        for k, p in enumerate(seats)
+    }
+    holes_only = fit(q0, q1, nominal, method="lm", prior_weight=0.0)
+    assert "hz" in holes_only.fixed
+    res = fit(q0, q1, nominal, spat=spat, method="lm", prior_weight=0.0)
+    assert res.success and "hz" in res.free and "hz" not in res.held_by_construction
+    assert res.x[PARAMETER_NAMES.index("hz")] == pytest.approx(truth.tip_mm[2], abs=1e-6)
+    assert nominal.tip_mm[2] == pytest.approx(truth.tip_mm[2] - 0.5)
+
+
+def test_guided_session_reaches_the_true_arm_in_every_articulation(
+    guided: dict[str, Path],
+) -> None:
+    truth = load_preset("paper-true")
+    val = read_session(guided["validate"])
+    cal = calibrate_session(
+        read_session(guided["train"]), load_preset("paper-nominal"), validate=val
+    )
+    assert cal.result.success
+    places = {p: q for p, (_, q) in val.spat_readings().items()}
+    true_spread = articulation_spread(truth.to_vector(), places, truth.beta_deg)
+    assert cal.articulation_before["max_mm"] > 10 * true_spread["max_mm"]
+    assert cal.articulation_after["max_mm"] < 1.5 * true_spread["max_mm"]
+    assert cal.summary()["tip_offset_along_stylus"]["uncertainty_mm"] < 0.1
+    # each stage ends at or below the cost it started from, on one objective
+    for stage in cal.result.stages:
+        assert stage.cost_after <= stage.cost_before
+        assert stage.settings["objective"] == cal.result.stages[-1].settings["objective"]
+
+
+def test_spsa_alone_reaches_the_floor_and_keeps_its_best(guided: dict[str, Path]) -> None:
+    from idcmm.calibration.solve import run_spsa_whitened
+
+    truth = load_preset("paper-true")
+    val = read_session(guided["validate"])
+    session = read_session(guided["train"])
+    cal = calibrate_session(session, load_preset("paper-nominal"), method="spsa", validate=val)
+    q0, q1, _ = val.pairs()
+    floor = validation_errors(truth.to_vector(), q0, q1, 40.05, truth.beta_deg)["mean_mm"]
+    assert cal.validation_after["mean_mm"] < 1.5 * floor
+    # a gain far too large for the problem: the run diverges, the result does not
+    problem = _problem_of(session)
+    res = run_spsa_whitened(problem, problem.x_nominal, iterations=40, gains={"first_gain": 5.0})
+    assert max(res.history) > problem.cost(problem.x_nominal)  # it did go astray
+    assert res.fun <= problem.cost(problem.x_nominal)
+
+
+def _problem_of(session: Session):
+    from idcmm.calibration.articulation import ArticulationCost
+    from idcmm.calibration.solve import TermNoise, _weighted_problem, choose_free
+
+    nominal = load_preset("paper-nominal")
+    x = nominal.to_vector()
+    q0, q1, _ = session.pairs()
+    cost = FixtureCost.build(q0, q1)
+    arts = ArticulationCost.build({p: q for p, (_, q) in session.spat_readings().items()})
+    free, _, _ = choose_free(cost, x, arts=arts)
+    noise = TermNoise.from_repeats(x, *session.repeat_pairs(), nominal.beta_deg)
+    return _weighted_problem(cost, arts, x, free, noise, 1.0)[0]
+
+
+def test_noise_is_estimated_from_the_residuals_without_repeats(
+    noisy: dict[str, Path], tmp_path: Path
+) -> None:
+    src = read_session(noisy["train"])
+    bare = tmp_path / "bare.jsonl"
+    fx = src.header.fixture
+    with SessionWriter.create(
+        bare, hole_distance_mm=fx.hole_distance_mm, bounds_mm=fx.bounds_mm
+    ) as w:
+        for (loc, hole), rec in sorted(src.insertions.items()):
+            w.insertion(
+                location=loc,
+                hole=hole,
+                joint_deg=rec.joint_deg,
+                joint_std_deg=rec.joint_std_deg,
+                samples=rec.samples,
+            )
+    cal = calibrate_session(read_session(bare), load_preset("paper-nominal"), method="lm")
+    noise = cal.result.joint_noise
+    assert noise["source"].startswith("estimated from the residuals")
+    # the simulator's noise is 0.004 degrees on every joint
+    assert all(0.002 < s < 0.006 for s in noise["joint_deg"])
+    assert cal.result.success
+
+
+def test_a_solve_that_does_not_converge_writes_nothing(
+    noisy: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch
+) -> None:
+    from idcmm.calibration import solve as solve_module
+
+    monkeypatch.setattr(solve_module, "LM_MAX_EVALUATIONS", 1)
+    out = tmp_path / "cal.json"
+    rc = solve(noisy["train"], noisy["nominal"], out, "--method", "lm")
+    assert rc == 1 and not out.exists()
+    assert "not written" in capsys.readouterr().err
+    monkeypatch.setattr(solve_module, "LM_MAX_EVALUATIONS", 100)
+    assert solve(noisy["train"], noisy["nominal"], out, "--method", "lm") == 0 and out.exists()
