@@ -22,6 +22,9 @@ from . import __version__
 COMMANDS: tuple[str, ...] = (
     "run",
     "watch",
+    "capture",
+    "frame",
+    "fit",
     "router",
     "calibrate",
     "verify",

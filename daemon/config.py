@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import re
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
@@ -24,6 +26,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from idcmm.calibration.files import FileFormatError, problems_from
+
+log = logging.getLogger(__name__)
 
 DEFAULT_CONFIG_PATH = Path("/etc/idcmmd/idcmmd.toml")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -243,15 +247,78 @@ def _unset_scouting(conf: Any) -> set[str]:
     return {name for name, key in keys.items() if conf.get_json(key) == "null"}
 
 
+#: Zenoh's messages end in Rust source locations (`` at /root/.cargo/…/tcp.rs:61.``).
+_RUST_SOURCE = re.compile(r"\s*\bat \S+\.rs:\d+\.?")
+#: (what Zenoh says, what to do about it)
+_HINTS = (
+    (
+        "Address already in use",
+        "another process listens there already (another idcmmd run?): --listen another port, "
+        "or give this arm its own name with --arm and its own port",
+    ),
+    (
+        "Cannot assign requested address",
+        "this machine has no such address: --listen one of its own (tcp/127.0.0.1:PORT, or "
+        "tcp/0.0.0.0:PORT for every network)",
+    ),
+    ("Unable to connect", "nothing answers there: is idcmmd run (or the router) running?"),
+    ("not supported for", "endpoints look like tcp/HOST:PORT (or tls/, udp/, quic/)"),
+)
+LOOPBACK_HOSTS = ("localhost", "::1", "[::1]")
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """Zenoh's error text without Rust source paths, with a hint where one is known."""
+    text = _RUST_SOURCE.sub("", str(exc)).strip().rstrip(".! ")
+    text = re.sub(r"\s+", " ", text).replace("[", "").replace("]", "")
+    for symptom, hint in _HINTS:
+        if symptom in str(exc):
+            return f"{text} — {hint}"
+    return text
+
+
+def exposed_endpoints(settings: ZenohSettings) -> list[str]:
+    """The listen endpoints that are not on the loopback (reachable from a network)."""
+    out = []
+    for ep in [] if settings.mode == "client" else settings.listen:
+        _, _, address = ep.partition("/")
+        host = address.rpartition(":")[0] or address
+        host = host.split("#")[0]
+        if not (host.startswith("127.") or host in LOOPBACK_HOSTS):
+            out.append(ep)
+    return out
+
+
 def open_session(settings: ZenohSettings) -> Any:
-    """Open a Zenoh session; a refused endpoint is a configuration error, not a traceback."""
+    """Open a Zenoh session; a refused endpoint is a configuration error, not a traceback.
+
+    Listening off the loopback is allowed but said out loud (a warning on
+    stderr): every tip and point is then readable from that network.
+    """
     import zenoh
 
     conf = zenoh_config_from(settings)
     try:
-        return zenoh.open(conf)
+        session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        where = f" (listen {settings.listen}, connect {settings.connect})"
+        where = f" (listen {', '.join(settings.listen) or 'none'}"
+        where += f", connect {', '.join(settings.connect) or 'none'})"
         unreachable = settings.mode == "client" and "Unable to connect" in str(exc)
         cls = ZenohUnreachable if unreachable else ConfigError
-        raise cls(f"zenoh: cannot open the session{where}: {exc}") from exc
+        raise cls(f"zenoh: cannot open the session{where}: {zenoh_message(exc)}") from exc
+    warning = exposure_warning(settings)
+    if warning:
+        log.warning("%s", warning)
+    return session
+
+
+def exposure_warning(settings: ZenohSettings) -> str | None:
+    """What to say when the session listens off the loopback (None when it does not)."""
+    exposed = exposed_endpoints(settings)
+    if not exposed:
+        return None
+    return (
+        f"listening on {', '.join(exposed)}, not only the loopback: tips, points and status "
+        "are open to that network (anyone who reaches it can read them; see the security "
+        "section of the documentation for mutual TLS)"
+    )

@@ -3,8 +3,11 @@
 Subscribes to ``idcmm/<arm>/tip``, ``point`` and ``status`` (every arm with
 ``--arm '*'``, the default) and prints, twice a second, one line per arm: the
 latest tip, the tip rate seen here, the daemon's state; every digitised
-point gets a line of its own as it arrives. ``--points`` prints only points.
-Zenoh callbacks only store the newest message; this thread prints.
+point gets a line of its own as it arrives. ``--points`` prints only points;
+``--frame`` shows part coordinates. When no daemon answers within 3 s it says
+so, naming the endpoint, and keeps waiting; a disconnected arm's line shows
+the daemon's last error. Zenoh callbacks only store the newest message; this
+thread prints.
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--points", action="store_true", help="print digitised points only")
     p.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--frame", metavar="FRAME.json", help="show part coordinates of this frame file")
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
 
@@ -78,9 +82,33 @@ def _fmt3(v: Any) -> str:
     return "(" + ", ".join(f"{x:9.3f}" for x in v) + ")" if v else "(no data)"
 
 
+def _part(frame: Any, tip: Any) -> Any:
+    return frame.apply(tip)[0].tolist() if frame is not None and tip else tip
+
+
+def _state(st: dict[str, Any]) -> str:
+    state = st.get("state", "?")
+    if state == "disconnected" and st.get("last_error"):
+        return f"{state} ({st['last_error']})"
+    return state
+
+
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
+    from idcmm.calibration.files import FileFormatError
+
+    from ..digitise import STATUS_TIMEOUT_S
+
+    frame = None
+    if args.frame:
+        from ..framefile import read_frame
+
+        try:
+            frame, _ = read_frame(args.frame)
+        except FileFormatError as exc:
+            print(f"idcmmd watch: {exc}", file=sys.stderr)
+            return 2
     try:
         defaults = ZenohSettings(mode="peer", listen=[], connect=[DEFAULT_ENDPOINT])
         settings = zenoh_settings_from(args, defaults)
@@ -107,16 +135,31 @@ def run(args: argparse.Namespace) -> int:
             for reply in session.get(key(arm, "status"), timeout=2.0):
                 if reply.ok is not None:
                     board.on_sample(reply.ok)
-        print(f"watching {key(arm, '*')} via {', '.join(settings.connect)}", flush=True)
-        deadline = time.monotonic() + args.seconds if args.seconds else None
+        where = ", ".join(settings.connect) or "the Zenoh network"
+        coords = f" in part coordinates of {args.frame}" if frame is not None else ""
+        print(f"watching {key(arm, '*')} via {where}{coords}", flush=True)
+        started = time.monotonic()
+        deadline = started + args.seconds if args.seconds else None
+        silent = True
         last_counts: dict[str, int] = {}
         last_t = time.monotonic()
         while not stop.wait(REFRESH_S):
             now = time.monotonic()
+            heard = bool(board.tips or board.status or not board.points.empty())
+            if silent and not heard and now - started >= STATUS_TIMEOUT_S:
+                print(
+                    f"idcmmd watch: no daemon answers for {key(arm, '*')} via {where} after "
+                    f"{STATUS_TIMEOUT_S:.0f} s: is `idcmmd run` running there (and --arm the "
+                    "same name)? Still waiting; Ctrl-C stops.",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                silent = False
             while not board.points.empty():
                 name, p = board.points.get()
+                where_mm = _fmt3(_part(frame, p["tip_mm"]))
                 print(
-                    f"{name} POINT #{p['seq']} {p['pedal']:5s} {_fmt3(p['tip_mm'])} mm "
+                    f"{name} POINT #{p['seq']} {p['pedal']:5s} {where_mm} mm "
                     f"± {_fmt3(p['std_mm'])} n={p['n']}",
                     flush=True,
                 )
@@ -129,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
                     tip = board.tips.get(name, {})
                     cal = (st.get("calibration") or {}).get("digest", tip.get("calibration", "?"))
                     print(
-                        f"{name} {st.get('state', '?'):12s} tip {_fmt3(tip.get('tip_mm'))} mm "
+                        f"{name} {_state(st):12s} tip {_fmt3(_part(frame, tip.get('tip_mm')))} mm "
                         f"{rate:6.1f} Hz  points {st.get('points', 0)}  cal {cal}",
                         flush=True,
                     )

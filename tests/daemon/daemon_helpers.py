@@ -154,6 +154,28 @@ def copy_calibration(folder: Path, preset: str = "paper-true") -> Path:
     return path
 
 
+class FakeDaemon:
+    """The daemon's Zenoh side: answers status, publishes what the test says."""
+
+    def __init__(self, arm: str, digest: str) -> None:
+        self.port = free_port()
+        self._cm = session(listen=[endpoint(self.port)])
+        self.s = self._cm.__enter__()
+        status = json.dumps({"state": "connected", "calibration": {"digest": digest}})
+        self._q = self.s.declare_queryable(
+            f"idcmm/{arm}/status", lambda q: q.reply(q.key_expr, status)
+        )
+        self.point = self.s.declare_publisher(f"idcmm/{arm}/point")
+        self.tip = self.s.declare_publisher(f"idcmm/{arm}/tip")
+
+    def wait_subscriber(self, pub) -> None:
+        wait_for(lambda: pub.matching_status.matching, 15, what="the viewer's subscriber")
+
+    def close(self) -> None:
+        self._q.undeclare()
+        self._cm.__exit__(None, None, None)
+
+
 @contextlib.contextmanager
 def notify_listener(path: Path, timeout: float = 2.0) -> Iterator[socket.socket]:
     """A Unix datagram socket bound at ``path``, standing in for systemd's NOTIFY_SOCKET."""

@@ -1,0 +1,138 @@
+"""``idcmmd fit`` and ``idcmmd frame define`` on real point files, through the command line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from idcmm.calibration.files import FileFormatError
+from idcmm.daemon.cli import main
+from idcmm.daemon.framefile import read_frame
+from idcmm.daemon.pointfiles import CapturedPoint, PointWriter
+
+
+def write_points(path, xyz, axes=None, comments=None) -> None:
+    axes = np.tile([0.0, 0.0, -1.0], (len(xyz), 1)) if axes is None else axes
+    with PointWriter(path, comments or {"idcmm capture": "arm t, calibration feedc0de"}) as w:
+        for i, (p, a) in enumerate(zip(xyz, axes, strict=True)):
+            w.add(CapturedPoint(i + 1, i, "press", "right", tuple(p), tuple(a), 0.0, 10))
+
+
+def run(capsys, *argv) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_fit_sphere_json_recovers_a_reference_ball(tmp_path, capsys):
+    rng = np.random.default_rng(11)
+    centre, radius, ball = np.array([120.0, 40.0, -15.0]), 12.7, 1.0
+    d = rng.normal(size=(30, 3))
+    d[:, 2] = np.abs(d[:, 2])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    pts = centre + d * (radius + ball + rng.normal(0, 0.005, (30, 1)))
+    path = tmp_path / "sphere.ply"
+    write_points(path, pts, -d)
+    code, out, err = run(capsys, "fit", "sphere", str(path), "--ball-radius", "1", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["n"] == 30
+    unc = doc["uncertainty"]
+    assert abs(doc["diameter_mm"] - 2 * radius) < 4 * unc["diameter_mm"]
+    assert np.all(np.abs(np.array(doc["centre_mm"]) - centre) < 4 * np.array(unc["centre_mm"]))
+    assert doc["form_mm"] == pytest.approx(doc["residual_max_mm"] - doc["residual_min_mm"])
+    code, text, _ = run(capsys, "fit", "sphere", str(path), "--ball-radius", "1")
+    assert code == 0 and "diameter_mm" in text and "form_mm" in text
+
+
+def test_fit_plane_with_ball_moves_towards_the_material(tmp_path, capsys):
+    xy = np.random.default_rng(2).uniform(0, 50, (6, 2))
+    path = tmp_path / "top.csv"
+    write_points(path, np.column_stack((xy, np.full(6, 10.0))))  # stylus down: material below
+    code, out, err = run(capsys, "fit", "plane", str(path), "--ball-radius", "2", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    np.testing.assert_allclose(doc["normal"], [0, 0, 1], atol=1e-12)
+    assert doc["point_mm"][2] == pytest.approx(8.0)
+
+
+@pytest.mark.parametrize(
+    "content, expect",
+    [
+        ("a,b,c\n1,2,3\n", "x_mm"),
+        ("x_mm,y_mm,z_mm\n1,2,3\n1,oops,3\n", ":3: y_mm: expected a number"),
+        ("x_mm,y_mm,z_mm\n", "holds no points"),
+    ],
+)
+def test_fit_bad_files_are_one_line_naming_file_and_field(tmp_path, capsys, content, expect):
+    path = tmp_path / "bad.csv"
+    path.write_text(content)
+    code, _, err = run(capsys, "fit", "plane", str(path))
+    assert code == 2
+    assert str(path) in err and expect in err and len(err.strip().splitlines()) == 1
+
+
+def test_fit_degenerate_points_fail_with_the_reason(tmp_path, capsys):
+    path = tmp_path / "line.xyz"
+    path.write_text("0 0 0\n1 1 1\n2 2 2\n")
+    code, _, err = run(capsys, "fit", "plane", str(path))
+    assert code == 1 and "collinear" in err
+
+
+def test_frame_define_321_from_files_recovers_the_part(tmp_path, capsys):
+    rng = np.random.default_rng(4)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q if np.linalg.det(q) > 0 else -q
+    t = np.array([300.0, -120.0, 45.0])
+
+    def base(part):
+        return np.asarray(part) @ q.T + t
+
+    plane = np.column_stack((rng.uniform(5, 80, 6), rng.uniform(5, 80, 6), np.zeros(6)))
+    line = np.column_stack((np.linspace(10, 90, 4), np.zeros(4), rng.uniform(2, 9, 4)))
+    origin = [[0.0, 30.0, 5.0]]
+    files = {}
+    for name, pts in (("plane", plane), ("line", line), ("origin", origin)):
+        files[name] = tmp_path / f"{name}.csv"
+        write_points(files[name], base(pts), np.tile(-q[:, 2], (len(pts), 1)))
+    out = tmp_path / "part.json"
+    code, text, err = run(capsys, "frame", "define", "--plane", str(files["plane"]),
+                          "--line", str(files["line"]), "--origin", str(files["origin"]),
+                          "--out", str(out))  # fmt: skip
+    assert code == 0, err
+    frame, doc = read_frame(out)
+    # written with 4 decimals: the frame is as good as the points' rounding
+    np.testing.assert_allclose(frame.rotation, q.T, atol=1e-5)
+    np.testing.assert_allclose(frame.origin_mm, t, atol=1e-3)
+    assert doc.calibration == "feedc0de" and doc.residuals["plane"].n == 6
+    assert "origin" in text and "plane" in text
+
+
+def test_frame_define_3point_and_usage_errors(tmp_path, capsys):
+    for name, p in (("o", [0, 0, 0]), ("x", [10, 0, 0]), ("xy", [3, 7, 0])):
+        write_points(tmp_path / f"{name}.csv", [p])
+    out = tmp_path / "f.json"
+    args = ("--origin", str(tmp_path / "o.csv"), "--x", str(tmp_path / "x.csv"))
+    code, _, err = run(capsys, "frame", "define", "--method", "3-point", *args, "--out", str(out))
+    assert code == 2 and "--xy" in err and not out.exists()
+    code, _, err = run(capsys, "frame", "define", "--method", "3-point", *args,
+                       "--xy", str(tmp_path / "xy.csv"), "--out", str(out))  # fmt: skip
+    assert code == 0, err
+    frame, _ = read_frame(out)
+    np.testing.assert_allclose(frame.matrix, np.eye(4), atol=1e-12)
+    code, _, err = run(capsys, "frame", "define", "--plane", str(tmp_path / "o.csv"), *args,
+                       "--out", str(out))  # fmt: skip
+    assert code == 2 and "--x does not belong" in err
+
+
+def test_frame_file_that_is_not_rigid_is_refused_naming_the_field(tmp_path):
+    path = tmp_path / "bent.json"
+    m = np.eye(4)
+    m[0, 0] = 1.01
+    doc = {"format": "idcmm-frame/1", "method": "3-point", "matrix": m.tolist(),
+           "origin_mm": [0, 0, 0], "calibration": None, "created_t_ns": 1}  # fmt: skip
+    path.write_text(json.dumps(doc))
+    with pytest.raises(FileFormatError, match=r"matrix.*orthonormal"):
+        read_frame(path)

@@ -1,0 +1,106 @@
+"""What the user is told when something is wrong: no daemon, a disconnected arm, Zenoh's
+refusals, a listener open to a network; and ``watch --frame``'s part coordinates."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+
+import numpy as np
+from daemon_helpers import FakeDaemon, endpoint, free_port, idcmmd
+
+from idcmm.daemon.config import (
+    ZenohSettings,
+    exposed_endpoints,
+    exposure_warning,
+    zenoh_message,
+)
+
+ARM = f"wrong{os.getpid()}"
+
+
+def test_watch_with_no_daemon_says_so_naming_the_endpoint():
+    port = free_port()
+    watch = idcmmd("watch", "--arm", ARM, "--connect", endpoint(port), "--seconds", "5")
+    assert watch.wait(30) == 0
+    assert "no daemon answers" in watch.stderr and endpoint(port) in watch.stderr
+
+
+def test_watch_shows_the_last_error_of_a_disconnected_arm(tmp_path):
+    port = free_port()
+    missing = tmp_path / "ttyUSB9"
+    run = idcmmd("run", "--port", str(missing), "--arm", ARM, "--listen", endpoint(port),
+                 "--calibration", "preset:paper-true")  # fmt: skip
+    try:
+        watch = idcmmd("watch", "--arm", ARM, "--connect", endpoint(port), "--seconds", "5")
+        assert watch.wait(30) == 0, watch.stderr
+    finally:
+        run.stop(10)
+    line = next(x for x in watch.stdout.splitlines() if x.startswith(ARM))
+    assert "disconnected (" in line and "ttyUSB9" in line
+    assert "no daemon answers" not in watch.stderr
+
+
+def test_watch_frame_shows_part_coordinates(tmp_path):
+    from idcmm.calibration.geometry import frame_3point
+    from idcmm.daemon.framefile import frame_document, write_frame
+
+    frame = frame_3point([[100, 0, 0.0]], [[100, 50, 0.0]], [[0, 0, 0.0]])  # X = base +Y
+    path = tmp_path / "f.json"
+    write_frame(path, frame_document(frame, "3-point", calibration=None, points={}))
+    d = FakeDaemon(ARM, "feed")
+    try:
+        watch = idcmmd("watch", "--points", "--arm", ARM, "--connect", endpoint(d.port),
+                       "--seconds", "4", "--frame", str(path))  # fmt: skip
+        d.wait_subscriber(d.point)
+        msg = {"seq": 1, "t_ns": 1, "pedal": "right", "button": 0, "tip_mm": [110.0, 20.0, 5.0],
+               "std_mm": [0, 0, 0], "axis": [0, 0, -1], "n": 9, "window_s": 0.25,
+               "calibration": "feed"}  # fmt: skip
+        d.point.put(json.dumps(msg))
+        assert watch.wait(30) == 0, watch.stderr
+    finally:
+        d.close()
+    # base (110, 20, 5) is 10 mm from the origin along -Y_part (towards base +X) and
+    # 20 mm along X_part: part (20, -10, 5)
+    want = frame.apply([[110.0, 20.0, 5.0]])[0]
+    np.testing.assert_allclose(want, [20.0, -10.0, 5.0], atol=1e-12)
+    assert "(   20.000,   -10.000,     5.000)" in watch.stdout
+
+
+def test_busy_port_is_one_line_with_a_hint_and_no_rust_paths():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        router = idcmmd("router", "--listen", endpoint(port))
+        assert router.wait(30) == 2
+    err = router.stderr.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert ".rs:" not in err and ".cargo" not in err
+    assert "Address already in use" in err and "--listen another port" in err
+
+
+def test_zenoh_message_strips_source_paths_and_adds_the_hint():
+    raw = (
+        "Unable to connect to any of [Single(tcp/127.0.0.1:1)]!  at /root/.cargo/git/checkouts/"
+        "zenoh-1/cc83980/zenoh/src/net/runtime/orchestrator.rs:447."
+    )
+    text = zenoh_message(RuntimeError(raw))
+    assert ".rs" not in text and "orchestrator" not in text
+    assert text.startswith("Unable to connect to any of Single(tcp/127.0.0.1:1)")
+    assert "is idcmmd run (or the router) running?" in text
+
+
+def test_listening_off_the_loopback_is_said_out_loud():
+    # (the tests bind the loopback only, so the words are checked, not a real 0.0.0.0)
+    exposed = ZenohSettings(listen=["tcp/127.0.0.1:1", "tcp/0.0.0.0:2", "tcp/[::1]:3",
+                                    "tcp/192.168.1.5:4", "tcp/localhost:5"])  # fmt: skip
+    assert exposed_endpoints(exposed) == ["tcp/0.0.0.0:2", "tcp/192.168.1.5:4"]
+    text = exposure_warning(exposed)
+    assert text and "tcp/0.0.0.0:2, tcp/192.168.1.5:4" in text and "open to that network" in text
+    assert exposure_warning(ZenohSettings(listen=["tcp/127.0.0.1:7447"])) is None
+    assert (
+        exposure_warning(ZenohSettings(mode="client", listen=[], connect=["tcp/10.0.0.1:1"]))
+        is None
+    )
