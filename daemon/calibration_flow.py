@@ -1,16 +1,21 @@
 """The guided calibration behind ``idcmmd calibrate``, from the arm to the daemon.
 
-1. connect and identify the arm, take the nominal model from its EEPROM (or
-   ``--nominal``), make sure it counts from its home pose;
-2. repeatability: one placement measured ``--repeats`` times, returning to
+The bench workflow (:class:`~idcmm.daemon.workflow.Workflow`) with these steps:
+
+1. repeatability: one placement measured ``--repeats`` times, returning to
    the home rest in between, so the solver knows the noise;
-3. training and validation locations, in the order of the plan
-   (:mod:`idcmm.calibration.plan`): where the cuboid goes, which wrist
-   posture, hole 0, hole 1 — each a still pedal press, each checked against
-   the nominal model and recorded before the next prompt;
-4. solve with the default method (:func:`idcmm.calibration.solve.calibrate_session`,
-   as ``idcmmd calibrate solve`` does), print the report, write the
-   calibration file; ``--install`` puts it where the daemon reads it.
+2. training and validation locations, in the order of the plan
+   (:func:`idcmm.calibration.plan.make_plan`): where the cuboid goes, which
+   wrist posture, hole 0, hole 1 — each checked against the nominal model;
+3. the cone seat (unless ``--no-articulation``): places on both heights
+   chosen for identifiability (:func:`idcmm.calibration.plan.plan_cone_seats`),
+   the stylus swung through articulations at each (tilted in several
+   directions, both wrist postures), recorded as the session's ``spat``
+   records — the only step that tilts the stylus, so the only one that sees
+   the tip offset along it (``hz``);
+4. solve with the default method, as ``idcmmd calibrate solve`` does, print
+   the report, write the calibration; ``--install`` puts it where the daemon
+   reads it.
 
 ``--emulate`` runs the same flow against an emulated arm (nominal Table 1 in
 its EEPROM, true Table 2 in its joints) whose virtual operator does what the
@@ -23,40 +28,34 @@ import argparse
 import logging
 import os
 import signal
-import tempfile
-import time
-from collections.abc import Iterator
-from contextlib import ExitStack, contextmanager
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from idcmm.calibration.collect import Insertion
 from idcmm.calibration.files import atomic_write_text
-from idcmm.calibration.model import KinematicModel, load_preset
+from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.plan import (
+    CONE_SEAT_ARTICULATIONS,
+    CONE_SEAT_PLACES,
     Plan,
     condition_number,
     describe_placement,
     location_jacobians,
     make_plan,
+    plan_cone_seats,
 )
 from idcmm.calibration.session import Session, SessionWriter
+from idcmm.calibration.verify import SpatPlace
 
-from .guide import (
-    Display,
-    GuideError,
-    HumanOperator,
-    Operator,
-    Outcome,
-    Step,
-    check_homed,
-    collect,
-    connect,
-    emulated_arm,
-    next_step,
+from .guide import Display, GuideError, Outcome, SpatStep, Step, spat_steps
+from .outputs import check_output
+from .workflow import (
+    EMULATED_SERIAL,
+    Phase,
+    Workflow,
+    command_line,
+    emulated_install_path,
 )
 
 log = logging.getLogger(__name__)
@@ -64,8 +63,15 @@ log = logging.getLogger(__name__)
 TOOL = "idcmmd calibrate"
 DEFAULT_HOLE_DISTANCE_MM = 40.05
 DEFAULT_BOUNDS_MM = (39.80, 40.20)
-#: Emulated arms get this serial unless --emulate-serial names another.
-EMULATED_SERIAL = "EMU-PAPER"
+#: What a calibration without the cone seat cannot see (said in its report).
+UNSEEN_WITHOUT_ARTICULATION = (
+    "no cone-seat articulations (--no-articulation): the stylus never tilted, so the tip "
+    "offset along the stylus (hz) stays at its nominal value and how the tip offset trades "
+    "against the wrist offsets is not observed; points taken with a tilted stylus keep "
+    "those errors (idcmmd verify's articulation test shows them)"
+)
+
+__all__ = ["EMULATED_SERIAL", "CalibrationFlow", "install", "install_target", "run_flow"]
 
 
 # ----------------------------------------------------------------------- options
@@ -116,8 +122,8 @@ def _check_counts(args: argparse.Namespace) -> None:
 
 
 # ---------------------------------------------------------------------- sessions
-def _steps(plan: Plan, repeats: int) -> list[Step]:
-    """Repeats first (one placement, home rest in between), then every planned location."""
+def _steps(plan: Plan, repeats: int, cone_seats: tuple[SpatPlace, ...]) -> list[Step]:
+    """Repeats (one placement, home rest in between), every planned location, the cone seat."""
     steps: list[Step] = []
     fixed = plan.training[0].placement
     for r in range(repeats):
@@ -128,35 +134,262 @@ def _steps(plan: Plan, repeats: int) -> list[Step]:
             steps.append(
                 Step(len(steps), "insertion", loc.location, hole, loc.placement, loc.validation)
             )
+    steps.extend(spat_steps(cone_seats, start=len(steps)))
     return steps
 
 
-def _meta(args: argparse.Namespace, plan: Plan, nominal: KinematicModel) -> dict[str, Any]:
-    return {
-        "tool": TOOL,
-        "fixture_name": args.fixture,
-        "repeats": args.repeats,
-        "locations": args.locations,
-        "validation": args.validation,
-        "emulated": bool(args.emulate),
-        "nominal_digest": nominal.digest(),
-        "plan": plan.to_json(),
-    }
+def _in_plan(plan: Plan, location: int) -> bool:
+    return any(p.location == location for p in plan.locations)
+
+
+def _cond(c: float) -> str:
+    return "∞ (more locations needed)" if not np.isfinite(c) else f"{c:.3g}"
+
+
+class CalibrationFlow(Workflow):
+    """``idcmmd calibrate``'s guided run: repeats, hole pairs, cone seat, solve, install."""
+
+    tool = TOOL
+    noun = "insertions"
+    folder_prefix = "idcmm-calibrate-"
+    file_prefix = "session-"
+
+    def __init__(self, args: argparse.Namespace, display: Display) -> None:
+        super().__init__(args, display)
+        self.plan: Plan | None = None
+        self.repeats = 0
+        self.cone_seats: tuple[SpatPlace, ...] = ()
+        self.out: Path | None = None
+        self.nominal_path: Path | None = None
+
+    @property
+    def plate_mm(self) -> float:
+        assert self.plan is not None
+        return self.plan.heights_mm[0]
+
+    # ----------------------------------------------------------------- checks
+    def check_args(self) -> None:
+        args = self.args
+        _check_counts(args)
+        if (
+            getattr(args, "cone_places", CONE_SEAT_PLACES) < 1
+            or getattr(args, "articulations", CONE_SEAT_ARTICULATIONS) < 2
+        ):
+            raise GuideError("--cone-places: at least 1; --articulations: at least 2")
+        super().check_args()
+
+    def check_outputs(self) -> None:
+        assert self.session_path is not None
+        args = self.args
+        if args.no_solve:
+            return
+        self.out = Path(args.out) if args.out else self.default_out()
+        check_output("--out", self.out)
+        if args.install:
+            _check_installable(install_target(args, self.workdir))
+
+    def default_out(self) -> Path:
+        assert self.session_path is not None
+        return self.workdir / (self.session_path.stem + "-calibration.json")
+
+    # ---------------------------------------------------------------- session
+    def open_session(self, path: Path, identity: dict[str, str]) -> SessionWriter:
+        writer, self.plan, self.repeats, self.cone_seats = open_session(
+            self.args, path, identity, self.nominal, self.planning_model(), self
+        )
+        self._keep_nominal(path)
+        return writer
+
+    def _keep_nominal(self, session_path: Path) -> None:
+        """The nominal model as a file beside the session (what ``calibrate solve`` needs)."""
+        if self.args.nominal:
+            self.nominal_path = Path(self.args.nominal)
+            return
+        assert self.nominal is not None
+        self.nominal_path = session_path.with_name(session_path.stem + "-nominal.json")
+        self.nominal.save(self.nominal_path)
+
+    def make_steps(self) -> list[Step]:
+        assert self.plan is not None
+        return _steps(self.plan, self.repeats, self.cone_seats)
+
+    def phases(self) -> list[Phase]:
+        repeat_steps = [s for s in self.steps if s.kind == "repeat"]
+        return [(repeat_steps, self.repeatability_line), (self.steps, None)]
+
+    def describe_arm(self, info: Any) -> str:
+        return (
+            f"arm: {info.product_name} {info.model_name} serial {info.serial} ({info.version}), "
+            f"counts/rev {list(info.counts_per_rev)}"
+        )
+
+    def plan_line(self) -> str:
+        plan = self.plan
+        assert plan is not None
+        heights = plan.heights_mm
+        text = (
+            f"plan: {len(plan.training)} training + {len(plan.validation)} validation locations "
+            f"on {len(heights)} height(s) {list(heights)} mm, wrist alternately turned over; "
+            f"predicted condition number {_cond(plan.predicted_condition[-1])} over "
+            f"{len(plan.identifiable)} identifiable parameters"
+        )
+        if self.cone_seats:
+            n = len(self.cone_seats[0].articulations)
+            text += (
+                f"; then the cone seat at {len(self.cone_seats)} places × {n} articulations "
+                "(stylus tilted, both wrist postures)"
+            )
+        else:
+            text += "; no cone seat (--no-articulation)"
+        return text
+
+    # ---------------------------------------------------------------- prompts
+    def prompt(self, step: Step, attempt: int) -> str:
+        if isinstance(step, SpatStep):
+            return self.spat_prompt(
+                step, attempt, places=len(self.cone_seats), plate_mm=self.plate_mm
+            )
+        assert self.plan is not None
+        again = " (again)" if attempt else ""
+        if step.kind == "repeat":
+            head = f"Repeatability {step.location + 1}/{self.count('repeat')}: " + (
+                "return the arm to its home rest, then " if step.from_home else ""
+            )
+            if step.location == 0 and step.hole == 0:
+                head += (
+                    "place the cuboid "
+                    f"{describe_placement(step.placement, plate_mm=self.plate_mm)}; "
+                )
+            return f"{head}insert in hole {step.hole}, press the pedal{again}"
+        k = self.plan.locations.index(self.plan.by_location(step.location))
+        n_train = len(self.plan.training)
+        if step.validation:
+            head = f"Validation location {k - n_train + 1} of {len(self.plan.validation)}"
+        else:
+            head = f"Location {k + 1} of {n_train}"
+        where = ""
+        if step.hole == 0:
+            where = (
+                f" — place the cuboid {describe_placement(step.placement, plate_mm=self.plate_mm)}"
+            )
+        return (
+            f"{head} (#{step.location}){where}\n  insert in hole {step.hole}, press the pedal"
+            f"{again}   [other pedal or 'u': undo]"
+        )
+
+    def count(self, kind: str) -> int:
+        return sum(1 for s in self.steps if s.kind == kind and s.hole == 0)
+
+    def progress(self, outcome: Outcome) -> str | None:
+        session = self.session
+        if outcome.kind in ("refused", "rejected", "nothing-to-undo") or outcome.step is None:
+            return None  # the reason is on the line above; nothing changed
+        if isinstance(outcome.step, SpatStep):
+            total = sum(len(p.articulations) for p in self.cone_seats)
+            places = len({p for p, _ in session.spat})
+            return f"cone seat: {len(session.spat)}/{total} articulations at {places} place(s)"
+        if outcome.kind == "recorded" and outcome.step.partner(session) is None:
+            return None  # the first hole of a pair changes nothing worth a line
+        if outcome.step.kind == "repeat":
+            done = len(session.repeat_pairs()[1])
+            text = f"repeatability: {done}/{self.count('repeat')} pairs"
+            if self.last_error_mm is not None:
+                text += f" · last hole distance {self.last_error_mm:+.3f} mm off D (nominal)"
+            return text
+        plan = self.plan
+        assert plan is not None and self.nominal is not None
+        train = session.complete_locations(validation=False)
+        valid = session.complete_locations(validation=True)
+        placed = [plan.by_location(loc).placement for loc in train if _in_plan(plan, loc)]
+        spacer = sum(1 for p in placed if abs(p.height_mm - self.plate_mm) > 1e-6)
+        flipped = sum(1 for p in placed if p.wrist_flipped)
+        q0, q1, _ = session.pairs(train)
+        cond = condition_number(location_jacobians(self.nominal, q0, q1), plan.identifiable)
+        text = (
+            f"locations {len(train)}/{len(plan.training)} + validation "
+            f"{len(valid)}/{len(plan.validation)}"
+            f" · plate {len(placed) - spacer}, spacer {spacer}, wrist over {flipped}"
+            f" · condition {_cond(cond)} over {len(plan.identifiable)} parameters"
+        )
+        if self.last_error_mm is not None and outcome.kind == "recorded":
+            text += f" · last pair {self.last_error_mm:+.3f} mm off D (nominal)"
+        return text
+
+    def repeatability_line(self, display: Display) -> None:
+        if self.count("repeat"):
+            display.line(self.repeatability())
+
+    def repeatability(self) -> str:
+        assert self.nominal is not None
+        r0, r1 = self.session.repeat_pairs()
+        n = min(len(r0), len(r1))
+        if n < 2:
+            return "repeatability: fewer than 2 repeated pairs (the solver uses default noise)"
+        p0, _ = self.nominal.tip_and_axis(r0[:n])
+        p1, _ = self.nominal.tip_and_axis(r1[:n])
+        d = np.linalg.norm(p0 - p1, axis=1)
+        return (
+            f"repeatability: hole distance {d.mean():.4f} mm, standard deviation "
+            f"{d.std(ddof=1):.4f} mm over {n} pairs (sets SPSA's C and the noise weights)"
+        )
+
+    # ----------------------------------------------------------------- finish
+    def finish(self) -> int:
+        args = self.args
+        assert self.session_path is not None and self.nominal is not None
+        if args.no_solve:
+            self.display.line(
+                f"session complete: solve it with `{self.finish_command(with_out=False)}`"
+            )
+            return 0
+        assert self.out is not None
+        cal = solve_and_report(
+            self.session_path,
+            self.nominal,
+            self.out,
+            self.display,
+            as_json=args.json,
+            arm_flag=self.arm_flag,
+        )
+        if not self.session.spat:
+            self.display.line(UNSEEN_WITHOUT_ARTICULATION)
+        status = 0
+        if args.install:
+            target = install_target(args, self.workdir)
+            if not install(cal, target, self.display, reload_pid=args.reload_pid):
+                status = 1
+        return status
+
+    def finish_command(self, *, with_out: bool = True) -> str:
+        out = self.out or self.default_out()
+        return command_line(
+            "idcmmd", "calibrate", "solve", self.session_path,
+            "--nominal", self.nominal_path or "NOMINAL.json",
+            *(("--out", out) if with_out else ("--out", "CAL.json")),
+        )  # fmt: skip
 
 
 def open_session(
-    args: argparse.Namespace, path: Path, arm_identity: dict[str, str], nominal: KinematicModel
-) -> tuple[SessionWriter, Plan, int]:
+    args: argparse.Namespace,
+    path: Path,
+    arm_identity: dict[str, str],
+    nominal: KinematicModel | None,
+    planning: KinematicModel,
+    flow: Workflow,
+) -> tuple[SessionWriter, Plan, int, tuple[SpatPlace, ...]]:
     """Create the session file, or reopen ``--resume`` after checking it is this arm's."""
+    assert nominal is not None
     d = args.hole_distance
     bounds = _bounds(args.bounds)
     if args.resume:
         writer = SessionWriter.resume(path)
+        flow.refuse_other_arm(writer, arm_identity)
         try:
-            _check_resumable(writer.session, arm_identity, d, bounds, args.fixture)
+            _check_fixture(writer.session, d, bounds, args.fixture)
             meta = writer.session.header.meta
             plan = Plan.from_json(meta["plan"])
             repeats = int(meta["repeats"])
+            seats = tuple(SpatPlace.from_json(p) for p in meta.get("cone_seats", ()))
         except (GuideError, KeyError, TypeError, ValueError) as exc:
             writer.close()
             if isinstance(exc, GuideError):
@@ -169,8 +402,6 @@ def open_session(
                 meta.get("nominal_digest"),
                 nominal.digest(),
             )
-        for w in writer.session.warnings:
-            log.warning("%s", w)
         for loc in _locations(args.remeasure):
             if not _in_plan(plan, loc):
                 writer.close()
@@ -178,7 +409,7 @@ def open_session(
             for hole in (0, 1):
                 if (loc, hole) in writer.session.insertions:
                     writer.undo(kind="insertion", location=loc, hole=hole)
-        return writer, plan, repeats
+        return writer, plan, repeats, seats
     hole_distance = d if d is not None else DEFAULT_HOLE_DISTANCE_MM
     lo, hi = bounds or DEFAULT_BOUNDS_MM
     if not (hole_distance > 0 and lo <= hole_distance <= hi):
@@ -186,42 +417,65 @@ def open_session(
             f"--hole-distance/--bounds: D = {hole_distance} mm must be positive and lie "
             f"within the bounds [{lo}, {hi}] mm"
         )
+    heights = _heights(args.heights)
     plan = make_plan(
         nominal,
         locations=args.locations,
         validation=args.validation,
         seed=args.seed or 0,
-        heights_mm=_heights(args.heights),
+        heights_mm=heights,
         hole_distance_mm=hole_distance,
     )
+    seats: tuple[SpatPlace, ...] = ()
+    if not getattr(args, "no_articulation", False):
+        seats = plan_cone_seats(
+            planning,
+            places=getattr(args, "cone_places", CONE_SEAT_PLACES),
+            articulations=getattr(args, "articulations", CONE_SEAT_ARTICULATIONS),
+            seed=args.seed or 0,
+            heights_mm=heights,
+        )
     try:
         writer = SessionWriter.create(
             path,
             hole_distance_mm=hole_distance,
             bounds_mm=bounds or DEFAULT_BOUNDS_MM,
             arm=arm_identity,
-            meta=_meta(args, plan, nominal),
+            meta=_meta(args, plan, nominal, seats),
         )
     except FileExistsError:
         raise GuideError(f"{path} exists: continue it with --resume {path}") from None
-    return writer, plan, args.repeats
+    return writer, plan, args.repeats, seats
 
 
-def _check_resumable(
+def _meta(
+    args: argparse.Namespace,
+    plan: Plan,
+    nominal: KinematicModel,
+    seats: tuple[SpatPlace, ...],
+) -> dict[str, Any]:
+    return {
+        "tool": TOOL,
+        "fixture_name": args.fixture,
+        "repeats": args.repeats,
+        "locations": args.locations,
+        "validation": args.validation,
+        "emulated": bool(args.emulate),
+        "nominal_digest": nominal.digest(),
+        "plan": plan.to_json(),
+        "articulation": bool(seats),
+        "cone_seats": [p.to_json() for p in seats],
+    }
+
+
+def _check_fixture(
     session: Session,
-    arm: dict[str, str],
     hole_distance: float | None,
     bounds: tuple[float, float] | None,
     fixture: str | None,
 ) -> None:
-    """Refuse to continue another arm's or another fixture's session."""
+    """Refuse to continue another fixture's session."""
     head = session.header
-    had = head.arm.get("serial")
-    if had is not None and had != arm.get("serial"):
-        raise GuideError(
-            f"{session.path} belongs to the arm with serial {had}; the connected arm is "
-            f"serial {arm.get('serial')}: start a new session for this arm"
-        )
     fx = head.fixture
     if hole_distance is not None and abs(hole_distance - fx.hole_distance_mm) > 1e-9:
         raise GuideError(
@@ -241,141 +495,15 @@ def _check_resumable(
         )
 
 
-# ------------------------------------------------------------------ the prompts
-class Flow:
-    """Prompts, plausibility checks and the progress line of one calibration session."""
-
-    def __init__(
-        self,
-        nominal: KinematicModel,
-        plan: Plan,
-        steps: list[Step],
-        writer: SessionWriter,
-        *,
-        max_distance_error_mm: float,
-        plate_mm: float,
-    ) -> None:
-        self.nominal = nominal
-        self.plan = plan
-        self.steps = steps
-        self.writer = writer
-        self.max_error = max_distance_error_mm
-        self.plate_mm = plate_mm
-        self.last_error_mm: float | None = None
-        self.n_train = len(plan.training)
-        self.n_valid = len(plan.validation)
-
-    @property
-    def hole_distance(self) -> float:
-        return self.writer.session.hole_distance_mm
-
-    def prompt(self, step: Step, attempt: int) -> str:
-        again = " (again)" if attempt else ""
-        if step.kind == "repeat":
-            head = f"Repeatability {step.location + 1}/{self.count('repeat')}: " + (
-                "return the arm to its home rest, then " if step.from_home else ""
-            )
-            if step.location == 0 and step.hole == 0:
-                head += (
-                    "place the cuboid "
-                    f"{describe_placement(step.placement, plate_mm=self.plate_mm)}; "
-                )
-            return f"{head}insert in hole {step.hole}, press the pedal{again}"
-        k = self.plan.locations.index(self.plan.by_location(step.location))
-        if step.validation:
-            head = f"Validation location {k - self.n_train + 1} of {self.n_valid}"
-        else:
-            head = f"Location {k + 1} of {self.n_train}"
-        where = ""
-        if step.hole == 0:
-            where = (
-                f" — place the cuboid {describe_placement(step.placement, plate_mm=self.plate_mm)}"
-            )
-        return (
-            f"{head} (#{step.location}){where}\n  insert in hole {step.hole}, press the pedal"
-            f"{again}   [other pedal or 'u': undo]"
-        )
-
-    def count(self, kind: str) -> int:
-        return sum(1 for s in self.steps if s.kind == kind and s.hole == 0)
-
-    def check(self, step: Step, insertion: Insertion, session: Session) -> str | None:
-        """Reject an insertion its partner hole makes implausible under the nominal model."""
-        partner = step.partner(session)
-        if partner is None:
-            self.last_error_mm = None
-            return None
-        (p0, p1), (z0, z1) = self.nominal.tip_and_axis(np.array([partner, insertion.joint_deg]))
-        dist = float(np.linalg.norm(p0 - p1))
-        angle = float(np.degrees(np.arccos(np.clip(z0 @ z1, -1.0, 1.0))))
-        err = dist - self.hole_distance
-        if abs(err) > self.max_error:
-            other = 1 - step.hole
-            return (
-                f"implausible: the holes come out {dist:.2f} mm apart under the nominal model, "
-                f"the fixture's are {self.hole_distance:.2f} mm — is the stylus in hole "
-                f"{step.hole}? Insert again (if hole {other} was the wrong one, undo it)"
-            )
-        if angle > 5.0:
-            return (
-                f"implausible: the stylus leans {angle:.1f}° differently than in hole "
-                f"{1 - step.hole} — hold it along the hole's axis and insert again"
-            )
-        self.last_error_mm = err
-        return None
-
-    def progress(self, outcome: Outcome) -> str | None:
-        session = self.writer.session
-        if outcome.kind in ("refused", "rejected", "nothing-to-undo") or outcome.step is None:
-            return None  # the reason is on the line above; nothing changed
-        if outcome.kind == "recorded" and outcome.step.partner(session) is None:
-            return None  # the first hole of a pair changes nothing worth a line
-        if outcome.step.kind == "repeat":
-            done = len(session.repeat_pairs()[1])
-            text = f"repeatability: {done}/{self.count('repeat')} pairs"
-            if self.last_error_mm is not None:
-                text += f" · last hole distance {self.last_error_mm:+.3f} mm off D (nominal)"
-            return text
-        train = session.complete_locations(validation=False)
-        valid = session.complete_locations(validation=True)
-        placed = [self.plan.by_location(loc).placement for loc in train if _in_plan(self.plan, loc)]
-        spacer = sum(1 for p in placed if abs(p.height_mm - self.plate_mm) > 1e-6)
-        flipped = sum(1 for p in placed if p.wrist_flipped)
-        q0, q1, _ = session.pairs(train)
-        cond = condition_number(location_jacobians(self.nominal, q0, q1), self.plan.identifiable)
-        text = (
-            f"locations {len(train)}/{self.n_train} + validation {len(valid)}/{self.n_valid}"
-            f" · plate {len(placed) - spacer}, spacer {spacer}, wrist over {flipped}"
-            f" · condition {_cond(cond)} over {len(self.plan.identifiable)} parameters"
-        )
-        if self.last_error_mm is not None and outcome.kind == "recorded":
-            text += f" · last pair {self.last_error_mm:+.3f} mm off D (nominal)"
-        return text
-
-    def repeatability_line(self, display: Display) -> None:
-        if self.count("repeat"):
-            display.line(self.repeatability())
-
-    def repeatability(self) -> str:
-        r0, r1 = self.writer.session.repeat_pairs()
-        n = min(len(r0), len(r1))
-        if n < 2:
-            return "repeatability: fewer than 2 repeated pairs (the solver uses default noise)"
-        p0, _ = self.nominal.tip_and_axis(r0[:n])
-        p1, _ = self.nominal.tip_and_axis(r1[:n])
-        d = np.linalg.norm(p0 - p1, axis=1)
-        return (
-            f"repeatability: hole distance {d.mean():.4f} mm, standard deviation "
-            f"{d.std(ddof=1):.4f} mm over {n} pairs (sets SPSA's C and the noise weights)"
-        )
-
-
-def _in_plan(plan: Plan, location: int) -> bool:
-    return any(p.location == location for p in plan.locations)
-
-
-def _cond(c: float) -> str:
-    return "∞ (more locations needed)" if not np.isfinite(c) else f"{c:.3g}"
+def _check_installable(target: Path) -> None:
+    """The install target's nearest existing folder must be writable (install makes the rest)."""
+    if target.is_dir():
+        raise GuideError(f"--install: {target} is a folder, expected the calibration file's path")
+    folder = target.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+        raise GuideError(f"--install: cannot write {target} (no permission in {folder})")
 
 
 # ----------------------------------------------------------------- solve, install
@@ -414,7 +542,8 @@ def solve_and_report(
 
 
 def install_target(args: argparse.Namespace, workdir: Path) -> Path:
-    """Where the daemon reads its calibration: --install-to, the config's file, or a temp dir."""
+    """Where the daemon reads its calibration: --install-to, the config's file, or (emulated)
+    the state folder that ``idcmmd verify --emulate`` reads."""
     if args.install_to:
         return Path(args.install_to)
     if args.config or not args.emulate:
@@ -431,7 +560,7 @@ def install_target(args: argparse.Namespace, workdir: Path) -> Path:
                 "set it to a path such as /var/lib/idcmmd/calibration.json or use --install-to"
             )
         return Path(spec)
-    return workdir / "installed" / "calibration.json"
+    return emulated_install_path()
 
 
 def install(cal: Any, target: Path, display: Display, *, reload_pid: int | None) -> bool:
@@ -474,140 +603,6 @@ def install(cal: Any, target: Path, display: Display, *, reload_pid: int | None)
     return True
 
 
-# --------------------------------------------------------------------- the flow
-@contextmanager
-def arm_for(args: argparse.Namespace, stack: ExitStack) -> Iterator[tuple[Any, Operator, Any]]:
-    """The open arm, who operates it, and its info, from ``--port`` or ``--emulate``.
-
-    Shared with ``idcmmd verify``. ``args`` needs ``port``, ``emulate``,
-    ``baud``, ``seed`` and ``emulate_serial``; an ``operator_hook`` default
-    (callable) may wrap the emulated operator.
-    """
-    if args.emulate:
-        path, operator = stack.enter_context(
-            emulated_arm(
-                load_preset("paper-true"),
-                load_preset("paper-nominal"),
-                seed=args.seed or 0,
-                serial=args.emulate_serial or EMULATED_SERIAL,
-            )
-        )
-        hook = getattr(args, "operator_hook", None)  # tests and `verify` wrap the operator
-        operator = hook(operator) if hook is not None else operator
-        url: str = path
-    else:
-        if not args.port:
-            raise GuideError("no arm: pass --port URL (e.g. /dev/microscribe) or --emulate")
-        url = args.port
-        operator = HumanOperator()
-    arm, info = connect(url, baudrate=args.baud)
-    try:
-        yield arm, operator, info
-    finally:
-        arm.close()
-
-
-_arm_for = arm_for  # the name `idcmmd verify` first imported
-
-
-def _default_paths(args: argparse.Namespace) -> tuple[Path, Path]:
-    """(session file, working folder for outputs)."""
-    if args.resume:
-        p = Path(args.resume)
-        return p, p.parent
-    if args.session:
-        p = Path(args.session)
-        return p, p.parent
-    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-    folder = Path(tempfile.mkdtemp(prefix="idcmm-calibrate-")) if args.emulate else Path.cwd()
-    return folder / f"session-{stamp}.jsonl", folder
-
-
-def _resume_seed(args: argparse.Namespace) -> None:
-    """A resumed session keeps its plan's seed (the emulated operator's too)."""
-    from idcmm.calibration.session import read_session
-
-    try:
-        seed = int(read_session(args.resume).header.meta["plan"]["seed"])
-    except (KeyError, TypeError, ValueError):
-        return  # open_session explains what is wrong with the file
-    if args.seed is not None and args.seed != seed:
-        raise GuideError(f"{args.resume} was planned with --seed {seed}, not {args.seed}")
-    args.seed = seed
-
-
 def run_flow(args: argparse.Namespace, display: Display) -> int:
-    _check_counts(args)
-    if args.resume:
-        _resume_seed(args)
-    session_path, workdir = _default_paths(args)
-    args.session_path = session_path
-    t_start = time.monotonic()
-    with ExitStack() as stack, arm_for(args, stack) as (arm, operator, info):
-        identity = info.identity()
-        display.line(
-            f"arm: {info.product_name} {info.model_name} serial {info.serial} ({info.version}), "
-            f"counts/rev {list(info.counts_per_rev)}"
-        )
-        if args.nominal:
-            nominal = KinematicModel.load(args.nominal)
-            display.line(f"nominal model: {args.nominal} ({nominal.digest()})")
-        else:
-            from .service import calibration_from_arm
-
-            nominal = calibration_from_arm(info).model
-            display.line(f"nominal model: the arm's own EEPROM parameters ({nominal.digest()})")
-        check_homed(arm, display, home_now=args.home, homed=getattr(info, "homed", None))
-        writer, plan, repeats = open_session(args, session_path, identity, nominal)
-        stack.callback(writer.close)
-        steps = _steps(plan, repeats)
-        heights = plan.heights_mm
-        flow = Flow(
-            nominal,
-            plan,
-            steps,
-            writer,
-            max_distance_error_mm=args.max_distance_error,
-            plate_mm=heights[0],
-        )
-        done = sum(1 for s in steps if s.done_in(writer.session))
-        verb = "resuming" if args.resume else "recording"
-        display.line(f"{verb} {session_path}: {done} of {len(steps)} insertions already recorded")
-        display.line(
-            f"plan: {len(plan.training)} training + {len(plan.validation)} validation locations "
-            f"on {len(heights)} height(s) {list(heights)} mm, wrist alternately turned over; "
-            f"predicted condition number {_cond(plan.predicted_condition[-1])} over "
-            f"{len(plan.identifiable)} identifiable parameters"
-        )
-        repeat_steps = [s for s in steps if s.kind == "repeat"]
-        guide = collect(
-            arm,
-            writer,
-            display,
-            operator,
-            [(repeat_steps, flow.repeatability_line), (steps, None)],
-            prompt=flow.prompt,
-            progress=flow.progress,
-            check=flow.check,
-            emulated=args.emulate,
-            interactive=not args.yes,
-            window_s=args.window_s,
-            max_spread_deg=args.max_spread_deg,
-        )
-        assert next_step(steps, writer.session) is None
-        display.line(guide.summary(len(steps), "insertions", time.monotonic() - t_start))
-    if args.no_solve:
-        display.line(f"session complete: solve it with `idcmmd calibrate solve {session_path} ...`")
-        return 0
-    out = Path(args.out) if args.out else workdir / (session_path.stem + "-calibration.json")
-    arm_flag = "--emulate" if args.emulate else f"--port {args.port}"
-    cal = solve_and_report(
-        session_path, nominal, out, display, as_json=args.json, arm_flag=arm_flag
-    )
-    status = 0
-    if args.install:
-        target = install_target(args, workdir)
-        if not install(cal, target, display, reload_pid=args.reload_pid):
-            status = 1
-    display.line(f"total {time.monotonic() - t_start:.1f} s")
-    return status
+    """The guided calibration (raises :class:`GuideError` where the command exits 2)."""
+    return CalibrationFlow(args, display).run()

@@ -39,7 +39,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol, TextIO
+from typing import TYPE_CHECKING, Any, Literal, Protocol, TextIO
 
 import numpy as np
 
@@ -55,6 +55,9 @@ from idcmm.calibration.session import Session, SessionWriter
 from idcmm.calibration.simulate import PAPER_NOISE_DEG, Placement, VirtualArm, VirtualOperator
 from idcmm.driver.arm import Arm, ArmInfo, JointReading
 from idcmm.driver.errors import ArmError
+
+if TYPE_CHECKING:
+    from idcmm.calibration.verify import SpatPlace
 
 log = logging.getLogger(__name__)
 
@@ -189,7 +192,7 @@ class Step:
     """One insertion to ask for: a repeat or a fixture location's hole."""
 
     index: int  # position in the flow (seeds the emulated operator)
-    kind: Literal["repeat", "insertion"]
+    kind: Literal["repeat", "insertion", "spat"]
     location: int
     hole: int
     placement: Placement
@@ -212,6 +215,62 @@ class Step:
             return None
         rec = session.insertions.get((self.location, other))
         return tuple(rec.joint_deg) if rec is not None else None
+
+
+@dataclass(frozen=True)
+class SpatStep(Step):
+    """One articulation at a conical seat: ``location`` is the place, ``hole`` the articulation.
+
+    Recorded as the session's ``spat`` records; ``spat`` is the planned place
+    (its point, and each articulation's stylus direction and joint angles).
+    """
+
+    spat: SpatPlace | None = None
+
+    def done_in(self, session: Session) -> bool:
+        return (self.location, self.hole) in session.spat
+
+    def partner(self, session: Session) -> tuple[float, ...] | None:
+        return None
+
+    def describe(self) -> str:
+        """How the guide names this step (undo messages, retries)."""
+        return f"{self.test_name} place {self.location}, articulation {self.hole}"
+
+    @property
+    def test_name(self) -> str:
+        return "articulation test" if self.validation else "cone seat"
+
+    @property
+    def gamma_deg(self) -> np.ndarray:
+        assert self.spat is not None
+        return np.array(self.spat.articulations[self.hole].gamma_deg)
+
+
+def spat_steps(
+    places: Sequence[SpatPlace], *, start: int, validation: bool = False
+) -> list[SpatStep]:
+    """Every articulation of every place, in order, indexed from ``start``.
+
+    ``validation`` marks the articulation *test* of ``idcmmd verify``; the
+    calibration's cone-seat step is training data.
+    """
+    steps: list[SpatStep] = []
+    for p, place in enumerate(places):
+        for k in range(len(place.articulations)):
+            seat = _seat(place, k)
+            steps.append(SpatStep(start + len(steps), "spat", p, k, seat, validation, spat=place))
+    return steps
+
+
+def _seat(place: SpatPlace, k: int) -> Placement:
+    """The conical seat as a one-point 'placement' (what a Step carries)."""
+    a = place.articulations[k]
+    holes = np.array([place.point_mm, place.point_mm])
+    axis = np.array(a.axis)
+    holes.setflags(write=False)
+    axis.setflags(write=False)
+    return Placement(holes, axis, 0.0, place.point_mm[2], a.wrist_flipped)
 
 
 def next_step(steps: Sequence[Step], session: Session) -> Step | None:
@@ -294,6 +353,12 @@ class EmulatedOperator:
         self.virtual.go_to(self.pose, press=press)
 
     def perform(self, step: Step, attempt: int) -> None:
+        if isinstance(step, SpatStep):
+            # The planned articulation is already in joint angles; each attempt seats anew.
+            rng = np.random.default_rng((self.seed, step.index, attempt))
+            gamma = step.gamma_deg
+            self.go_to(gamma + rng.normal(0.0, self.seating_deg, gamma.shape))
+            return
         self.go_to(self.target(step, attempt))
 
     def go_home(self) -> None:
@@ -452,15 +517,21 @@ class Guide:
             if reason is not None:
                 self.rejections += 1
                 return Outcome("rejected", step, reason, result)
-        self.writer.insertion(
-            location=step.location,
-            hole=step.hole,
-            joint_deg=result.joint_deg,
-            joint_std_deg=result.joint_std_deg,
-            samples=result.samples,
-            validation=step.validation,
-            kind=step.kind,
-        )
+        measured = {
+            "joint_deg": result.joint_deg,
+            "joint_std_deg": result.joint_std_deg,
+            "samples": result.samples,
+        }
+        if isinstance(step, SpatStep):
+            self.writer.spat(place=step.location, articulation=step.hole, **measured)
+        else:
+            self.writer.insertion(
+                location=step.location,
+                hole=step.hole,
+                validation=step.validation,
+                kind=step.kind,  # type: ignore[arg-type]
+                **measured,
+            )
         return Outcome("recorded", step, "", result)
 
     def summary(self, count: int, noun: str, seconds: float) -> str:
@@ -474,7 +545,10 @@ class Guide:
         last = last_recorded(steps, self.session)
         if last is None:
             return Outcome("nothing-to-undo", None, "nothing to undo")
-        self.writer.undo(kind=last.kind, location=last.location, hole=last.hole)
+        if isinstance(last, SpatStep):
+            self.writer.undo_spat(place=last.location, articulation=last.hole)
+        else:
+            self.writer.undo(kind=last.kind, location=last.location, hole=last.hole)  # type: ignore[arg-type]
         self.undos += 1
         return Outcome("undone", last, f"undone: {describe_step(last)}")
 

@@ -120,6 +120,28 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
         metavar="DEG",
         help="largest joint motion allowed in the still window, degrees (0.05)",
     )
+    cone = parser.add_argument_group("cone seat (after the hole pairs)")
+    cone.add_argument(
+        "--cone-places",
+        type=int,
+        default=4,
+        metavar="N",
+        help="places of the conical seat, on both heights (4)",
+    )
+    cone.add_argument(
+        "--articulations",
+        type=int,
+        default=8,
+        metavar="N",
+        help="articulations at each place: stylus tilted up to 30° in several directions, "
+        "both wrist postures (8)",
+    )
+    cone.add_argument(
+        "--no-articulation",
+        action="store_true",
+        help="skip the cone seat (a bench without one): a holes-only calibration, "
+        "which leaves the tip offset along the stylus unseen",
+    )
     out = parser.add_argument_group("result")
     out.add_argument("--out", metavar="CAL", help="calibration file to write (beside the session)")
     out.add_argument("--no-solve", action="store_true", help="stop after collecting")
@@ -140,27 +162,11 @@ def run(args: argparse.Namespace) -> int:
     ):
         args.calibrate_parser.print_help()
         return 2
-    from idcmm.calibration.files import FileFormatError
-
-    from ..calibration_flow import run_flow
-    from ..guide import Display, GuideError, OperatorQuit
+    from ..calibration_flow import CalibrationFlow
+    from ..guide import Display
 
     display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
-    try:
-        return run_flow(args, display)
-    except (OperatorQuit, KeyboardInterrupt) as exc:
-        where = getattr(args, "session_path", None)
-        display.line(
-            f"{exc or 'interrupted'}; everything recorded is in {where}: continue with "
-            f"--resume {where}"
-        )
-        return 130
-    except (GuideError, FileFormatError) as exc:
-        print(f"idcmmd calibrate: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:  # the solver's refusals name what is wrong
-        print(f"idcmmd calibrate: {exc}", file=sys.stderr)
-        return 2
+    return CalibrationFlow(args, display).execute()
 
 
 # ------------------------------------------------------------------- simulate

@@ -24,9 +24,14 @@ the same readings, side by side:
 Give maximum permissible errors (--mpe-length, --mpe-spat) for a pass/fail.
 Every still pedal press is checked and saved before the next prompt, so an
 interrupted run continues with --resume SESSION; --resume without an arm
-evaluates a complete session again. With --emulate and no --calibration, the
-calibration verified is solved from a simulated session of the paper's
-experiment.
+evaluates a complete session again.
+
+The calibration verified is the one given with --calibration, else the one
+installed (the daemon's settings; with --emulate, where 'idcmmd calibrate
+--emulate --install' puts it). An emulated arm with none installed is verified
+with a demonstration calibration, and the report says so. An emulated run also
+shows the true arm's figures on the same readings: what a perfect calibration
+would reach.
 
 Exit status: 0 done (and passed, when MPEs are given), 1 a test failed its
 MPE, 2 bad input or no arm, 130 interrupted.
@@ -62,8 +67,13 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--calibration",
         metavar="CAL",
-        help="the calibration to verify: a file, preset:NAME, or 'simulated' "
-        "(the default with --emulate: solved from a simulated paper session)",
+        help="the calibration to verify: a file, preset:NAME, or 'simulated' (a demonstration "
+        "solved from a simulated paper session); default: the installed one",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="idcmmd.toml naming the installed calibration (/etc/idcmmd/idcmmd.toml)",
     )
     p.add_argument(
         "--nominal", metavar="CAL", help="the nominal model (default: the arm's EEPROM block)"
@@ -127,20 +137,8 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    from idcmm.calibration.files import FileFormatError
+    from ..guide import Display
+    from ..verification_flow import VerificationFlow
 
-    from ..guide import Display, GuideError, OperatorQuit
-    from ..verification_flow import VerifyOperator, run_verify
-
-    if getattr(args, "operator_hook", None) is None:  # the emulated operator also articulates
-        args.operator_hook = VerifyOperator
-    stream = sys.stderr if args.json else sys.stdout
-    display = Display(stream, assume_yes=args.yes)
-    try:
-        return run_verify(args, display, sys.stdout)
-    except OperatorQuit as exc:
-        display.line(f"{exc}; continue later with --resume")
-        return 130
-    except (GuideError, FileFormatError, ValueError) as exc:
-        print(f"idcmmd verify: {exc}", file=sys.stderr)
-        return 2
+    display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
+    return VerificationFlow(args, display, sys.stdout).execute()

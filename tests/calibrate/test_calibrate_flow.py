@@ -27,10 +27,12 @@ from idcmm.daemon.cli import build_parser, main
 from idcmm.daemon.guide import Display, EmulatedOperator, GuideError, Step
 
 SMALL = ["--repeats", "1", "--locations", "3", "--validation", "1", "--no-solve"]
+SMALL += ["--no-articulation"]  # the hole pairs' tests; the cone seat has its own below
 
 
-def parse(*argv: str):
-    return build_parser().parse_args(["calibrate", "--emulate", "--yes", *argv])
+def parse(*argv: str, cone_seat: bool = False):
+    extra = [] if cone_seat else ["--no-articulation"]
+    return build_parser().parse_args(["calibrate", "--emulate", "--yes", *extra, *argv])
 
 
 def run(args, hook=None) -> tuple[int, str]:

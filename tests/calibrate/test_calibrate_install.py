@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +18,7 @@ from idcmm.calibration.solve import calibrate_session
 from idcmm.daemon.calibration_flow import install, install_target
 from idcmm.daemon.cli import build_parser
 from idcmm.daemon.guide import Display, GuideError
+from idcmm.daemon.workflow import emulated_install_path
 
 
 def solved(tmp_path: Path, nominal: KinematicModel, *, corrupt_deg: float = 0.0):
@@ -100,4 +102,6 @@ def test_install_target_comes_from_the_daemon_settings(tmp_path):
     args = build_parser().parse_args(["calibrate", "--emulate", "--install-to", "x/c.json"])
     assert install_target(args, tmp_path) == Path("x/c.json")
     args = build_parser().parse_args(["calibrate", "--emulate"])
-    assert install_target(args, tmp_path) == tmp_path / "installed" / "calibration.json"
+    # where `idcmmd verify --emulate` finds it (the state folder, isolated in tests/conftest.py)
+    assert install_target(args, tmp_path) == emulated_install_path()
+    assert emulated_install_path().is_relative_to(os.environ["XDG_STATE_HOME"])

@@ -18,9 +18,9 @@ from idcmm.calibration.collect import Insertion
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.session import SessionWriter, read_session
 from idcmm.calibration.verify import VerificationPlan, length_test, spat_test
-from idcmm.daemon.cli import main
-from idcmm.daemon.guide import Display, Guide, HumanOperator
-from idcmm.daemon.verification_flow import SpatStep, VerifyFlow, VerifyWriter, make_steps
+from idcmm.daemon.cli import build_parser, main
+from idcmm.daemon.guide import Display, Guide, HumanOperator, SpatStep
+from idcmm.daemon.verification_flow import VerificationFlow, make_steps
 
 
 def run(*argv: str) -> tuple[int, str, str]:
@@ -238,16 +238,15 @@ def test_implausible_readings_are_rejected_and_spat_undo_is_recorded(emulated, t
     nominal = KinematicModel.load(
         emulated["session"].parent / "simulated-calibration" / "calibration.json"
     )
-    flow = VerifyFlow(plan, steps, writer, nominal, 3.0)
-    guide_writer = VerifyWriter(writer)
+    args = build_parser().parse_args(["verify", "--emulate", "--max-distance-error", "3"])
+    flow = VerificationFlow(args, Display(io.StringIO()), io.StringIO())
+    flow.writer, flow.nominal, flow.plan, flow.steps = writer, nominal, plan, steps
     spat_steps = [s for s in steps if isinstance(s, SpatStep)]
     first, second = spat_steps[0], spat_steps[1]
     good = src.spat[(0, 1)]
     ins = Insertion(tuple(src.spat[(0, 0)].joint_deg), (0.0,) * 5, 20, 0.0, 0)
     assert flow.check(first, ins, writer.session) is None  # nothing to compare with yet
-    guide_writer.insertion(
-        kind="spat", location=0, hole=0, joint_deg=ins.joint_deg, joint_std_deg=[0] * 5, samples=20
-    )
+    writer.spat(place=0, articulation=0, joint_deg=ins.joint_deg, joint_std_deg=[0] * 5, samples=20)
     far = Insertion(tuple(src.spat[(1, 0)].joint_deg), (0.0,) * 5, 20, 0.0, 0)  # the other place
     reason = flow.check(second, far, writer.session)
     assert reason is not None and "implausible" in reason and "same seat" in reason
@@ -262,7 +261,7 @@ def test_implausible_readings_are_rejected_and_spat_undo_is_recorded(emulated, t
     reason = flow.check(steps[1], wrong, writer.session)
     assert reason is not None and "holes come out" in reason
     # the guide's own undo (the other pedal) cancels the latest SPAT record by name
-    guide = Guide(None, guide_writer, Display(io.StringIO()), HumanOperator())  # type: ignore[arg-type]
+    guide = Guide(None, writer, Display(io.StringIO()), HumanOperator())  # type: ignore[arg-type]
     outcome = guide.undo(make_steps(plan, ("spat",)))
     assert outcome.kind == "undone"
     assert outcome.message == "undone: articulation test place 0, articulation 0"
