@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import os
+import select
 import time
 
 import pytest
@@ -23,6 +24,17 @@ def test_plain_lines_when_not_a_terminal():
     assert out.getvalue() == "location 1/45\nprompt\nlocation 2/45\n"
 
 
+def _read_until(fd: int, text: str, timeout_s: float = 5.0) -> str:
+    """What the pty delivers until ``text`` (the kernel passes it on in its own time)."""
+    data = b""
+    deadline = time.monotonic() + timeout_s
+    while text.encode() not in data and time.monotonic() < deadline:
+        ready, _, _ = select.select([fd], [], [], 0.1)
+        if ready:
+            data += os.read(fd, 4096)
+    return data.decode()
+
+
 def test_status_rewritten_in_place_on_a_terminal():
     master, slave = os.openpty()
     try:
@@ -33,7 +45,7 @@ def test_status_rewritten_in_place_on_a_terminal():
             d.status("location 2/45")
             d.line("prompt")
             tty.flush()
-            data = os.read(master, 4096).decode()
+            data = _read_until(master, "prompt")
     finally:
         os.close(master)
     assert data.startswith("\r\x1b[Klocation 1/45\r\x1b[Klocation 2/45\r\x1b[Kprompt")
