@@ -28,6 +28,8 @@ COMMANDS: tuple[str, ...] = (
     "router",
     "calibrate",
     "verify",
+    "igtl",
+    "ros2",
     "emulate",
     "info",
 )
