@@ -22,9 +22,14 @@ from . import __version__
 COMMANDS: tuple[str, ...] = (
     "run",
     "watch",
+    "capture",
+    "frame",
+    "fit",
     "router",
     "calibrate",
     "verify",
+    "igtl",
+    "ros2",
     "emulate",
     "info",
 )
