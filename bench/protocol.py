@@ -3,8 +3,8 @@
 Figures (printed as one JSON document, then as a table):
 
 * ``codec_packets_per_s``: 0x23 packets (16 bytes) the host parser decodes per
-  second from a prepared byte stream fed in 4 KiB chunks (target ≥ 50 000/s,
-  i.e. ≥ 50× the 720/s that 115 200 baud carries);
+  second from a prepared byte stream fed in 4 KiB chunks (target ≥ 300 000/s,
+  i.e. ≥ 400× the 720/s that 115 200 baud carries);
 * ``stream_received_fraction``: packets the driver delivered over packets the
   emulator sent, streaming 0x23 at a fixed rate over a pseudo-terminal at
   115 200 baud (target ≥ 0.95). The emulator's count is read over a pipe at
@@ -18,21 +18,27 @@ Figures (printed as one JSON document, then as a table):
   ``JointReading.t`` the driver stamped on it; packets matched by timer and counts.
 
 Run from the repository root: ``python bench/protocol.py [--seconds S]``.
+``--baseline DIR`` measures a second copy of the driver too, in the same run
+(``DIR`` on ``PYTHONPATH`` must hold ``idcmm/driver``, e.g. a ``git archive``
+of an older commit with ``idcmm/`` links to its layers), and prints both with
+their ratio: on a shared machine only ratios measured together mean much.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
-from _common import figure_table
+from _common import best_of, figure_table
 
-CODEC_TARGET = 50_000
+CODEC_TARGET = 300_000
 FRACTION_TARGET = 0.95
 CPU_TARGET = 0.15
 
@@ -46,18 +52,31 @@ def bench_codec(n_packets: int = 200_000) -> dict[str, float]:
     ]
     stream = b"".join(packets[i % len(packets)] for i in range(n_packets))
     chunks = [stream[i : i + 4096] for i in range(0, len(stream), 4096)]
+    need = P.NEED_DATA
+
+    def decode_all() -> tuple[int, int]:
+        host = _streaming_host(P)
+        decoded = 0
+        for chunk in chunks:
+            host.receive_data(chunk)
+            while host.next_event() is not need:
+                decoded += 1
+        return decoded, host.decode_errors
+
+    dt, (decoded, errors) = best_of(decode_all, 3)  # the machine is shared: the best of 3
+    assert decoded == n_packets and errors == 0, (decoded, errors)
+    return {"codec_packets": decoded, "codec_seconds": dt, "codec_packets_per_s": decoded / dt}
+
+
+def _streaming_host(P: Any) -> Any:
+    """A host-side codec that expects streamed packets (either codec's API)."""
+    if hasattr(P, "Connection"):  # the h11-shaped codec
+        host = P.Connection(P.HOST)
+        host.start_streaming(0x23)
+        return host
     host = P.HostConnection()
     host.state = P.HostState.STREAMING
-    need = P.NEED_DATA
-    decoded = 0
-    t0 = time.perf_counter()
-    for chunk in chunks:
-        host.receive_data(chunk)
-        while host.next_event() is not need:
-            decoded += 1
-    dt = time.perf_counter() - t0
-    assert decoded == n_packets and host.decode_errors == 0, (decoded, host.decode_errors)
-    return {"codec_packets": decoded, "codec_seconds": dt, "codec_packets_per_s": decoded / dt}
+    return host
 
 
 def serve_emulator(baud: int) -> int:
@@ -135,8 +154,7 @@ def bench_stream(seconds: float, baud: int) -> dict[str, float]:
     for hex_data, t_written in written:
         data = bytes.fromhex(hex_data)
         if data[0] == 0xA3:
-            host = P.HostConnection()
-            host.state = P.HostState.STREAMING
+            host = _streaming_host(P)
             host.receive_data(data)
             pkt = host.next_event()
             sent_at[(pkt.timer, pkt.encoders)] = t_written  # type: ignore[union-attr]
@@ -160,39 +178,52 @@ def bench_stream(seconds: float, baud: int) -> dict[str, float]:
     }
 
 
-def table(figures: dict[str, float]) -> str:
-    rows = [
-        (
-            "codec decode rate",
-            f"{figures['codec_packets_per_s']:,.0f} packets/s",
-            f"≥ {CODEC_TARGET:,}/s",
-        ),
-        (
-            "stream rate",
-            f"{figures['stream_received_per_s']:.1f} packets/s "
-            f"(line {figures['stream_line_rate_packets_per_s']:.1f}/s)",
-            "",
-        ),
-        (
-            "received / sent",
-            f"{figures['stream_received']}/{figures['stream_sent']} = "
-            f"{figures['stream_received_fraction']:.4f}",
-            f"≥ {FRACTION_TARGET}",
-        ),
-        (
-            "driver CPU share",
-            f"{100 * figures['driver_cpu_share']:.2f} % of one core",
-            f"< {100 * CPU_TARGET:.0f} %",
-        ),
-        ("decode errors", f"{figures['stream_decode_errors']}", "0"),
-        (
-            "latency write→reading",
-            f"median {figures['latency_median_ms']:.3f} ms, p99 {figures['latency_p99_ms']:.3f}"
-            f" ms, max {figures['latency_max_ms']:.3f} ms",
-            "",
-        ),
-    ]
+ROWS = (
+    ("codec decode rate", "codec_packets_per_s", "{:,.0f} packets/s", f"≥ {CODEC_TARGET:,}/s"),
+    ("stream rate", "stream_received_per_s", "{:.1f} packets/s", "line 720/s at 115200"),
+    ("received / sent", "stream_received_fraction", "{:.4f}", f"≥ {FRACTION_TARGET}"),
+    ("driver CPU share", "driver_cpu_share", "{:.2%} of one core", f"< {CPU_TARGET:.0%}"),
+    ("decode errors", "stream_decode_errors", "{}", "0"),
+    ("latency median", "latency_median_ms", "{:.3f} ms", ""),
+    ("latency p99", "latency_p99_ms", "{:.3f} ms", ""),
+    ("latency max", "latency_max_ms", "{:.3f} ms", ""),
+)
+
+
+def table(figures: dict[str, Any]) -> str:
+    rows = [(name, fmt.format(figures[key]), target) for name, key, fmt, target in ROWS]
     return figure_table(rows)
+
+
+def comparison(before: dict[str, Any], after: dict[str, Any]) -> str:
+    rows = []
+    for name, key, fmt, target in ROWS:
+        b, a = before[key], after[key]
+        ratio = f"× {a / b:.2f}" if isinstance(b, float) and b else ""
+        rows.append((name, f"{fmt.format(b)} → {fmt.format(a)} {ratio}", target))
+    return figure_table(rows)
+
+
+def measure(args: argparse.Namespace) -> dict[str, Any]:
+    figures: dict[str, Any] = {
+        **bench_codec(args.packets),
+        **bench_stream(args.seconds, args.baud),
+    }
+    figures["targets_met"] = bool(
+        figures["codec_packets_per_s"] >= CODEC_TARGET
+        and figures["stream_received_fraction"] >= FRACTION_TARGET
+        and figures["driver_cpu_share"] < CPU_TARGET
+    )
+    return figures
+
+
+def measure_baseline(args: argparse.Namespace) -> dict[str, Any]:
+    """The same figures of the driver found on ``args.baseline``, in a child process."""
+    env = {**os.environ, "PYTHONPATH": args.baseline}
+    cmd = [sys.executable, __file__, "--json", "--seconds", str(args.seconds)]
+    cmd += ["--baud", str(args.baud), "--packets", str(args.packets)]
+    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
+    return json.loads(out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -201,18 +232,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--baud", type=int, default=115200)
     parser.add_argument("--packets", type=int, default=200_000, help="codec packets (200000)")
     parser.add_argument("--serve-emulator", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--baseline", metavar="DIR", help="also measure the driver on DIR")
+    parser.add_argument("--json", action="store_true", help="print the JSON figures only")
     args = parser.parse_args(argv)
     if args.serve_emulator:
         return serve_emulator(args.baud)
-    figures = {**bench_codec(args.packets), **bench_stream(args.seconds, args.baud)}
-    figures["targets_met"] = bool(
-        figures["codec_packets_per_s"] >= CODEC_TARGET
-        and figures["stream_received_fraction"] >= FRACTION_TARGET
-        and figures["driver_cpu_share"] < CPU_TARGET
-    )
+    if args.baseline:
+        before = measure_baseline(args)
+        after = measure(args)
+        print(json.dumps({"before": before, "after": after}, indent=2))
+        print()
+        print(comparison(before, after))
+        return 0
+    figures = measure(args)
     print(json.dumps(figures, indent=2))
-    print()
-    print(table(figures))
+    if not args.json:
+        print()
+        print(table(figures))
     return 0
 
 

@@ -363,7 +363,7 @@ class Checker:
         (damaged too, perhaps the same way), which no check without a checksum
         can see past.
         """
-        from idcmm.driver.arm import (
+        from idcmm.driver.plausibility import (
             MAX_JOINT_SPEED_DPS,
             SPIKE_MARGIN_COUNTS,
             TIMER_SLACK_S,
