@@ -1,28 +1,45 @@
-"""The whole pipeline: emulator → pseudo-terminal → ``idcmmd run`` → Zenoh → subscriber.
+"""The stream path, before and after, beside Zenoh alone: emulator → pty → daemon → subscriber.
 
-Three processes on 127.0.0.1: the emulator (the paper arm at 115 200 baud on
-a pseudo-terminal, journalling the moment each packet's last byte is
-written), the daemon (``idcmmd run --port <pty>``, exactly as deployed), and
-this process, whose Zenoh subscriber stamps each tip on arrival. Each tip is
-matched to its packet by (device timer, counts), so the figures are:
+Phases, one after another in one run on one machine, each with its own
+processes on 127.0.0.1 (an emulator per arm, journalling the moment each
+packet's last byte is written; the daemon exactly as deployed, ``python -m
+idcmm.daemon run --port <pty>``; this process's Zenoh subscriber, which
+stamps each tip on arrival):
 
-* delivered: tips received / packets the emulator sent (target ≥ 99 %);
-* daemon CPU: its user+system time over the window / wall time (target ≤ 25 %
-  of one core at line rate);
-* latency: subscriber callback − emulator write of the last byte (p50, p99,
-  max; target p99 ≤ 2 ms), beside the physical floor, the packet's own time
-  on the wire (which is already spent when the clock starts).
+* ``bare``: a Zenoh publisher alone (this script's ``--bare`` mode), declared
+  as the daemon declares its tip publisher, putting pre-built tip messages of
+  the same form at the line's packet rate: the floor of publishing at all;
+* ``before``: the daemon of git revision ``--before`` (default 8939da3, where
+  this work started), extracted with ``git archive`` into a temporary package
+  tree and run from there;
+* ``after``: the daemon of this working tree;
+* ``arms``: ``--arms`` emulated arms (default 8), one ``after`` daemon per arm,
+  each at line rate, one subscriber session for them all.
 
-``time.monotonic`` is the system-wide CLOCK_MONOTONIC on Linux, so stamps
-compare across processes. Prints JSON, then a readable table.
+Each single-arm phase first measures its process CPU with no subscriber, then
+declares one and measures again, with delivery and latency. Figures:
 
-    python bench/pipeline.py [--seconds 30] [--baud 115200]
+* CPU: the process's user+system time (all threads) over the window / wall
+  time, as a fraction of one core; ``ratio_to_bare``: with a subscriber, over
+  the bare publisher's with a subscriber;
+* delivered: tips received / packets the emulator wrote in the window, each
+  tip matched to its packet by (device timer, counts);
+* latency: subscriber callback − the emulator's write of the packet's last
+  byte (p50, p99, max); ``time.monotonic`` is the system-wide
+  CLOCK_MONOTONIC on Linux, so stamps compare across processes.
+
+The machine may be shared: compare the phases of one run (ratios), not
+figures of different runs. Prints JSON, then a readable table.
+
+    python bench/pipeline.py [--seconds 10] [--before 8939da3] [--arms 8]
 """
 
 from __future__ import annotations
 
 import argparse
 import bisect
+import contextlib
+import io
 import json
 import multiprocessing as mp
 import os
@@ -30,25 +47,110 @@ import signal
 import socket
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
+from _common import figure_table
+
+REPO = Path(__file__).resolve().parent.parent
+BEFORE = "8939da3"
 PACKET_BYTES = 16  # 0x23: header, buttons, timer, six encoder fields
+CALIBRATION = "preset:paper-true"
+#: The issue's targets (with one subscriber unless said otherwise).
+TARGET_RATIO = 1.4
+TARGET_NOSUB_CPU = 0.06
+TARGET_P50_MS = 0.2
+TARGET_P99_MS = 0.5
 
 
-def _emulator(link: str, baud: int, conn) -> None:
+# ------------------------------------------------------------------ processes
+def _emulator(link: str, baud: int, seed: int, conn: Any) -> None:
     """Child process: serve the paper arm until told to stop, then send the journal back."""
     from idcmm.daemon.commands.emulate import build_emulator
 
-    journal: list[tuple[float, bytes, tuple[int, ...]]] = []
-    emu = build_emulator("paper", seed=1, baudrate=baud)
-    emu.journal = lambda r: journal.append((r.t_written, r.data, r.counts))
+    journal: list[tuple[float, int, tuple[int, ...]]] = []
+    emu = build_emulator("paper", seed=seed, baudrate=baud)
+    emu.journal = lambda r: journal.append((r.t_written, r.data[2] << 7 | r.data[3], r.counts))
     emu.serve_pty(link=link)
     conn.send("ready")
     conn.recv()
     emu.stop()
     conn.send(journal)
+
+
+class Feed:
+    """An emulator in its own process, on a pty behind ``link``."""
+
+    def __init__(self, link: str, baud: int, seed: int) -> None:
+        self.link = link
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_emulator, args=(link, baud, seed, child), daemon=True)
+        self._proc.start()
+        if not (self._conn.poll(30) and self._conn.recv() == "ready"):
+            raise SystemExit("the emulator did not start")
+
+    def stop(self) -> list[tuple[float, int, tuple[int, ...]]]:
+        self._conn.send("stop")
+        journal = self._conn.recv() if self._conn.poll(60) else []
+        self._proc.join(10)
+        return journal
+
+
+def _bare_publisher(endpoint: str, rate_hz: float) -> int:
+    """``--bare``: put pre-built tips at ``rate_hz`` until SIGTERM, as the daemon declares them."""
+    import zenoh
+
+    from idcmm.calibration.model import load_preset
+    from idcmm.daemon.config import ZenohSettings, zenoh_config_from
+    from idcmm.daemon.messages import TipEncoder, key
+
+    model = load_preset("paper-true")
+    encoder = TipEncoder(model.digest())
+    messages = []
+    for i in range(int(rate_hz)):  # one second of distinct tips, formatted before the clock runs
+        joints = (10.0 + i * 0.01, 20.0, 30.0, 40.0, 50.0)
+        tip, axis = model.tip_and_stylus_one(joints)
+        messages.append(encoder.encode(i, time.time_ns(), i, tip, axis, joints, 0))
+    stop = False
+
+    def on_term(*_: object) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGTERM, on_term)
+    conf = zenoh_config_from(ZenohSettings(listen=[endpoint]))
+    with zenoh.open(conf) as session:
+        pub = session.declare_publisher(
+            key("bare", "tip"),
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.DROP,
+        )
+        _notify("READY=1")
+        period, n = 1.0 / rate_hz, len(messages)
+        put, sleep, mono = pub.put, time.sleep, time.monotonic
+        t, i = mono(), 0
+        while not stop:
+            t += period
+            delay = t - mono()
+            if delay > 0:
+                sleep(delay)
+            put(messages[i % n])
+            i += 1
+        pub.undeclare()
+    return 0
+
+
+def _notify(text: str) -> None:
+    path = os.environ.get("NOTIFY_SOCKET")
+    if path:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.sendto(text.encode(), path)
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -69,77 +171,158 @@ def _percentile(sorted_values: list[float], q: float) -> float:
     return sorted_values[i]
 
 
-def run(seconds: float, baud: int) -> dict:
+@contextlib.contextmanager
+def package_tree(rev: str) -> Iterator[Path]:
+    """Revision ``rev`` of this repository as an importable ``idcmm`` package tree.
+
+    ``git archive`` (no worktree registered, nothing in the repository
+    touched); the three layers linked under a regular ``idcmm`` package, which
+    ``PYTHONPATH`` puts ahead of the editable install of the working tree.
+    """
+    with tempfile.TemporaryDirectory(prefix=f"idcmm-{rev}-") as tmp:
+        root = Path(tmp)
+        archive = subprocess.run(
+            ["git", "-C", str(REPO), "archive", "--format=tar", rev],
+            capture_output=True,
+            check=True,
+        ).stdout
+        src = root / "src"
+        src.mkdir()
+        with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+            tar.extractall(src, filter="data")
+        pkg = root / "pkg" / "idcmm"
+        pkg.mkdir(parents=True)
+        (pkg / "__init__.py").write_text("")
+        for layer in ("driver", "calibration", "daemon"):
+            (pkg / layer).symlink_to(src / layer, target_is_directory=True)
+        yield root / "pkg"
+
+
+@dataclass
+class Daemon:
+    """One publishing process (a daemon or the bare publisher) and what it is measured by."""
+
+    name: str
+    arm: str
+    endpoint: str
+    proc: subprocess.Popen
+    log: Any
+    feed: Feed | None = None
+    received: list[tuple[float, bytes]] = field(default_factory=list)
+    journal: list[tuple[float, int, tuple[int, ...]]] = field(default_factory=list)
+
+    def cpu(self) -> float:
+        return _cpu_seconds(self.proc.pid)
+
+
+def _start(
+    name: str,
+    arm: str,
+    folder: Path,
+    baud: int,
+    seed: int,
+    tree: Path | None,
+    bare_rate: float | None = None,
+) -> Daemon:
+    """An emulator and a daemon (or the bare publisher), ready when it returns."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    notify_path = folder / f"notify-{arm}"
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(notify_path))
+    notify.settimeout(60)
+    env = {**os.environ, "NOTIFY_SOCKET": str(notify_path)}
+    if tree is not None:
+        env["PYTHONPATH"] = str(tree)
+    log = (folder / f"{arm}.log").open("w+")  # a file, not a pipe nobody reads while it runs
+    feed = None
+    if bare_rate is not None:
+        cmd = [sys.executable, __file__, "--bare", endpoint, "--rate", str(bare_rate)]
+    else:
+        link = str(folder / f"{arm}.pty")
+        feed = Feed(link, baud, seed)
+        cmd = [sys.executable, "-m", "idcmm.daemon", "run", "--port", link, "--baud", str(baud),
+               "--calibration", CALIBRATION, "--arm", arm, "--listen", endpoint,
+               "--no-scouting"]  # fmt: skip
+    proc = subprocess.Popen(cmd, env=env, stderr=log, stdout=subprocess.DEVNULL, cwd=folder)
+    d = Daemon(name, arm, endpoint, proc, log, feed)
+    try:
+        while b"READY=1" not in notify.recv(4096):
+            pass
+    except TimeoutError:
+        _stop(d)
+        raise SystemExit(f"{name}: no READY=1 within 60 s:\n{_log_text(d)}") from None
+    finally:
+        notify.close()
+    return d
+
+
+def _log_text(d: Daemon) -> str:
+    d.log.seek(0)
+    return d.log.read()
+
+
+def _stop(d: Daemon) -> None:
+    if d.proc.poll() is None:
+        d.proc.send_signal(signal.SIGTERM)
+        try:
+            d.proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            d.proc.kill()
+            d.proc.wait()
+    if d.feed is not None:
+        d.journal = d.feed.stop()
+    if d.proc.returncode not in (0, -signal.SIGTERM):
+        raise SystemExit(f"{d.name} exited {d.proc.returncode}:\n{_log_text(d)}")
+
+
+def _cpu_window(daemons: list[Daemon], seconds: float) -> tuple[float, float, list[float]]:
+    """(start, end, CPU fraction of one core per daemon) over a window of ``seconds``."""
+    t0, c0 = time.monotonic(), [d.cpu() for d in daemons]
+    time.sleep(seconds)
+    t1, c1 = time.monotonic(), [d.cpu() for d in daemons]
+    return t0, t1, [(b - a) / (t1 - t0) for a, b in zip(c0, c1, strict=True)]
+
+
+@contextlib.contextmanager
+def _subscribed(daemons: list[Daemon]) -> Iterator[None]:
+    """One Zenoh session connected to every daemon, one subscriber per arm's tips."""
     import zenoh
 
     from idcmm.daemon.config import ZenohSettings, zenoh_config_from
 
-    tmp = Path(tempfile.mkdtemp(prefix="idcmm-bench-"))
-    link = str(tmp / "arm")
-    ctx = mp.get_context("spawn")
-    parent, child_end = ctx.Pipe()
-    emu = ctx.Process(target=_emulator, args=(link, baud, child_end), daemon=True)
-    emu.start()
-    assert parent.poll(30) and parent.recv() == "ready", "the emulator did not start"
-
-    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    notify.bind(str(tmp / "notify"))
-    notify.settimeout(30)
-    port = _free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    env = {**os.environ, "NOTIFY_SOCKET": str(tmp / "notify")}
-    log = (tmp / "daemon.log").open("w+")  # a file, not a pipe nobody reads while it runs
-    daemon = subprocess.Popen(
-        [sys.executable, "-m", "idcmm.daemon", "run", "--port", link, "--baud", str(baud),
-         "--calibration", "preset:paper-true", "--listen", ep],
-        env=env,
-        stderr=log,
-    )  # fmt: skip
-    try:
-        while b"READY=1" not in notify.recv(4096):
-            pass
-        received: list[tuple[float, bytes]] = []
-        conf = zenoh_config_from(ZenohSettings(listen=[], connect=[ep]))  # as `idcmmd watch`
-        mono = time.monotonic
-        with zenoh.open(conf) as session:
-            sub = session.declare_subscriber(
-                "idcmm/arm0/tip", lambda s: received.append((mono(), s.payload.to_bytes()))
+    conf = zenoh_config_from(ZenohSettings(listen=[], connect=[d.endpoint for d in daemons]))
+    mono = time.monotonic
+    with zenoh.open(conf) as session:
+        subs = [
+            session.declare_subscriber(
+                f"idcmm/{d.arm}/tip",
+                lambda s, into=d.received: into.append((mono(), s.payload.to_bytes())),
             )
-            deadline = mono() + 10
-            while not received and mono() < deadline:
-                time.sleep(0.01)
-            time.sleep(1.0)  # warm-up
-            t_start, cpu_start = mono(), _cpu_seconds(daemon.pid)
-            time.sleep(seconds)
-            t_end, cpu_end = mono(), _cpu_seconds(daemon.pid)
-            time.sleep(0.2)  # let the last tips of the window arrive
-            sub.undeclare()
-    finally:
-        daemon.send_signal(signal.SIGTERM)
-        t_term = time.monotonic()
-        daemon.wait(timeout=10)
-        stop_s = time.monotonic() - t_term
-        log.seek(0)
-        err = log.read()
-        parent.send("stop")
-        journal = parent.recv() if parent.poll(30) else []
-        emu.join(10)
-        notify.close()
-    if daemon.returncode != 0:
-        raise SystemExit(f"the daemon exited {daemon.returncode}:\n{err}")
+            for d in daemons
+        ]
+        deadline = mono() + 10
+        while not all(d.received for d in daemons) and mono() < deadline:
+            time.sleep(0.01)
+        time.sleep(1.0)  # warm-up
+        try:
+            yield
+        finally:
+            time.sleep(0.2)  # the last tips of the window
+            for s in subs:
+                s.undeclare()
 
-    # match tips to packets by (timer, counts); the latest write before arrival wins
+
+def _match(d: Daemon, t_start: float, t_end: float) -> dict[str, float]:
+    """Delivery and latency of the tips ``d`` published for packets written in the window."""
     from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV as CPR
 
     writes: dict[tuple, list[float]] = {}
-    sent_in_window = 0
-    for t_written, data, counts in journal:
-        timer = data[2] << 7 | data[3]
+    sent = 0
+    for t_written, timer, counts in d.journal:
         writes.setdefault((timer, *counts[:5]), []).append(t_written)
-        if t_start <= t_written < t_end:
-            sent_in_window += 1
+        sent += t_start <= t_written < t_end
     latencies = []
-    for t_recv, payload in received:
+    for t_recv, payload in d.received:
         msg = json.loads(payload)
         joints = zip(msg["joint_deg"], CPR, strict=True)
         counts = tuple(round(q * c / 360.0) & 0x3FFF for q, c in joints)
@@ -149,47 +332,185 @@ def run(seconds: float, baud: int) -> dict:
         i = bisect.bisect_right(times, t_recv) - 1
         if i >= 0 and t_start <= times[i] < t_end:
             latencies.append(t_recv - times[i])
-    latencies.sort()
-    ms = [x * 1e3 for x in latencies]
+    ms = sorted(x * 1e3 for x in latencies)
     return {
-        "seconds": round(t_end - t_start, 3),
-        "baud": baud,
-        "packets_sent": sent_in_window,
-        "tips_delivered": len(latencies),
-        "delivered_fraction": len(latencies) / sent_in_window if sent_in_window else 0.0,
-        "sent_rate_hz": sent_in_window / (t_end - t_start),
-        "daemon_cpu_fraction_of_one_core": (cpu_end - cpu_start) / (t_end - t_start),
+        "packets_sent": sent,
+        "tips_delivered": len(ms),
+        "delivered_fraction": len(ms) / sent if sent else 0.0,
         "latency_ms_p50": _percentile(ms, 50),
         "latency_ms_p99": _percentile(ms, 99),
         "latency_ms_max": ms[-1] if ms else float("nan"),
-        "wire_time_ms": PACKET_BYTES * 10 / baud * 1e3,
-        "daemon_stop_s": stop_s,
-        "targets": {"delivered_fraction": ">= 0.99", "daemon_cpu": "<= 0.25", "p99_ms": "<= 2"},
     }
 
 
-def main() -> None:
+# --------------------------------------------------------------------- phases
+def single(
+    name: str, seconds: float, baud: int, tree: Path | None, bare: bool = False
+) -> dict[str, Any]:
+    """One publisher: CPU with no subscriber, then CPU, delivery and latency with one."""
+    with tempfile.TemporaryDirectory(prefix=f"idcmm-bench-{name}-") as tmp:
+        rate = baud / 10 / PACKET_BYTES
+        d = _start(name, name, Path(tmp), baud, 1, tree, rate if bare else None)
+        try:
+            time.sleep(1.0)  # warm-up
+            _, _, (cpu_nosub,) = _cpu_window([d], seconds)
+            with _subscribed([d]):
+                t0, t1, (cpu_sub,) = _cpu_window([d], seconds)
+        finally:
+            _stop(d)
+        out: dict[str, Any] = {
+            "seconds": round(t1 - t0, 3),
+            "cpu_no_subscriber": cpu_nosub,
+            "cpu_one_subscriber": cpu_sub,
+        }
+        if bare:
+            got = sum(t0 <= t < t1 for t, _ in d.received)
+            out["sent_rate_hz"] = rate
+            out["delivered_fraction"] = got / (rate * (t1 - t0))
+        else:
+            out.update(_match(d, t0, t1))
+            out["sent_rate_hz"] = out["packets_sent"] / (t1 - t0)
+        return out
+
+
+def many(n: int, seconds: float, baud: int) -> dict[str, Any]:
+    """``n`` arms, one daemon each, all at line rate, one subscriber session."""
+    with tempfile.TemporaryDirectory(prefix="idcmm-bench-arms-") as tmp:
+        daemons: list[Daemon] = []
+        try:
+            for i in range(n):
+                daemons.append(_start(f"arm{i}", f"arm{i}", Path(tmp), baud, 1 + i, None))
+            time.sleep(1.0)
+            with _subscribed(daemons):
+                t0, t1, cpus = _cpu_window(daemons, seconds)
+        finally:
+            for d in daemons:
+                _stop(d)
+        per_arm = [_match(d, t0, t1) for d in daemons]
+    return {
+        "arms": n,
+        "seconds": round(t1 - t0, 3),
+        "cpu_total": sum(cpus),
+        "cpu_per_daemon": cpus,
+        "packets_sent": sum(a["packets_sent"] for a in per_arm),
+        "tips_delivered": sum(a["tips_delivered"] for a in per_arm),
+        "delivered_fraction_min": min(a["delivered_fraction"] for a in per_arm),
+        "latency_ms_p50_max": max(a["latency_ms_p50"] for a in per_arm),
+        "latency_ms_p99_max": max(a["latency_ms_p99"] for a in per_arm),
+        "latency_ms_max": max(a["latency_ms_max"] for a in per_arm),
+    }
+
+
+def run(seconds: float, baud: int, before: str | None, arms: int) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "baud": baud,
+        "window_s": seconds,
+        "wire_time_ms": PACKET_BYTES * 10 / baud * 1e3,
+        "cores": os.cpu_count(),
+        "load_avg_start": [round(x, 2) for x in os.getloadavg()],
+        "before_rev": before,
+    }
+    out["bare"] = single("bare", seconds, baud, None, bare=True)
+    if before:
+        with package_tree(before) as tree:
+            out["before"] = single("before", seconds, baud, tree)
+    out["after"] = single("after", seconds, baud, None)
+    floor = out["bare"]["cpu_one_subscriber"]
+    for phase in ("before", "after"):
+        if phase in out:
+            out[phase]["ratio_to_bare"] = out[phase]["cpu_one_subscriber"] / floor
+    if arms:
+        out["arms"] = many(arms, seconds, baud)
+    out["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
+    a = out["after"]
+    out["targets_met"] = bool(
+        a["ratio_to_bare"] <= TARGET_RATIO
+        and a["cpu_no_subscriber"] <= TARGET_NOSUB_CPU
+        and a["latency_ms_p50"] <= TARGET_P50_MS
+        and a["latency_ms_p99"] <= TARGET_P99_MS
+        and a["delivered_fraction"] >= 1.0
+        and (not arms or out["arms"]["delivered_fraction_min"] >= 1.0)
+    )
+    return out
+
+
+def table(r: dict[str, Any]) -> str:
+    def pct(x: float) -> str:
+        return f"{100 * x:.1f} %"
+
+    rows: list[tuple[str, str, str]] = []
+    b = r["bare"]
+    rows.append(("bare Zenoh publisher, CPU, no subscriber", pct(b["cpu_no_subscriber"]), ""))
+    rows.append(("bare Zenoh publisher, CPU, one subscriber", pct(b["cpu_one_subscriber"]), ""))
+    for phase in ("before", "after"):
+        if phase not in r:
+            continue
+        p = r[phase]
+        tag = f"{phase} ({r['before_rev']})" if phase == "before" else phase
+        rows += [
+            (
+                f"{tag}: CPU, no subscriber",
+                pct(p["cpu_no_subscriber"]),
+                f"≤ {pct(TARGET_NOSUB_CPU)}",
+            ),
+            (
+                f"{tag}: CPU, one subscriber",
+                f"{pct(p['cpu_one_subscriber'])} = {p['ratio_to_bare']:.2f}× bare",
+                f"≤ {TARGET_RATIO}× bare",
+            ),
+            (
+                f"{tag}: delivered",
+                f"{p['tips_delivered']}/{p['packets_sent']} = {pct(p['delivered_fraction'])}",
+                "100 %",
+            ),
+            (
+                f"{tag}: latency p50 / p99 / max",
+                f"{p['latency_ms_p50']:.3f} / {p['latency_ms_p99']:.3f} / "
+                f"{p['latency_ms_max']:.3f} ms",
+                f"≤ {TARGET_P50_MS} / ≤ {TARGET_P99_MS} ms",
+            ),
+        ]
+    if "arms" in r:
+        m = r["arms"]
+        rows += [
+            (
+                f"{m['arms']} arms: delivered (worst arm)",
+                f"{m['tips_delivered']}/{m['packets_sent']}, "
+                f"worst {pct(m['delivered_fraction_min'])}",
+                "100 %",
+            ),
+            (f"{m['arms']} arms: CPU, all daemons", pct(m["cpu_total"]), "reported"),
+            (
+                f"{m['arms']} arms: worst p50 / p99",
+                f"{m['latency_ms_p50_max']:.3f} / {m['latency_ms_p99_max']:.3f} ms",
+                "reported",
+            ),
+        ]
+    rows.append(("wire time of one packet (floor)", f"{r['wire_time_ms']:.3f} ms", ""))
+    rows.append(("load average, start → end", f"{r['load_avg_start']} → {r['load_avg_end']}", ""))
+    return figure_table(rows)
+
+
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=30.0)
-    parser.add_argument("--baud", type=int, default=115200)
+    parser.add_argument("--seconds", type=float, default=10.0, help="each window (default 10)")
+    parser.add_argument("--baud", type=int, default=115200, help="line rate (default 115200)")
+    parser.add_argument(
+        "--before", default=BEFORE, help=f"git revision of the 'before' daemon (default {BEFORE}); "
+        "'' to skip",
+    )  # fmt: skip
+    parser.add_argument("--arms", type=int, default=8, help="arms of the many-arm phase (0: skip)")
+    parser.add_argument("--bare", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    parser.add_argument("--rate", type=float, default=720.0, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    r = run(args.seconds, args.baud)
+    if args.bare:
+        return _bare_publisher(args.bare, args.rate)
+    r = run(args.seconds, args.baud, args.before or None, args.arms)
     print(json.dumps(r, indent=2))
-    rows = [
-        ("window", f"{r['seconds']:.1f} s at {r['baud']} baud"),
-        ("packets sent", f"{r['packets_sent']} ({r['sent_rate_hz']:.1f}/s)"),
-        ("tips delivered", f"{r['tips_delivered']} ({100 * r['delivered_fraction']:.2f} %)"),
-        ("daemon CPU", f"{100 * r['daemon_cpu_fraction_of_one_core']:.1f} % of one core"),
-        ("latency p50", f"{r['latency_ms_p50']:.3f} ms"),
-        ("latency p99", f"{r['latency_ms_p99']:.3f} ms"),
-        ("latency max", f"{r['latency_ms_max']:.3f} ms"),
-        ("wire time (floor)", f"{r['wire_time_ms']:.3f} ms per {PACKET_BYTES}-byte packet"),
-        ("SIGTERM to exit", f"{r['daemon_stop_s']:.2f} s"),
-    ]
-    width = max(len(k) for k, _ in rows)
-    for k, v in rows:
-        print(f"{k:<{width}}  {v}")
+    print()
+    print(table(r))
+    return 0 if r["targets_met"] else 1
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
