@@ -14,7 +14,7 @@ Figures (JSON, then a table):
 * ``crashes``: the daemon exited, or wrote a traceback (target 0);
 * ``recovery_s``: per fault, from the arm's return (replug, power-up, end of
   the stall or byte episode, the burst) to the first tip published after it
-  (target: each < 2 s);
+  (target: each ≤ 1 s);
 * ``wrong``: published tips whose (counts, buttons, timer) match no packet the
   emulator sent in the second before, or whose ``tip_mm`` disagrees with the
   model applied to those counts by more than the 4-decimal formatting; each is
@@ -56,7 +56,7 @@ from typing import Any
 
 from _common import figure_table
 
-RECOVERY_TARGET_S = 2.0
+RECOVERY_TARGET_S = 1.0
 DELIVERED_TARGET = 0.99
 RSS_GROWTH_TARGET_MB = 5.0
 #: A published tip must match a packet written at most this long before it arrived.
@@ -574,7 +574,7 @@ def run_soak(
         "unrecovered": unrecovered,
         "recovery_max_s": round(max(times), 3) if times else None,
         "recovery_median_s": round(sorted(times)[len(times) // 2], 3) if times else None,
-        "recovery_over_target": sum(t >= RECOVERY_TARGET_S for t in times),
+        "recovery_over_target": sum(t > RECOVERY_TARGET_S for t in times),
         "recovery_max_by_kind_s": {k: round(max(v), 3) for k, v in sorted(by_kind.items())},
         "recovery_s": [[e.kind, round(e.recovery_s, 3)] for e in recoveries if e.recovery_s],
         "published": checker.published,
@@ -655,7 +655,7 @@ def table(f: dict[str, Any]) -> str:
             "recovery arm back → first tip",
             f"max {f['recovery_max_s']} s, median {f['recovery_median_s']} s, "
             f"{f['recovery_over_target']} over target, {f['unrecovered']} never",
-            f"each < {RECOVERY_TARGET_S} s",
+            f"each ≤ {RECOVERY_TARGET_S} s",
         ),
         ("  max by fault", f"{f['recovery_max_by_kind_s']}", ""),
         ("tips published", f"{f['published']} ({f['duplicates']} duplicates)", ""),

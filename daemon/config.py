@@ -66,8 +66,19 @@ class PointSettings(_Section):
 
 
 class ReconnectSettings(_Section):
+    """When the arm is called gone, and how soon it is tried again (the daemon's one policy).
+
+    An attempt on an absent port is one failed ``open()``, and on a present but
+    silent arm it is itself a 3 s sign-on loop, so short delays cost nothing
+    and bound how long a replugged arm waits to be noticed.
+    """
+
+    #: a reply, or a fixed-rate stream, silent this long: the arm is gone (reset, unplugged)
+    silence_s: float = Field(0.25, gt=0.0, le=10.0)
+    #: the first delay after a failed attempt (a connection that streamed is retried at once)
     backoff_min_s: float = Field(0.1, gt=0.0)
-    backoff_max_s: float = Field(2.0, gt=0.0)
+    #: the delay doubles up to this while attempts keep failing
+    backoff_max_s: float = Field(0.5, gt=0.0)
 
 
 class ZenohSettings(_Section):

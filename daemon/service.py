@@ -492,12 +492,14 @@ def arm_connector(settings: Settings, url: str) -> Connector:
     from idcmm.driver.arm import Arm
 
     s = settings.stream
+    # a slow fixed-rate stream (delay_ms) is not silence: allow three of its periods
+    silence_s = max(settings.reconnect.silence_s, 3 * s.delay_ms / 1000)
 
     def connect() -> ArmLike:
         arm = Arm(
             url,
             baudrate=settings.baudrate,
-            timeout=1.0,
+            timeout=silence_s,
             plausibility=s.plausibility,
             max_joint_speed_dps=s.max_joint_speed_dps,
         )

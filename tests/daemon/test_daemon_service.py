@@ -448,3 +448,82 @@ def test_calibration_from_the_arm_eeprom(bus: Bus):
     assert np.linalg.norm(got - want[0]) < 0.1
     assert np.linalg.norm(got - other[0]) > 5.0
     assert run.statuses[-1]["calibration"]["source"] == "arm"
+
+
+def test_backoff_doubles_from_min_to_max_and_is_zero_after_a_reset():
+    from idcmm.daemon.service import Backoff
+
+    b = Backoff(0.1, 0.5)
+    assert [b.next() for _ in range(5)] == [0.1, 0.2, 0.4, 0.5, 0.5]
+    b.reset()  # a connection streamed: the next attempt is immediate, then the doubling again
+    assert [b.next() for _ in range(3)] == [0.0, 0.1, 0.2]
+
+
+class TimedScript(Script):
+    """A Script that notes when each connection attempt was made."""
+
+    def __init__(self, *steps: object) -> None:
+        super().__init__(*steps)
+        self.times: list[float] = []
+
+    def __call__(self) -> ScriptedArm:
+        self.times.append(time.monotonic())
+        return super().__call__()
+
+
+def test_a_connection_that_streamed_is_retried_at_once_and_failures_back_off(bus: Bus):
+    # a backoff far longer than the scripted arm takes: the gaps show which policy ran
+    backoff = {"backoff_min_s": 1.5, "backoff_max_s": 3.0}
+    script = TimedScript(
+        [*readings([(10.0, 20.0, 30.0, 40.0, 50.0)] * 5), ArmResetError("power-cycled")],
+        ArmConnectionError("cannot open /dev/ttyUSB0"),
+        readings([(11.0, 20.0, 30.0, 40.0, 50.0)] * 5),
+    )
+    cal = load_calibration("preset:paper-true")
+    run = Running(bus, script, _settings(reconnect=backoff), cal)
+    try:
+        wait_for(lambda: len(run.tips) == 10, 15, what="tips after reconnecting")
+    finally:
+        run.stop()
+    first, failed, third = script.times
+    assert failed - first < 1.0  # streamed, then reset: straight back (no 1.5 s backoff)
+    assert third - failed >= 1.5  # a failed attempt waits backoff_min_s
+
+
+class CountingScript(Script):
+    """A Script whose arms come with the driver's counters already set, one ArmStats each."""
+
+    def __init__(self, *steps: object, stats: list[ArmStats]) -> None:
+        super().__init__(*steps)
+        self._stats = list(stats)
+
+    def __call__(self) -> ScriptedArm:
+        arm = super().__call__()
+        arm.stats = self._stats.pop(0)
+        return arm
+
+
+def test_status_is_its_model_and_counts_the_driver_over_connections(bus: Bus):
+    script = CountingScript(
+        [*readings([(10.0, 20.0, 30.0, 40.0, 50.0)] * 20), ArmConnectionError("gone")],
+        readings([(11.0, 20.0, 30.0, 40.0, 50.0)] * 20),
+        stats=[
+            ArmStats(decode_errors=3, implausible_by={"spike": 2}),
+            ArmStats(decode_errors=1, implausible_by={"spike": 1, "framing": 4}),
+        ],
+    )
+    cal = load_calibration("preset:paper-true")
+    run = Running(bus, script, _settings(), cal)
+    try:
+        wait_for(lambda: run.service.status()["packets"] == 40, what="40 readings")
+        status = run.service.status_message()
+    finally:
+        run.stop()
+    assert isinstance(status, StatusMessage)
+    assert status.state == "connected" and status.reconnects == 1 and status.packets == 40
+    # the closed connection's counters and the open one's, summed
+    assert status.decode_errors == 3 + 1
+    assert status.implausible_by == {"spike": 3, "framing": 4} and status.implausible == 7
+    # the published form is the model's own JSON: it validates, and the state is the wire string
+    published = StatusMessage.model_validate(run.statuses[-1])
+    assert run.statuses[-1]["state"] == "stopping" == published.state.value
