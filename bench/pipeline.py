@@ -71,7 +71,7 @@ TARGET_P99_MS = 0.5
 # ------------------------------------------------------------------ processes
 def _emulator(link: str, baud: int, seed: int, conn: Any) -> None:
     """Child process: serve the paper arm until told to stop, then send the journal back."""
-    from idcmm.daemon.commands.emulate import build_emulator
+    from idcmm.daemon.emulated import build_emulator
 
     journal: list[tuple[float, int, tuple[int, ...]]] = []
     emu = build_emulator("paper", seed=seed, baudrate=baud)
