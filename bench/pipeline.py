@@ -92,6 +92,7 @@ class Feed:
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_emulator, args=(link, baud, seed, child), daemon=True)
         self._proc.start()
+        self.pid: int = self._proc.pid  # type: ignore[assignment]
         if not (self._conn.poll(30) and self._conn.recv() == "ready"):
             raise SystemExit("the emulator did not start")
 
@@ -210,6 +211,7 @@ class Daemon:
     feed: Feed | None = None
     received: list[tuple[float, bytes]] = field(default_factory=list)
     journal: list[tuple[float, int, tuple[int, ...]]] = field(default_factory=list)
+    status: dict[str, Any] = field(default_factory=dict)  # the daemon's last status
 
     def cpu(self) -> float:
         return _cpu_seconds(self.proc.pid)
@@ -275,12 +277,36 @@ def _stop(d: Daemon) -> None:
         raise SystemExit(f"{d.name} exited {d.proc.returncode}:\n{_log_text(d)}")
 
 
-def _cpu_window(daemons: list[Daemon], seconds: float) -> tuple[float, float, list[float]]:
-    """(start, end, CPU fraction of one core per daemon) over a window of ``seconds``."""
-    t0, c0 = time.monotonic(), [d.cpu() for d in daemons]
+@dataclass
+class Window:
+    """A measuring window: its bounds and CPU fractions of one core."""
+
+    t0: float
+    t1: float
+    daemons: list[float]  # each publishing process
+    emulators: float  # all the emulator processes together
+    subscriber: float  # this process (the subscriber's callbacks)
+
+
+def _cpu_window(daemons: list[Daemon], seconds: float) -> Window:
+    """CPU of the daemons, their emulators and this process over ``seconds``."""
+    pids = [d.feed.pid for d in daemons if d.feed is not None]
+
+    def sample() -> tuple[float, list[float], float, float]:
+        me = os.times()
+        return (
+            time.monotonic(),
+            [d.cpu() for d in daemons],
+            sum(_cpu_seconds(p) for p in pids),
+            me.user + me.system,
+        )
+
+    t0, d0, e0, s0 = sample()
     time.sleep(seconds)
-    t1, c1 = time.monotonic(), [d.cpu() for d in daemons]
-    return t0, t1, [(b - a) / (t1 - t0) for a, b in zip(c0, c1, strict=True)]
+    t1, d1, e1, s1 = sample()
+    wall = t1 - t0
+    cpus = [(b - a) / wall for a, b in zip(d0, d1, strict=True)]
+    return Window(t0, t1, cpus, (e1 - e0) / wall, (s1 - s0) / wall)
 
 
 @contextlib.contextmanager
@@ -297,6 +323,13 @@ def _subscribed(daemons: list[Daemon]) -> Iterator[None]:
             session.declare_subscriber(
                 f"idcmm/{d.arm}/tip",
                 lambda s, into=d.received: into.append((mono(), s.payload.to_bytes())),
+            )
+            for d in daemons
+        ]
+        subs += [
+            session.declare_subscriber(
+                f"idcmm/{d.arm}/status",
+                lambda s, d=d: setattr(d, "status", json.loads(s.payload.to_bytes())),
             )
             for d in daemons
         ]
@@ -340,6 +373,10 @@ def _match(d: Daemon, t_start: float, t_end: float) -> dict[str, float]:
         "latency_ms_p50": _percentile(ms, 50),
         "latency_ms_p99": _percentile(ms, 99),
         "latency_ms_max": ms[-1] if ms else float("nan"),
+        # what the daemon itself refused or could not decode (since it started)
+        "daemon_decode_errors": d.status.get("decode_errors"),
+        "daemon_implausible_by": d.status.get("implausible_by"),
+        "daemon_reconnects": d.status.get("reconnects"),
     }
 
 
@@ -353,15 +390,18 @@ def single(
         d = _start(name, name, Path(tmp), baud, 1, tree, rate if bare else None)
         try:
             time.sleep(1.0)  # warm-up
-            _, _, (cpu_nosub,) = _cpu_window([d], seconds)
+            (cpu_nosub,) = _cpu_window([d], seconds).daemons
             with _subscribed([d]):
-                t0, t1, (cpu_sub,) = _cpu_window([d], seconds)
+                w = _cpu_window([d], seconds)
         finally:
             _stop(d)
+        t0, t1 = w.t0, w.t1
         out: dict[str, Any] = {
             "seconds": round(t1 - t0, 3),
             "cpu_no_subscriber": cpu_nosub,
-            "cpu_one_subscriber": cpu_sub,
+            "cpu_one_subscriber": w.daemons[0],
+            "cpu_emulator": w.emulators,
+            "cpu_subscriber": w.subscriber,
         }
         if bare:
             got = sum(t0 <= t < t1 for t, _ in d.received)
@@ -382,26 +422,34 @@ def many(n: int, seconds: float, baud: int) -> dict[str, Any]:
                 daemons.append(_start(f"arm{i}", f"arm{i}", Path(tmp), baud, 1 + i, None))
             time.sleep(1.0)
             with _subscribed(daemons):
-                t0, t1, cpus = _cpu_window(daemons, seconds)
+                w = _cpu_window(daemons, seconds)
         finally:
             for d in daemons:
                 _stop(d)
-        per_arm = [_match(d, t0, t1) for d in daemons]
+        per_arm = [_match(d, w.t0, w.t1) for d in daemons]
     return {
         "arms": n,
-        "seconds": round(t1 - t0, 3),
-        "cpu_total": sum(cpus),
-        "cpu_per_daemon": cpus,
+        "seconds": round(w.t1 - w.t0, 3),
+        "cpu_total": sum(w.daemons),
+        "cpu_per_daemon": w.daemons,
+        "cpu_emulators": w.emulators,
+        "cpu_subscriber": w.subscriber,
         "packets_sent": sum(a["packets_sent"] for a in per_arm),
         "tips_delivered": sum(a["tips_delivered"] for a in per_arm),
         "delivered_fraction_min": min(a["delivered_fraction"] for a in per_arm),
         "latency_ms_p50_max": max(a["latency_ms_p50"] for a in per_arm),
         "latency_ms_p99_max": max(a["latency_ms_p99"] for a in per_arm),
         "latency_ms_max": max(a["latency_ms_max"] for a in per_arm),
+        "per_arm": per_arm,
     }
 
 
-def run(seconds: float, baud: int, before: str | None, arms: int) -> dict[str, Any]:
+PHASES = ("bare", "before", "after", "arms")
+
+
+def run(
+    seconds: float, baud: int, before: str | None, arms: int, phases: tuple[str, ...] = PHASES
+) -> dict[str, Any]:
     out: dict[str, Any] = {
         "baud": baud,
         "window_s": seconds,
@@ -410,43 +458,49 @@ def run(seconds: float, baud: int, before: str | None, arms: int) -> dict[str, A
         "load_avg_start": [round(x, 2) for x in os.getloadavg()],
         "before_rev": before,
     }
-    out["bare"] = single("bare", seconds, baud, None, bare=True)
-    if before:
+    if "bare" in phases:
+        out["bare"] = single("bare", seconds, baud, None, bare=True)
+    if before and "before" in phases:
         with package_tree(before) as tree:
             out["before"] = single("before", seconds, baud, tree)
-    out["after"] = single("after", seconds, baud, None)
-    floor = out["bare"]["cpu_one_subscriber"]
+    if "after" in phases:
+        out["after"] = single("after", seconds, baud, None)
     for phase in ("before", "after"):
-        if phase in out:
-            out[phase]["ratio_to_bare"] = out[phase]["cpu_one_subscriber"] / floor
-    if arms:
+        if phase in out and "bare" in out:
+            out[phase]["ratio_to_bare"] = (
+                out[phase]["cpu_one_subscriber"] / out["bare"]["cpu_one_subscriber"]
+            )
+    if arms and "arms" in phases:
         out["arms"] = many(arms, seconds, baud)
     out["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
-    a = out["after"]
+    a = out.get("after", {})
     out["targets_met"] = bool(
-        a["ratio_to_bare"] <= TARGET_RATIO
+        a
+        and a.get("ratio_to_bare", float("inf")) <= TARGET_RATIO
         and a["cpu_no_subscriber"] <= TARGET_NOSUB_CPU
         and a["latency_ms_p50"] <= TARGET_P50_MS
         and a["latency_ms_p99"] <= TARGET_P99_MS
         and a["delivered_fraction"] >= 1.0
-        and (not arms or out["arms"]["delivered_fraction_min"] >= 1.0)
+        and ("arms" not in out or out["arms"]["delivered_fraction_min"] >= 1.0)
     )
     return out
 
 
 def table(r: dict[str, Any]) -> str:
-    def pct(x: float) -> str:
-        return f"{100 * x:.1f} %"
+    def pct(x: float, digits: int = 1) -> str:
+        return f"{100 * x:.{digits}f} %"
 
     rows: list[tuple[str, str, str]] = []
-    b = r["bare"]
-    rows.append(("bare Zenoh publisher, CPU, no subscriber", pct(b["cpu_no_subscriber"]), ""))
-    rows.append(("bare Zenoh publisher, CPU, one subscriber", pct(b["cpu_one_subscriber"]), ""))
+    if "bare" in r:
+        b = r["bare"]
+        rows.append(("bare Zenoh publisher, CPU, no subscriber", pct(b["cpu_no_subscriber"]), ""))
+        rows.append(("bare Zenoh publisher, CPU, one subscriber", pct(b["cpu_one_subscriber"]), ""))
     for phase in ("before", "after"):
         if phase not in r:
             continue
         p = r[phase]
         tag = f"{phase} ({r['before_rev']})" if phase == "before" else phase
+        ratio = f" = {p['ratio_to_bare']:.2f}× bare" if "ratio_to_bare" in p else ""
         rows += [
             (
                 f"{tag}: CPU, no subscriber",
@@ -455,12 +509,12 @@ def table(r: dict[str, Any]) -> str:
             ),
             (
                 f"{tag}: CPU, one subscriber",
-                f"{pct(p['cpu_one_subscriber'])} = {p['ratio_to_bare']:.2f}× bare",
+                f"{pct(p['cpu_one_subscriber'])}{ratio}",
                 f"≤ {TARGET_RATIO}× bare",
             ),
             (
                 f"{tag}: delivered",
-                f"{p['tips_delivered']}/{p['packets_sent']} = {pct(p['delivered_fraction'])}",
+                f"{p['tips_delivered']}/{p['packets_sent']} = {pct(p['delivered_fraction'], 2)}",
                 "100 %",
             ),
             (
@@ -476,10 +530,15 @@ def table(r: dict[str, Any]) -> str:
             (
                 f"{m['arms']} arms: delivered (worst arm)",
                 f"{m['tips_delivered']}/{m['packets_sent']}, "
-                f"worst {pct(m['delivered_fraction_min'])}",
+                f"worst {pct(m['delivered_fraction_min'], 2)}",
                 "100 %",
             ),
             (f"{m['arms']} arms: CPU, all daemons", pct(m["cpu_total"]), "reported"),
+            (
+                f"{m['arms']} arms: CPU, emulators / subscriber",
+                f"{pct(m['cpu_emulators'])} / {pct(m['cpu_subscriber'])}",
+                "",
+            ),
             (
                 f"{m['arms']} arms: worst p50 / p99",
                 f"{m['latency_ms_p50_max']:.3f} / {m['latency_ms_p99_max']:.3f} ms",
@@ -500,12 +559,20 @@ def main() -> int:
         "'' to skip",
     )  # fmt: skip
     parser.add_argument("--arms", type=int, default=8, help="arms of the many-arm phase (0: skip)")
+    parser.add_argument(
+        "--phases", default=",".join(PHASES), help=f"which phases, comma-separated (default all: "
+        f"{','.join(PHASES)})",
+    )  # fmt: skip
     parser.add_argument("--bare", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, default=720.0, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.bare:
         return _bare_publisher(args.bare, args.rate)
-    r = run(args.seconds, args.baud, args.before or None, args.arms)
+    phases = tuple(p.strip() for p in args.phases.split(",") if p.strip())
+    unknown = sorted(set(phases) - set(PHASES))
+    if unknown:
+        parser.error(f"--phases: unknown {', '.join(unknown)}; choose from {', '.join(PHASES)}")
+    r = run(args.seconds, args.baud, args.before or None, args.arms, phases)
     print(json.dumps(r, indent=2))
     print()
     print(table(r))
