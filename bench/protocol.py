@@ -72,7 +72,7 @@ def _streaming_host(P: Any) -> Any:
     """A host-side codec that expects streamed packets (either codec's API)."""
     if hasattr(P, "Connection"):  # the h11-shaped codec
         host = P.Connection(P.HOST)
-        host.start_streaming(0x23)
+        host.state = P.State.STREAMING
         return host
     host = P.HostConnection()
     host.state = P.HostState.STREAMING

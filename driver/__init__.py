@@ -2,10 +2,11 @@
 
 Modules, from the wire up:
 
-* :mod:`.protocol` (+ :mod:`.events`): the sans-I/O codec, host and device side;
+* :mod:`.protocol`: the sans-I/O codec, ``Connection(HOST)`` and ``Connection(DEVICE)``;
 * :mod:`.params`: the EEPROM's DH0.5 block as raw integers;
 * :mod:`.transport`: a pyserial port opened by URL;
-* :mod:`.arm`: :class:`Arm`, the session (sign-on, info, samples, streams, reconnect);
+* :mod:`.arm`: :class:`Arm`, the session (sign-on, info, samples, streams);
+* :mod:`.stream`, :mod:`.plausibility`: stream settings, the checks on streamed packets;
 * :mod:`.errors`: the exception tree;
 * :mod:`.emulator`: the device side on a pty or TCP port, with fault injection;
 * :mod:`.urlhandler`: the ``emulator://`` pyserial URL, where emulated arms are built;
@@ -40,9 +41,10 @@ _EXPORTS = {
     "PacketRecord": "emulator",
     "StaticSource": "emulator",
     "WanderingSource": "emulator",
-    "HostConnection": "protocol",
-    "DeviceConnection": "protocol",
+    "Connection": "protocol",
     "NEED_DATA": "protocol",
+    "PlausibilityFilter": "plausibility",
+    "StreamSettings": "stream",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -49,22 +49,30 @@ from .errors import (
     ArmTimeoutError,
     SignOnError,
 )
-from .events import (
+from .params import DH05_BLOCK_SIZE, DH05Block
+from .plausibility import MAX_JOINT_SPEED_DPS, PlausibilityFilter
+from .protocol import (
+    Begin,
+    ConfigRequest,
     Echo,
+    EndSession,
     Event,
     ExtParams,
+    InsertMarker,
+    LocalProtocolError,
     MarkerEcho,
     Maxes,
     MotionStarted,
     ParamBlock,
     ProductId,
     ReplyError,
+    ReportMotion,
+    SignOnAttempt,
     SignOnEcho,
     StandardPacket,
+    StandardRequest,
     StringReply,
 )
-from .params import DH05_BLOCK_SIZE, DH05Block
-from .plausibility import MAX_JOINT_SPEED_DPS, PlausibilityFilter
 from .stream import StreamSettings
 from .transport import SerialTransport
 
@@ -186,7 +194,7 @@ class Arm:
         self.info: ArmInfo | None = None
         self.stats = ArmStats()
         self._transport: SerialTransport | None = None
-        self._conn = P.HostConnection()
+        self._conn = P.Connection(P.HOST)
         self._errors_before = 0  # decode errors of earlier connections
         self._pending: deque[JointReading | ButtonEvent] = deque()
         self._stream: StreamSettings | None = None
@@ -245,7 +253,7 @@ class Arm:
 
     def _open_session(self) -> ArmInfo:
         self._errors_before += self._conn.decode_errors
-        self._conn = P.HostConnection()
+        self._conn = P.Connection(P.HOST)
         self._transport = SerialTransport(self.url, baudrate=self.baudrate)
         self._transport.open()
         self._signon()
@@ -283,9 +291,9 @@ class Arm:
         """Stop streaming, END_SESSION, close the port; idempotent, never raises."""
         if self._transport is not None and self._transport.is_open:
             try:
-                self._transport.write(self._conn.send(P.command_request(P.END_SESSION)))
+                self._transport.write(self._conn.send(EndSession()))
                 time.sleep(END_PAUSE)
-            except ArmError as exc:
+            except (ArmError, LocalProtocolError) as exc:
                 log.debug("%s: END_SESSION not sent: %s", self.url, exc)
         self._close_port()
         self._stream = None
@@ -307,7 +315,7 @@ class Arm:
         attempts = 0
         seen = bytearray()
         while True:
-            tr.write(conn.send(P.signon_request()))
+            tr.write(conn.send(SignOnAttempt()))
             attempts += 1
             end = time.monotonic() + SIGNON_PAUSE
             found = False
@@ -332,7 +340,7 @@ class Arm:
         time.sleep(SIGNON_PAUSE)
         tr.flush_input()
         conn.clear()
-        tr.write(conn.send(P.begin_request()))
+        tr.write(conn.send(Begin()))
         try:
             ev = self._await((ProductId,), "the product id after BEGIN", probe=False)
         except ArmTimeoutError as exc:
@@ -352,13 +360,13 @@ class Arm:
     def _read_info(self) -> ArmInfo:
         strings: dict[str, str] = {}
         for name, cmd in IDENTITY_COMMANDS:
-            ev = self._request(P.command_request(cmd), StringReply, f"the reply to 0x{cmd:02X}")
+            ev = self._request(ConfigRequest(cmd), StringReply, f"the reply to 0x{cmd:02X}")
             strings[name] = ev.text
-        maxes = self._request(P.command_request(P.GET_MAXES), Maxes, "the GET_MAXES reply")
+        maxes = self._request(ConfigRequest(P.GET_MAXES), Maxes, "the GET_MAXES reply")
         cpr = tuple(m + 1 if m else 0 for m in maxes.encoder_max)
         dh05 = None
         if strings["param_format"] == DH05_FORMAT:
-            block = self._request(P.command_request(P.GET_PARAMS), ParamBlock, "GET_PARAMS")
+            block = self._request(ConfigRequest(P.GET_PARAMS), ParamBlock, "GET_PARAMS")
             if len(block.data) != DH05_BLOCK_SIZE:
                 raise ArmProtocolError(
                     f"{self.url}: GET_PARAMS returned {len(block.data)} bytes; "
@@ -366,9 +374,7 @@ class Arm:
                 )
             beta = None
             if "Beta" in strings["comment"]:
-                ext = self._request(
-                    P.command_request(P.GET_EXT_PARAMS), ExtParams, "GET_EXT_PARAMS"
-                )
+                ext = self._request(ConfigRequest(P.GET_EXT_PARAMS), ExtParams, "GET_EXT_PARAMS")
                 if len(ext.data) != 2:
                     raise ArmProtocolError(
                         f"{self.url}: GET_EXT_PARAMS returned {len(ext.data)} bytes, expected 2"
@@ -455,8 +461,8 @@ class Arm:
             if isinstance(ev, StandardPacket):
                 self._note_buttons(ev.buttons)
 
-    def _request(self, data: bytes, kind: type[Any], what: str) -> Any:
-        self._require().write(self._conn.send(data))
+    def _request(self, request: Event, kind: type[Any], what: str) -> Any:
+        self._require().write(self._conn.send(request))
         return self._await((kind,), what)
 
     def _silence_error(self, what: str, probe: bool) -> ArmError:
@@ -475,7 +481,7 @@ class Arm:
     def _in_signon_state(self) -> bool:
         """Probe after a silence: does the device answer GET_PROD_ID, or a sign-on?"""
         tr, conn = self._require(), self._conn
-        tr.write(conn.send(P.command_request(P.GET_PROD_ID)))
+        tr.write(conn.send(ConfigRequest(P.GET_PROD_ID)))
         end = time.monotonic() + min(self.timeout, PROBE_TIMEOUT)
         while time.monotonic() < end:
             ev = conn.next_event()
@@ -486,7 +492,7 @@ class Arm:
         conn.start_signon()
         end = time.monotonic() + PROBE_TIMEOUT
         while time.monotonic() < end:
-            tr.write(conn.send(P.signon_request()))
+            tr.write(conn.send(SignOnAttempt()))
             stop = time.monotonic() + SIGNON_PAUSE
             while time.monotonic() < stop:
                 if self._feed(stop - time.monotonic()) and isinstance(
@@ -499,13 +505,12 @@ class Arm:
     def home(self) -> None:
         """HOME_POS: reload the home counts. Only while the arm sits in its home pose."""
         self._not_streaming("home()")
-        self._request(P.command_request(P.HOME_POS), Echo, "the HOME_POS echo")
+        self._request(ConfigRequest(P.HOME_POS), Echo, "the HOME_POS echo")
 
     def change_baud(self, baudrate: int) -> None:
         """SET_BAUD: the device echoes at the old rate, then both ends switch."""
         self._not_streaming("change_baud()")
-        request = P.set_baud_request(baudrate)
-        self._request(request, Echo, "the SET_BAUD echo")
+        self._request(P.set_baud_event(baudrate), Echo, "the SET_BAUD echo")
         time.sleep(END_PAUSE)
         self._require().set_baudrate(baudrate)
         self.baudrate = baudrate
@@ -514,7 +519,7 @@ class Arm:
     def insert_marker(self, marker: int) -> None:
         """INSERT_MARKER: a round trip that proves the line is alive (ends a stream)."""
         self._stream = None
-        self._request(P.insert_marker_request(marker), MarkerEcho, f"the echo of marker {marker}")
+        self._request(InsertMarker(marker), MarkerEcho, f"the echo of marker {marker}")
 
     def _not_streaming(self, what: str) -> None:
         if self._stream is not None:
@@ -524,7 +529,7 @@ class Arm:
         """One sample (timer and six encoder fields)."""
         self._not_streaming("read()")
         tr, conn = self._require(), self._conn
-        tr.write(conn.send(P.command_request(SAMPLE_COMMAND)))
+        tr.write(conn.send(StandardRequest(SAMPLE_COMMAND | P.PACKET_MARKER)))
         header = SAMPLE_COMMAND | P.PACKET_MARKER
         ev = self._wait_for(
             lambda e: type(e) is StandardPacket and e.command == header,
@@ -550,7 +555,7 @@ class Arm:
         if self._stream is not None:
             self.stop_stream()
         n = settings.min_change_counts
-        request = P.report_motion_request(
+        request = ReportMotion.of(
             delay=settings.delay_ms,
             command=settings.command,
             button_mask=0 if settings.fixed_rate else settings.button_mask,
@@ -570,7 +575,7 @@ class Arm:
         self._stream = None
         self._pending.clear()
         tr, conn = self._require(), self._conn
-        tr.write(conn.send(P.command_request(0x00)))
+        tr.write(conn.send(StandardRequest(P.PACKET_MARKER)))
         self._wait_for(
             lambda e: type(e) is StandardPacket and e.command == P.PACKET_MARKER,
             "reply to the stream cancel (0x00)",

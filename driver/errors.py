@@ -11,7 +11,7 @@ The tree (after python-can's ``exceptions.py``)::
 
 The driver raises each ``from`` its cause, so the serial exception or the
 decode problem behind a fault stays visible in tracebacks and logs. Every one
-of them is survivable: ``Arm.reconnect()`` brings the session back.
+of them is survivable: closing the arm and opening it again brings the session back.
 """
 
 from __future__ import annotations

@@ -21,11 +21,10 @@ from pathlib import Path
 from idcmm.driver import protocol as P
 from idcmm.driver.arm import Arm
 from idcmm.driver.emulator import Emulator, StaticSource
-from idcmm.driver.events import (
+from idcmm.driver.protocol import (
     ConfigRequest,
     Event,
     ReportMotion,
-    SignOnEcho,
     StandardPacket,
     StandardRequest,
     StringReply,
@@ -37,21 +36,21 @@ HERE = Path(__file__).resolve().parent / "emulator"
 
 def _annotate(chunks: list[Chunk]) -> list[Chunk]:
     """Name what each chunk holds, by running both ends of the codec over it."""
-    host, device = P.HostConnection(), P.DeviceConnection()
+    host, device = P.Connection(P.HOST), P.Connection(P.DEVICE)
     out = []
     for c in chunks:
         names = []
-        if c.direction == HOST:
-            host.send(c.data)
+        if c.direction == HOST:  # the device parses the request; the host then sends it
             device.receive_data(c.data)
             while (ev := device.next_event()) is not P.NEED_DATA:
                 names.append(_describe(ev))
-        else:
+                host.send(ev)
+        else:  # the host parses the reply; the device then sends it
             host.receive_data(c.data)
             while (ev := host.next_event()) is not P.NEED_DATA:
                 names.append(_describe(ev))
-                if isinstance(ev, SignOnEcho):
-                    device.accept_signon()  # the device locked on the attempt just sent
+                if not isinstance(ev, P.ReplyError):
+                    device.send(ev)
         out.append(Chunk(c.direction, c.data, ", ".join(names)))
     return out
 

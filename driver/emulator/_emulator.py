@@ -38,21 +38,33 @@ from dataclasses import dataclass
 from typing import Any
 
 from .. import protocol as P
-from ..events import (
+from ..params import DAN_3DX_BLOCK, DH05Block
+from ..protocol import (
     Begin,
     ConfigRequest,
+    Echo,
     EndSession,
     Event,
+    ExtParams,
+    HomeRef,
     InsertMarker,
+    MarkerEcho,
+    Maxes,
+    MotionStarted,
+    ParamBlock,
     PasswordArguments,
+    PasswordReply,
     PasswordSubmitted,
+    ProductId,
     ReportMotion,
     SetBaud,
     SignOnAttempt,
+    SignOnEcho,
+    StandardPacket,
     StandardRequest,
+    StringReply,
     UnknownCommand,
 )
-from ..params import DAN_3DX_BLOCK, DH05Block
 from ._faults import FaultInjector
 from ._lines import PtyLine, TcpLine
 from ._sources import JointSource
@@ -145,7 +157,7 @@ class Emulator:
         self.packets_sent = 0
         self.exception: BaseException | None = None
         self._rng = random.Random(seed)
-        self._conn = P.DeviceConnection()
+        self._conn = P.Connection(P.DEVICE)
         self._attempts_needed = autobaud_attempts
         self._attempts = 0
         self._stream: ReportMotion | None = None
@@ -281,7 +293,7 @@ class Emulator:
             self._line = self._line_factory()
 
     def _do_power_cycle(self) -> None:
-        self._conn.reset()
+        self._conn.start_signon()
         self._stream = None
         self._attempts = 0
         self._attempts_needed = self.autobaud_attempts
@@ -348,10 +360,12 @@ class Emulator:
     def _packet(self, command: int, sample: tuple[Sequence[float], int] | None = None) -> None:
         t = time.monotonic()
         joint_deg, buttons = sample if sample is not None else self.source.sample(t)
-        n_enc = P.LAYOUTS[command & 0x3F][4]
+        _, has_timer, n_an, _, n_enc = P.LAYOUTS[command & 0x3F]
         counts = self._counts(joint_deg, max(n_enc, 5))
-        timer = int((t - self._t0) * TIMER_HZ)
-        data = P.build_packet(command, buttons, counts, timer=timer)
+        timer = int((t - self._t0) * TIMER_HZ) & 0x3FFF if has_timer else None
+        data = self._conn.send(
+            StandardPacket(command, buttons & 0x7F, timer, (0,) * n_an, tuple(counts[:n_enc]))
+        )
         journal = self.journal
         record = None
         if journal is not None:
@@ -426,11 +440,11 @@ class Emulator:
             if self._attempts >= self._attempts_needed:
                 if host is not None:
                     self.baudrate = host
-                self._send(self._conn.accept_signon())
+                self._send(self._conn.send(SignOnEcho()))
                 self._attempts = 0
                 self._attempts_needed = 1  # locked at this rate until power-off
         elif isinstance(ev, Begin):
-            self._send(P.build_product_id(self.identity["product_id"]))
+            self._send(self._conn.send(ProductId(self.identity["product_id"])))
         elif isinstance(ev, StandardRequest):
             self._packet(ev.command)
         elif isinstance(ev, ConfigRequest):
@@ -439,7 +453,7 @@ class Emulator:
             if ev.command & P.CONFIG_BIT:
                 log.debug("emulator: REPORT_MOTION with config byte 0x%02X ignored", ev.command)
                 return
-            self._send(P.build_echo(P.REPORT_MOTION))
+            self._send(self._conn.send(MotionStarted(ev.command)))
             self._stream = ev
             # changes count from the registers as they are when the command arrives
             now = time.monotonic()
@@ -448,16 +462,17 @@ class Emulator:
             self._last_buttons = buttons
             self._next_due = now
         elif isinstance(ev, InsertMarker):
-            self._send(P.build_marker_echo(ev.marker))
+            self._send(self._conn.send(MarkerEcho(ev.marker)))
         elif isinstance(ev, SetBaud):
-            self._send(P.build_echo(P.SET_BAUD))
+            self._send(self._conn.send(Echo(P.SET_BAUD)))
             self.baudrate = P.BAUD_CODES[ev.code & 0x37]
             log.info("emulator: SET_BAUD 0x%02X, now %d baud", ev.code, self.baudrate)
         elif isinstance(ev, EndSession):
-            self._send(P.build_echo(P.END_SESSION))
+            if self._conn.state is P.State.ENDING:  # a session's end is echoed; a sign-on's not
+                self._send(self._conn.send(Echo(P.END_SESSION)))
         elif isinstance(ev, PasswordSubmitted):
             ok = ev.password.decode("latin-1") == self.identity["serial"]
-            self._send(self._conn.password_reply(ok))
+            self._send(self._conn.send(PasswordReply(ev.command, ok)))
         elif isinstance(ev, PasswordArguments):
             log.info("emulator: 0x%02X arguments ignored (EEPROM is write-protected)", ev.command)
         elif isinstance(ev, UnknownCommand):
@@ -465,25 +480,23 @@ class Emulator:
 
     def _config(self, cmd: int) -> None:
         field = _STRING_FIELDS.get(cmd)
+        reply: Event
         if field is not None:
-            self._send(P.build_string_reply(cmd, self.identity[field]))
+            reply = StringReply(cmd, self.identity[field])
         elif cmd == P.GET_MAXES:
-            self._send(
-                P.build_maxes(
-                    buttons_mask=SUPPORTED_BUTTONS,
-                    timer_max=0x3FFF,
-                    encoder_max=[c - 1 for c in self.counts_per_rev] + [0],
-                )
-            )
+            encoder_max = (*(c - 1 for c in self.counts_per_rev), 0)
+            reply = Maxes(SUPPORTED_BUTTONS, 0x3FFF, (0,) * 8, 0, encoder_max)
         elif cmd == P.GET_PARAMS:
-            self._send(P.build_params(self.dh05.to_bytes()))
+            reply = ParamBlock(self.dh05.to_bytes())
         elif cmd == P.GET_EXT_PARAMS:
-            if "Beta" in self.identity["comment"]:
-                self._send(P.build_ext_params(self.dh05.beta_bytes()))
+            if "Beta" not in self.identity["comment"]:
+                return  # no extension block: a 3DX without β does not answer
+            reply = ExtParams(self.dh05.beta_bytes())
         elif cmd == P.GET_HOME_REF:
-            self._send(P.build_home_ref([0] * 6))
+            reply = HomeRef((0,) * 6)
         else:  # HOME_POS and the start of a password flow: echo only
-            self._send(P.build_echo(cmd))
+            reply = Echo(cmd)
+        self._send(self._conn.send(reply))
 
 
 __all__ = ["DEFAULT_COUNTS_PER_REV", "DEFAULT_IDENTITY", "Emulator", "PacketRecord"]

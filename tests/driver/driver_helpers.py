@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from idcmm.driver import protocol as P
-from idcmm.driver.events import Event, SignOnEcho
+from idcmm.driver.protocol import Event, SignOnEcho
 from idcmm.driver.transcript import DEVICE, HOST, Chunk, load_transcript
 
 FIXTURES = Path(__file__).resolve().parents[2] / "protocol_fixtures"
@@ -22,7 +22,7 @@ def fixture(name: str) -> list[Chunk]:
     return load_transcript(FIXTURES / name)
 
 
-def feed(conn: P.HostConnection | P.DeviceConnection, data: bytes, mode: str) -> list[Event]:
+def feed(conn: P.Connection, data: bytes, mode: str) -> list[Event]:
     """Feed ``data`` whole or byte by byte, draining events after every feed."""
     pieces = [data] if mode == "whole" else [data[i : i + 1] for i in range(len(data))]
     out: list[Event] = []
@@ -33,34 +33,49 @@ def feed(conn: P.HostConnection | P.DeviceConnection, data: bytes, mode: str) ->
     return out
 
 
-def replay_host(
+def replay(
     chunks: Sequence[Chunk], mode: str, trailing: bytes = b""
-) -> tuple[list[Event], P.HostConnection]:
-    """The host's view of a transcript: requests through ``send``, replies parsed."""
-    host = P.HostConnection()
-    events: list[Event] = []
+) -> tuple[list[Event], list[Event], P.Connection]:
+    """Both ends of a transcript at once: (the host's events, the device's events, the host).
+
+    The device's connection parses the host's bytes into requests, which the
+    host's connection then sends (so it knows which replies to expect); the
+    host parses the device's bytes into replies, which the device's connection
+    then sends (so it moves through the same states). Nothing is re-parsed:
+    each side's events are the other side's input.
+    """
+    host, device = P.Connection(P.HOST), P.Connection(P.DEVICE)
+    host_events: list[Event] = []
+    device_events: list[Event] = []
     for c in chunks:
         if c.direction == HOST:
-            host.send(c.data)
+            requests = feed(device, c.data, mode)
+            device_events += requests
+            for ev in requests:
+                host.send(ev)
         else:
-            events += feed(host, c.data, mode)
+            replies = feed(host, c.data, mode)
+            host_events += replies
+            for ev in replies:
+                if not isinstance(ev, P.ReplyError):
+                    device.send(ev)
     if trailing:
-        events += feed(host, trailing, mode)
+        host_events += feed(host, trailing, mode)
+        device_events += feed(device, trailing, mode)
+    return host_events, device_events, host
+
+
+def replay_host(
+    chunks: Sequence[Chunk], mode: str, trailing: bytes = b""
+) -> tuple[list[Event], P.Connection]:
+    """The host's view of a transcript: its requests sent, the device's replies parsed."""
+    events, _, host = replay(chunks, mode, trailing)
     return events, host
 
 
 def replay_device(chunks: Sequence[Chunk], mode: str, trailing: bytes = b"") -> list[Event]:
     """The device's view: the host's bytes parsed as requests (sign-on accepted when echoed)."""
-    device = P.DeviceConnection()
-    events: list[Event] = []
-    for c in chunks:
-        if c.direction == HOST:
-            events += feed(device, c.data, mode)
-        elif c.data == P.SIGNON:
-            device.accept_signon()
-    if trailing:
-        events += feed(device, trailing, mode)
-    return events
+    return replay(chunks, mode, trailing)[1]
 
 
 class ControlledSource:
@@ -131,14 +146,26 @@ class ReplayDevice:
                 os.close(fd)
 
 
-def signed_on_host() -> P.HostConnection:
+def signed_on_host() -> P.Connection:
     """A host connection in session state, as after a successful sign-on."""
-    host = P.HostConnection()
-    host.send(P.signon_request())
+    host = P.Connection(P.HOST)
+    host.send(P.SignOnAttempt())
     host.receive_data(P.SIGNON)
     assert isinstance(host.next_event(), SignOnEcho)
-    host.send(P.begin_request())
+    host.send(P.Begin())
     host.receive_data(b"MSCR\0")
     host.next_event()
-    assert host.state is P.HostState.SESSION
+    assert host.state is P.State.SESSION
     return host
+
+
+def answer_as_device(device: P.Connection, ev: Event) -> None:
+    """What the device must send for the state to move on after ``ev``."""
+    if isinstance(ev, P.SignOnAttempt):
+        device.send(P.SignOnEcho())
+    elif isinstance(ev, P.Begin):
+        device.send(P.ProductId("MSCR"))
+    elif isinstance(ev, P.EndSession) and device.state is P.State.ENDING:
+        device.send(P.Echo(P.END_SESSION))
+    elif isinstance(ev, P.PasswordSubmitted):
+        device.send(P.PasswordReply(ev.command, True))

@@ -17,8 +17,8 @@ from idcmm.driver import protocol as P
 from idcmm.driver.arm import Arm, ButtonEvent, JointReading
 from idcmm.driver.emulator import DEFAULT_IDENTITY, Emulator, PacketRecord, StaticSource
 from idcmm.driver.errors import ArmConnectionError, ArmError, SignOnError
-from idcmm.driver.events import ProductId, SignOnEcho, StandardPacket
 from idcmm.driver.params import DAN_3DX_BLOCK, DH05Block
+from idcmm.driver.protocol import ProductId, SignOnEcho, StandardPacket
 from idcmm.driver.transport import SerialTransport
 
 
@@ -321,7 +321,7 @@ def test_emulator_url() -> None:
 
 def test_emulator_answers_every_standard_command_byte(emulator: Emulator) -> None:
     port = serial.Serial(emulator.serve_pty(), 115200, timeout=0.5)
-    host = P.HostConnection()
+    host = P.Connection(P.HOST)
 
     def events_until(n: int) -> list[object]:
         out: list[object] = []
@@ -334,15 +334,16 @@ def test_emulator_answers_every_standard_command_byte(emulator: Emulator) -> Non
 
     try:
         for _ in range(5):  # the emulator locks after three attempts
-            port.write(host.send(P.signon_request()))
+            port.write(host.send(P.SignOnAttempt()))
             time.sleep(0.015)
             host.receive_data(port.read(port.in_waiting))
             if isinstance(host.next_event(), SignOnEcho):
                 break
-        port.write(host.send(P.begin_request()))
+        port.write(host.send(P.Begin()))
         assert events_until(1) == [ProductId("MSCR")]
         for cmd in range(0x40):
-            port.write(host.send(bytes([0xD5 if cmd == 0x10 else 0xD4, cmd])))  # unknown first
+            unknown = P.UnknownCommand(0xD5 if cmd == 0x10 else 0xD4)
+            port.write(host.send(unknown) + host.send(P.StandardRequest(cmd | 0x80)))
             (ev,) = events_until(1)
             assert isinstance(ev, StandardPacket) and ev.command == cmd | 0x80
             _, timer, n_an, _, n_enc = P.LAYOUTS[cmd]

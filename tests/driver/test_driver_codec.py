@@ -8,7 +8,7 @@ import pytest
 from driver_helpers import feed, signed_on_host
 
 from idcmm.driver import protocol as P
-from idcmm.driver.events import (
+from idcmm.driver.protocol import (
     Begin,
     ConfigRequest,
     Echo,
@@ -84,7 +84,7 @@ def test_build_packet_hand_worked_bytes() -> None:
     data = P.build_packet(0x25, 0x02, [13903, 1, 2, 3, 16383], timer=300, analogs=[3, 254])
     assert data == bytes.fromhex("a5 02 02 2c 01 7f 40 6c 4f 00 01 00 02 00 03 7f 7f")
     host = signed_on_host()
-    host.send(b"\x25")
+    host.send(StandardRequest(0xA5))
     (ev,) = feed(host, data, "whole")
     assert ev == StandardPacket(0xA5, 2, 300, (3, 254), (13903, 1, 2, 3, 16383))
 
@@ -111,11 +111,12 @@ def _fields(command: int) -> tuple[int, list[int], list[int]]:
 
 @pytest.mark.parametrize("request_byte", [*range(0x00, 0x40), *range(0x80, 0xC0)])
 def test_every_standard_command_round_trips(request_byte: int) -> None:
-    device = P.DeviceConnection()
-    device.state = P.DeviceState.SESSION
+    device = P.Connection(P.DEVICE)
+    device.state = P.State.SESSION
     host = signed_on_host()
-    (req,) = feed(device, host.send(bytes([request_byte])), "whole")
+    (req,) = feed(device, bytes([request_byte]), "whole")  # either form of the byte
     assert req == StandardRequest(request_byte | 0x80)
+    assert host.send(req) == bytes([request_byte & 0x7F])  # hosts send bit 7 clear
     timer, analogs, encoders = _fields(req.command)
     reply = P.build_packet(req.command, 0x03, encoders, timer=timer, analogs=analogs)
     assert len(reply) == P.packet_size(request_byte)
@@ -160,104 +161,109 @@ ARGLESS = [
 @pytest.mark.parametrize("cmd", ARGLESS)
 @pytest.mark.parametrize("alias", [False, True])
 def test_every_argless_config_command_round_trips(cmd: int, alias: bool) -> None:
-    device = P.DeviceConnection()
-    device.state = P.DeviceState.SESSION
+    device = P.Connection(P.DEVICE)
+    device.state = P.State.SESSION
     host = signed_on_host()
     sent = cmd & 0x7F if alias else cmd  # 0x40-0x53 are aliases of 0xC0-0xD3
-    (req,) = feed(device, host.send(bytes([sent])), "whole")
+    (req,) = feed(device, bytes([sent]), "whole")
     assert req == ConfigRequest(cmd)
+    assert host.send(req) == bytes([cmd])
     reply, expected = _config_reply(cmd)
     for mode in ("whole", "bytes"):
         h = signed_on_host()
-        h.send(bytes([sent]))
+        h.send(req)
         assert feed(h, reply, mode) == [expected]
         assert h.expecting == 0 and h.decode_errors == 0
 
 
 def test_set_baud_marker_end_session_round_trip() -> None:
-    device = P.DeviceConnection()
-    device.state = P.DeviceState.SESSION
+    device = P.Connection(P.DEVICE)
+    device.state = P.State.SESSION
     host = signed_on_host()
-    reqs = feed(
-        device,
-        host.send(P.set_baud_request(9600) + P.insert_marker_request(0x99) + b"\xc5"),
-        "bytes",
-    )
+    sent = b"".join(host.send(ev) for ev in (SetBaud(0x12), InsertMarker(0x99), EndSession()))
+    assert sent == P.set_baud_request(9600) + P.insert_marker_request(0x99) + b"\xc5"
+    reqs = feed(device, sent, "bytes")
     assert reqs == [SetBaud(0x12), InsertMarker(0x99), EndSession()]
-    assert device.state is P.DeviceState.SIGNON
+    assert device.state is P.State.ENDING
+    assert device.send(Echo(P.END_SESSION)) == b"\xc5"  # the echo, then sign-on state
+    assert device.state is P.State.SIGNON
     replies = P.build_echo(P.SET_BAUD) + P.build_marker_echo(0x99) + P.build_echo(P.END_SESSION)
     assert feed(host, replies, "bytes") == [Echo(P.SET_BAUD), MarkerEcho(0x99), Echo(P.END_SESSION)]
-    assert host.state is P.HostState.SIGNON
+    assert host.state is P.State.SIGNON
 
 
 def test_report_motion_round_trip_and_stream() -> None:
-    device = P.DeviceConnection()
-    device.state = P.DeviceState.SESSION
+    device = P.Connection(P.DEVICE)
+    device.state = P.State.SESSION
     host = signed_on_host()
     request = P.report_motion_request(
         delay=50, command=0x03, button_mask=0x0F, encoder_thresholds=(1,) * 6
     )
-    (rm,) = feed(device, host.send(request), "bytes")
+    (rm,) = feed(device, request, "bytes")
     assert rm == ReportMotion(50, 0x83, 0x0F, (0,) * 8, (1,) * 6)
+    assert host.send(rm) == request
     packets = [P.build_packet(0x83, 1, [i, 2, 3, 4, 5, 8416]) for i in range(3)]
     events = feed(host, P.build_echo(P.REPORT_MOTION) + b"".join(packets), "bytes")
     assert events[0] == MotionStarted(0x83)
     assert [e.encoders[0] for e in events[1:]] == [0, 1, 2]
-    assert host.state is P.HostState.STREAMING
-    host.send(b"\x00")  # any command ends the stream
-    assert host.state is P.HostState.SESSION
+    assert host.state is P.State.STREAMING
+    host.send(StandardRequest(0x80))  # any command ends the stream
+    assert host.state is P.State.SESSION
 
 
 def test_password_flow_round_trip() -> None:
-    device = P.DeviceConnection()
-    device.state = P.DeviceState.SESSION
+    device = P.Connection(P.DEVICE)
+    device.state = P.State.SESSION
     host = signed_on_host()
-    out = host.send(b"\xc3") + host.send(P.password_request("40937")) + host.send(bytes(range(14)))
-    events = feed(device, out[:1], "whole")
+    out = host.send(ConfigRequest(P.SET_HOME))
+    events = feed(device, out, "whole")
     assert events == [ConfigRequest(P.SET_HOME)]
-    events = feed(device, out[1:7], "whole")
+    echo = device.send(Echo(P.SET_HOME))
+    out = host.send(PasswordSubmitted(P.SET_HOME, b"40937"))
+    assert out == P.password_request("40937")
+    events = feed(device, out, "whole")
     assert events == [PasswordSubmitted(P.SET_HOME, b"40937")]
-    reply = device.password_reply(True)
-    assert feed(device, out[7:], "whole") == [PasswordArguments(P.SET_HOME, bytes(range(14)))]
-    assert device.state is P.DeviceState.SESSION
-    assert feed(host, P.build_echo(P.SET_HOME) + reply, "bytes") == [
+    reply = device.send(PasswordReply(P.SET_HOME, True))
+    assert feed(host, echo + reply, "bytes") == [
         Echo(P.SET_HOME),
         PasswordReply(P.SET_HOME, True),
     ]
+    out = host.send(PasswordArguments(P.SET_HOME, bytes(range(14))))
+    assert feed(device, out, "whole") == [PasswordArguments(P.SET_HOME, bytes(range(14)))]
+    assert device.state is P.State.SESSION and host.state is P.State.SESSION
     # a wrong password: 0x00, and nothing more is read as arguments
-    device2 = P.DeviceConnection()
-    device2.state = P.DeviceState.SESSION
+    device2 = P.Connection(P.DEVICE)
+    device2.state = P.State.SESSION
     feed(device2, b"\xd1wrong\x00", "whole")
-    assert device2.password_reply(False) == b"\x00"
+    assert device2.send(PasswordReply(P.RESTORE_FACTORY, False)) == b"\x00"
     assert feed(device2, b"\x03", "whole") == [StandardRequest(0x83)]
 
 
 def test_unknown_config_command_is_reported_not_answered() -> None:
-    device = P.DeviceConnection()
-    device.state = P.DeviceState.SESSION
+    device = P.Connection(P.DEVICE)
+    device.state = P.State.SESSION
     assert feed(device, b"\xd4\x7f", "whole") == [UnknownCommand(0xD4), UnknownCommand(0xFF)]
 
 
 # ----------------------------------------------------------------- sign-on
 def test_signon_both_ends() -> None:
-    device = P.DeviceConnection()
-    host = P.HostConnection()
+    device = P.Connection(P.DEVICE)
+    host = P.Connection(P.HOST)
     # three attempts before the device locks; noise before them is ignored
-    assert feed(device, b"\x00\xffjunk" + host.send(P.signon_request()), "bytes") == [
-        SignOnAttempt()
-    ]
+    assert feed(device, b"\x00\xffjunk" + host.send(SignOnAttempt()), "bytes") == [SignOnAttempt()]
     assert feed(host, b"\x12\x80", "whole") == []  # wrong-baud noise while signing on
-    assert feed(host, device.accept_signon(), "bytes") == [SignOnEcho()]
-    assert feed(device, host.send(P.begin_request()), "bytes") == [Begin()]
-    assert device.state is P.DeviceState.SESSION
+    assert feed(host, device.send(P.SignOnEcho()), "bytes") == [SignOnEcho()]
+    assert feed(device, host.send(Begin()), "bytes") == [Begin()]
+    assert device.send(ProductId("MSCR")) == P.build_product_id("MSCR")
+    assert device.state is P.State.SESSION
     assert feed(host, b"IMMC" + P.build_product_id("MSCR"), "bytes") == [ProductId("MSCR")]
-    assert host.state is P.HostState.SESSION
+    assert host.state is P.State.SESSION
 
 
 def test_end_session_while_locked_returns_to_signon() -> None:
-    device = P.DeviceConnection()
+    device = P.Connection(P.DEVICE)
     feed(device, b"IMMC", "whole")
-    device.accept_signon()
+    device.send(P.SignOnEcho())
     assert feed(device, b"\xc5IMMC", "whole") == [EndSession(), SignOnAttempt()]
 
 
@@ -288,13 +294,13 @@ def test_unexpected_config_byte_is_an_error_not_a_reply() -> None:
 
 def test_runaway_string_is_a_reply_error() -> None:
     host = signed_on_host()
-    host.send(b"\xc8")
+    host.send(ConfigRequest(0xC8))
     events = feed(host, b"\xc8" + b"A" * 80, "whole")
     assert isinstance(events[0], ReplyError) and events[0].command == 0xC8
 
 
 def test_buffer_is_capped() -> None:
-    host = P.HostConnection(max_buffer=64)
+    host = P.Connection(P.HOST, max_buffer=64)
     host.receive_data(b"x" * 1000)  # signing on: noise is never parsed away
     assert host.buffered <= 64
     assert host.overflow_bytes == 936
@@ -303,7 +309,7 @@ def test_buffer_is_capped() -> None:
 
 def test_mismatched_marker_is_reported() -> None:
     host = signed_on_host()
-    host.send(P.insert_marker_request(5))
+    host.send(InsertMarker(5))
     (ev,) = feed(host, b"\xd2\x06", "whole")
     assert isinstance(ev, ReplyError)
 

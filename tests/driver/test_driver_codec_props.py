@@ -5,17 +5,17 @@ from __future__ import annotations
 import itertools
 
 import pytest
-from driver_helpers import signed_on_host
+from driver_helpers import answer_as_device, signed_on_host
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from idcmm.driver import protocol as P
-from idcmm.driver.events import StandardPacket
+from idcmm.driver.protocol import StandardPacket
 
 STANDARD = st.integers(0x00, 0x3F)
 
 
-def _drain(host: P.HostConnection, chunks: list[bytes]) -> list[object]:
+def _drain(host: P.Connection, chunks: list[bytes]) -> list[object]:
     out = []
     for c in chunks:
         host.receive_data(c)
@@ -67,7 +67,12 @@ def test_any_bytes_never_raise_and_packets_are_verbatim(
 ) -> None:
     host = signed_on_host()
     for r in requests:
-        host.send(bytes([r, 0]) if r == 0xD2 else bytes([r]))
+        if r == 0xD2:
+            host.send(P.InsertMarker(0))
+        elif r & 0x40:
+            host.send(P.ConfigRequest(r))
+        else:
+            host.send(P.StandardRequest(r | 0x80))
     events = _drain(host, _chunked(data, cuts))
     for ev in events:
         if isinstance(ev, StandardPacket):
@@ -112,16 +117,13 @@ def test_resyncs_after_any_garbage(
 @settings(max_examples=300, deadline=None)
 @given(data=st.binary(max_size=400), cuts=st.lists(st.integers(0, 400), max_size=10))
 def test_device_parser_never_raises(data: bytes, cuts: list[int]) -> None:
-    for start in P.DeviceState.SIGNON, P.DeviceState.SESSION:
-        device = P.DeviceConnection()
+    for start in P.State.SIGNON, P.State.SESSION:
+        device = P.Connection(P.DEVICE)
         device.state = start
         for chunk in _chunked(data, cuts):
             device.receive_data(chunk)
             while (ev := device.next_event()) is not P.NEED_DATA:
-                if type(ev).__name__ == "SignOnAttempt":
-                    device.accept_signon()
-                elif type(ev).__name__ == "PasswordSubmitted":
-                    device.password_reply(True)
+                answer_as_device(device, ev)
         assert device.buffered <= device.max_buffer
 
 

@@ -8,7 +8,8 @@ import pytest
 from driver_helpers import FIXTURES, fixture, replay_device, replay_host
 
 from idcmm.driver import protocol as P
-from idcmm.driver.events import (
+from idcmm.driver.params import DH05Block
+from idcmm.driver.protocol import (
     Begin,
     ConfigRequest,
     Echo,
@@ -26,7 +27,6 @@ from idcmm.driver.events import (
     StandardRequest,
     StringReply,
 )
-from idcmm.driver.params import DH05Block
 from idcmm.driver.transcript import DEVICE, HOST, TranscriptError, parse_transcript, side
 
 MODES = ["whole", "bytes"]
@@ -73,7 +73,7 @@ def test_real_3dx_replies_decode_to_the_sheets_values(mode: str, trailing: bytes
     assert events[-1] == StandardPacket(0x83, 0, None, (), (13903, 6238, 6868, 4098, 3193, 8416))
     assert host.decode_errors == 0
     assert host.expecting == 0
-    assert host.state is P.HostState.STREAMING
+    assert host.state is P.State.STREAMING
 
 
 def test_real_3dx_requests_parse_on_the_device_side() -> None:

@@ -14,7 +14,7 @@ from driver_helpers import ReplayDevice, fixture, replay_host
 
 from idcmm.driver.arm import Arm, JointReading
 from idcmm.driver.errors import ArmTimeoutError
-from idcmm.driver.events import StandardPacket
+from idcmm.driver.protocol import StandardPacket
 
 
 @pytest.fixture

@@ -1,16 +1,11 @@
-"""Fuzzing what the driver's engineer's property tests leave out: the TOML settings and the
-device parser's remaining states.
+"""Fuzzing the TOML settings.
 
-``tests/driver/test_driver_codec_props.py`` already drives arbitrary bytes
-through the host parser (verbatim packets, resynchronisation) and through the
-device parser from SIGNON and SESSION. Here: the ``idcmmd.toml`` loader on
-arbitrary bytes, on arbitrary TOML documents and on the shipped example with one
-value replaced (and the same replacements as command-line overrides); the
-Zenoh part of the settings turned into a ``zenoh.Config``; the device parser
-from every state; and every request the host can build read back by the device
-as that request, whatever garbage the device saw before its power-up.
-Anything but settings or :class:`ConfigError` is a bug. Found cases are kept
-as ``@example``.
+The ``idcmmd.toml`` loader on arbitrary bytes, on arbitrary TOML documents and
+on the shipped example with one value replaced (and the same replacements as
+command-line overrides); the Zenoh part of the settings turned into a
+``zenoh.Config``. Anything but settings or :class:`ConfigError` is a bug. Found
+cases are kept as ``@example``. (The device parser's fuzzing from every state
+moved to ``tests/driver/test_driver_fuzz_device.py``, beside the codec.)
 """
 
 from __future__ import annotations
@@ -32,8 +27,6 @@ from idcmm.daemon.config import (
     load_settings,
     zenoh_config_from,
 )
-from idcmm.driver import protocol as P
-from idcmm.driver.events import ReportMotion, SetBaud
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = tomllib.loads((ROOT / "systemd" / "idcmmd.toml").read_text())
@@ -202,82 +195,6 @@ def test_the_generator_writes_valid_toml() -> None:
     """The fuzzer's TOML writer round-trips the example (else the fuzzing proves little)."""
     assert tomllib.loads(toml_document_nested(EXAMPLE)) == EXAMPLE
     assert check_file(toml_document_nested(EXAMPLE).encode()) == Settings.model_validate(EXAMPLE)
-
-
-# ------------------------------------------------------------------ device side
-#: Host bytes that take a power-up device to each of its states (with the device
-#: locking on and accepting the password): SIGNON, LOCKED, SESSION, PASSWORD, ARGUMENTS.
-TO_STATE = {
-    P.DeviceState.SIGNON: b"",
-    P.DeviceState.LOCKED: P.SIGNON,
-    P.DeviceState.SESSION: P.SIGNON + P.BEGIN,
-    P.DeviceState.PASSWORD: P.SIGNON + P.BEGIN + bytes([P.SET_PARAMS]),
-    P.DeviceState.ARGUMENTS: P.SIGNON + P.BEGIN + bytes([P.SET_PARAMS]) + b"40937\0",
-}
-
-
-def _feed(device: P.DeviceConnection, data: bytes) -> list[object]:
-    """Events for ``data``, the device locking on and accepting every password."""
-    device.receive_data(data)
-    out = []
-    while (ev := device.next_event()) is not P.NEED_DATA:
-        out.append(ev)
-        assert len(out) <= len(data) + 1  # never an event without input: no loop
-        if type(ev).__name__ == "SignOnAttempt":
-            device.accept_signon()
-        elif type(ev).__name__ == "PasswordSubmitted":
-            device.password_reply(True)
-    return out
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.sampled_from(list(P.DeviceState)), st.binary(max_size=300))
-def test_device_parser_from_every_state(state: P.DeviceState, data: bytes) -> None:
-    device = P.DeviceConnection()
-    _feed(device, TO_STATE[state])
-    assert device.state is state
-    _feed(device, data)
-    assert device.buffered <= device.max_buffer
-
-
-requests = st.one_of(
-    st.builds(
-        lambda d, c, b, a, e: (
-            P.report_motion_request(
-                delay=d, command=c, button_mask=b, analog_thresholds=a, encoder_thresholds=e
-            ),
-            # the device reports the command byte as a packet header (marker bit set)
-            ReportMotion(d, c | P.PACKET_MARKER, b, tuple(a), tuple(e)),
-        ),
-        st.integers(0, 0xFFFF),
-        st.integers(0, 0x3F),
-        st.integers(0, 0x7F),
-        st.lists(st.integers(0, 0xFF), min_size=8, max_size=8),
-        st.lists(st.integers(0, 0xFFFF), min_size=6, max_size=6),
-    ),
-    st.sampled_from(sorted(P.BAUD_CODE_FOR)).map(lambda b: (P.set_baud_request(b), SetBaud)),
-)
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.binary(max_size=200), requests)
-def test_device_reads_every_host_request_after_any_garbage(garbage: bytes, request) -> None:
-    """A request reads back exactly as the host built it; noise the parser saw before the
-    arm's power-up (a host at the wrong baud) is gone with :meth:`reset`."""
-    data, want = request
-    device = P.DeviceConnection()
-    device.receive_data(garbage)
-    while device.next_event() is not P.NEED_DATA:
-        pass
-    device.reset()  # the arm locks on at the right baud: what a power-up state sees next
-    seen = []
-    for chunk in (P.signon_request(), P.begin_request(), data):
-        seen += _feed(device, chunk)
-    last = seen[-1]
-    if isinstance(want, type):
-        assert isinstance(last, want)
-    else:
-        assert last == want
 
 
 def teardown_module() -> None:
