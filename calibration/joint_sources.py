@@ -223,6 +223,9 @@ class VirtualOperator:
         self._pose = tuple(float(x) for x in home_gamma_deg)  # where the plan ends
         self._plan: list[_Segment] = []
         self._end = -math.inf
+        #: The latest press no sample has seen yet: a starved emulator thread that samples
+        #: only after the press ended still sees it once (late, never not at all).
+        self._unseen_press: _Segment | None = None
 
     # ------------------------------------------------------------------ commands
     def _start(self) -> float:
@@ -259,9 +262,10 @@ class VirtualOperator:
                 _Segment(t_move, t_still, "hold", seated, seated),
             ]
             if press is not None:
-                segments.append(
-                    _Segment(t_still, t_still + self.press_s, "hold", seated, seated, press)
+                self._unseen_press = _Segment(
+                    t_still, t_still + self.press_s, "hold", seated, seated, press
                 )
+                segments.append(self._unseen_press)
                 # A moment still after the release, so the release is seen as a separate packet.
                 segments.append(
                     _Segment(
@@ -320,6 +324,11 @@ class VirtualOperator:
     def gamma_and_buttons(self, t: float) -> tuple[tuple[float, ...], int]:
         """True joint angles γ (no jitter) and buttons at monotonic time ``t``."""
         with self._lock:
+            pressed = self._unseen_press
+            if pressed is not None and t >= pressed.t0:
+                self._unseen_press = None
+                if t >= pressed.t1:
+                    return pressed.end, pressed.buttons
             plan = self._plan
             for seg in reversed(plan):
                 if seg.t0 <= t:

@@ -518,8 +518,9 @@ def solve_and_report(
 ) -> Any:
     """Solve the recorded session exactly as ``idcmmd calibrate solve`` does and report.
 
-    With ``as_json`` the JSON report alone goes to standard output (the
-    progress display is then on standard error).
+    Writes ``out`` only for a converged solve (else :class:`GuideError`). With
+    ``as_json`` the JSON report alone goes to standard output (the progress
+    display is then on standard error).
     """
     from idcmm.calibration.report import format_table, report_json
     from idcmm.calibration.session import read_session
@@ -527,11 +528,13 @@ def solve_and_report(
 
     session = read_session(session_path)
     cal = calibrate_session(session, nominal, method="spsa+lm", seed=0)
-    cal.model.save(out)
     if as_json:
         print(report_json(cal), flush=True)
     else:
         display.line(format_table(cal))
+    if not cal.result.success:  # no calibration at --out that a script could take for one
+        raise GuideError(f"the solve did not converge ({cal.result.message}); {out} not written")
+    cal.model.save(out)
     for item in cal.outliers:
         display.line(
             f"location {item['location']} stands out ({item['score']:.1f} σ): re-measure it? "

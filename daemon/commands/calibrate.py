@@ -400,6 +400,15 @@ def run_solve(args: argparse.Namespace) -> int:
     from idcmm.calibration.session import read_session
     from idcmm.calibration.solve import calibrate_session
 
+    from ..outputs import OutputError, check_output, check_plot
+
+    try:  # before solving: a report that cannot be written is refused now, not after
+        check_output("--out", args.out)
+        if args.plot:
+            check_plot("--plot", args.plot)
+    except OutputError as exc:
+        print(f"idcmmd calibrate solve: {exc}", file=sys.stderr)
+        return 2
     try:
         nominal = KinematicModel.load(args.nominal)
         session = read_session(args.session)
@@ -436,17 +445,13 @@ def run_solve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    if args.plot:
-        try:
+    try:
+        if args.plot:
             plot(cal, args.plot)
-        except ImportError:
-            print(
-                "idcmmd calibrate solve: --plot needs matplotlib (pip install idcmm[plot]); "
-                f"{args.out} not written",
-                file=sys.stderr,
-            )
-            return 1
-    cal.model.save(args.out)
+        cal.model.save(args.out)
+    except OSError as exc:  # checked before solving; the disk can still fill meanwhile
+        print(f"idcmmd calibrate solve: cannot write: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     for w in cal.warnings:
         log.warning("%s", w)
     return 0
