@@ -4,9 +4,12 @@ reader that decodes every message with pyigtl's classes)."""
 
 from __future__ import annotations
 
+import shutil
 import socket
 import struct
+import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pyigtl
@@ -106,10 +109,15 @@ def test_two_clients_at_full_rate_while_a_third_stops_reading(bridge):
     try:
         wait_for(lambda: bridge.server.client_count == 3, 5, what="three clients")
         time.sleep(1.0)  # the stalled client's socket buffers fill up
-        t0 = time.monotonic()
+        t0, sent0 = time.monotonic(), bridge.transforms_out
         time.sleep(3.0)
-        rates = [r.count_since(t0) / 3.0 for r in (a, b)]
-        assert all(r > 50 for r in rates), rates  # 60 Hz asked, shared machine
+        sent = bridge.transforms_out - sent0
+        got = [r.count_since(t0) for r in (a, b)]
+        # each reading client gets every transform the bridge sent meanwhile (a few in
+        # flight at either end of the window), and the bridge kept its pace (60 Hz
+        # asked; it skips a tick only when no new tip came: a shared machine)
+        assert all(abs(n - sent) <= 3 for n in got), (got, sent)
+        assert sent / 3.0 > 30, sent
         # the stalled client holds at most the newest transform, not a backlog
         with bridge.server._lock:
             backlog = [c.backlog for c in bridge.server._clients.values()]
@@ -194,3 +202,66 @@ def test_the_command_serves_and_refuses_bad_usage(daemon):
     ]
     long = idcmmd("igtl", "--points-name", "x" * 21, "--connect", daemon.endpoint)
     assert long.wait(20) == 2 and "points name" in long.stderr
+
+
+CXX_CLIENT = Path(__file__).with_name("interop") / "igtl_receive.cxx"
+IGTL_HEADERS = Path("/usr/include/openigtlink/igtlClientSocket.h")
+
+
+@pytest.fixture(scope="module")
+def cxx_client(tmp_path_factory) -> Path:
+    """The C++ reference library's client (Debian's libopenigtlink-dev), compiled here."""
+    if not IGTL_HEADERS.exists() or shutil.which("g++") is None:
+        pytest.skip(
+            "needs g++ and the OpenIGTLink C++ library (apt-get install libopenigtlink-dev)"
+        )
+    exe = tmp_path_factory.mktemp("cxx") / "igtl_receive"
+    subprocess.run(
+        [
+            "g++",
+            "-O1",
+            "-o",
+            str(exe),
+            str(CXX_CLIENT),
+            f"-I{IGTL_HEADERS.parent}",
+            "-lOpenIGTLink",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    return exe
+
+
+def test_the_cxx_reference_library_reads_every_message(daemon, bridge, cxx_client):
+    """What Slicer's OpenIGTLinkIF is built on decodes every message, CRC checked."""
+    out = subprocess.run(
+        [str(cxx_client), "127.0.0.1", str(bridge.server.address[1]), "200"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=True,
+    ).stdout.splitlines()
+    assert len(out) == 200 and not [ln for ln in out if ln.startswith(("CRCFAIL", "OTHER"))]
+    assert out[0] == "STRING Status " + out[0].split()[2] + " " + out[0].split()[3] + " connected"
+    transforms = [ln.split() for ln in out if ln.startswith("TRANSFORM StylusTipToTracker ")]
+    assert len(transforms) > 150
+    for f in transforms:
+        t_ns = int(f[2]) * 1_000_000_000 + int(f[3])
+        m = np.array([float(v) for v in f[4:]]).reshape(3, 4)
+        tips = daemon.recorder.tips_at(t_ns)
+        assert any(
+            np.allclose(m[:, 3], t["tip_mm"], rtol=0, atol=1e-3)
+            and np.allclose(m[:, 2], t["axis"], rtol=0, atol=2e-6)
+            for t in tips
+        ), f
+    published = [p["tip_mm"] for p in daemon.recorder.points]
+    for ln in out:
+        if ln.startswith("POINT Points "):
+            f = ln.split()
+            xyz = np.array([float(v) for v in f[5:]]).reshape(int(f[4]), 3)
+            # the bridge's points are the daemon's, in order, from the bridge's start on
+            at = [
+                next(j for j, q in enumerate(published) if np.allclose(p, q, rtol=0, atol=1e-3))
+                for p in xyz
+            ]
+            assert at == list(range(at[0], at[0] + len(at))), at
