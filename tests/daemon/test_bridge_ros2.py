@@ -5,6 +5,7 @@ data key expression, liveliness tokens, attachment) and decodes with rosbags."""
 from __future__ import annotations
 
 import re
+import time
 
 import numpy as np
 import pytest
@@ -162,3 +163,24 @@ def test_bad_names_are_refused_in_one_line():
         assert child.wait(20) == 2
         lines = child.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("idcmmd ros2: ") and text in lines[0]
+
+
+def test_no_pose_while_the_arm_is_disconnected(daemon):
+    key = rmw.data_keyexpr(0, f"/d{ARM}/stylus", POSE)
+    with session(connect=[daemon.endpoint]) as sess:
+        poses = Listener(sess, key)  # same session: local delivery
+        bridge = Ros2Bridge(sess, ARM, Ros2Names(namespace=f"d{ARM}"))
+        try:
+            wait_for(lambda: len(poses.samples) > 100, 10, what="poses")
+            daemon.emu.faults.unplug()
+            wait_for(lambda: daemon.recorder.state() == "disconnected", 10, what="disconnected")
+            wait_for(lambda: not bridge.feed.live, 5, what="the bridge to see it")
+            time.sleep(0.1)
+            n = len(poses.samples)
+            time.sleep(1.0)
+            assert len(poses.samples) == n
+            daemon.emu.faults.replug()
+            wait_for(lambda: len(poses.samples) > n + 100, 20, what="poses again")
+        finally:
+            bridge.close()
+            poses.close()
