@@ -71,7 +71,14 @@ UNSEEN_WITHOUT_ARTICULATION = (
     "those errors (idcmmd verify's articulation test shows them)"
 )
 
-__all__ = ["EMULATED_SERIAL", "CalibrationFlow", "install", "install_target", "run_flow"]
+__all__ = [
+    "EMULATED_SERIAL",
+    "CalibrationFlow",
+    "install",
+    "install_target",
+    "put_in_place",
+    "run_flow",
+]
 
 
 # ----------------------------------------------------------------------- options
@@ -579,28 +586,39 @@ def install(cal: Any, target: Path, display: Display, *, reload_pid: int | None)
             f"nominal's {before['mean_mm']:.4f} mm — re-measure (see the outliers above)"
         )
         return False
+    put_in_place(
+        cal.model,
+        target,
+        display,
+        reload_pid=reload_pid,
+        why=f"held-out mean {before['mean_mm']:.4f} → {after['mean_mm']:.4f} mm",
+    )
+    return True
+
+
+def put_in_place(
+    model: KinematicModel, target: Path, display: Display, *, reload_pid: int | None, why: str
+) -> None:
+    """Write ``model`` to ``target`` atomically, keep the old file as ``.bak``, reload."""
     target.parent.mkdir(parents=True, exist_ok=True)
     if target.exists():
         backup = target.with_name(target.name + ".bak")
         atomic_write_text(backup, target.read_text(encoding="utf-8"))
         display.line(f"previous calibration kept as {backup}")
-    cal.model.save(target)
-    display.line(
-        f"installed {target} (held-out mean {before['mean_mm']:.4f} → {after['mean_mm']:.4f} mm)"
-    )
+    model.save(target)
+    display.line(f"installed {target} ({why})")
     if reload_pid is not None:
         try:
             os.kill(reload_pid, signal.SIGHUP)
         except OSError as exc:
             display.line(f"could not signal daemon {reload_pid}: {exc.strerror or exc}")
-            return True
+            return
         display.line(f"told idcmmd (pid {reload_pid}) to reload (SIGHUP)")
     else:
         display.line(
             "a running idcmmd that watches the file reloads it by itself; "
             "otherwise: systemctl reload idcmmd"
         )
-    return True
 
 
 def run_flow(args: argparse.Namespace, display: Display) -> int:

@@ -1,0 +1,124 @@
+"""``idcmmd probe``: the stylus; ``probe pivot`` finds a new stylus's tip offset.
+
+Argument handling only; the guided pivot lives in
+:mod:`idcmm.daemon.pivot_flow`, imported when the command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+PIVOT_DESCRIPTION = """\
+Find the tip offset of a new stylus by pivoting: put its tip in a conical seat
+and swing the arm through the prompted articulations (at least 20 readings,
+tilted at least 20° in two directions), a still pedal press each. The arm's
+kinematics are those of --calibration; only the tip is estimated, by least
+squares for the tip and the seat together. Prints the tip, its uncertainty,
+the residuals (RMS and maximum) and writes --out: the calibration with only
+tip_mm changed, its provenance saying so. --install puts it where the daemon
+reads it (atomically; the old file is kept as .bak).
+
+Every reading is saved before the next prompt: an interrupted run continues
+with --resume SESSION and the arm; --resume SESSION alone solves a complete
+session again (another --calibration, --min-spread, --out).
+
+Exit status: 0 done, 1 the pivot was refused (too narrow a swing, too large
+residuals), 2 bad input or no arm, 130 interrupted.
+"""
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "probe",
+        help="stylus tools: find a new stylus's tip offset by pivoting",
+        description="Stylus tools.",
+    )
+    p.set_defaults(run=run, probe_parser=p)
+    verbs = p.add_subparsers(dest="probe_command", metavar="VERB")
+    v = verbs.add_parser(
+        "pivot",
+        help="find a new stylus's tip offset by swinging it about a conical seat",
+        description=PIVOT_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    where = v.add_mutually_exclusive_group()
+    where.add_argument("--port", metavar="URL", help="the arm's serial port or pyserial URL")
+    where.add_argument(
+        "--emulate",
+        action="store_true",
+        help="an emulated paper arm whose virtual operator follows the prompts",
+    )
+    v.add_argument("--baud", type=int, default=115200, help="baud rate (115200)")
+    v.add_argument(
+        "--emulate-serial", metavar="SERIAL", help="the emulated arm's serial (EMU-PAPER)"
+    )
+    v.add_argument(
+        "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"
+    )
+    v.add_argument(
+        "--calibration",
+        metavar="CAL",
+        help="the arm's calibration (file or preset:NAME) whose kinematics are used; default: "
+        "the installed one (emulated: the emulated arm's own)",
+    )
+    v.add_argument("--out", required=True, metavar="NEW.json", help="the calibration to write")
+    v.add_argument("--install", action="store_true", help="also put it where the daemon reads it")
+    v.add_argument("--install-to", metavar="FILE", help="install here instead")
+    v.add_argument("--config", metavar="FILE", help="idcmmd.toml naming the daemon's calibration")
+    v.add_argument("--reload-pid", type=int, metavar="PID", help="SIGHUP this daemon after install")
+    v.add_argument("--readings", type=int, default=30, help="articulations to take (30, ≥ 20)")
+    v.add_argument(
+        "--min-spread",
+        type=float,
+        default=20.0,
+        metavar="DEG",
+        help="refuse a swing narrower than this in either direction, degrees (20)",
+    )
+    v.add_argument(
+        "--max-residual",
+        type=float,
+        default=0.5,
+        metavar="MM",
+        help="refuse the result when a reading's tip is this far from the seat, mm (0.5)",
+    )
+    files = v.add_mutually_exclusive_group()
+    files.add_argument("--session", metavar="FILE", help="new session file to record into")
+    files.add_argument("--resume", metavar="FILE", help="continue this session where it stopped")
+    v.add_argument("--seed", type=int, help="plan (and emulation) seed (0; resumed: the session's)")
+    v.add_argument(
+        "--window-s",
+        type=float,
+        metavar="S",
+        help="still window before a press, seconds (0.25; 0.1 emulated)",
+    )
+    v.add_argument(
+        "--max-spread-deg",
+        type=float,
+        default=0.05,
+        metavar="DEG",
+        help="largest joint motion allowed in the still window, degrees (0.05)",
+    )
+    v.add_argument("--yes", action="store_true", help="answer every question with its default")
+    v.set_defaults(run=run_pivot, max_distance_error=3.0, nominal=None)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``idcmmd probe`` without a verb: its help."""
+    args.probe_parser.print_help()
+    return 2
+
+
+def run_pivot(args: argparse.Namespace) -> int:
+    if not (args.port or args.emulate or args.resume):
+        print(
+            "idcmmd probe pivot: no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
+            "(or --resume FILE to solve a complete session again)",
+            file=sys.stderr,
+        )
+        return 2
+    from ..guide import Display
+    from ..pivot_flow import run_pivot as flow
+
+    return flow(args, Display(sys.stdout, assume_yes=args.yes))
