@@ -176,6 +176,10 @@ class _Segment:
         return self.end
 
 
+#: A virtual pedal press lasts until this many samples have seen it, however late.
+PRESS_MIN_SAMPLES = 3
+
+
 class VirtualOperator:
     """A technician at the arm who does what the prompts say, as a joint source.
 
@@ -223,9 +227,11 @@ class VirtualOperator:
         self._pose = tuple(float(x) for x in home_gamma_deg)  # where the plan ends
         self._plan: list[_Segment] = []
         self._end = -math.inf
-        #: The latest press no sample has seen yet: a starved emulator thread that samples
-        #: only after the press ended still sees it once (late, never not at all).
+        #: The latest press, until :data:`PRESS_MIN_SAMPLES` samples have seen it: a starved
+        #: emulator thread that samples only after the press ended still sends it (late,
+        #: never not at all), in more than one packet (the host may refuse one).
         self._unseen_press: _Segment | None = None
+        self._press_samples = 0
 
     # ------------------------------------------------------------------ commands
     def _start(self) -> float:
@@ -265,6 +271,7 @@ class VirtualOperator:
                 self._unseen_press = _Segment(
                     t_still, t_still + self.press_s, "hold", seated, seated, press
                 )
+                self._press_samples = 0
                 segments.append(self._unseen_press)
                 # A moment still after the release, so the release is seen as a separate packet.
                 segments.append(
@@ -326,7 +333,9 @@ class VirtualOperator:
         with self._lock:
             pressed = self._unseen_press
             if pressed is not None and t >= pressed.t0:
-                self._unseen_press = None
+                self._press_samples += 1
+                if self._press_samples >= PRESS_MIN_SAMPLES:
+                    self._unseen_press = None
                 if t >= pressed.t1:
                     return pressed.end, pressed.buttons
             plan = self._plan

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from idcmm.calibration.joint_sources import PRESS_MIN_SAMPLES
 from idcmm.calibration.model import KinematicModel, load_preset
 from idcmm.calibration.simulate import DemoArm, VirtualOperator, plan_placements
 
@@ -98,21 +99,23 @@ def test_operator_inserts_into_the_holes_and_presses(truth: KinematicModel) -> N
     assert op.wait_idle(2.0) and op.idle()
 
 
-def test_a_press_no_sample_saw_is_seen_once_late(truth: KinematicModel) -> None:
+def test_a_press_no_sample_saw_is_seen_late(truth: KinematicModel) -> None:
     """A starved emulator thread that samples only before and after the press window still
-    sees the press once (late), then the release: never a press lost for good."""
+    sees the press (late) in PRESS_MIN_SAMPLES samples, then the release: never a press
+    lost for good, nor in one packet only (the host may refuse the packet after a stall)."""
     op = _operator(truth, seed=1, noise_deg=0.0, jitter_deg=0.0)
     t0 = time.monotonic()
     op.go_to(DemoArm.CENTER_DEG)
     press_t0 = t0 + 0.05 + 0.02 + 0.1  # move, settle, hold
     assert op.gamma_and_buttons(press_t0 - 0.01)[1] == 0  # still holding, before the press
-    gamma, buttons = op.gamma_and_buttons(press_t0 + 0.5)  # long after the 30 ms press
-    assert buttons == 0x01 and gamma == pytest.approx(DemoArm.CENTER_DEG, abs=1e-9)
-    assert op.gamma_and_buttons(press_t0 + 0.51)[1] == 0  # once only: then the release
-    # a press that was sampled in its window is not repeated later
+    late = [op.gamma_and_buttons(press_t0 + 0.5 + 0.001 * k) for k in range(5)]
+    assert [b for _, b in late] == [0x01] * PRESS_MIN_SAMPLES + [0] * (5 - PRESS_MIN_SAMPLES)
+    assert late[0][0] == pytest.approx(DemoArm.CENTER_DEG, abs=1e-9)
+    # a press sampled often enough in its window is not repeated later
     op.go_to(DemoArm.CENTER_DEG)
     press, release = op._plan[-2], op._plan[-1]
-    assert op.gamma_and_buttons(press.t0 + 0.01)[1] == 0x01
+    for k in range(PRESS_MIN_SAMPLES):
+        assert op.gamma_and_buttons(press.t0 + 0.001 * (k + 1))[1] == 0x01
     assert op.gamma_and_buttons(release.t1 + 1.0)[1] == 0
 
 
