@@ -71,7 +71,7 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="an emulated paper arm whose virtual operator follows the prompts",
     )
-    src.add_argument("--baud", type=int, default=115200, help="baud rate (115200)")
+    src.add_argument("--baud", type=int, default=115200, metavar="B", help="baud rate (115200)")
     src.add_argument(
         "--emulate-serial", metavar="SERIAL", help="the emulated arm's serial (EMU-PAPER)"
     )
@@ -80,9 +80,15 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     )
     src.add_argument("--nominal", metavar="CAL", help="start from this calibration file")
     flow = parser.add_argument_group("collection")
-    flow.add_argument("--locations", type=int, default=45, help="training locations (45)")
-    flow.add_argument("--validation", type=int, default=15, help="held-out locations (15)")
-    flow.add_argument("--repeats", type=int, default=16, help="repeated pairs for the noise (16)")
+    flow.add_argument(
+        "--locations", type=int, default=45, metavar="N", help="training locations (45)"
+    )
+    flow.add_argument(
+        "--validation", type=int, default=15, metavar="N", help="held-out locations (15)"
+    )
+    flow.add_argument(
+        "--repeats", type=int, default=16, metavar="N", help="repeated pairs for the noise (16)"
+    )
     files = flow.add_mutually_exclusive_group()
     files.add_argument("--session", metavar="FILE", help="new session file to record into")
     files.add_argument("--resume", metavar="FILE", help="continue this session where it stopped")
