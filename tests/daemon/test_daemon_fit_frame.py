@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import time
 
 import numpy as np
 import pytest
@@ -136,3 +138,34 @@ def test_frame_file_that_is_not_rigid_is_refused_naming_the_field(tmp_path):
     path.write_text(json.dumps(doc))
     with pytest.raises(FileFormatError, match=r"matrix.*orthonormal"):
         read_frame(path)
+
+
+def test_frame_define_takes_the_plane_live_with_the_pedal(tmp_path):
+    from daemon_helpers import FakeDaemon, endpoint, idcmmd
+
+    write_points(tmp_path / "line.csv", [[10, 0, 5.0], [90, 0, 5.0]])
+    write_points(tmp_path / "origin.csv", [[0, 40, 5.0]])
+    out = tmp_path / "live.json"
+    d = FakeDaemon(f"live{os.getpid()}", "feedc0de")
+    try:
+        child = idcmmd("frame", "define", "--plane", "-", "--line", str(tmp_path / "line.csv"),
+                       "--origin", str(tmp_path / "origin.csv"), "--out", str(out),
+                       "--arm", f"live{os.getpid()}", "--connect", endpoint(d.port),
+                       "--ball-radius", "1")  # fmt: skip
+        d.wait_subscriber(d.point)
+        presses = [("right", [0, 0, 1.0]), ("right", [50, 0, 1.0]), ("left", [0, 0, 0.0]),
+                   ("right", [0, 50, 1.0]), ("left", [0, 0, 0.0])]  # fmt: skip
+        for i, (pedal, tip) in enumerate(presses):
+            msg = {"seq": i + 1, "t_ns": i, "pedal": pedal, "button": 0, "tip_mm": tip,
+                   "std_mm": [0, 0, 0], "axis": [0, 0, -1.0], "n": 9, "window_s": 0.25,
+                   "calibration": "feedc0de"}  # fmt: skip
+            d.point.put(json.dumps(msg))
+            time.sleep(0.2)
+        assert child.wait(20) == 0, child.stderr
+    finally:
+        d.close()
+    # a left press before the third point is refused; the ball moves z 1 -> 0 (down the stylus)
+    assert "plane needs at least 3 points" in child.stdout
+    frame, doc = read_frame(out)
+    np.testing.assert_allclose(frame.matrix, np.eye(4), atol=1e-9)
+    assert doc.calibration == "feedc0de" and doc.residuals["plane"].n == 3
