@@ -130,7 +130,9 @@ class DaemonFeed:
 
     # ------------------------------------------------------------ Zenoh's threads
     def _on_alive(self, sample: Any) -> None:
-        self._set(present=str(sample.kind) == "SampleKind.PUT")
+        import zenoh
+
+        self._set(present=sample.kind == zenoh.SampleKind.PUT)
 
     def _on_status(self, sample: Any) -> None:
         try:

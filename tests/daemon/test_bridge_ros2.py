@@ -184,3 +184,23 @@ def test_no_pose_while_the_arm_is_disconnected(daemon):
         finally:
             bridge.close()
             poses.close()
+
+
+def test_rate_thins_the_poses_by_their_stamps(daemon):
+    key = rmw.data_keyexpr(0, f"/r{ARM}/stylus", POSE)
+    with session(connect=[daemon.endpoint]) as sess:
+        poses = Listener(sess, key)
+        bridge = Ros2Bridge(sess, ARM, Ros2Names(namespace=f"r{ARM}"), rate_hz=50.0)
+        try:
+            wait_for(lambda: len(poses.samples) > 60, 10, what="poses")
+        finally:
+            bridge.close()
+            poses.close()
+    ts = rmw.typestore()
+    stamps = []
+    for payload, _ in poses.samples:
+        h = ts.deserialize_cdr(payload, POSE).header.stamp
+        stamps.append(h.sec * 1_000_000_000 + h.nanosec)
+    gaps = np.diff(stamps)
+    assert gaps.min() >= 20_000_000  # at most 50 a second, by the tips' own clock
+    assert np.median(gaps) < 25_000_000  # and not much fewer (tips come every 1.4 ms)
