@@ -1,24 +1,40 @@
-"""Benchmark of the calibration solvers on simulated paper-preset sessions.
+"""Benchmark of the calibration: hole distance and articulation spread against the true arm.
 
-For several training draws (seeds; seed 0 is the paper preset) of M = 45
-locations, each validated on 1000 fresh simulated placements: wall time,
-cost evaluations and validation mean error of (a) SPSA as the paper
-(R = 2e-6, K = 700, all 29 free), (b) SPSA with the options, (c) least
-squares, (d) the default spsa+lm; the noise floor (the true model's error on
-the same validation data) and each method's ratio to it. Then the number of
-locations each method needs (M = 10 … 60), and the placement design (one plate
-height or two; wrist turned over or not).
+For each training draw (seed) a session is simulated, solved, and the result
+measured on readings it never saw, taken by the same true arm:
+
+* hole ratio: the mean |D − |p⁰ − p¹|| over 1000 fresh cuboid placements (two
+  plate heights, the wrist turned over at every other one) divided by the
+  true arm's on the same readings (the noise floor);
+* articulation ratio: the largest tip deviation from its place's mean (and
+  2σ, as ``idcmmd verify``) over 6 held-out cone-seat places of 8
+  articulations at four heights, divided by the true arm's on the same
+  readings.
+
+Sections: (1) the default design (the guided calibration's: two heights, the
+wrist turned over, 4 × 8 cone-seat articulations), seeds 0–4, for the default
+``spsa+lm``, least squares alone, SPSA alone and the paper's SPSA;
+(2) holes only and the paper's design beside it (default method); (3)
+sessions our simulator did not write: an independent generator in this file
+(another true arm drawn around Table 2, per-joint Student-t noise with encoder
+quantisation, the cuboid on tilted plates at random heights, random wrist
+postures, cone seats at random places, no repeat records) — the solver's
+defaults were chosen on none of these; (4) the wall time of the whole
+``idcmmd calibrate solve`` command beside the interpreter's start-up.
 
     python bench/calibration.py [--quick] [--json-only]
 
-Prints one JSON document, then the same figures as readable tables.
+Prints one JSON document, then the same figures as readable tables. The
+machine may be shared: times are medians, with a baseline from the same run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -27,257 +43,369 @@ from typing import Any
 
 import numpy as np
 
-from idcmm.calibration.model import KinematicModel, load_preset
-from idcmm.calibration.session import read_session
-from idcmm.calibration.simulate import VirtualArm, plan_placements, simulate_preset
+from idcmm.calibration.ik import wrap_clearance
+from idcmm.calibration.model import INDEX_D, PARAMETER_NAMES, KinematicModel, load_preset
+from idcmm.calibration.plan import plan_cone_seats
+from idcmm.calibration.session import SessionWriter, read_session
+from idcmm.calibration.simulate import (
+    PAPER_BOUNDS_MM,
+    PAPER_HOLE_DISTANCE_MM,
+    VirtualArm,
+    plan_placements,
+    simulate_preset,
+)
 from idcmm.calibration.solve import calibrate_session, validation_errors
+from idcmm.calibration.verify import spat_test
 
 METHODS: dict[str, dict[str, Any]] = {
-    "a spsa (paper)": {"method": "spsa", "paper": True},
-    "b spsa (options)": {"method": "spsa", "tuned": True},
-    "c least squares": {"method": "lm"},
-    "d default spsa+lm": {"method": "spsa+lm"},
+    "default spsa+lm": {},
+    "least squares": {"method": "lm"},
+    "spsa alone": {"method": "spsa"},
+    "paper (--paper)": {"method": "spsa", "paper": True},
 }
-#: Not one of the four: least squares with no prior, for the paper's claim that a
-#: gradient method breaks down on nearly parallel axes (joints 2 and 3).
-NO_PRIOR = {"method": "lm", "prior_weight": 0.0}
-
-
-#: Validation designs: the paper's (one plate, one wrist posture, as the training
-#: data) and a mixed one (two plate heights, wrist turned over every other time),
-#: which exposes models that are right only where they were trained.
-VALIDATION_DESIGNS: dict[str, dict[str, Any]] = {
-    "paper": {},
-    "mixed": {"heights_mm": (30.0, 90.0), "wrist_flip": "alternate"},
+DESIGNS: dict[str, dict[str, Any]] = {
+    "guided (default)": {"design": "guided"},
+    "guided, holes only": {"design": "guided", "places": 0},
+    "paper (one plate, one posture)": {"design": "paper"},
 }
+D = PAPER_HOLE_DISTANCE_MM
+HELD_OUT_HEIGHTS = (30.0, 55.0, 80.0, 110.0)
 
 
-def validation_set(
-    seed: int, n: int, truth: KinematicModel, design: dict[str, Any] | None = None
-) -> tuple[np.ndarray, np.ndarray]:
+# ----------------------------------------------------------------- validation data
+def held_out(truth: KinematicModel, seed: int, n: int) -> dict[str, Any]:
+    """Fresh hole pairs and cone-seat places read by ``truth`` (never trained on)."""
     rng = np.random.default_rng(10_000 + seed)
-    placements = plan_placements(n, rng, true_model=truth, **(design or {}))
-    return VirtualArm(truth, rng=rng).insert(placements)
+    arm = VirtualArm(truth, rng=rng)
+    placements = plan_placements(
+        n, rng, heights_mm=(30.0, 80.0), wrist_flip="alternate", true_model=truth
+    )
+    q0, q1 = arm.insert(placements)
+    seats = plan_cone_seats(truth, places=6, seed=20_000 + seed, heights_mm=HELD_OUT_HEIGHTS)
+    places = {
+        k: arm.readings(np.array([a.gamma_deg for a in p.articulations]))
+        for k, p in enumerate(seats)
+    }
+    return {"q0": q0, "q1": q1, "places": places}
 
 
-def run_one(
-    folder: Path,
-    seed: int,
-    locations: int,
-    kwargs: dict[str, Any],
-    val: dict[str, tuple[np.ndarray, np.ndarray]],
-    design: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    out = folder / f"s{seed}-m{locations}-{abs(hash(json.dumps(design, sort_keys=True)))}"
-    if not (out / "train.jsonl").exists():
-        simulate_preset(out, seed=seed, locations=locations, validation=0, **(design or {}))
-    session = read_session(out / "train.jsonl")
-    nominal = KinematicModel.load(out / "nominal.json")
+def figures(x: np.ndarray, model: KinematicModel, val: dict[str, Any]) -> dict[str, float]:
+    m = KinematicModel.from_vector(x, beta_deg=model.beta_deg)
+    holes = validation_errors(x, val["q0"], val["q1"], D, model.beta_deg)
+    spat = spat_test(m, val["places"])
+    return {
+        "hole_mm": holes["mean_mm"],
+        "spat_max_mm": spat.max_mm,
+        "spat_2s_mm": spat.two_sigma_mm,
+    }
+
+
+def ratios(got: dict[str, float], floor: dict[str, float]) -> dict[str, float]:
+    return {
+        "hole": got["hole_mm"] / floor["hole_mm"],
+        "spat_max": got["spat_max_mm"] / floor["spat_max_mm"],
+        "spat_2s": got["spat_2s_mm"] / floor["spat_2s_mm"],
+    }
+
+
+def solve(train: Path, nominal: KinematicModel, kwargs: dict[str, Any], seed: int) -> Any:
+    session = read_session(train)
     t0 = time.perf_counter()
     cal = calibrate_session(session, nominal, seed=seed, **kwargs)
-    wall = time.perf_counter() - t0
-    means = {
-        k: validation_errors(cal.result.x, v[0], v[1], 40.05, nominal.beta_deg)["mean_mm"]
-        for k, v in val.items()
-    }
+    return cal, time.perf_counter() - t0
+
+
+def run_case(
+    train: Path,
+    truth: KinematicModel,
+    nominal: KinematicModel,
+    val: dict[str, Any],
+    kwargs: dict[str, Any],
+    seed: int,
+) -> dict[str, Any]:
+    cal, wall = solve(train, nominal, kwargs, seed)
+    floor = figures(truth.to_vector(), truth, val)
+    got = figures(cal.result.x, nominal, val)
+    hz = PARAMETER_NAMES.index("hz")
     return {
+        "ratio": ratios(got, floor),
+        "nominal_ratio": ratios(figures(nominal.to_vector(), nominal, val), floor),
+        "floor": floor,
         "wall_s": wall,
-        "evaluations": int(sum(s.nfev for s in cal.result.stages)),
-        "validation_mean_mm": means["paper"],
-        "validation_mixed_mean_mm": means["mixed"],
+        "success": bool(cal.result.success),
+        "hz_error_mm": float(cal.result.x[hz] - truth.tip_mm[2]),
+        "hz_held": "hz" in cal.result.fixed,
         "stages": [
-            {"method": s.method, "wall_s": s.wall_s, "evaluations": s.nfev}
+            {"method": s.method, "before": s.cost_before, "after": s.cost_after, "wall_s": s.wall_s}
             for s in cal.result.stages
         ],
+        "noise_source": cal.result.joint_noise["source"],
     }
 
 
-def parallel_axes(folder: Path, seed: int) -> dict[str, Any]:
-    """Relative singular value of the weakest d2/d3 direction at the nominal and at the truth."""
-    from idcmm.calibration.cost import FixtureCost
-    from idcmm.calibration.model import INDEX_D
-    from idcmm.calibration.solve import identifiability
+# ------------------------------------------------------- an independent generator
+def another_arm(seed: int) -> KinematicModel:
+    """Table 2 moved by random amounts about the prior's size (another arm of the same kind)."""
+    rng = np.random.default_rng(50_000 + seed)
+    x = load_preset("paper-true").to_vector()
+    step = {"a": 0.5, "alpha": 0.3, "d": 0.5, "e": 0.3, "f": 0.003, "h": 0.5}
+    for i, name in enumerate(PARAMETER_NAMES):
+        key = next((k for k in ("alpha", "a", "d", "e", "f", "h") if name.startswith(k)), None)
+        if key is not None and name not in ("d1", "e1", "D"):
+            x[i] += rng.normal(0.0, step[key])
+    x[PARAMETER_NAMES.index("hz")] += rng.normal(0.0, 1.0)
+    x[INDEX_D] = D
+    return KinematicModel.from_vector(x)
 
-    out = folder / f"s{seed}-m45-{abs(hash(json.dumps(None, sort_keys=True)))}"
-    if not (out / "train.jsonl").exists():
-        simulate_preset(out, seed=seed, locations=45, validation=0)
-    q0, q1, _ = read_session(out / "train.jsonl").pairs()
-    cost = FixtureCost.build(q0, q1)
-    free = [i for i in range(29) if i != INDEX_D]
-    result: dict[str, Any] = {}
-    for label, model in (
-        ("nominal", load_preset("paper-nominal")),
-        ("truth", load_preset("paper-true")),
-    ):
-        ident = identifiability(cost, model.to_vector(), free)
-        weak = [d for d in ident.weak if "d2" in d.name and "d3" in d.name]
-        result[label] = {
-            "alpha2_deg": model.joints[1].alpha_deg,
-            "unidentifiable": list(ident.to_fix),
-            "d2_d3_relative_singular_value": weak[-1].relative_singular_value if weak else None,
-            "smallest_kept_relative_singular_value": float(
-                ident.singular_values[~(ident.singular_values < 1e-12)][-1]
-            ),
-        }
-    return result
+
+class Independent:
+    """Sessions written without our simulator's placements or noise model.
+
+    The cuboid sits on plates tilted up to 15° at random heights 20–110 mm,
+    anywhere 200–420 mm out within ±60° of straight ahead, the wrist posture
+    drawn at random; each reading has Student-t (5 degrees of freedom) noise,
+    a different standard deviation per joint, then 2¹⁶ counts per turn. Cone
+    seats: random places, the stylus tilted uniformly up to 30° toward
+    uniform bearings. No repeat records.
+    """
+
+    SIGMA = np.array([0.005, 0.003, 0.0035, 0.0045, 0.006])
+    COUNTS = 65536
+
+    def __init__(self, truth: KinematicModel, seed: int) -> None:
+        self.truth = truth
+        self.rng = np.random.default_rng(seed)
+        self.arm = VirtualArm(truth, noise_deg=0.0)
+
+    def _noisy(self, gamma: np.ndarray) -> np.ndarray:
+        theta = self.arm.readings(gamma, noise=False)
+        t = self.rng.standard_t(5, theta.shape) / math.sqrt(5 / 3)
+        theta = theta + t * self.SIGMA
+        step = 360.0 / self.COUNTS
+        return np.mod(np.round(theta / step) * step, 360.0)
+
+    def _ik(self, points: np.ndarray, axes: np.ndarray, flips: np.ndarray) -> np.ndarray | None:
+        try:
+            g = self.arm.solve_ik(points, axes, wrist_flipped=flips)
+        except ValueError:
+            return None
+        return g if np.all(wrap_clearance(self.truth, g) > 1.0) else None
+
+    def pairs(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        q0, q1 = [], []
+        while len(q0) < n:
+            r, b = self.rng.uniform(200.0, 420.0), np.radians(self.rng.uniform(-60.0, 60.0))
+            centre = np.array([r * np.cos(b), r * np.sin(b), self.rng.uniform(20.0, 110.0)])
+            tilt, tb = np.radians(self.rng.uniform(0.0, 15.0)), self.rng.uniform(0.0, 2 * np.pi)
+            axis = np.array([np.sin(tilt) * np.cos(tb), np.sin(tilt) * np.sin(tb), -np.cos(tilt)])
+            side = np.cross(axis, self.rng.normal(size=3))
+            side /= np.linalg.norm(side)
+            holes = np.stack((centre - side * D / 2, centre + side * D / 2))
+            flip = bool(self.rng.integers(2))
+            g = self._ik(holes, np.stack((axis, axis)), np.array([flip, flip]))
+            if g is None:
+                continue
+            theta = self.arm.readings(g, noise=False)
+            if np.any(np.abs(theta[0] - theta[1]) > 170.0):
+                continue
+            q = self._noisy(g)
+            q0.append(q[0])
+            q1.append(q[1])
+        return np.array(q0), np.array(q1)
+
+    def seats(self, n_places: int, n_art: int = 8) -> dict[int, np.ndarray]:
+        out: dict[int, np.ndarray] = {}
+        while len(out) < n_places:
+            r, b = self.rng.uniform(240.0, 380.0), np.radians(self.rng.uniform(-50.0, 50.0))
+            point = np.array([r * np.cos(b), r * np.sin(b), self.rng.uniform(25.0, 110.0)])
+            kept: list[np.ndarray] = []
+            flips_seen: set[bool] = set()
+            for _ in range(6 * n_art):
+                tilt = np.radians(self.rng.uniform(0.0, 30.0))
+                tb = self.rng.uniform(0.0, 2 * np.pi)
+                axis = np.array(
+                    [np.sin(tilt) * np.cos(tb), np.sin(tilt) * np.sin(tb), -np.cos(tilt)]
+                )
+                flip = bool(self.rng.integers(2))
+                g = self._ik(point[None], axis[None], np.array([flip]))
+                if g is None:
+                    continue
+                theta = self.arm.readings(g, noise=False)[0]
+                if kept and np.any(np.abs(theta - self.arm.readings(kept[0])[0]) > 170.0):
+                    continue
+                kept.append(g)
+                flips_seen.add(flip)
+                if len(kept) == n_art:
+                    break
+            if len(kept) == n_art and len(flips_seen) == 2:
+                out[len(out)] = self._noisy(np.vstack(kept))
+        return out
+
+    def write(self, path: Path, n: int, n_places: int) -> None:
+        q0, q1 = self.pairs(n)
+        seats = self.seats(n_places)
+        zero = [0.0] * 5
+        with SessionWriter.create(path, hole_distance_mm=D, bounds_mm=PAPER_BOUNDS_MM) as w:
+            for j in range(n):
+                for hole, q in ((0, q0[j]), (1, q1[j])):
+                    w.insertion(location=j, hole=hole, joint_deg=q, joint_std_deg=zero, samples=30)
+            for place, q in seats.items():
+                for k, row in enumerate(q):
+                    w.spat(
+                        place=place, articulation=k, joint_deg=row, joint_std_deg=zero, samples=30
+                    )
+
+    def validation(self, n: int) -> dict[str, Any]:
+        q0, q1 = self.pairs(n)
+        return {"q0": q0, "q1": q1, "places": self.seats(6)}
+
+
+# ---------------------------------------------------------------------------- main
+def command_time(train: Path, nominal: Path, out: Path, repeat: int) -> dict[str, float]:
+    """Median wall time of the whole ``idcmmd calibrate solve`` and of a bare interpreter."""
+
+    def timed(argv: list[str]) -> float:
+        t0 = time.perf_counter()
+        subprocess.run(argv, check=True, capture_output=True)
+        return time.perf_counter() - t0
+
+    exe = sys.executable
+    solve_argv = [exe, "-m", "idcmm.daemon", "calibrate", "solve", str(train)]
+    solve_argv += ["--nominal", str(nominal), "--out", str(out)]
+    bare = [timed([exe, "-c", "pass"]) for _ in range(repeat)]
+    runs = []
+    for _ in range(repeat):
+        out.unlink(missing_ok=True)
+        runs.append(timed(solve_argv))
+    return {"command_s": statistics.median(runs), "python_startup_s": statistics.median(bare)}
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    def col(key: str) -> list[float]:
+        return [r["ratio"][key] for r in rows]
+
+    return {
+        "hole_ratio": col("hole"),
+        "hole_ratio_median": statistics.median(col("hole")),
+        "spat_max_ratio": col("spat_max"),
+        "spat_max_ratio_median": statistics.median(col("spat_max")),
+        "spat_2s_ratio": col("spat_2s"),
+        "spat_2s_ratio_median": statistics.median(col("spat_2s")),
+        "nominal_hole_ratio_median": statistics.median(r["nominal_ratio"]["hole"] for r in rows),
+        "nominal_spat_max_ratio_median": statistics.median(
+            r["nominal_ratio"]["spat_max"] for r in rows
+        ),
+        "wall_s_median": statistics.median(r["wall_s"] for r in rows),
+        "wall_s_max": max(r["wall_s"] for r in rows),
+        "all_converged": all(r["success"] for r in rows),
+        "hz_error_mm": [None if r["hz_held"] else r["hz_error_mm"] for r in rows],
+        "stages_first_seed": rows[0]["stages"],
+        "noise_source": rows[0]["noise_source"],
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer draws and a smaller sweep")
-    ap.add_argument("--json-only", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="3 draws, 300 validation placements")
+    ap.add_argument("--json-only", action="store_true", help="print the JSON document only")
     args = ap.parse_args(argv)
     seeds = [0, 1, 2] if args.quick else [0, 1, 2, 3, 4]
-    n_val = 1000
-    sweep = [10, 20, 45] if args.quick else [10, 15, 20, 30, 45, 60]
-    truth = load_preset("paper-true")
-    nominal = load_preset("paper-nominal")
-    doc: dict[str, Any] = {"seeds": seeds, "validation_placements": n_val, "locations": 45}
+    n_val = 300 if args.quick else 1000
+    truth, nominal = load_preset("paper-true"), load_preset("paper-nominal")
+    doc: dict[str, Any] = {"seeds": seeds, "validation_placements": n_val, "held_out_places": 6}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        vals = {
-            s: {k: validation_set(s, n_val, truth, d) for k, d in VALIDATION_DESIGNS.items()}
-            for s in seeds
+        vals = {s: held_out(truth, s, n_val) for s in seeds}
+        trains: dict[tuple[str, int], Path] = {}
+        for label, design in DESIGNS.items():
+            for s in seeds if label.startswith("guided (") else seeds[:3]:
+                out = folder / f"{len(trains)}"
+                simulate_preset(out, seed=s, validation=0, held_out_places=0, **design)
+                trains[(label, s)] = out / "train.jsonl"
+        default = "guided (default)"
+        doc["methods"] = {
+            name: summarise(
+                [run_case(trains[(default, s)], truth, nominal, vals[s], kw, s) for s in seeds]
+            )
+            for name, kw in METHODS.items()
         }
-
-        def mean_error(model: KinematicModel, s: int, key: str) -> float:
-            q0, q1 = vals[s][key]
-            return validation_errors(model.to_vector(), q0, q1, 40.05, model.beta_deg)["mean_mm"]
-
-        floors = {s: mean_error(truth, s, "paper") for s in seeds}
-        mixed_floors = {s: mean_error(truth, s, "mixed") for s in seeds}
-        doc["noise_floor_mm"] = floors
-        doc["nominal_mm"] = {s: mean_error(nominal, s, "paper") for s in seeds}
-        doc["mixed_noise_floor_mm"] = mixed_floors
-        doc["mixed_nominal_mm"] = {s: mean_error(nominal, s, "mixed") for s in seeds}
-
-        def ratios_of(runs: list[dict[str, Any]], key: str = "validation_mean_mm") -> list[float]:
-            base = floors if key == "validation_mean_mm" else mixed_floors
-            return [r[key] / base[s] for r, s in zip(runs, seeds, strict=True)]
-
-        main_rows: dict[str, Any] = {}
-        for name, kw in METHODS.items():
-            runs = [run_one(folder, s, 45, kw, vals[s]) for s in seeds]
-            ratios = ratios_of(runs)
-            mixed = ratios_of(runs, "validation_mixed_mean_mm")
-            main_rows[name] = {
-                "median_mixed_ratio": statistics.median(mixed),
-                "median_wall_s": statistics.median(r["wall_s"] for r in runs),
-                "max_wall_s": max(r["wall_s"] for r in runs),
-                "median_evaluations": statistics.median(r["evaluations"] for r in runs),
-                "validation_mean_mm": [r["validation_mean_mm"] for r in runs],
-                "ratio_to_floor": ratios,
-                "median_ratio": statistics.median(ratios),
-                "stages": runs[0]["stages"],
-            }
-        doc["methods"] = main_rows
-        runs = [run_one(folder, s, 45, NO_PRIOR, vals[s]) for s in seeds]
-        doc["lm_without_prior_ratio"] = ratios_of(runs)
-        doc["lm_without_prior_mixed_ratio"] = ratios_of(runs, "validation_mixed_mean_mm")
-        doc["parallel_axes"] = parallel_axes(folder, seeds[0])
-        sweep_rows: dict[str, dict[int, float]] = {}
-        for name in ("a spsa (paper)", "b spsa (options)", "c least squares", "d default spsa+lm"):
-            sweep_rows[name] = {}
-            for m in sweep:
-                ratios = [
-                    run_one(folder, s, m, METHODS[name], vals[s])["validation_mean_mm"] / floors[s]
-                    for s in seeds[:3]
-                ]
-                sweep_rows[name][m] = statistics.median(ratios)
-        doc["locations_sweep_median_ratio"] = sweep_rows
-        doc["locations_needed_1_10"] = {
-            name: next((m for m in sweep if r[m] <= 1.10), None) for name, r in sweep_rows.items()
+        doc["designs"] = {
+            label: summarise(
+                [run_case(trains[(label, s)], truth, nominal, vals[s], {}, s) for s in seeds[:3]]
+            )
+            for label in DESIGNS
         }
-        designs = {
-            "one plate, one wrist posture": {},
-            "two plates (30, 90 mm)": {"heights_mm": (30.0, 90.0)},
-            "one plate, wrist turned over (alternate)": {"wrist_flip": "alternate"},
-            "two plates, wrist alternate": {"heights_mm": (30.0, 90.0), "wrist_flip": "alternate"},
-        }
-        design_rows: dict[str, Any] = {}
-        for label, design in designs.items():
-            row: dict[str, float] = {}
-            for m in (20, 45):
-                runs = [
-                    run_one(folder, s, m, METHODS["d default spsa+lm"], vals[s], design)
-                    for s in seeds[:3]
-                ]
-                row[f"M={m} paper-validation"] = statistics.median(
-                    [r["validation_mean_mm"] / floors[s] for r, s in zip(runs, seeds, strict=False)]
-                )
-                row[f"M={m} mixed-validation"] = statistics.median(
-                    [
-                        r["validation_mixed_mean_mm"] / mixed_floors[s]
-                        for r, s in zip(runs, seeds, strict=False)
-                    ]
-                )
-            design_rows[label] = row
-        doc["design_median_ratio_default"] = design_rows
+        independent = []
+        for s in seeds[:3]:
+            arm = another_arm(s)
+            gen = Independent(arm, 70_000 + s)
+            path = folder / f"independent-{s}.jsonl"
+            gen.write(path, 45, 4)
+            val = gen.validation(n_val // 2)
+            independent.append(run_case(path, arm, nominal, val, {}, s))
+            independent[-1]["spsa_alone"] = run_case(
+                path, arm, nominal, val, METHODS["spsa alone"], s
+            )["ratio"]
+        doc["independent"] = summarise(independent)
+        doc["independent"]["spsa_alone_hole_ratio"] = [r["spsa_alone"]["hole"] for r in independent]
+        nominal_path = folder / "0" / "nominal.json"
+        doc["command"] = command_time(
+            trains[(default, seeds[0])], nominal_path, folder / "cal.json", 3 if args.quick else 5
+        )
     print(json.dumps(doc, indent=1, default=float))
     if not args.json_only:
         print_tables(doc)
     return 0
 
 
+def _row(name: str, r: dict[str, Any]) -> str:
+    def span(key: str) -> str:
+        return f"{r[key + '_median']:.3f} ({min(r[key]):.3f}–{max(r[key]):.3f})"
+
+    return (
+        f"{name:<34}{span('hole_ratio'):>24}{span('spat_max_ratio'):>24}"
+        f"{span('spat_2s_ratio'):>24}{r['wall_s_median']:>9.3f}"
+        f"{'yes' if r['all_converged'] else 'NO':>6}"
+    )
+
+
 def print_tables(doc: dict[str, Any]) -> None:
-    floors = doc["noise_floor_mm"]
-    print(
-        f"\nvalidation: {doc['validation_placements']} placements per draw; draws (seeds) "
-        f"{doc['seeds']}; M = {doc['locations']} training locations"
+    head = (
+        f"{'':<34}{'hole ratio':>24}{'articulation max ratio':>24}"
+        f"{'articulation 2σ ratio':>24}{'wall s':>9}{'conv':>6}"
     )
     print(
-        "noise floor (true model) mean error, mm: "
-        + ", ".join(f"{v:.4f}" for v in floors.values())
-        + "; nominal: "
-        + ", ".join(f"{v:.4f}" for v in doc["nominal_mm"].values())
+        f"\nratios to the true arm on the same held-out readings: median (min–max); "
+        f"{doc['validation_placements']} placements, {doc['held_out_places']} cone-seat places"
     )
-    print(
-        "mixed validation (two heights, wrist alternate): floor "
-        + ", ".join(f"{v:.4f}" for v in doc["mixed_noise_floor_mm"].values())
-        + "; nominal: "
-        + ", ".join(f"{v:.4f}" for v in doc["mixed_nominal_mm"].values())
-    )
-    print(
-        f"\n{'method':<20}{'wall s (med/max)':>18}{'evals':>8}"
-        f"{'val. mean mm (per draw)':>40}{'median ratio':>14}{'mixed ratio':>13}"
-    )
+    print(f"\ndefault design (guided), seeds {doc['seeds']}\n{head}")
     for name, r in doc["methods"].items():
-        means = " ".join(f"{v:.4f}" for v in r["validation_mean_mm"])
-        print(
-            f"{name:<20}{r['median_wall_s']:>9.3f}/{r['max_wall_s']:<8.3f}"
-            f"{r['median_evaluations']:>8.0f}{means:>40}{r['median_ratio']:>14.3f}"
-            f"{r['median_mixed_ratio']:>13.3f}"
-        )
+        print(_row(name, r))
+    r = doc["methods"]["default spsa+lm"]
     print(
-        "least squares with no prior (the paper's gradient-method worry), ratio per draw: "
-        + ", ".join(f"{v:.3f}" for v in doc["lm_without_prior_ratio"])
-        + "; on the mixed validation: "
-        + ", ".join(f"{v:.3f}" for v in doc["lm_without_prior_mixed_ratio"])
+        f"{'nominal (before calibrating)':<34}{r['nominal_hole_ratio_median']:>24.3f}"
+        f"{r['nominal_spat_max_ratio_median']:>24.3f}"
     )
-    for label, row in doc["parallel_axes"].items():
-        sv = row["d2_d3_relative_singular_value"]
-        print(
-            f"  at the {label} (alpha2 = {row['alpha2_deg']} deg): d2/d3 relative singular value "
-            f"{'—' if sv is None else f'{sv:.2g}'}; held as unidentifiable: "
-            + ", ".join(row["unidentifiable"])
-        )
-    sweep = doc["locations_sweep_median_ratio"]
-    ms = list(next(iter(sweep.values())))
-    print("\nmedian ratio to the noise floor by number of training locations M")
-    print(f"{'method':<20}" + "".join(f"{'M=' + str(m):>9}" for m in ms) + f"{'needs':>8}")
-    for name, row in sweep.items():
-        need = doc["locations_needed_1_10"][name]
-        print(
-            f"{name:<20}"
-            + "".join(f"{row[m]:>9.3f}" for m in ms)
-            + f"{(str(need) if need else '>' + str(ms[-1])):>8}"
-        )
-    print("\nplacement design of the training data, default method, median ratio to the floor")
-    rows = doc["design_median_ratio_default"]
-    keys = list(next(iter(rows.values())))
-    print(f"  {'training design':<42}" + "".join(f"{k:>26}" for k in keys))
-    for label, row in rows.items():
-        print(f"  {label:<42}" + "".join(f"{row[k]:>26.3f}" for k in keys))
+    print("default method, what each stage did (first seed): " + "; ".join(
+        f"{s['method']} {s['before']:.4g} -> {s['after']:.4g} in {s['wall_s']:.3f} s"
+        for s in r["stages_first_seed"]
+    ))  # fmt: skip
+    print(f"\ndesigns, default method, seeds {doc['seeds'][:3]}\n{head}")
+    for name, r in doc["designs"].items():
+        print(_row(name, r))
+    ind = doc["independent"]
+    print(f"\nindependent sessions (another arm, other noise and placements)\n{head}")
+    print(_row("default spsa+lm", ind))
+    print(
+        "  spsa alone, hole ratio: " + ", ".join(f"{v:.3f}" for v in ind["spsa_alone_hole_ratio"])
+    )
+    print("  hz error (mm): " + ", ".join(f"{v:+.4f}" for v in ind["hz_error_mm"] if v is not None))
+    print(f"  noise: {ind['noise_source']}")
+    c = doc["command"]
+    print(
+        f"\nwhole `idcmmd calibrate solve` command: {c['command_s']:.2f} s "
+        f"(bare interpreter start-up {c['python_startup_s']:.2f} s, same run)"
+    )
 
 
 if __name__ == "__main__":
