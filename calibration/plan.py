@@ -347,6 +347,7 @@ def plan_cone_seats(
     max_tilt_deg: float = CONE_SEAT_TILT_DEG,
     candidates: int = 3,
     hole_pairs: int = 24,
+    hole_placements: Sequence[Placement] | None = None,
 ) -> tuple[SpatPlace, ...]:
     """The cone-seat places of a calibration and the ``articulations`` at each, in prompt order.
 
@@ -359,10 +360,12 @@ def plan_cone_seats(
     kept. Each place's articulations tilt the stylus up to ``max_tilt_deg``
     in several directions, both wrist postures, every joint clear of its
     reading's wrap (:func:`idcmm.calibration.verify.plan_articulations`).
-    The information starts from ``hole_pairs`` typical cuboid placements on
-    the same heights (the wrist turned over every other time): a place is
-    worth what it adds to what the hole pairs already tell, chiefly ``hz``
-    and how the tip offset trades against the wrist's offsets.
+    The information starts from the session's hole pairs (``hole_placements``,
+    e.g. ``plan.training`` placements of :func:`make_plan`) or, without them,
+    from ``hole_pairs`` typical placements on the same heights (the wrist
+    turned over every other time): a place is worth what it adds to what the
+    hole pairs already tell, chiefly ``hz`` and how the tip offset trades
+    against the wrist's offsets.
     Returns :class:`idcmm.calibration.verify.SpatPlace` objects: ``point_mm``,
     ``articulations`` (each with ``describe()``), ``describe(plate_mm=...)``.
     Same arguments ⇒ same plan. Raises ``ValueError`` when a height has no
@@ -380,10 +383,12 @@ def plan_cone_seats(
     rng = np.random.default_rng(seed)
     names = [n for n in PARAMETER_NAMES if n not in _NOT_ARM]
     info = _RIDGE * np.eye(len(names))
-    if hole_pairs:
+    typical = hole_placements
+    if typical is None and hole_pairs:
         typical = plan_placements(
             hole_pairs, rng, heights_mm=heights, wrist_flip="alternate", true_model=model
         )
+    if typical:
         q0, q1 = VirtualArm(model, noise_deg=0.0).insert(typical, noise=False)
         j = _scaled(location_jacobians(model, q0, q1), names).reshape(-1, len(names))
         info = info + j.T @ j

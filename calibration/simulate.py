@@ -508,8 +508,11 @@ def simulate_preset(
     ``articulations`` each) and ``validate.jsonl`` (``validation`` placements
     marked as validation, and ``held_out_places`` cone-seat places).
     ``design="paper"`` follows the paper: one plate 30 mm up, one wrist
-    posture, no cone seat. ``design="guided"`` is the guided flow's: plates at
-    :data:`GUIDED_HEIGHTS_MM`, the wrist turned over at every other location,
+    posture, no cone seat. ``design="guided"`` is the guided flow's: the
+    locations of :func:`.plan.make_plan` (chosen for conditioning; planned
+    with the true arm, so that every reading exists, whereas at the bench
+    the nominal plans) on :data:`GUIDED_HEIGHTS_MM`, the wrist turned over at every
+    other location,
     4 cone-seat places planned by :func:`.plan.plan_cone_seats` and 3
     held-out ones at :data:`GUIDED_HELD_OUT_HEIGHTS_MM`. The keyword
     arguments override the design's choices. Noise :data:`PAPER_NOISE_DEG`
@@ -517,7 +520,7 @@ def simulate_preset(
     so the same seed writes the same files apart from their timestamps.
     Refuses to replace existing files unless ``overwrite``.
     """
-    from .plan import plan_cone_seats
+    from .plan import make_plan, plan_cone_seats
 
     if preset != "paper":
         raise ValueError(f"unknown preset {preset!r}; available: paper")
@@ -550,8 +553,15 @@ def simulate_preset(
         "hole_distance_mm": truth.hole_distance_mm,
         "true_model": truth,
     }
-    train = plan_placements(locations, rng, **kw)
-    held_out = plan_placements(validation, rng, **kw)
+    if guided:  # the guided flow's plan, with the arm whose readings must exist
+        plan = make_plan(
+            truth, locations=locations, validation=validation, seed=seed, heights_mm=heights
+        )
+        train = [p.placement for p in plan.training]
+        held_out = [p.placement for p in plan.validation]
+    else:
+        train = plan_placements(locations, rng, **kw)
+        held_out = plan_placements(validation, rng, **kw)
     fixed = plan_placements(1, rng, **{**kw, "wrist_flip": False})[0]
     arm = VirtualArm(truth, noise_deg=noise, rng=rng)
     q0, q1 = arm.insert(train)
@@ -559,7 +569,12 @@ def simulate_preset(
     r0, r1 = arm.insert([fixed] * REPEATS)
     seats = {
         role: plan_cone_seats(
-            truth, places=n, articulations=articulations, seed=seed + offset, heights_mm=hs
+            truth,
+            places=n,
+            articulations=articulations,
+            seed=seed + offset,
+            heights_mm=hs,
+            hole_placements=train,
         )
         if n
         else ()
