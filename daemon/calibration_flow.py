@@ -71,7 +71,14 @@ UNSEEN_WITHOUT_ARTICULATION = (
     "those errors (idcmmd verify's articulation test shows them)"
 )
 
-__all__ = ["EMULATED_SERIAL", "CalibrationFlow", "install", "install_target", "run_flow"]
+__all__ = [
+    "EMULATED_SERIAL",
+    "CalibrationFlow",
+    "install",
+    "install_target",
+    "put_in_place",
+    "run_flow",
+]
 
 
 # ----------------------------------------------------------------------- options
@@ -518,8 +525,9 @@ def solve_and_report(
 ) -> Any:
     """Solve the recorded session exactly as ``idcmmd calibrate solve`` does and report.
 
-    With ``as_json`` the JSON report alone goes to standard output (the
-    progress display is then on standard error).
+    Writes ``out`` only for a converged solve (else :class:`GuideError`). With
+    ``as_json`` the JSON report alone goes to standard output (the progress
+    display is then on standard error).
     """
     from idcmm.calibration.report import format_table, report_json
     from idcmm.calibration.session import read_session
@@ -527,11 +535,13 @@ def solve_and_report(
 
     session = read_session(session_path)
     cal = calibrate_session(session, nominal, method="spsa+lm", seed=0)
-    cal.model.save(out)
     if as_json:
         print(report_json(cal), flush=True)
     else:
         display.line(format_table(cal))
+    if not cal.result.success:  # no calibration at --out that a script could take for one
+        raise GuideError(f"the solve did not converge ({cal.result.message}); {out} not written")
+    cal.model.save(out)
     for item in cal.outliers:
         display.line(
             f"location {item['location']} stands out ({item['score']:.1f} σ): re-measure it? "
@@ -579,28 +589,39 @@ def install(cal: Any, target: Path, display: Display, *, reload_pid: int | None)
             f"nominal's {before['mean_mm']:.4f} mm — re-measure (see the outliers above)"
         )
         return False
+    put_in_place(
+        cal.model,
+        target,
+        display,
+        reload_pid=reload_pid,
+        why=f"held-out mean {before['mean_mm']:.4f} → {after['mean_mm']:.4f} mm",
+    )
+    return True
+
+
+def put_in_place(
+    model: KinematicModel, target: Path, display: Display, *, reload_pid: int | None, why: str
+) -> None:
+    """Write ``model`` to ``target`` atomically, keep the old file as ``.bak``, reload."""
     target.parent.mkdir(parents=True, exist_ok=True)
     if target.exists():
         backup = target.with_name(target.name + ".bak")
         atomic_write_text(backup, target.read_text(encoding="utf-8"))
         display.line(f"previous calibration kept as {backup}")
-    cal.model.save(target)
-    display.line(
-        f"installed {target} (held-out mean {before['mean_mm']:.4f} → {after['mean_mm']:.4f} mm)"
-    )
+    model.save(target)
+    display.line(f"installed {target} ({why})")
     if reload_pid is not None:
         try:
             os.kill(reload_pid, signal.SIGHUP)
         except OSError as exc:
             display.line(f"could not signal daemon {reload_pid}: {exc.strerror or exc}")
-            return True
+            return
         display.line(f"told idcmmd (pid {reload_pid}) to reload (SIGHUP)")
     else:
         display.line(
             "a running idcmmd that watches the file reloads it by itself; "
             "otherwise: systemctl reload idcmmd"
         )
-    return True
 
 
 def run_flow(args: argparse.Namespace, display: Display) -> int:
