@@ -9,6 +9,10 @@ stamps each tip on arrival):
 * ``bare``: a Zenoh publisher alone (this script's ``--bare`` mode), declared
   as the daemon declares its tip publisher, putting pre-built tip messages of
   the same form at the line's packet rate: the floor of publishing at all;
+* ``minimal``: the least a daemon can do (this script's ``--minimal`` mode):
+  the driver signs on and starts the stream, then a loop of ``select``,
+  ``os.read``, slicing, ``tip_and_stylus_one``, one ``%`` format and one
+  ``put`` per packet, no checks: what the daemon is measured against;
 * ``before``: the daemon of git revision ``--before`` (default 8939da3, where
   this work started), extracted with ``git archive`` into a temporary package
   tree and run from there;
@@ -109,7 +113,7 @@ def _bare_publisher(endpoint: str, rate_hz: float) -> int:
 
     from idcmm.calibration.model import load_preset
     from idcmm.daemon.config import ZenohSettings, zenoh_config_from
-    from idcmm.daemon.messages import TipEncoder, key
+    from idcmm.daemon.messages import TipEncoder
 
     model = load_preset("paper-true")
     encoder = TipEncoder(model.digest())
@@ -125,13 +129,8 @@ def _bare_publisher(endpoint: str, rate_hz: float) -> int:
         stop = True
 
     signal.signal(signal.SIGTERM, on_term)
-    conf = zenoh_config_from(ZenohSettings(listen=[endpoint]))
-    with zenoh.open(conf) as session:
-        pub = session.declare_publisher(
-            key("bare", "tip"),
-            encoding=zenoh.Encoding.APPLICATION_JSON,
-            congestion_control=zenoh.CongestionControl.DROP,
-        )
+    with zenoh.open(zenoh_config_from(ZenohSettings(listen=[endpoint]))) as session:
+        pub = _tip_publisher(session, "bare")
         _notify("READY=1")
         period, n = 1.0 / rate_hz, len(messages)
         put, sleep, mono = pub.put, time.sleep, time.monotonic
@@ -145,6 +144,82 @@ def _bare_publisher(endpoint: str, rate_hz: float) -> int:
             i += 1
         pub.undeclare()
     return 0
+
+
+def _minimal_loop(endpoint: str, port: str, baud: int) -> int:
+    """``--minimal``: the least a daemon can do per packet, to compare the real one against.
+
+    Signs on and starts the stream with the driver, then takes over its port:
+    ``select``, ``os.read``, slicing 16-byte packets, ``tip_and_stylus_one``,
+    one ``%`` format and one ``put`` per packet; no checks, no events, no status.
+    """
+    import select
+
+    import zenoh
+
+    from idcmm.calibration.model import load_preset
+    from idcmm.daemon.config import ZenohSettings, zenoh_config_from
+    from idcmm.daemon.messages import TipEncoder
+    from idcmm.driver.arm import Arm
+    from idcmm.driver.stream import StreamSettings
+
+    model = load_preset("paper-true")
+    fmt = TipEncoder(model.digest())._fmt  # the daemon's own format string
+    stop = False
+
+    def on_term(*_: object) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGTERM, on_term)
+    arm = Arm(port, baudrate=baud)
+    arm.open()
+    cpr = arm.info.counts_per_rev  # type: ignore[union-attr]
+    arm.start_stream(StreamSettings())
+    fd = arm._transport._fd  # type: ignore[union-attr]  # a bench's liberty: the driver's fd
+    scale = [360.0 / c for c in cpr[:5]]
+    mask = [c - 1 for c in cpr[:5]]
+    with zenoh.open(zenoh_config_from(ZenohSettings(listen=[endpoint]))) as session:
+        pub = _tip_publisher(session, "minimal")
+        put, tip_one, offset = pub.put, model.tip_and_stylus_one, time.time() - time.monotonic()
+        buf, seq, ready = b"", 0, False
+        while not stop:
+            if not select.select([fd], [], [], 0.2)[0]:
+                continue
+            buf += os.read(fd, 4096)
+            t = time.monotonic()
+            while len(buf) >= PACKET_BYTES:
+                if buf[0] != 0xA3:  # out of step: to the next header
+                    buf = buf[1:]
+                    continue
+                b, buf = buf[:PACKET_BYTES], buf[PACKET_BYTES:]
+                seq += 1
+                joints = tuple(
+                    ((b[4 + 2 * i] << 7 | b[5 + 2 * i]) & mask[i]) * scale[i] for i in range(5)
+                )
+                tip, axis = tip_one(joints)
+                timer = b[2] << 7 | b[3]
+                ns = int((t + offset) * 1e9)
+                put((fmt % (seq, ns, timer, *tip, *axis, *joints, b[1])).encode())
+            if not ready:
+                ready = True
+                _notify("READY=1")
+        pub.undeclare()
+    arm.close()
+    return 0
+
+
+def _tip_publisher(session: Any, arm: str) -> Any:
+    """A tip publisher declared as :class:`idcmm.daemon.publish.Channels` declares it."""
+    import zenoh
+
+    from idcmm.daemon.messages import key
+
+    return session.declare_publisher(
+        key(arm, "tip"),
+        encoding=zenoh.Encoding.APPLICATION_JSON,
+        congestion_control=zenoh.CongestionControl.DROP,
+    )
 
 
 def _notify(text: str) -> None:
@@ -225,6 +300,7 @@ def _start(
     seed: int,
     tree: Path | None,
     bare_rate: float | None = None,
+    minimal: bool = False,
 ) -> Daemon:
     """An emulator and a daemon (or the bare publisher), ready when it returns."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -239,6 +315,10 @@ def _start(
     feed = None
     if bare_rate is not None:
         cmd = [sys.executable, __file__, "--bare", endpoint, "--rate", str(bare_rate)]
+    elif minimal:
+        link = str(folder / f"{arm}.pty")
+        feed = Feed(link, baud, seed)
+        cmd = [sys.executable, __file__, "--minimal", endpoint, "--port", link, "--baud", str(baud)]
     else:
         link = str(folder / f"{arm}.pty")
         feed = Feed(link, baud, seed)
@@ -382,12 +462,17 @@ def _match(d: Daemon, t_start: float, t_end: float) -> dict[str, float]:
 
 # --------------------------------------------------------------------- phases
 def single(
-    name: str, seconds: float, baud: int, tree: Path | None, bare: bool = False
+    name: str,
+    seconds: float,
+    baud: int,
+    tree: Path | None,
+    bare: bool = False,
+    minimal: bool = False,
 ) -> dict[str, Any]:
     """One publisher: CPU with no subscriber, then CPU, delivery and latency with one."""
     with tempfile.TemporaryDirectory(prefix=f"idcmm-bench-{name}-") as tmp:
         rate = baud / 10 / PACKET_BYTES
-        d = _start(name, name, Path(tmp), baud, 1, tree, rate if bare else None)
+        d = _start(name, name, Path(tmp), baud, 1, tree, rate if bare else None, minimal)
         try:
             time.sleep(1.0)  # warm-up
             (cpu_nosub,) = _cpu_window([d], seconds).daemons
@@ -444,7 +529,7 @@ def many(n: int, seconds: float, baud: int) -> dict[str, Any]:
     }
 
 
-PHASES = ("bare", "before", "after", "arms")
+PHASES = ("bare", "minimal", "before", "after", "arms")
 
 
 def run(
@@ -460,12 +545,14 @@ def run(
     }
     if "bare" in phases:
         out["bare"] = single("bare", seconds, baud, None, bare=True)
+    if "minimal" in phases:
+        out["minimal"] = single("minimal", seconds, baud, None, minimal=True)
     if before and "before" in phases:
         with package_tree(before) as tree:
             out["before"] = single("before", seconds, baud, tree)
     if "after" in phases:
         out["after"] = single("after", seconds, baud, None)
-    for phase in ("before", "after"):
+    for phase in ("minimal", "before", "after"):
         if phase in out and "bare" in out:
             out[phase]["ratio_to_bare"] = (
                 out[phase]["cpu_one_subscriber"] / out["bare"]["cpu_one_subscriber"]
@@ -495,7 +582,7 @@ def table(r: dict[str, Any]) -> str:
         b = r["bare"]
         rows.append(("bare Zenoh publisher, CPU, no subscriber", pct(b["cpu_no_subscriber"]), ""))
         rows.append(("bare Zenoh publisher, CPU, one subscriber", pct(b["cpu_one_subscriber"]), ""))
-    for phase in ("before", "after"):
+    for phase in ("minimal", "before", "after"):
         if phase not in r:
             continue
         p = r[phase]
@@ -565,9 +652,13 @@ def main() -> int:
     )  # fmt: skip
     parser.add_argument("--bare", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, default=720.0, help=argparse.SUPPRESS)
+    parser.add_argument("--minimal", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    parser.add_argument("--port", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.bare:
         return _bare_publisher(args.bare, args.rate)
+    if args.minimal:
+        return _minimal_loop(args.minimal, args.port, args.baud)
     phases = tuple(p.strip() for p in args.phases.split(",") if p.strip())
     unknown = sorted(set(phases) - set(PHASES))
     if unknown:
