@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import signal
 import threading
 import time
@@ -49,6 +50,19 @@ class FeedListener(Protocol):
     def on_tip(self, tip: Tip) -> None: ...
     def on_point(self, point: Point) -> None: ...
     def on_state(self, live: bool, why: str) -> None: ...
+
+
+#: One arm's name, as ``idcmmd run`` accepts it (no key-expression wildcards).
+_ARM_NAME = re.compile(r"^[A-Za-z0-9_\-.]+$")
+
+
+def check_arm_name(name: str) -> str:
+    """``name`` if it names one arm, else ``ValueError`` saying what is accepted."""
+    if not _ARM_NAME.match(name):
+        raise ValueError(
+            f"--arm {name!r}: expected one arm's name (letters, digits, '_', '-', '.')"
+        )
+    return name
 
 
 def _vec3(value: Any) -> tuple[float, float, float]:

@@ -61,11 +61,16 @@ def parse_host_port(text: str) -> tuple[str, int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.daemon.bridge_feed import bridge_zenoh_settings, run_until_stopped
+    from idcmm.daemon.bridge_feed import (
+        bridge_zenoh_settings,
+        check_arm_name,
+        run_until_stopped,
+    )
     from idcmm.daemon.bridge_igtl import IgtlBridge, IgtlNames
     from idcmm.daemon.fanout import FanOutServer
 
     try:
+        check_arm_name(args.arm)
         host, port = parse_host_port(args.igtl_listen)
         names = IgtlNames(args.transform_name, args.points_name, args.pedal_name, args.status_name)
         if not 0 < args.rate <= 1000:

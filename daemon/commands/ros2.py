@@ -52,10 +52,15 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.daemon.bridge_feed import bridge_zenoh_settings, run_until_stopped
+    from idcmm.daemon.bridge_feed import (
+        bridge_zenoh_settings,
+        check_arm_name,
+        run_until_stopped,
+    )
     from idcmm.daemon.bridge_ros2 import Ros2Bridge, Ros2Names
 
     try:
+        check_arm_name(args.arm)
         domain = args.domain
         if domain is None:
             text = os.environ.get("ROS_DOMAIN_ID", "0") or "0"

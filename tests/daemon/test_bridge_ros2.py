@@ -158,6 +158,7 @@ def test_bad_names_are_refused_in_one_line():
         (("--namespace", "1lab"), "namespace '1lab'"),
         (("--node", "my-node"), "node name 'my-node'"),
         (("--domain", "300"), "domain 300"),
+        (("--arm", "left-*"), "--arm 'left-*'"),
     ):
         child = idcmmd("ros2", *args)
         assert child.wait(20) == 2
