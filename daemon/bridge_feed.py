@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import signal
 import threading
 import time
@@ -49,6 +50,19 @@ class FeedListener(Protocol):
     def on_tip(self, tip: Tip) -> None: ...
     def on_point(self, point: Point) -> None: ...
     def on_state(self, live: bool, why: str) -> None: ...
+
+
+#: One arm's name, as ``idcmmd run`` accepts it (no key-expression wildcards).
+_ARM_NAME = re.compile(r"^[A-Za-z0-9_\-.]+$")
+
+
+def check_arm_name(name: str) -> str:
+    """``name`` if it names one arm, else ``ValueError`` saying what is accepted."""
+    if not _ARM_NAME.match(name):
+        raise ValueError(
+            f"--arm {name!r}: expected one arm's name (letters, digits, '_', '-', '.')"
+        )
+    return name
 
 
 def _vec3(value: Any) -> tuple[float, float, float]:
@@ -130,7 +144,9 @@ class DaemonFeed:
 
     # ------------------------------------------------------------ Zenoh's threads
     def _on_alive(self, sample: Any) -> None:
-        self._set(present=str(sample.kind) == "SampleKind.PUT")
+        import zenoh
+
+        self._set(present=sample.kind == zenoh.SampleKind.PUT)
 
     def _on_status(self, sample: Any) -> None:
         try:
