@@ -176,6 +176,10 @@ class _Segment:
         return self.end
 
 
+#: A virtual pedal press lasts until this many samples have seen it, however late.
+PRESS_MIN_SAMPLES = 3
+
+
 class VirtualOperator:
     """A technician at the arm who does what the prompts say, as a joint source.
 
@@ -223,6 +227,11 @@ class VirtualOperator:
         self._pose = tuple(float(x) for x in home_gamma_deg)  # where the plan ends
         self._plan: list[_Segment] = []
         self._end = -math.inf
+        #: The latest press, until :data:`PRESS_MIN_SAMPLES` samples have seen it: a starved
+        #: emulator thread that samples only after the press ended still sends it (late,
+        #: never not at all), in more than one packet (the host may refuse one).
+        self._unseen_press: _Segment | None = None
+        self._press_samples = 0
 
     # ------------------------------------------------------------------ commands
     def _start(self) -> float:
@@ -259,9 +268,11 @@ class VirtualOperator:
                 _Segment(t_move, t_still, "hold", seated, seated),
             ]
             if press is not None:
-                segments.append(
-                    _Segment(t_still, t_still + self.press_s, "hold", seated, seated, press)
+                self._unseen_press = _Segment(
+                    t_still, t_still + self.press_s, "hold", seated, seated, press
                 )
+                self._press_samples = 0
+                segments.append(self._unseen_press)
                 # A moment still after the release, so the release is seen as a separate packet.
                 segments.append(
                     _Segment(
@@ -320,6 +331,13 @@ class VirtualOperator:
     def gamma_and_buttons(self, t: float) -> tuple[tuple[float, ...], int]:
         """True joint angles γ (no jitter) and buttons at monotonic time ``t``."""
         with self._lock:
+            pressed = self._unseen_press
+            if pressed is not None and t >= pressed.t0:
+                self._press_samples += 1
+                if self._press_samples >= PRESS_MIN_SAMPLES:
+                    self._unseen_press = None
+                if t >= pressed.t1:
+                    return pressed.end, pressed.buttons
             plan = self._plan
             for seg in reversed(plan):
                 if seg.t0 <= t:
