@@ -33,9 +33,12 @@ declares one and measures again, with delivery and latency. Figures:
   CLOCK_MONOTONIC on Linux, so stamps compare across processes.
 
 The machine may be shared: compare the phases of one run (ratios), not
-figures of different runs. Prints JSON, then a readable table.
+figures of different runs. The single-arm phases run ``--rounds`` times,
+interleaved; each CPU figure is the least of its rounds (the round least
+disturbed, as ``best_of`` in the other benches; every round is in the JSON),
+delivery and latency are over all rounds' tips. Prints JSON, then a readable table.
 
-    python bench/pipeline.py [--seconds 10] [--before 8939da3] [--arms 8]
+    python bench/pipeline.py [--seconds 10] [--rounds 3] [--before 8939da3] [--arms 8]
 """
 
 from __future__ import annotations
@@ -453,6 +456,7 @@ def _match(d: Daemon, t_start: float, t_end: float) -> dict[str, float]:
         "latency_ms_p50": _percentile(ms, 50),
         "latency_ms_p99": _percentile(ms, 99),
         "latency_ms_max": ms[-1] if ms else float("nan"),
+        "_ms": ms,  # for combining rounds; not printed
         # what the daemon itself refused or could not decode (since it started)
         "daemon_decode_errors": d.status.get("decode_errors"),
         "daemon_implausible_by": d.status.get("implausible_by"),
@@ -512,6 +516,8 @@ def many(n: int, seconds: float, baud: int) -> dict[str, Any]:
             for d in daemons:
                 _stop(d)
         per_arm = [_match(d, w.t0, w.t1) for d in daemons]
+        for a in per_arm:
+            del a["_ms"]
     return {
         "arms": n,
         "seconds": round(w.t1 - w.t0, 3),
@@ -532,9 +538,41 @@ def many(n: int, seconds: float, baud: int) -> dict[str, Any]:
 PHASES = ("bare", "minimal", "before", "after", "arms")
 
 
+def _combine(rounds: list[dict[str, Any]]) -> dict[str, Any]:
+    """Rounds of one phase as one figure: the least CPU (the round least disturbed by the
+    machine's other work, as ``best_of``), every tip's delivery and latency together."""
+    out: dict[str, Any] = {
+        "cpu_no_subscriber": min(r["cpu_no_subscriber"] for r in rounds),
+        "cpu_one_subscriber": min(r["cpu_one_subscriber"] for r in rounds),
+        "cpu_one_subscriber_rounds": [round(r["cpu_one_subscriber"], 4) for r in rounds],
+        "cpu_no_subscriber_rounds": [round(r["cpu_no_subscriber"], 4) for r in rounds],
+    }
+    if "packets_sent" in rounds[0]:
+        ms = sorted(x for r in rounds for x in r.pop("_ms"))
+        sent = sum(r["packets_sent"] for r in rounds)
+        out.update(
+            packets_sent=sent,
+            tips_delivered=len(ms),
+            delivered_fraction=len(ms) / sent if sent else 0.0,
+            latency_ms_p50=_percentile(ms, 50),
+            latency_ms_p99=_percentile(ms, 99),
+            latency_ms_max=ms[-1] if ms else float("nan"),
+        )
+    else:
+        out["delivered_fraction"] = min(r["delivered_fraction"] for r in rounds)
+    out["rounds"] = rounds
+    return out
+
+
 def run(
-    seconds: float, baud: int, before: str | None, arms: int, phases: tuple[str, ...] = PHASES
+    seconds: float,
+    baud: int,
+    before: str | None,
+    arms: int,
+    phases: tuple[str, ...] = PHASES,
+    rounds: int = 1,
 ) -> dict[str, Any]:
+    """The phases in order, the single-arm ones ``rounds`` times over, interleaved."""
     out: dict[str, Any] = {
         "baud": baud,
         "window_s": seconds,
@@ -542,16 +580,27 @@ def run(
         "cores": os.cpu_count(),
         "load_avg_start": [round(x, 2) for x in os.getloadavg()],
         "before_rev": before,
+        "rounds": rounds,
     }
-    if "bare" in phases:
-        out["bare"] = single("bare", seconds, baud, None, bare=True)
-    if "minimal" in phases:
-        out["minimal"] = single("minimal", seconds, baud, None, minimal=True)
-    if before and "before" in phases:
-        with package_tree(before) as tree:
-            out["before"] = single("before", seconds, baud, tree)
-    if "after" in phases:
-        out["after"] = single("after", seconds, baud, None)
+    runs: dict[str, list[dict[str, Any]]] = {}
+    with contextlib.ExitStack() as stack:
+        tree = stack.enter_context(package_tree(before)) if before and "before" in phases else None
+        for _ in range(rounds):
+            for phase in ("bare", "minimal", "before", "after"):
+                if phase not in phases or (phase == "before" and tree is None):
+                    continue
+                runs.setdefault(phase, []).append(
+                    single(
+                        phase,
+                        seconds,
+                        baud,
+                        tree if phase == "before" else None,
+                        bare=phase == "bare",
+                        minimal=phase == "minimal",
+                    )
+                )
+    for phase, results in runs.items():
+        out[phase] = _combine(results)
     for phase in ("minimal", "before", "after"):
         if phase in out and "bare" in out:
             out[phase]["ratio_to_bare"] = (
@@ -645,6 +694,9 @@ def main() -> int:
         "--before", default=BEFORE, help=f"git revision of the 'before' daemon (default {BEFORE}); "
         "'' to skip",
     )  # fmt: skip
+    parser.add_argument(
+        "--rounds", type=int, default=3, help="single-arm phases, interleaved (default 3)"
+    )
     parser.add_argument("--arms", type=int, default=8, help="arms of the many-arm phase (0: skip)")
     parser.add_argument(
         "--phases", default=",".join(PHASES), help=f"which phases, comma-separated (default all: "
@@ -663,7 +715,7 @@ def main() -> int:
     unknown = sorted(set(phases) - set(PHASES))
     if unknown:
         parser.error(f"--phases: unknown {', '.join(unknown)}; choose from {', '.join(PHASES)}")
-    r = run(args.seconds, args.baud, args.before or None, args.arms, phases)
+    r = run(args.seconds, args.baud, args.before or None, args.arms, phases, args.rounds)
     print(json.dumps(r, indent=2))
     print()
     print(table(r))
