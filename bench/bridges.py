@@ -15,7 +15,8 @@ Figures: rates (tips at the subscriber, transforms at each OpenIGTLink client,
 poses on ROS 2); latency from the tip's ``t_ns`` (the daemon's clock at the
 packet's arrival) to arrival at each client, wall clock, beside the plain
 subscriber's in the same run; CPU of each bridge over the window (user+system /
-wall, % of one core) beside the daemon's. The machine is shared: compare within
+wall, % of one core) beside the daemon's and that of ``idcmmd watch``, a plain
+subscriber process taking the same tips. The machine is shared: compare within
 a run. Prints JSON, then a readable table.
 
     python bench/bridges.py [--seconds 20] [--rate 60]
@@ -115,7 +116,9 @@ def run(seconds: float, rate: float) -> dict:
                    "--listen", f"127.0.0.1:{igtl_port}", "--rate", str(rate))  # fmt: skip
     ros2 = _idcmmd("ros2", "--arm", ARM, "--connect", daemon_ep, "--listen", ros_ep,
                    "--namespace", f"b{os.getpid()}")  # fmt: skip
-    procs = {"daemon": daemon, "igtl": igtl, "ros2": ros2}
+    # the baseline for the bridges' CPU: a plain subscriber to the same tips in its own process
+    watch = _idcmmd("watch", "--arm", ARM, "--connect", daemon_ep)
+    procs = {"daemon": daemon, "igtl": igtl, "ros2": ros2, "watch": watch}
     tips: list[int] = []
     poses: list[int] = []
     counting = threading.Event()
@@ -213,8 +216,9 @@ def main() -> int:
          ms(out["latency_ms_tip_to_igtl_client"]), f"≤ baseline + 1/rate ({1000 / a.rate:.1f})"),
         ("latency tip → ROS 2 p50/p99/max (ms)",
          ms(out["latency_ms_tip_to_ros2_subscriber"]), "≈ baseline"),
-        ("CPU daemon / igtl / ros2 (% core)",
-         f"{cpu['daemon']} / {cpu['igtl']} / {cpu['ros2']}", "bridges ≤ daemon"),
+        ("CPU daemon / igtl / ros2 / watch (% core)",
+         f"{cpu['daemon']} / {cpu['igtl']} / {cpu['ros2']} / {cpu['watch']}",
+         "bridges ≤ daemon; watch = a plain subscriber"),
     ]  # fmt: skip
     print(figure_table(rows))
     return 0
