@@ -305,6 +305,9 @@ def describe_placement(placement: Placement, *, plate_mm: float) -> str:
 CONE_SEAT_PLACES = 4
 CONE_SEAT_ARTICULATIONS = 8
 CONE_SEAT_TILT_DEG = 30.0
+#: The least tilt of a cone-seat articulation (deg): what a place tells about hz
+#: grows with sin² of the tilt, so a nearly vertical stylus adds little.
+CONE_SEAT_MIN_TILT_DEG = 15.0
 #: Where a conical seat may go: (distance from the base axis mm, bearing deg), clear of
 #: straight ahead (joint 1's reading wraps there) and of the reach limit.
 CONE_SEAT_SITES: tuple[tuple[float, float], ...] = (
@@ -345,6 +348,7 @@ def plan_cone_seats(
     seed: int = 0,
     heights_mm: Sequence[float] = DEFAULT_HEIGHTS_MM,
     max_tilt_deg: float = CONE_SEAT_TILT_DEG,
+    min_tilt_deg: float = CONE_SEAT_MIN_TILT_DEG,
     candidates: int = 3,
     hole_pairs: int = 24,
     hole_placements: Sequence[Placement] | None = None,
@@ -357,8 +361,8 @@ def plan_cone_seats(
     both are seen; for each, ``candidates`` sites of :data:`CONE_SEAT_SITES`
     (jittered from ``seed``) are planned and the one adding most ``log det``
     of the articulation information (:func:`articulation_information`) is
-    kept. Each place's articulations tilt the stylus up to ``max_tilt_deg``
-    in several directions, both wrist postures, every joint clear of its
+    kept. Each place's articulations tilt the stylus ``min_tilt_deg`` to
+    ``max_tilt_deg`` in several directions, both wrist postures, every joint clear of its
     reading's wrap (:func:`idcmm.calibration.verify.plan_articulations`).
     The information starts from the session's hole pairs (``hole_placements``,
     e.g. ``plan.training`` placements of :func:`make_plan`) or, without them,
@@ -406,7 +410,12 @@ def plan_cone_seats(
             point = (r * math.cos(b), r * math.sin(b), height)
             try:
                 arts = plan_articulations(
-                    point, articulations, rng, model, max_tilt_deg=max_tilt_deg
+                    point,
+                    articulations,
+                    rng,
+                    model,
+                    max_tilt_deg=max_tilt_deg,
+                    min_tilt_deg=min_tilt_deg,
                 )
             except ValueError:
                 continue

@@ -129,7 +129,7 @@ def _contributions(stages: list[dict[str, Any]]) -> str:
     for st in stages:
         before, after = st["cost_before"], st["cost_after"]
         share = (1.0 - after / before) * 100.0 if before > 0 else 0.0
-        parts.append(f"{st['method']} {before:.6g} -> {after:.6g} ({share:.1f}% of its start)")
+        parts.append(f"{st['method']} {before:.6g} -> {after:.6g} (removed {share:.2f}%)")
     return "stages: " + "; ".join(parts)
 
 

@@ -268,17 +268,25 @@ def plan_articulations(
     model: KinematicModel,
     *,
     max_tilt_deg: float = SPAT_TILT_DEG,
+    min_tilt_deg: float = 0.0,
 ) -> tuple[Articulation, ...]:
     """``n`` articulations about one point, wrist normal and turned over, wrap-safe.
 
     Candidates come from :meth:`VirtualArm.articulations` (directions over a
-    cone, alternate wrist postures); taken in a random order, each is kept if
-    the set's readings still span under half a turn on every joint.
+    cone, alternate wrist postures), those tilted less than ``min_tilt_deg``
+    left out; taken in a random order, each is kept if the set's readings
+    still span under half a turn on every joint.
     """
     if n < 2:
         raise ValueError(f"an articulation test needs at least 2 articulations, got {n}")
+    if not 0.0 <= min_tilt_deg < max_tilt_deg:
+        raise ValueError(f"`min_tilt_deg` must lie in [0, {max_tilt_deg}), got {min_tilt_deg}")
     arm = VirtualArm(model, noise_deg=0.0)
-    theta = arm.articulations(point_mm, 4 * n, max_tilt_deg=max_tilt_deg, noise=False)
+    pool = 4 * n if min_tilt_deg == 0.0 else 6 * n  # the spiral's share above min_tilt
+    theta = arm.articulations(point_mm, pool, max_tilt_deg=max_tilt_deg, noise=False)
+    if min_tilt_deg > 0.0:
+        _, z = model.tip_and_axis(theta)
+        theta = theta[np.degrees(np.arccos(np.clip(-z[:, 2], -1.0, 1.0))) >= min_tilt_deg]
     order = rng.permutation(theta.shape[0])
     _, flipped_all = branch_of(gamma_from_readings(model, theta[order]))
     keep = [int(order[i]) for i in _wrap_safe_subset(theta[order], n, flipped_all)]

@@ -102,7 +102,7 @@ def test_cone_seat_plan_covers_both_heights_postures_and_tilts() -> None:
         assert len(place.articulations) == 8
         assert {a.wrist_flipped for a in place.articulations} == {False, True}
         tilts = [a.tilt_deg for a in place.articulations]
-        assert max(tilts) <= 30.0 + 1e-6 and max(tilts) > 20.0
+        assert max(tilts) <= 30.0 + 1e-6 and max(tilts) > 20.0 and min(tilts) >= 15.0 - 1e-6
         leans = [a.toward_deg for a in place.articulations if a.tilt_deg > 5]
         assert len({int(v // 90) for v in leans}) >= 3  # leaning several ways, not one
         # every articulation of the plan puts the planning model's tip on the place's point
