@@ -81,10 +81,18 @@ def _streaming_host(P: Any) -> Any:
 
 def serve_emulator(baud: int) -> int:
     """Child process: an emulator on a pty; answers 'count' on stdin with packets sent."""
-    from idcmm.driver.emulator import Emulator, PacketRecord, WanderingSource
+    from idcmm.driver.emulator import PacketRecord
 
     records: list[PacketRecord] = []
-    emu = Emulator(WanderingSource(1), baudrate=baud, seed=1, journal=records.append)
+    try:
+        from idcmm.driver.urlhandler.protocol_emulator import emulator_for_url
+    except ImportError:  # a baseline driver from before emulator:// built every arm
+        from idcmm.driver.emulator import Emulator, WanderingSource
+
+        emu = Emulator(WanderingSource(1), baudrate=baud, seed=1, journal=records.append)
+    else:
+        url = f"emulator://?preset=wander&seed=1&baud={baud}"
+        emu = emulator_for_url(url, journal=records.append)
     print(emu.serve_pty(), flush=True)
     for line in sys.stdin:
         word, _, arg = line.strip().partition(" ")

@@ -200,7 +200,10 @@ class Connection:
     @property
     def buffered(self) -> int:
         """Bytes received and not yet handed out as events."""
-        return len(self._buf) - self._pos + sum(LAYOUTS[p.command & 0x3F][0] for p in self._ready)
+        n = len(self._buf) - self._pos
+        if self._ready:
+            n += sum(LAYOUTS[p.command & 0x3F][0] for p in self._ready)
+        return n
 
     def peek(self) -> int | None:
         """The byte after the last event returned, or None (the driver's framing check)."""
