@@ -106,6 +106,9 @@ class IgtlBridge:
         self.frame = StylusFrame()
         self._lock = threading.Lock()
         self._latest: Tip | None = None
+        #: the feed's verdict as last reported to us; read and written under _lock, so
+        #: no transform can follow the Status that says the arm is down
+        self._live = False
         self._points: list[Point] = []
         self._points_msg: bytes | None = None
         self._status_msg = string_bytes("starting", self.names.status)
@@ -137,10 +140,11 @@ class IgtlBridge:
     def on_state(self, live: bool, why: str) -> None:
         msg = string_bytes(why, self.names.status)
         with self._lock:
+            self._live = live
             if not live:
                 self._latest = None  # no transform from before the break
             self._status_msg = msg
-        self.server.send(msg, key=("STRING", self.names.status))
+            self.server.send(msg, key=("STRING", self.names.status))
 
     # ----------------------------------------------------------------- threads
     def _greeting(self) -> list[tuple[Hashable | None, bytes]]:
@@ -165,10 +169,11 @@ class IgtlBridge:
                 return
             with self._lock:
                 tip, self._latest = self._latest, None
-            if tip is None or not self.feed.live:
-                continue
-            self.server.send(transform_bytes(tip, self.frame, self.names.transform), key=key)
-            self.transforms_out += 1
+                if tip is None or not self._live:
+                    continue
+                msg = transform_bytes(tip, self.frame, self.names.transform)
+                self.server.send(msg, key=key)
+                self.transforms_out += 1
 
     @property
     def points(self) -> list[Point]:

@@ -112,6 +112,7 @@ class Ros2Bridge:
         self._last_pub_ns = 0
         self.frame = StylusFrame()
         self._lock = threading.Lock()
+        self._live = False  # as last reported by the feed, under _lock
         ts = rmw.typestore()
         self._types = {n: ts.types[n] for n in (
             "builtin_interfaces/msg/Time", "std_msgs/msg/Header", "geometry_msgs/msg/Point",
@@ -149,17 +150,20 @@ class Ros2Bridge:
     # ------------------------------------------------------------ FeedListener
     def on_tip(self, tip: Tip) -> None:
         with self._lock:
+            if not self._live:
+                return
             if self.min_period_ns and tip.t_ns - self._last_pub_ns < self.min_period_ns:
                 return
             self._last_pub_ns = tip.t_ns
-            msg = self.pose_message(tip)
-        self.stylus.publish(msg)
+            self.stylus.publish(self.pose_message(tip))
 
     def on_point(self, point: Point) -> None:
         msg = self._types[POINT](header=self._header(point.t_ns), point=self._point(point.tip_mm))
         self.points.publish(msg)
 
     def on_state(self, live: bool, why: str) -> None:
+        with self._lock:
+            self._live = live
         log.debug("arm %s: live=%s", why, live)
 
     def close(self) -> None:

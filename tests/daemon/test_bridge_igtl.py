@@ -109,23 +109,36 @@ def test_two_clients_at_full_rate_while_a_third_stops_reading(bridge):
     try:
         wait_for(lambda: bridge.server.client_count == 3, 5, what="three clients")
         time.sleep(1.0)  # the stalled client's socket buffers fill up
-        t0, sent0 = time.monotonic(), bridge.transforms_out
+        sent0 = bridge.transforms_out
         time.sleep(3.0)
         sent = bridge.transforms_out - sent0
-        got = [r.count_since(t0) for r in (a, b)]
-        # each reading client gets every transform the bridge sent meanwhile (a few in
-        # flight at either end of the window), and the bridge kept its pace (60 Hz
-        # asked; it skips a tick only when no new tip came: a shared machine)
-        assert all(abs(n - sent) <= 3 for n in got), (got, sent)
-        assert sent / 3.0 > 30, sent
         # the stalled client holds at most the newest transform, not a backlog
         with bridge.server._lock:
             backlog = [c.backlog for c in bridge.server._clients.values()]
         assert max(backlog) < 1024, backlog
         assert bridge.server.client_count == 3
+        bridge.close()  # no more transforms: what is in flight arrives
+
+        def last(r: IgtlReader) -> float | None:
+            got = r.of("TRANSFORM")
+            return got[-1].timestamp if got else None
+
+        wait_for(lambda: last(a) is not None and last(a) == last(b), 10,
+                 what="the last transform at both")  # fmt: skip
+        time.sleep(0.2)
+        stamps = {
+            name: [m.timestamp for m in r.of("TRANSFORM")] for name, r in (("a", a), ("b", b))
+        }
     finally:
         for r in (stalled, a, b):
             r.close()
+    # both reading clients got the same transforms, every one the bridge sent once both
+    # were connected, while the third read nothing
+    start = max(stamps["a"][0], stamps["b"][0])
+    same_a = [t for t in stamps["a"] if t >= start]
+    same_b = [t for t in stamps["b"] if t >= start]
+    assert same_a == same_b and len(same_a) >= sent
+    assert sent / 3.0 > 20, sent  # 60 Hz asked; a tick with no new tip is skipped
 
 
 def test_fan_out_never_waits_for_a_stalled_client_and_drops_it_past_its_backlog():

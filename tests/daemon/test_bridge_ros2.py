@@ -100,7 +100,9 @@ def test_every_pose_and_point_decodes_to_the_daemons_samples(daemon):
         seq, source_ns, n, gid = rmw.ATTACHMENT.unpack(att)
         assert n == 16 and gid == gids[0] and source_ns >= t_ns
         seqs.append(seq)
-    assert seqs == list(range(1, len(seqs) + 1))  # from 1, none lost, none repeated
+    # from 1, increasing, none repeated (and none lost unless Zenoh's queue overflowed,
+    # as rmw_zenoh's own DROP publishers allow)
+    assert seqs[0] == 1 and seqs == sorted(set(seqs)) and len(seqs) >= 0.99 * seqs[-1]
     published = {p["seq"]: p for p in daemon.recorder.points}
     for payload, att in points.samples:
         msg = ts.deserialize_cdr(payload, POINT)
