@@ -1,7 +1,9 @@
 """The emulated arm: the device side of the HCI codec on a real pty or TCP port.
 
-* :mod:`._emulator`: :class:`Emulator`, the device (sign-on, replies, streams,
-  line pacing) served by one thread;
+* :mod:`._device`: the device model on ``Connection(DEVICE)``: what the arm
+  answers (sign-on, identity, replies, streams), told the time;
+* :mod:`._emulator`: :class:`Emulator`, that device served on a line by one
+  thread, with the clock, the pacing and the journal;
 * :mod:`._lines`: the pseudo-terminal and TCP ends of the line;
 * :mod:`._faults`: :class:`FaultInjector`, what a bad cable or a power cut does;
 * :mod:`._sources`: the joint sources the driver ships (static, wandering).

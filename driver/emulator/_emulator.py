@@ -1,26 +1,13 @@
-"""A MicroScribe emulator: the device side of the codec on a real pty or TCP port.
+"""The emulator: a :class:`~._device.Device` served on a real pty or TCP port by one thread.
 
-The emulator behaves as the facts sheet says a real arm behaves
-(``shared/protocol/HCI.md``): it locks onto the baud after a few ``IMMC``
-attempts after power-up, answers ``BEGIN`` with ``MSCR\\0``, every config
-command, standard packets for every command byte, REPORT_MOTION with delay and
-thresholds, 14-bit counts with winding and pedal bits. A config code past
-0xD3 gets no answer (it still ends a stream, as any command does). EEPROM
-writes (the password commands) are acknowledged but not applied: the SDK no
-longer allows them either.
-
-It knows no kinematics. Joint angles and buttons come from a *joint source*
-(``sample(t) -> (five θ in degrees, buttons)``); the emulator turns them into
-counts, ``round(θ/360·cpr)`` wrapped to 14 bits. Output is paced at 10 bits per
-byte at the current baud rate, so rates and latencies measured against it are
-those of a real line; every standard packet is journalled with the monotonic
-time its last byte was written.
-
-One thread serves one line. A pseudo-terminal line keeps its own slave
-descriptor open so the pty survives the host closing and reopening it, and can
-keep a symlink (``link``) to the current slave so that unplug/replug keeps one
-stable path, like ``/dev/microscribe``. Faults (:class:`FaultInjector`) are
-applied on the device's output, except a stall, which also swallows input.
+The device model (:mod:`._device`) decides what the arm answers; this module
+owns the rest: the line (:mod:`._lines`), the clock, the pacing and the faults
+(:mod:`._faults`). Output is paced at 10 bits per byte at the device's current
+baud rate, and a reply starts only after the request's last byte has arrived
+(the host's bytes cost line time too), so rates and latencies measured against
+it are those of a real line. Every standard packet is journalled with the
+monotonic time its last byte was written. Faults are applied on the device's
+output, except a stall, which also swallows input.
 """
 
 from __future__ import annotations
@@ -38,32 +25,15 @@ from dataclasses import dataclass
 from typing import Any
 
 from .. import protocol as P
-from ..params import DAN_3DX_BLOCK, DH05Block
-from ..protocol import (
-    Begin,
-    ConfigRequest,
-    Echo,
-    EndSession,
-    Event,
-    ExtParams,
-    HomeRef,
-    InsertMarker,
-    MarkerEcho,
-    Maxes,
-    MotionStarted,
-    ParamBlock,
-    PasswordArguments,
-    PasswordReply,
-    PasswordSubmitted,
-    ProductId,
-    ReportMotion,
-    SetBaud,
-    SignOnAttempt,
-    SignOnEcho,
-    StandardPacket,
-    StandardRequest,
-    StringReply,
-    UnknownCommand,
+from ..params import DH05Block
+from ._device import (
+    AUTOBAUD_ATTEMPTS,
+    DEFAULT_COUNTS_PER_REV,
+    DEFAULT_IDENTITY,
+    BaudChange,
+    Device,
+    Output,
+    Packet,
 )
 from ._faults import FaultInjector
 from ._lines import PtyLine, TcpLine
@@ -71,36 +41,9 @@ from ._sources import JointSource
 
 log = logging.getLogger(__name__)
 
-#: The 3DX that DAN captured (facts sheet §6).
-DEFAULT_IDENTITY: dict[str, str] = {
-    "product_name": "MicroScribe3D",
-    "product_id": "MSCR",
-    "model_name": "DX",
-    "serial": "40937",
-    "comment": "Standard+Beta",
-    "param_format": "Format DH0.5",
-    "version": "HCI 2.0",
-}
-DEFAULT_COUNTS_PER_REV = (16384, 16384, 8192, 4096, 4096)
-#: What the unused sixth encoder field (stylus roll) always reads on a 3DX.
-ANGLE5_CONSTANT = 8416
-TIMER_HZ = 900.0  # one tick is about 1.111 ms
-SUPPORTED_BUTTONS = 0x03
-#: IMMC attempts needed after power-up or a baud change ("3 to 6" in the SDK's notes).
-AUTOBAUD_ATTEMPTS = 3
 #: How often a change-triggered stream looks at the source.
 CHANGE_POLL = 0.002
 _CATCH_UP = 0.003
-
-_STRING_FIELDS = {
-    P.GET_PROD_NAME: "product_name",
-    P.GET_PROD_ID: "product_id",
-    P.GET_MODEL_NAME: "model_name",
-    P.GET_SERNUM: "serial",
-    P.GET_COMMENT: "comment",
-    P.GET_PRM_FORMAT: "param_format",
-    P.GET_VERSION: "version",
-}
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,42 +74,27 @@ class Emulator:
         autobaud_attempts: int = AUTOBAUD_ATTEMPTS,
         tap: Callable[[str, bytes], None] | None = None,
     ) -> None:
-        if len(counts_per_rev) != 5 or any(c <= 0 or c > 16384 for c in counts_per_rev):
-            raise ValueError(f"counts_per_rev must be 5 values in 1…16384, got {counts_per_rev}")
-        if baudrate not in P.AUTOBAUD_RATES:
-            raise ValueError(f"baudrate must be one of {P.AUTOBAUD_RATES}, got {baudrate}")
-        ident = dict(DEFAULT_IDENTITY)
-        if identity:
-            unknown = set(identity) - set(ident)
-            if unknown:
-                raise ValueError(
-                    f"unknown identity fields {sorted(unknown)}; known: {sorted(ident)}"
-                )
-            ident.update(identity)
-        self.source = source
-        self.identity = ident
-        self.dh05 = dh05 if dh05 is not None else DAN_3DX_BLOCK
-        self.counts_per_rev = tuple(int(c) for c in counts_per_rev)
-        self.default_baudrate = baudrate
-        self.baudrate = baudrate
+        now = time.monotonic()
+        #: what the arm does with each request (its connection, identity, stream)
+        self.device = Device(
+            source,
+            identity=identity,
+            dh05=dh05,
+            counts_per_rev=counts_per_rev,
+            baudrate=baudrate,
+            autobaud_attempts=autobaud_attempts,
+            now=now,
+        )
         self.journal = journal
         #: Sees every byte on the line: ``tap(">", host bytes)``, ``tap("<", device bytes)``.
         self.tap = tap
-        self.autobaud_attempts = autobaud_attempts
         self.faults = FaultInjector(self)
         self.packets_sent = 0
         self.exception: BaseException | None = None
         self._rng = random.Random(seed)
-        self._conn = P.Connection(P.DEVICE)
-        self._attempts_needed = autobaud_attempts
-        self._attempts = 0
-        self._stream: ReportMotion | None = None
         self._next_due = 0.0
         self._last_sent = 0.0
         self._last_start = 0.0
-        self._last_counts: tuple[int, ...] = ()
-        self._last_buttons = 0
-        self._t0 = time.monotonic()
         self._line_free = 0.0
         self._heard = 0.0  # when the host's last byte finished arriving (its line time)
         self._line: PtyLine | TcpLine | None = None
@@ -177,6 +105,32 @@ class Emulator:
         self._wake_r, self._wake_w = os.pipe()
         self._lock = threading.Lock()
         self._closed = False
+
+    # ------------------------------------------------------- the device's face
+    @property
+    def source(self) -> JointSource:
+        return self.device.source
+
+    @property
+    def identity(self) -> dict[str, str]:
+        return self.device.identity
+
+    @property
+    def dh05(self) -> DH05Block:
+        return self.device.dh05
+
+    @property
+    def counts_per_rev(self) -> tuple[int, ...]:
+        return self.device.counts_per_rev
+
+    @property
+    def baudrate(self) -> int:
+        """The rate the device paces at now (the host's, once it has locked on)."""
+        return self.device.baudrate
+
+    @property
+    def _conn(self) -> P.Connection:
+        return self.device.conn
 
     # ------------------------------------------------------------------ serving
     def serve_pty(self, link: str | None = None) -> str:
@@ -293,18 +247,13 @@ class Emulator:
             self._line = self._line_factory()
 
     def _do_power_cycle(self) -> None:
-        self._conn.start_signon()
-        self._stream = None
-        self._attempts = 0
-        self._attempts_needed = self.autobaud_attempts
-        self.baudrate = self.default_baudrate
-        self._t0 = time.monotonic()
+        self.device.power_cycle(time.monotonic())
 
     def _stalled(self) -> bool:
         return time.monotonic() < self.faults.stall_until
 
     def _wait_time(self) -> float:
-        if self._stream is None:
+        if self.device.stream is None:
             return 0.5
         return max(0.0, self._next_due - time.monotonic())
 
@@ -347,41 +296,31 @@ class Emulator:
                 self.tap("<", data)
         return t_written
 
-    def _counts(self, joint_deg: Sequence[float], n_enc: int) -> list[int]:
-        counts = [
-            round(joint_deg[i] / 360.0 * cpr) & 0x3FFF for i, cpr in enumerate(self.counts_per_rev)
-        ]
-        if n_enc >= 6:
-            counts.append(ANGLE5_CONSTANT)
-        if n_enc >= 7:
-            counts.append(0)  # the rotary table is not fitted
-        return counts[:n_enc]
+    def _emit(self, outputs: list[Output]) -> None:
+        """Put the device's outputs on the line, in order."""
+        for out in outputs:
+            if isinstance(out, Packet):
+                self._emit_packet(out)
+            elif isinstance(out, BaudChange):
+                self.device.baudrate = out.baud
+            else:
+                self._send(out)
 
-    def _packet(self, command: int, sample: tuple[Sequence[float], int] | None = None) -> None:
-        t = time.monotonic()
-        joint_deg, buttons = sample if sample is not None else self.source.sample(t)
-        _, has_timer, n_an, _, n_enc = P.LAYOUTS[command & 0x3F]
-        counts = self._counts(joint_deg, max(n_enc, 5))
-        timer = int((t - self._t0) * TIMER_HZ) & 0x3FFF if has_timer else None
-        data = self._conn.send(
-            StandardPacket(command, buttons & 0x7F, timer, (0,) * n_an, tuple(counts[:n_enc]))
-        )
+    def _emit_packet(self, pkt: Packet) -> None:
         journal = self.journal
         record = None
         if journal is not None:
-            sent = (tuple(counts[:n_enc]), tuple(float(x) for x in joint_deg), buttons & 0x7F)
 
             def record(t_written: float) -> None:
-                journal(PacketRecord(t_written, *sent, data))
+                journal(PacketRecord(t_written, pkt.counts, pkt.joint_deg, pkt.buttons, pkt.data))
 
-        self._last_sent = self._send(data, record)
+        self._last_sent = self._send(pkt.data, record)
         self.packets_sent += 1
-        self._last_start = t
-        self._last_counts = tuple(counts)
-        self._last_buttons = buttons
+        self._last_start = pkt.t
 
     def _stream_step(self) -> None:
-        rm = self._stream
+        device = self.device
+        rm = device.stream
         if rm is None or self._stalled():
             if rm is not None:
                 self._next_due = time.monotonic() + CHANGE_POLL
@@ -390,25 +329,12 @@ class Emulator:
         if now < self._next_due:
             return
         delay = rm.delay / 1000.0
-        if rm.fixed_rate:
-            self._packet(rm.command)
-            self._next_due = max(self._line_free, self._last_start + delay)
+        pkt = device.packet(rm.command, now) if rm.fixed_rate else device.changed_packet(now)
+        if pkt is None:
+            self._next_due = now + CHANGE_POLL
             return
-        sample = self.source.sample(now)
-        counts = self._counts(sample[0], 5)
-        changed = (sample[1] ^ self._last_buttons) & rm.button_mask
-        if not changed:
-            for i, th in enumerate(rm.encoder_thresholds[:5]):
-                if th and i < len(self._last_counts):
-                    d = (counts[i] - self._last_counts[i]) % 0x4000
-                    if min(d, 0x4000 - d) >= th:
-                        changed = 1
-                        break
-        if changed:
-            self._packet(rm.command, sample)
-            self._next_due = max(self._line_free, self._last_start + delay)
-        else:
-            self._next_due = now + max(CHANGE_POLL, 0.0)
+        self._emit_packet(pkt)
+        self._next_due = max(self._line_free, self._last_start + delay)
 
     # -------------------------------------------------------------------- input
     def _on_input(self, data: bytes) -> None:
@@ -419,84 +345,18 @@ class Emulator:
         # The host's bytes take line time too: they were written about now, so
         # the last one is in when the line has carried them all (10 bits each).
         self._heard = max(time.monotonic(), self._heard) + len(data) * 10.0 / self.baudrate
-        conn = self._conn
+        device = self.device
+        conn = device.conn
         conn.receive_data(data)
         while True:
             ev = conn.next_event()
             if ev is P.NEED_DATA:
                 return
-            self._handle(ev)
-
-    def _handle(self, ev: Event) -> None:
-        if not isinstance(ev, SignOnAttempt | Begin | PasswordSubmitted | PasswordArguments):
-            self._stream = None  # any new command ends a stream
-        if isinstance(ev, SignOnAttempt):
-            host = self._line.host_baud() if self._line is not None else None
-            if host is not None and host < P.AUTOBAUD_RATES[0]:
-                # the arm's autobaud knows nothing below 9600: it hears noise, says nothing
-                log.debug("emulator: IMMC at %d baud ignored (9600 at least)", host)
-                return
-            self._attempts += 1
-            if self._attempts >= self._attempts_needed:
-                if host is not None:
-                    self.baudrate = host
-                self._send(self._conn.send(SignOnEcho()))
-                self._attempts = 0
-                self._attempts_needed = 1  # locked at this rate until power-off
-        elif isinstance(ev, Begin):
-            self._send(self._conn.send(ProductId(self.identity["product_id"])))
-        elif isinstance(ev, StandardRequest):
-            self._packet(ev.command)
-        elif isinstance(ev, ConfigRequest):
-            self._config(ev.command)
-        elif isinstance(ev, ReportMotion):
-            if ev.command & P.CONFIG_BIT:
-                log.debug("emulator: REPORT_MOTION with config byte 0x%02X ignored", ev.command)
-                return
-            self._send(self._conn.send(MotionStarted(ev.command)))
-            self._stream = ev
-            # changes count from the registers as they are when the command arrives
+            line = self._line
             now = time.monotonic()
-            joint_deg, buttons = self.source.sample(now)
-            self._last_counts = tuple(self._counts(joint_deg, 5))
-            self._last_buttons = buttons
-            self._next_due = now
-        elif isinstance(ev, InsertMarker):
-            self._send(self._conn.send(MarkerEcho(ev.marker)))
-        elif isinstance(ev, SetBaud):
-            self._send(self._conn.send(Echo(P.SET_BAUD)))
-            self.baudrate = P.BAUD_CODES[ev.code & 0x37]
-            log.info("emulator: SET_BAUD 0x%02X, now %d baud", ev.code, self.baudrate)
-        elif isinstance(ev, EndSession):
-            if self._conn.state is P.State.ENDING:  # a session's end is echoed; a sign-on's not
-                self._send(self._conn.send(Echo(P.END_SESSION)))
-        elif isinstance(ev, PasswordSubmitted):
-            ok = ev.password.decode("latin-1") == self.identity["serial"]
-            self._send(self._conn.send(PasswordReply(ev.command, ok)))
-        elif isinstance(ev, PasswordArguments):
-            log.info("emulator: 0x%02X arguments ignored (EEPROM is write-protected)", ev.command)
-        elif isinstance(ev, UnknownCommand):
-            log.debug("emulator: unknown command 0x%02X ignored", ev.command)
-
-    def _config(self, cmd: int) -> None:
-        field = _STRING_FIELDS.get(cmd)
-        reply: Event
-        if field is not None:
-            reply = StringReply(cmd, self.identity[field])
-        elif cmd == P.GET_MAXES:
-            encoder_max = (*(c - 1 for c in self.counts_per_rev), 0)
-            reply = Maxes(SUPPORTED_BUTTONS, 0x3FFF, (0,) * 8, 0, encoder_max)
-        elif cmd == P.GET_PARAMS:
-            reply = ParamBlock(self.dh05.to_bytes())
-        elif cmd == P.GET_EXT_PARAMS:
-            if "Beta" not in self.identity["comment"]:
-                return  # no extension block: a 3DX without β does not answer
-            reply = ExtParams(self.dh05.beta_bytes())
-        elif cmd == P.GET_HOME_REF:
-            reply = HomeRef((0,) * 6)
-        else:  # HOME_POS and the start of a password flow: echo only
-            reply = Echo(cmd)
-        self._send(self._conn.send(reply))
+            self._emit(device.answer(ev, now, line.host_baud() if line is not None else None))
+            if isinstance(ev, P.ReportMotion) and device.stream is ev:
+                self._next_due = now  # the stream's first packet is due at once
 
 
 __all__ = ["DEFAULT_COUNTS_PER_REV", "DEFAULT_IDENTITY", "Emulator", "PacketRecord"]
