@@ -153,6 +153,7 @@ class PivotFlow(Workflow):
             self.args.calibration = spec
         self.nominal = load_model(spec)
         self.nominal_source = spec
+        self.args.nominal = spec  # so the workflow names it, not the arm's EEPROM
 
     def make_steps(self) -> list[Step]:
         assert self.place is not None

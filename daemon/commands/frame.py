@@ -190,6 +190,8 @@ def take_live(args: argparse.Namespace, names: list[str]) -> tuple[str | None, d
         try:
             for name in names:
                 least, most, what = LIVE[name]
+                if name == "origin" and args.method == "3-point":
+                    what = "point: the origin"
                 more = "" if most == 1 else ", then the left pedal"
                 print(f"{name}: take {least if most else f'at least {least}'} {what}{more}",
                       flush=True)  # fmt: skip
