@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _common import best_of
 
 from idcmm.calibration.ik import wrap_clearance
 from idcmm.calibration.model import INDEX_D, PARAMETER_NAMES, KinematicModel, load_preset
@@ -262,22 +263,38 @@ class Independent:
 
 # ---------------------------------------------------------------------------- main
 def command_time(train: Path, nominal: Path, out: Path, repeat: int) -> dict[str, float]:
-    """Median wall time of the whole ``idcmmd calibrate solve`` and of a bare interpreter."""
+    """Shortest wall time of the whole ``idcmmd calibrate solve``, beside two baselines.
+
+    The baselines, from the same run: a bare interpreter, and one that only
+    imports the solver (numpy, scipy, pydantic): what no solve can avoid.
+    """
+    exe = sys.executable
 
     def timed(argv: list[str]) -> float:
-        t0 = time.perf_counter()
-        subprocess.run(argv, check=True, capture_output=True)
-        return time.perf_counter() - t0
+        def once() -> None:
+            out.unlink(missing_ok=True)  # a fresh --out each time
+            subprocess.run(argv, check=True, capture_output=True)
 
-    exe = sys.executable
+        return best_of(once, repeat)[0]
+
     solve_argv = [exe, "-m", "idcmm.daemon", "calibrate", "solve", str(train)]
     solve_argv += ["--nominal", str(nominal), "--out", str(out)]
-    bare = [timed([exe, "-c", "pass"]) for _ in range(repeat)]
-    runs = []
-    for _ in range(repeat):
-        out.unlink(missing_ok=True)
-        runs.append(timed(solve_argv))
-    return {"command_s": statistics.median(runs), "python_startup_s": statistics.median(bare)}
+    return {
+        "command_s": timed(solve_argv),
+        "python_startup_s": timed([exe, "-c", "pass"]),
+        "import_solver_s": timed(
+            [exe, "-c", "import idcmm.calibration.report, idcmm.calibration.session"]
+        ),
+    }
+
+
+def in_process_time(train: Path, nominal: KinematicModel, repeat: int) -> dict[str, float]:
+    """Shortest in-process solve time of each method on one session (read once)."""
+    session = read_session(train)
+    out = {}
+    for name, kw in METHODS.items():
+        out[name] = best_of(lambda kw=kw: calibrate_session(session, nominal, **kw), repeat)[0]
+    return out
 
 
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -349,9 +366,11 @@ def main(argv: list[str] | None = None) -> int:
         doc["independent"] = summarise(independent)
         doc["independent"]["spsa_alone_hole_ratio"] = [r["spsa_alone"]["hole"] for r in independent]
         nominal_path = folder / "0" / "nominal.json"
+        repeat = 3 if args.quick else 5
         doc["command"] = command_time(
-            trains[(default, seeds[0])], nominal_path, folder / "cal.json", 3 if args.quick else 5
+            trains[(default, seeds[0])], nominal_path, folder / "cal.json", repeat
         )
+        doc["in_process_s"] = in_process_time(trains[(default, seeds[0])], nominal, repeat)
     print(json.dumps(doc, indent=1, default=float))
     if not args.json_only:
         print_tables(doc)
@@ -402,9 +421,12 @@ def print_tables(doc: dict[str, Any]) -> None:
     print("  hz error (mm): " + ", ".join(f"{v:+.4f}" for v in ind["hz_error_mm"] if v is not None))
     print(f"  noise: {ind['noise_source']}")
     c = doc["command"]
+    print("\nshortest of repeated runs (the machine may be shared; baselines from the same run)")
+    for name, t in doc["in_process_s"].items():
+        print(f"  in process, {name:<28}{t:>8.3f} s")
     print(
-        f"\nwhole `idcmmd calibrate solve` command: {c['command_s']:.2f} s "
-        f"(bare interpreter start-up {c['python_startup_s']:.2f} s, same run)"
+        f"  whole `idcmmd calibrate solve` command {c['command_s']:>8.3f} s; a bare interpreter "
+        f"{c['python_startup_s']:.3f} s, importing the solver {c['import_solver_s']:.3f} s"
     )
 
 
