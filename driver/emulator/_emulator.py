@@ -111,6 +111,11 @@ class Emulator:
     def source(self) -> JointSource:
         return self.device.source
 
+    @source.setter
+    def source(self, source: JointSource) -> None:
+        """Swap the joints' source (a test's faster motion); the device samples it next."""
+        self.device.source = source
+
     @property
     def identity(self) -> dict[str, str]:
         return self.device.identity
