@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
 
     from idcmm.calibration.files import FileFormatError
 
-    from ..digitise import STATUS_TIMEOUT_S
+    from ..digitise import STATUS_TIMEOUT_S, scatter_mm
 
     frame = None
     if args.frame:
@@ -158,9 +158,10 @@ def run(args: argparse.Namespace) -> int:
             while not board.points.empty():
                 name, p = board.points.get()
                 where_mm = _fmt3(_part(frame, p["tip_mm"]))
+                # per-axis scatter is the base frame's; in part axes only its size is kept
+                spread = _fmt3(p["std_mm"]) if frame is None else f"{scatter_mm(p['std_mm']):.3f}"
                 print(
-                    f"{name} POINT #{p['seq']} {p['pedal']:5s} {where_mm} mm "
-                    f"± {_fmt3(p['std_mm'])} n={p['n']}",
+                    f"{name} POINT #{p['seq']} {p['pedal']:5s} {where_mm} mm ± {spread} n={p['n']}",
                     flush=True,
                 )
             if not args.points:

@@ -55,7 +55,7 @@ def test_watch_frame_shows_part_coordinates(tmp_path):
                        "--seconds", "4", "--frame", str(path))  # fmt: skip
         d.wait_subscriber(d.point)
         msg = {"seq": 1, "t_ns": 1, "pedal": "right", "button": 0, "tip_mm": [110.0, 20.0, 5.0],
-               "std_mm": [0, 0, 0], "axis": [0, 0, -1], "n": 9, "window_s": 0.25,
+               "std_mm": [0.01, 0.02, 0.02], "axis": [0, 0, -1], "n": 9, "window_s": 0.25,
                "calibration": "feed"}  # fmt: skip
         d.point.put(json.dumps(msg))
         assert watch.wait(30) == 0, watch.stderr
@@ -65,7 +65,7 @@ def test_watch_frame_shows_part_coordinates(tmp_path):
     # 20 mm along X_part: part (20, -10, 5)
     want = frame.apply([[110.0, 20.0, 5.0]])[0]
     np.testing.assert_allclose(want, [20.0, -10.0, 5.0], atol=1e-12)
-    assert "(   20.000,   -10.000,     5.000)" in watch.stdout
+    assert "(   20.000,   -10.000,     5.000) mm ± 0.030 n=9" in watch.stdout
 
 
 def test_busy_port_is_one_line_with_a_hint_and_no_rust_paths():
