@@ -53,7 +53,10 @@ def emulated_run(folder: Path) -> dict[str, object]:
     out, err = io.StringIO(), io.StringIO()
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main(["verify", "--emulate", "--yes", "--session", str(folder / "e.jsonl"), "--json"])
+        rc = main(
+            ["verify", "--emulate", "--yes", "--calibration", "simulated", "--session",
+             str(folder / "e.jsonl"), "--json"]  # the demonstration, not what may be installed
+        )  # fmt: skip
     wall = time.perf_counter() - t0
     doc = json.loads(out.getvalue())
     return {"rc": rc, "wall_s": wall, "improvement": doc["improvement"], "figures": figures(doc)}

@@ -185,7 +185,7 @@ class CalibrationFlow(Workflow):
             raise GuideError("--cone-places: at least 1; --articulations: at least 2")
         super().check_args()
 
-    def check_outputs(self) -> None:
+    def prepare(self) -> None:
         assert self.session_path is not None
         args = self.args
         if args.no_solve:

@@ -119,16 +119,12 @@ class VerificationFlow(Workflow):
         """An arm to collect from (else ``--resume`` evaluates a complete session)."""
         return bool(self.args.port or self.args.emulate)
 
+    def prepare(self) -> None:
+        self.calibrated = self.choose_calibration(emulated=bool(self.args.emulate))
+
     def run(self) -> int:
         if self.live:
-            self.check_args()
-            if self.args.resume:
-                self.resume_seed()
-            self.session_path, self.workdir = self.paths()
-            self.calibrated = self.choose_calibration(emulated=bool(self.args.emulate))
-            self.collect()
-            self.collected = True
-            return self.finish()
+            return super().run()
         self.check_args()
         self.session_path, self.workdir = self.paths()
         session, self.nominal, self.tests, self.nominal_source = recorded(self.args)

@@ -100,10 +100,6 @@ class Workflow:
         return self.writer.session
 
     @property
-    def hole_distance(self) -> float:
-        return self.session.hole_distance_mm
-
-    @property
     def arm_flag(self) -> str:
         """How the commands it prints name this run's arm."""
         if self.args.emulate:
@@ -122,8 +118,9 @@ class Workflow:
         if resume and not Path(resume).is_file():
             raise GuideError(f"--resume {resume}: no such session file")
 
-    def check_outputs(self) -> None:
-        """Refuse every output that could not be written (the session's folder is known)."""
+    def prepare(self) -> None:
+        """Before anything is measured (the session's folder is known): refuse every output
+        that could not be written, load what finishing needs."""
 
     def open_session(self, path: Path, identity: dict[str, str]) -> SessionWriter:
         """Create the session with its plan, or reopen ``--resume`` (plan from its header)."""
@@ -210,7 +207,7 @@ class Workflow:
             self.resume_seed()
         self.session_path, self.workdir = self.paths()
         self.args.session_path = self.session_path  # for a caller's own messages
-        self.check_outputs()
+        self.prepare()
         self.collect()
         self.collected = True
         return self.finish()
