@@ -182,7 +182,7 @@ def _floats(values: Iterable[str], path: Path, line: int, names: Iterable[str]) 
     for name, v in zip(names, values, strict=True):
         try:
             x = float(v)
-        except ValueError:
+        except (TypeError, ValueError):  # TypeError: a CSV row short of this column
             raise FileFormatError(
                 path, [(name, f"expected a number, got {v!r}")], line=line
             ) from None
@@ -251,10 +251,11 @@ def _read_xyz(path: Path, text: str, comments: dict[str, str]) -> tuple[list, li
 
 
 def _read_ply(path: Path, text: str, comments: dict[str, str]) -> tuple[list, list | None]:
+    """ASCII PLY: the first element must be ``vertex`` (x y z first); later ones are ignored."""
     lines = text.splitlines()
     if not lines or lines[0].strip() != "ply":
         raise FileFormatError(path, [("", "not a PLY file (no 'ply' first line)")], line=1)
-    count, props, end = None, [], None
+    count, props, end, element = None, [], None, None
     for i, line in enumerate(lines[1:], start=2):
         words = line.split()
         if not words:
@@ -263,11 +264,15 @@ def _read_ply(path: Path, text: str, comments: dict[str, str]) -> tuple[list, li
             raise FileFormatError(path, [("format", "only ASCII PLY is read")], line=i)
         if words[0] == "comment":
             _comment(line.partition(" ")[2], comments)
-        elif words[:2] == ["element", "vertex"]:
-            count = int(words[2])
         elif words[0] == "element":
-            raise FileFormatError(path, [("element", "only a vertex element is read")], line=i)
-        elif words[0] == "property":
+            element = words[1] if len(words) > 1 else ""
+            if count is None and element != "vertex":
+                raise FileFormatError(path, [("element", "the first must be vertex")], line=i)
+            if element == "vertex":
+                if len(words) != 3 or not words[2].isdigit():
+                    raise FileFormatError(path, [("element vertex", "expected a count")], line=i)
+                count = int(words[2])
+        elif words[0] == "property" and element == "vertex":
             props.append(words[-1])
         elif words[0] == "end_header":
             end = i

@@ -169,3 +169,50 @@ def test_frame_define_takes_the_plane_live_with_the_pedal(tmp_path):
     frame, doc = read_frame(out)
     np.testing.assert_allclose(frame.matrix, np.eye(4), atol=1e-9)
     assert doc.calibration == "feedc0de" and doc.residuals["plane"].n == 3
+
+
+def test_a_ply_from_other_software_is_read_and_garbage_is_one_clear_error(tmp_path, capsys):
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    from idcmm.daemon.pointfiles import read_points
+
+    mesh = tmp_path / "scan.ply"
+    mesh.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nproperty uchar red\nelement face 1\n"
+        "property list uchar int vertex_indices\nend_header\n"
+        "0 0 0 255\n1 0 0 255\n0 1 0 255\n3 0 1 2\n"
+    )
+    back = read_points(mesh)
+    np.testing.assert_array_equal(back.xyz_mm, [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    assert back.axes is None
+
+    vocabulary = ["ply", "format ascii 1.0", "format binary_little_endian 1.0", "element vertex 2",
+                  "element vertex x", "element face 1", "property float x", "property float y",
+                  "property float z", "property float nx", "end_header", "1 2 3", "nan 1 2",
+                  "1e999 0 0", "1 2 3 4 5 6", "1 2", "x_mm,y_mm,z_mm", "x_mm,y_mm,z_mm,ax,ay,az",
+                  "1,2,3", "1,2", "a,b,c", '{"tip_mm": [1, 2, 3]}', '{"tip_mm": [1, 2]}',
+                  '{"tip_mm": [1, 2, null], "axis": [0, 0]}', '{"idcmm_points": 1}', "[1]",
+                  "# key: value", ""]  # fmt: skip
+    ply = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+    headers = ["", "x_mm,y_mm,z_mm", ply + "property float z\nend_header", '{"idcmm_points": 1}']
+    lines = st.tuples(
+        st.sampled_from(headers), st.lists(st.sampled_from(vocabulary), max_size=12)
+    ).map(lambda t: "\n".join([t[0], *t[1]]))
+    exts = st.sampled_from([".csv", ".xyz", ".ply", ".jsonl"])
+    quiet = settings(
+        max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    )
+
+    @quiet
+    @given(exts, st.one_of(lines, st.text(max_size=200)))
+    def garbage(ext, text):
+        path = tmp_path / f"g{ext}"
+        path.write_text(text)
+        try:
+            read_points(path)
+        except FileFormatError as exc:  # anything else fails the test
+            assert str(path) in str(exc) and "\n" not in str(exc)
+
+    garbage()
