@@ -65,11 +65,12 @@ def no_daemon(arm: str, settings: ZenohSettings) -> str:
 
 
 class Feed:
-    """``point`` and ``tip`` messages of one arm in arrival order: ``(leaf, message)``."""
+    """``point`` (and ``tip``, ``status``) messages of one arm in arrival order:
+    ``(leaf, message)``."""
 
-    def __init__(self, session: Any, arm: str, *, tips: bool = False) -> None:
+    def __init__(self, session: Any, arm: str, *, tips: bool = False, status: bool = False) -> None:
         self.queue: queue.SimpleQueue[tuple[str, dict[str, Any]]] = queue.SimpleQueue()
-        leaves = ("point", "tip") if tips else ("point",)
+        leaves = ("point", *(("tip",) if tips else ()), *(("status",) if status else ()))
         self._subs = [session.declare_subscriber(key(arm, leaf), self._on) for leaf in leaves]
 
     def _on(self, sample: Any) -> None:
@@ -112,6 +113,26 @@ class PartTransform:
 
 def _t3(v: np.ndarray) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
+
+
+class StateWatch:
+    """Says when the arm behind the daemon goes away and comes back (from ``status``)."""
+
+    def __init__(self, state: str | None) -> None:
+        self.state = state
+
+    def change(self, status: dict[str, Any]) -> str | None:
+        """A line to show when the state changed to or from ``connected``, else None."""
+        state = status.get("state")
+        before, self.state = self.state, state
+        if state == before:
+            return None
+        if state == "disconnected":
+            why = status.get("last_error") or "no reason given"
+            return f"the arm is disconnected ({why}); points resume when it is back"
+        if state == "connected" and before is not None:
+            return "the arm is connected again"
+        return None
 
 
 def scatter_mm(std_mm: list[float]) -> float:

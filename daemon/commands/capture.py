@@ -117,6 +117,10 @@ def run(args: argparse.Namespace) -> int:
         if status is None:
             return _fail(no_daemon(args.arm, settings), 1)
         digest = (status.get("calibration") or {}).get("digest")
+        if status.get("state") != "connected":
+            why = f" ({status['last_error']})" if status.get("last_error") else ""
+            print(f"{NAME}: the arm is {status.get('state')}{why}; points come when it is "
+                  "connected", file=sys.stderr, flush=True)  # fmt: skip
         comments = {
             "idcmm capture": f"arm {args.arm}, calibration {digest}",
             "coordinates": f"part frame {args.frame}" if args.frame else "base frame of the arm",
@@ -139,18 +143,21 @@ def run(args: argparse.Namespace) -> int:
             return _fail(f"--out {out}: cannot create: {exc.strerror or exc}", 2)
         with writer:
             transform = PartTransform(frame, args.ball_radius)
-            return _collect(session, args, writer, transform)
+            return _collect(session, args, writer, transform, status)
     finally:
         session.close()
 
 
-def _collect(session: Any, args: argparse.Namespace, writer: Any, transform: Any) -> int:
-    from ..digitise import Feed, scatter_mm
+def _collect(
+    session: Any, args: argparse.Namespace, writer: Any, transform: Any, status: dict[str, Any]
+) -> int:
+    from ..digitise import Feed, StateWatch, scatter_mm
     from ..pointfiles import CapturedPoint
 
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
-    feed = Feed(session, args.arm, tips=args.auto_mm is not None)
+    feed = Feed(session, args.arm, tips=args.auto_mm is not None, status=True)
+    state = StateWatch(status.get("state"))
     live = Live(sys.stdout)
     scan = Scanner(args.auto_mm) if args.auto_mm else None
     print(f"capturing points of {args.arm} into {writer.path} (Ctrl-C ends)", flush=True)
@@ -160,6 +167,12 @@ def _collect(session: Any, args: argparse.Namespace, writer: Any, transform: Any
             if item is None:
                 continue
             leaf, msg = item
+            if leaf == "status":
+                said = state.change(msg)
+                if said:
+                    live.end()
+                    print(f"{NAME}: {said}", file=sys.stderr, flush=True)
+                continue
             if leaf == "tip":
                 taken = scan.feed(msg) if scan else None
                 if taken is None:

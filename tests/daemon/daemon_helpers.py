@@ -167,6 +167,7 @@ class FakeDaemon:
         )
         self.point = self.s.declare_publisher(f"idcmm/{arm}/point")
         self.tip = self.s.declare_publisher(f"idcmm/{arm}/tip")
+        self.status = self.s.declare_publisher(f"idcmm/{arm}/status")
 
     def wait_subscriber(self, pub) -> None:
         wait_for(lambda: pub.matching_status.matching, 15, what="the viewer's subscriber")

@@ -127,6 +127,23 @@ def test_auto_mm_adds_a_point_every_d_mm_while_the_pedal_is_held(daemon, tmp_pat
     assert "scan,right" in out.read_text()
 
 
+def test_capture_says_when_the_arm_goes_away_and_comes_back(daemon, tmp_path):
+    out = tmp_path / "gone.csv"
+    child = capture(daemon, out, "--count", "1")
+    daemon.wait_subscriber(daemon.status)
+    gone = {"state": "disconnected", "last_error": "cannot open '/dev/ttyUSB0': no such port"}
+    daemon.status.put(json.dumps(gone))
+    daemon.status.put(json.dumps({"state": "connected"}))
+    wait_for(lambda: "connected again" in child.stderr, 10, what="the reconnection said")
+    daemon.wait_subscriber(daemon.point)
+    daemon.point.put(json.dumps(point_msg(1, TIPS[0], AXES[0])))
+    assert child.wait(20) == 0, child.stderr
+    err = child.stderr
+    assert "the arm is disconnected (cannot open '/dev/ttyUSB0': no such port)" in err
+    assert err.index("disconnected") < err.index("connected again")
+    assert len(read_points(out).xyz_mm) == 1
+
+
 def test_ctrl_c_leaves_a_complete_file(daemon, tmp_path):
     out = tmp_path / "cut.ply"
     child = capture(daemon, out)
