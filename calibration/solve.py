@@ -431,8 +431,9 @@ def run_spsa_whitened(
 
     The paper's recursion (Eqs. 6–10, 15) with :data:`WHITENED_SPSA_GAINS`,
     on z (:func:`gauss_newton_coordinates`), where a unit step means the same
-    in every direction. Returns the best iterate seen (never worse than the
-    start), with ``history`` the cost at each iteration.
+    in every direction. Evaluates only the two perturbed points of each
+    iteration and returns the best point evaluated (never worse than the
+    start), with ``history`` the lower cost of each iteration's pair.
     """
     v, s = gauss_newton_coordinates(problem, x_start)
     y0 = problem.y_of(x_start)
@@ -450,6 +451,7 @@ def run_spsa_whitened(
         rng=rng,
         vectorized=True,
         bounds=[(-WHITENED_SPSA_BOX * v_, WHITENED_SPSA_BOX * v_) for v_ in s],
+        evaluate_iterates=False,
         **opts,
     )
     x = problem.x_of(y0 + (res.x_best / s) @ v.T)

@@ -106,6 +106,7 @@ def minimize_spsa(
     rng: np.random.Generator | int | None = None,
     vectorized: bool = False,
     callback: Callable[[OptimizeResult], Any] | None = None,
+    evaluate_iterates: bool = True,
 ) -> OptimizeResult:
     """Minimise ``fun`` by SPSA (see the module docstring for the method).
 
@@ -132,6 +133,12 @@ def minimize_spsa(
     callback
         Called after each iteration with an ``OptimizeResult`` holding ``x``,
         ``fun`` and ``nit``; raising ``StopIteration`` stops the run.
+    evaluate_iterates
+        Evaluate F(x_k) at every iteration (the history of the paper's
+        Fig. 5). ``False`` evaluates only the two perturbed points, a third
+        fewer evaluations: ``history`` then holds the lower of the two, and
+        ``x_best`` is the best point evaluated (start and end included),
+        perturbed points among them.
 
     Returns
     -------
@@ -209,13 +216,23 @@ def minimize_spsa(
         rk = R / (B + k) ** alpha
         deltas = 2.0 * gen.integers(0, 2, size=(average, n)) - 1.0  # Eq. 7: Bernoulli ±1
         step = ck * s * deltas
-        # the current point rides along with the perturbations: F(x_k) for the history
-        pts = np.concatenate((x + step, x - step, x[None, :]))
-        vals = evaluate(pts)
-        f_current = vals[-1]
-        history[k - 1] = f_current
-        if f_current < best_f:
-            best_x, best_f = x.copy(), float(f_current)
+        if evaluate_iterates:  # x_k rides along with the perturbations, for the history
+            pts = np.concatenate((x + step, x - step, x[None, :]))
+            vals = evaluate(pts)
+            f_current = vals[-1]
+            history[k - 1] = f_current
+            if f_current < best_f:
+                best_x, best_f = x.copy(), float(f_current)
+        else:
+            pts = np.concatenate((x + step, x - step))
+            vals = evaluate(pts)
+            if k == 1:  # the start, once
+                best_x, best_f = x.copy(), float(evaluate(x[None, :])[0])
+            low = int(np.argmin(vals))
+            f_current = float(vals[low])
+            history[k - 1] = f_current
+            if f_current < best_f:
+                best_x, best_f = pts[low].copy(), f_current
         if not np.all(np.isfinite(vals)):
             status = 2
             nit = k - 1

@@ -197,3 +197,20 @@ def test_bad_input_names_the_argument(kwargs: dict, name: str) -> None:
     x0 = args.pop("x0")
     with pytest.raises(ValueError, match=f"`{name}`"):
         minimize_spsa(quadratic, x0, **args)
+
+
+def test_without_iterate_evaluations_the_best_evaluated_point_is_kept() -> None:
+    calls: list[int] = []
+
+    def fun(xs: np.ndarray) -> np.ndarray:
+        calls.append(xs.shape[0])
+        return np.sum((xs - 3.0) ** 2, axis=1)
+
+    res = minimize_spsa(
+        fun, np.zeros(4), iterations=50, R=0.1, C=0.1, rng=3, vectorized=True,
+        evaluate_iterates=False,
+    )  # fmt: skip
+    assert res.nfev == 2 * 50 + 2  # two per iteration, the start and the end once
+    assert sorted(set(calls)) == [1, 2]
+    assert res.fun_best <= min(res.history.min(), 36.0)
+    assert float(fun(res.x_best[None])[0]) == pytest.approx(res.fun_best)
