@@ -44,7 +44,13 @@ then prints the validation figures of the nominal and of the true model: the
 figures a calibration must reach.
 """
 
-SOLVE_DESCRIPTION = "Solve a recorded session of fixture insertions into a calibration file."
+SOLVE_DESCRIPTION = """\
+Solve a recorded session into a calibration file. The hole pairs and the
+cone-seat articulations of the session are weighted by the joint noise (from
+its repeat records, or estimated from the residuals); the default runs SPSA,
+then least squares. Exit 0: converged, the calibration written to --out.
+Exit 1: not converged, nothing written. Exit 2: a bad file or option.
+"""
 
 
 def register(subparsers: Any) -> None:
@@ -355,6 +361,7 @@ def _register_solve(verbs: Any) -> None:
         "solve",
         help="solve a session of fixture insertions into a calibration file",
         description=SOLVE_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("session", help="the session file (idcmm-session/1) to solve")
     p.add_argument("--nominal", required=True, metavar="CAL", help="calibration file to start from")
@@ -382,7 +389,11 @@ def _register_solve(verbs: Any) -> None:
     group.add_argument(
         "--holdout", type=int, default=0, metavar="K", help="keep K locations out of training"
     )
-    group.add_argument("--validate", metavar="SESSION", help="validate on another session")
+    group.add_argument(
+        "--validate",
+        metavar="SESSION",
+        help="validate on another session (its hole pairs and cone-seat places)",
+    )
     p.add_argument("--fix", default="", metavar="NAME,...", help="hold more parameters at nominal")
     p.add_argument(
         "--free-d", action="store_true", help="estimate D too (reports the scale as unobservable)"
@@ -395,7 +406,11 @@ def _register_solve(verbs: Any) -> None:
         help="certified D (default: the session header's)",
     )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.add_argument("--plot", metavar="PNG", help="draw cost history and per-location errors")
+    p.add_argument(
+        "--plot",
+        metavar="PNG",
+        help="draw the cost history, the per-location errors and the articulation spread",
+    )
     p.set_defaults(run=run_solve)
 
 
