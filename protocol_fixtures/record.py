@@ -55,7 +55,11 @@ def _annotate(chunks: list[Chunk]) -> list[Chunk]:
     return out
 
 
-_NAMES = {v: k for k, v in vars(P).items() if k.isupper() and isinstance(v, int) and v >= 0xC0}
+_NAMES = {
+    v: k
+    for k, v in vars(P).items()
+    if k.isupper() and k != "LAST_CONFIG" and isinstance(v, int) and v >= 0xC0
+}
 
 
 def _describe(ev: Event) -> str:

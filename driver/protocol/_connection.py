@@ -72,6 +72,7 @@ class Connection:
         self.our_role = our_role
         self.their_role = DEVICE if our_role is HOST else HOST
         self.max_buffer = max_buffer
+        self._readers = READERS[self.their_role]
         self.state = State.SIGNON
         self.stream_command: int | None = None
         self.decode_errors = 0
@@ -79,10 +80,19 @@ class Connection:
         self.overflow_bytes = 0
         self._buf = bytearray()
         self._pos = 0
-        self._readers = READERS[self.their_role]
         self._expect: deque[tuple[Kind, int, int]] = deque()  # host: (kind, echo, extra)
         self._ready: deque[StandardPacket] = deque()  # a run of packets decoded at once
         self._password_command = 0  # the password command in flight
+
+    @property
+    def state(self) -> State:
+        """The protocol state both ends share (settable, to start a test mid-session)."""
+        return self._state
+
+    @state.setter
+    def state(self, state: State) -> None:
+        self._state = state
+        self._read = self._readers[state]  # looked up once per state, not once per event
 
     def __repr__(self) -> str:
         return f"Connection({self.our_role.name}, state={self.state.name})"
@@ -164,7 +174,7 @@ class Connection:
         """
         if self._ready:
             return self._ready.popleft()
-        ev = self._readers[self.state](self)
+        ev = self._read(self)
         if type(ev) is StandardPacket or ev is NEED_DATA:
             return ev  # a packet never changes the state (tested against the table)
         new = transition(self.their_role, self.state, ev)  # type: ignore[arg-type]
