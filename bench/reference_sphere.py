@@ -107,17 +107,19 @@ def measure(cal: str, args: argparse.Namespace, folder: Path) -> dict:
     t0 = time.monotonic()
     with emulated_arm(true, load_preset("paper-nominal"), seed=args.seed, hold_s=0.8,
                       press_s=0.1, settle_s=0.1) as (path, operator):  # fmt: skip
+        poses = seatings(operator.arm, centre, radius + args.ball, normals)[: args.points]
+        if len(poses) < args.points:
+            raise RuntimeError(f"only {len(poses)} of {args.points} places on the sphere reachable")
         run = idcmmd("run", "--port", path, "--calibration", cal, "--listen", endpoint,
                      "--arm", arm)  # fmt: skip
+        cap = None
         try:
             wait_connected(endpoint, arm)
             cap = idcmmd("capture", "--arm", arm, "--connect", endpoint, "--out", str(out),
                          "--count", str(args.points))  # fmt: skip
             assert cap.stdout is not None
             cap.stdout.readline()  # "capturing points …": subscribed
-            for k, gamma in enumerate(
-                seatings(operator.arm, centre, radius + args.ball, normals)[: args.points]
-            ):
+            for k, gamma in enumerate(poses):
                 seated = gamma + np.random.default_rng((args.seed, k)).normal(
                     0.0, PAPER_NOISE_DEG, 5
                 )
@@ -135,9 +137,10 @@ def measure(cal: str, args: argparse.Namespace, folder: Path) -> dict:
                     f"capture did not get {args.points} points:\n{got}\n{log[-2000:]}"
                 ) from None
         finally:
-            if run.poll() is None:
-                run.terminate()
-                run.wait(10)
+            for child in (cap, run):  # never leave a child behind, whatever went wrong
+                if child is not None and child.poll() is None:
+                    child.terminate()
+                    child.wait(10)
     fit = subprocess.run(
         [sys.executable, "-m", "idcmm.daemon", "fit", "sphere", str(out), "--ball-radius",
          str(args.ball), "--json"],
