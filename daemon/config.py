@@ -85,7 +85,7 @@ class ReconnectSettings(_Section):
     """
 
     #: a reply, or a fixed-rate stream, silent this long: the arm is gone (reset, unplugged)
-    silence_s: float = Field(0.25, gt=0.0, le=10.0)
+    silence_s: float = Field(0.4, gt=0.0, le=10.0)
     #: the first delay after a failed attempt (a connection that streamed is retried at once)
     backoff_min_s: float = Field(0.1, gt=0.0)
     #: the delay doubles up to this while attempts keep failing

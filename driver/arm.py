@@ -85,6 +85,9 @@ END_PAUSE = 0.015
 SIGNON_TIMEOUT = 3.0
 #: How long a reset probe keeps trying to sign on before calling the device dead.
 PROBE_TIMEOUT = 0.4
+#: How long the probe waits for the GET_PROD_ID reply (six bytes, under 1 ms at 115 200
+#: baud) before trying a sign-on: the SDK's fast timeout for a short reply (HCI.md).
+PROBE_REPLY_TIMEOUT = 0.1
 #: The sample command: timer and six encoder fields (a 5-DOF arm reports six).
 SAMPLE_COMMAND = 0x23
 #: A packet that ends the bytes read so far, and was completed by a later read,
@@ -482,7 +485,7 @@ class Arm:
         """Probe after a silence: does the device answer GET_PROD_ID, or a sign-on?"""
         tr, conn = self._require(), self._conn
         tr.write(conn.send(ConfigRequest(P.GET_PROD_ID)))
-        end = time.monotonic() + min(self.timeout, PROBE_TIMEOUT)
+        end = time.monotonic() + min(self.timeout, PROBE_REPLY_TIMEOUT)
         while time.monotonic() < end:
             ev = conn.next_event()
             if isinstance(ev, StringReply):
