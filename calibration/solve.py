@@ -905,7 +905,8 @@ def calibrate_session(
     Refuses (``ValueError``, naming the location or value): an incomplete
     location, fewer than 2 complete training locations, D outside the
     fixture bounds. ``holdout`` complete locations (drawn with ``seed``), the
-    session's ``validation`` locations and every complete location of
+    session's ``validation`` locations, the cone-seat places its header lists
+    as ``meta.held_out_places`` and every complete location and place of
     ``validate`` are never trained on; they give the before/after figures.
     """
     incomplete = session.incomplete_locations()
@@ -957,6 +958,10 @@ def calibrate_session(
         )
     q0, q1, locs = session.pairs(train)
     spat = _usable_places(session, warnings)
+    # cone-seat places the session's plan held out (the guided flow's): never trained on
+    own_held = {int(p) for p in session.header.meta.get("held_out_places", ())}
+    own_held_places = {p: q for p, q in spat.items() if p in own_held}
+    spat = {p: q for p, q in spat.items() if p not in own_held}
     result = fit(
         q0,
         q1,
@@ -1003,7 +1008,11 @@ def calibrate_session(
         a, b = np.vstack(vq0), np.vstack(vq1)
         before = validation_errors(x_nom, a, b, d_cert, nominal.beta_deg)
         after = validation_errors(result.x, a, b, d_cert, nominal.beta_deg)
-    held_places = _usable_places(validate, warnings) if validate is not None else {}
+    held_places = dict(own_held_places)
+    if validate is not None:  # numbered after the session's own, when it has some
+        offset = max(held_places) + 1 if held_places else 0
+        for p, q in _usable_places(validate, warnings).items():
+            held_places[p + offset] = q
     art_before = art_after = art_train = None
     if held_places:
         art_before = articulation_spread(x_nom, held_places, nominal.beta_deg)

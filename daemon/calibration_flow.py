@@ -28,6 +28,7 @@ import argparse
 import logging
 import os
 import signal
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +64,8 @@ log = logging.getLogger(__name__)
 TOOL = "idcmmd calibrate"
 DEFAULT_HOLE_DISTANCE_MM = 40.05
 DEFAULT_BOUNDS_MM = (39.80, 40.20)
+#: Cone-seat places kept out of the solve by default, for the held-out articulation spread.
+CONE_SEAT_HELD_OUT = 2
 #: What a calibration without the cone seat cannot see (said in its report).
 UNSEEN_WITHOUT_ARTICULATION = (
     "no cone-seat articulations (--no-articulation): the stylus never tilted, so the tip "
@@ -129,7 +132,9 @@ def _check_counts(args: argparse.Namespace) -> None:
 
 
 # ---------------------------------------------------------------------- sessions
-def _steps(plan: Plan, repeats: int, cone_seats: tuple[SpatPlace, ...]) -> list[Step]:
+def _steps(
+    plan: Plan, repeats: int, cone_seats: tuple[SpatPlace, ...], held_out: Sequence[int] = ()
+) -> list[Step]:
     """Repeats (one placement, home rest in between), every planned location, the cone seat."""
     steps: list[Step] = []
     fixed = plan.training[0].placement
@@ -141,7 +146,7 @@ def _steps(plan: Plan, repeats: int, cone_seats: tuple[SpatPlace, ...]) -> list[
             steps.append(
                 Step(len(steps), "insertion", loc.location, hole, loc.placement, loc.validation)
             )
-    steps.extend(spat_steps(cone_seats, start=len(steps)))
+    steps.extend(spat_steps(cone_seats, start=len(steps), held_out=held_out))
     return steps
 
 
@@ -166,6 +171,8 @@ class CalibrationFlow(Workflow):
         self.plan: Plan | None = None
         self.repeats = 0
         self.cone_seats: tuple[SpatPlace, ...] = ()
+        #: Cone-seat places kept out of the solve, to check its articulation spread.
+        self.held_out_places: list[int] = []
         self.out: Path | None = None
         self.nominal_path: Path | None = None
 
@@ -183,6 +190,8 @@ class CalibrationFlow(Workflow):
             or getattr(args, "articulations", CONE_SEAT_ARTICULATIONS) < 2
         ):
             raise GuideError("--cone-places: at least 1; --articulations: at least 2")
+        if getattr(args, "cone_held_out", CONE_SEAT_HELD_OUT) < 0:
+            raise GuideError("--cone-held-out must not be negative")
         super().check_args()
 
     def prepare(self) -> None:
@@ -204,6 +213,9 @@ class CalibrationFlow(Workflow):
         writer, self.plan, self.repeats, self.cone_seats = open_session(
             self.args, path, identity, self.nominal, self.planning_model(), self
         )
+        self.held_out_places = [
+            int(p) for p in writer.session.header.meta.get("held_out_places", ())
+        ]
         self._keep_nominal(path)
         return writer
 
@@ -218,7 +230,7 @@ class CalibrationFlow(Workflow):
 
     def make_steps(self) -> list[Step]:
         assert self.plan is not None
-        return _steps(self.plan, self.repeats, self.cone_seats)
+        return _steps(self.plan, self.repeats, self.cone_seats, self.held_out_places)
 
     def phases(self) -> list[Phase]:
         repeat_steps = [s for s in self.steps if s.kind == "repeat"]
@@ -242,9 +254,10 @@ class CalibrationFlow(Workflow):
         )
         if self.cone_seats:
             n = len(self.cone_seats[0].articulations)
+            held = len(self.held_out_places)
             text += (
-                f"; then the cone seat at {len(self.cone_seats)} places × {n} articulations "
-                "(stylus tilted, both wrist postures)"
+                f"; then the cone seat at {len(self.cone_seats) - held} places + {held} held out"
+                f" × {n} articulations (stylus tilted, both wrist postures)"
             )
         else:
             text += "; no cone seat (--no-articulation)"
@@ -434,10 +447,12 @@ def open_session(
         hole_distance_mm=hole_distance,
     )
     seats: tuple[SpatPlace, ...] = ()
+    train_places = getattr(args, "cone_places", CONE_SEAT_PLACES)
+    held = getattr(args, "cone_held_out", CONE_SEAT_HELD_OUT)
     if not getattr(args, "no_articulation", False):
-        seats = plan_cone_seats(
+        seats = plan_cone_seats(  # the planner's last places, the least informative, held out
             planning,
-            places=getattr(args, "cone_places", CONE_SEAT_PLACES),
+            places=train_places + held,
             articulations=getattr(args, "articulations", CONE_SEAT_ARTICULATIONS),
             seed=args.seed or 0,
             heights_mm=heights,
@@ -448,7 +463,7 @@ def open_session(
             hole_distance_mm=hole_distance,
             bounds_mm=bounds or DEFAULT_BOUNDS_MM,
             arm=arm_identity,
-            meta=_meta(args, plan, nominal, seats),
+            meta=_meta(args, plan, nominal, seats, list(range(train_places, len(seats)))),
         )
     except FileExistsError:
         raise GuideError(f"{path} exists: continue it with --resume {path}") from None
@@ -460,6 +475,7 @@ def _meta(
     plan: Plan,
     nominal: KinematicModel,
     seats: tuple[SpatPlace, ...],
+    held_out_places: list[int],
 ) -> dict[str, Any]:
     return {
         "tool": TOOL,
@@ -472,6 +488,7 @@ def _meta(
         "plan": plan.to_json(),
         "articulation": bool(seats),
         "cone_seats": [p.to_json() for p in seats],
+        "held_out_places": held_out_places,
     }
 
 

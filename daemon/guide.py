@@ -37,7 +37,7 @@ import select
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal, Protocol, TextIO
 
@@ -248,18 +248,24 @@ class SpatStep(Step):
 
 
 def spat_steps(
-    places: Sequence[SpatPlace], *, start: int, validation: bool = False
+    places: Sequence[SpatPlace],
+    *,
+    start: int,
+    validation: bool = False,
+    held_out: Collection[int] = (),
 ) -> list[SpatStep]:
     """Every articulation of every place, in order, indexed from ``start``.
 
-    ``validation`` marks the articulation *test* of ``idcmmd verify``; the
-    calibration's cone-seat step is training data.
+    ``validation`` marks every place as the articulation *test* (``idcmmd
+    verify``); ``held_out`` only those places (the calibration's cone seat is
+    training data but for the places it keeps to check the result).
     """
     steps: list[SpatStep] = []
     for p, place in enumerate(places):
+        test = validation or p in held_out
         for k in range(len(place.articulations)):
             seat = _seat(place, k)
-            steps.append(SpatStep(start + len(steps), "spat", p, k, seat, validation, spat=place))
+            steps.append(SpatStep(start + len(steps), "spat", p, k, seat, test, spat=place))
     return steps
 
 

@@ -140,6 +140,14 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
         help="places of the conical seat, on both heights (4)",
     )
     cone.add_argument(
+        "--cone-held-out",
+        type=int,
+        default=2,
+        metavar="N",
+        help="more places kept out of the solve, to show the articulation spread before and "
+        "after on places it never saw (2)",
+    )
+    cone.add_argument(
         "--articulations",
         type=int,
         default=8,

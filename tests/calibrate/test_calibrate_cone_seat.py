@@ -21,9 +21,9 @@ from idcmm.daemon.calibration_flow import UNSEEN_WITHOUT_ARTICULATION, run_flow
 from idcmm.daemon.cli import build_parser
 from idcmm.daemon.guide import Display, EmulatedOperator, SpatStep, Step
 
-#: Two hole locations, then 2 places × 4 articulations.
+#: Two hole locations, then 2 places × 4 articulations (none held out).
 HOLES = ["--repeats", "0", "--locations", "2", "--validation", "0"]
-CONE = ["--cone-places", "2", "--articulations", "4"]
+CONE = ["--cone-places", "2", "--articulations", "4", "--cone-held-out", "0"]
 
 
 def parse(*argv: str):
@@ -160,3 +160,36 @@ def test_no_articulation_keeps_holes_only_and_the_report_says_what_is_unseen(tmp
     assert UNSEEN_WITHOUT_ARTICULATION in text
     assert "hz" in UNSEEN_WITHOUT_ARTICULATION
     assert code == 0, text
+
+
+def test_held_out_places_are_never_trained_on_and_give_the_held_out_spread(tmp_path):
+    path = tmp_path / "s.jsonl"
+    holes = ["--repeats", "2", "--locations", "8", "--validation", "2"]
+    cone = ["--cone-places", "2", "--cone-held-out", "1", "--articulations", "4"]
+    out = tmp_path / "cal.json"
+    code, text = run(parse(*holes, *cone, "--session", str(path), "--out", str(out), "--json"))
+    assert code == 0, text
+    s = read_session(path)
+    assert s.header.meta["held_out_places"] == [2]
+    assert sorted({p for p, _ in s.spat}) == [0, 1, 2]
+    assert "Articulation test, place 3 of 3" in text  # the held-out place is prompted as a test
+    # Solving the session with the held-out place's records removed gives the same
+    # calibration: the place was never trained on.
+    lines = path.read_text().splitlines()
+    kept = [lines[0]] + [
+        line for line in lines[1:] if not (json.loads(line).get("kind") == "spat"
+                                           and json.loads(line)["place"] == 2)
+    ]  # fmt: skip
+    alone = tmp_path / "without-held-out.jsonl"
+    alone.write_text("\n".join(kept) + "\n")
+    from idcmm.calibration.model import KinematicModel
+    from idcmm.calibration.solve import calibrate_session
+
+    nominal = KinematicModel.load(tmp_path / "s-nominal.json")
+    without = calibrate_session(read_session(alone), nominal, method="spsa+lm", seed=0)
+    guided = KinematicModel.load(out)
+    assert np.allclose(guided.to_vector(), without.model.to_vector(), atol=1e-9, rtol=0)
+    # and the held-out place is what the report's before/after articulation figures are on
+    again = calibrate_session(s, nominal, method="spsa+lm", seed=0)
+    assert again.articulation_after is not None and again.articulation_after["places"] == 1
+    assert again.articulation_after["max_mm"] < again.articulation_before["max_mm"]
