@@ -20,7 +20,6 @@ from pathlib import Path
 
 from idcmm.driver import protocol as P
 from idcmm.driver.arm import Arm
-from idcmm.driver.emulator import Emulator, StaticSource
 from idcmm.driver.protocol import (
     ConfigRequest,
     Event,
@@ -30,6 +29,7 @@ from idcmm.driver.protocol import (
     StringReply,
 )
 from idcmm.driver.transcript import DEVICE, HOST, Chunk, format_transcript
+from idcmm.driver.urlhandler.protocol_emulator import emulator_for_url
 
 HERE = Path(__file__).resolve().parent / "emulator"
 
@@ -90,7 +90,7 @@ def record(name: str, header: str, script: Callable[[Arm], None]) -> Path:
         with lock:
             chunks.append(Chunk(HOST if direction == ">" else DEVICE, bytes(data)))
 
-    emu = Emulator(StaticSource(), seed=0, tap=tap)
+    emu = emulator_for_url("emulator://?preset=static&seed=0", tap=tap)
     path = emu.serve_pty()
     try:
         arm = Arm(path)

@@ -152,11 +152,13 @@ def emulator_for_url(
     *,
     arm: EmulatedArm | None = None,
     journal: Callable[[PacketRecord], None] | None = None,
+    tap: Callable[[str, bytes], None] | None = None,
 ) -> Emulator:
     """The emulator ``url`` names, not yet serving (``serve_pty()`` / ``serve_tcp()``).
 
     ``arm`` replaces the preset's source and EEPROM (the URL's other options
-    still apply); ``journal`` sees every standard packet written.
+    still apply); ``journal`` sees every standard packet written, ``tap`` every
+    byte on the line (``">"`` from the host, ``"<"`` from the device).
     """
     opts = parse_url(url)
     if arm is None:
@@ -172,6 +174,7 @@ def emulator_for_url(
         baudrate=opts.baud,
         seed=opts.seed,
         journal=journal,
+        tap=tap,
     )
 
 
