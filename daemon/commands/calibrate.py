@@ -14,6 +14,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ..bench_options import add_arm_options, add_still_options
+
 log = logging.getLogger(__name__)
 
 DESCRIPTION = """\
@@ -70,19 +72,8 @@ def register(subparsers: Any) -> None:
 # --------------------------------------------------------------------- guided
 def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     src = parser.add_argument_group("arm")
-    where = src.add_mutually_exclusive_group()
-    where.add_argument("--port", metavar="URL", help="the arm's serial port or pyserial URL")
-    where.add_argument(
-        "--emulate",
-        action="store_true",
-        help="an emulated paper arm whose virtual operator follows the prompts",
-    )
-    src.add_argument("--baud", type=int, default=115200, metavar="B", help="baud rate (115200)")
-    src.add_argument(
-        "--emulate-serial", metavar="SERIAL", help="the emulated arm's serial (EMU-PAPER)"
-    )
-    src.add_argument(
-        "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"
+    add_arm_options(
+        src, emulate_help="an emulated paper arm whose virtual operator follows the prompts"
     )
     src.add_argument("--nominal", metavar="CAL", help="start from this calibration file")
     flow = parser.add_argument_group("collection")
@@ -124,19 +115,7 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
         metavar="MM",
         help="reject an insertion whose hole distance is this far off D under the nominal (3)",
     )
-    flow.add_argument(
-        "--window-s",
-        type=float,
-        metavar="S",
-        help="still window before a press, seconds (0.25; 0.1 emulated)",
-    )
-    flow.add_argument(
-        "--max-spread-deg",
-        type=float,
-        default=0.05,
-        metavar="DEG",
-        help="largest joint motion allowed in the still window, degrees (0.05)",
-    )
+    add_still_options(flow)
     cone = parser.add_argument_group("cone seat (after the hole pairs)")
     cone.add_argument(
         "--cone-places",

@@ -10,6 +10,8 @@ import argparse
 import sys
 from typing import Any
 
+from ..bench_options import add_arm_options, add_still_options
+
 PIVOT_DESCRIPTION = """\
 Find the tip offset of a new stylus by pivoting: put its tip in a conical seat
 and swing the arm through the prompted articulations (at least 20 readings,
@@ -43,19 +45,8 @@ def register(subparsers: Any) -> None:
         description=PIVOT_DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    where = v.add_mutually_exclusive_group()
-    where.add_argument("--port", metavar="URL", help="the arm's serial port or pyserial URL")
-    where.add_argument(
-        "--emulate",
-        action="store_true",
-        help="an emulated paper arm whose virtual operator follows the prompts",
-    )
-    v.add_argument("--baud", type=int, default=115200, help="baud rate (115200)")
-    v.add_argument(
-        "--emulate-serial", metavar="SERIAL", help="the emulated arm's serial (EMU-PAPER)"
-    )
-    v.add_argument(
-        "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"
+    add_arm_options(
+        v, emulate_help="an emulated paper arm whose virtual operator follows the prompts"
     )
     v.add_argument(
         "--calibration",
@@ -87,19 +78,7 @@ def register(subparsers: Any) -> None:
     files.add_argument("--session", metavar="FILE", help="new session file to record into")
     files.add_argument("--resume", metavar="FILE", help="continue this session where it stopped")
     v.add_argument("--seed", type=int, help="plan (and emulation) seed (0; resumed: the session's)")
-    v.add_argument(
-        "--window-s",
-        type=float,
-        metavar="S",
-        help="still window before a press, seconds (0.25; 0.1 emulated)",
-    )
-    v.add_argument(
-        "--max-spread-deg",
-        type=float,
-        default=0.05,
-        metavar="DEG",
-        help="largest joint motion allowed in the still window, degrees (0.05)",
-    )
+    add_still_options(v)
     v.add_argument("--yes", action="store_true", help="answer every question with its default")
     v.set_defaults(run=run_pivot, max_distance_error=3.0, nominal=None)
 

@@ -10,6 +10,8 @@ import argparse
 import sys
 from typing import Any
 
+from ..bench_options import add_arm_options, add_still_options
+
 DESCRIPTION = """\
 Verify the arm after ISO 10360-12 / ASME B89.4.22, guided step by step.
 
@@ -55,15 +57,7 @@ def register(subparsers: Any) -> None:
         description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    where = p.add_mutually_exclusive_group()
-    where.add_argument("--port", metavar="URL", help="the arm's serial port or pyserial URL")
-    where.add_argument(
-        "--emulate", action="store_true", help="an emulated paper arm and its virtual operator"
-    )
-    p.add_argument("--baud", type=int, default=115200, help="baud rate (115200)")
-    p.add_argument(
-        "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"
-    )
+    add_arm_options(p, emulate_help="an emulated paper arm and its virtual operator")
     p.add_argument(
         "--calibration",
         metavar="CAL",
@@ -100,19 +94,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--mpe-length", type=_positive, metavar="MM", help="MPE of the length error")
     p.add_argument("--mpe-spat", type=_positive, metavar="MM", help="MPE of the SPAT deviation")
     p.add_argument("--seed", type=int, help="plan (and emulation) seed (0; resumed: the session's)")
-    p.add_argument(
-        "--window-s",
-        type=float,
-        metavar="S",
-        help="still window before a press, seconds (0.25; 0.1 emulated)",
-    )
-    p.add_argument(
-        "--max-spread-deg",
-        type=float,
-        default=0.05,
-        metavar="DEG",
-        help="largest joint motion allowed in the still window, degrees (0.05)",
-    )
+    add_still_options(p)
     p.add_argument(
         "--max-distance-error",
         type=float,
@@ -123,9 +105,6 @@ def register(subparsers: Any) -> None:
     p.add_argument("--json", action="store_true", help="print the report as JSON (prompts: stderr)")
     p.add_argument("--plot", metavar="FILE", help="draw per-location errors (PNG, matplotlib)")
     p.add_argument("--yes", action="store_true", help="answer every question with its default")
-    p.add_argument(
-        "--emulate-serial", metavar="SERIAL", help="the emulated arm's serial (EMU-PAPER)"
-    )
     p.set_defaults(run=run)
 
 
