@@ -38,7 +38,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Any
+from typing import Any, NamedTuple
 
 from . import protocol as P
 from .errors import (
@@ -77,6 +77,7 @@ from .stream import StreamSettings
 from .transport import SerialTransport
 
 log = logging.getLogger(__name__)
+_tuple_new = tuple.__new__
 
 PRODUCT_ID = "MSCR"
 DH05_FORMAT = "Format DH0.5"
@@ -105,9 +106,12 @@ IDENTITY_COMMANDS = (
 )
 
 
-@dataclass(frozen=True, slots=True)
-class JointReading:
-    """One decoded packet: what the encoders said and when it arrived."""
+class JointReading(NamedTuple):
+    """One decoded packet: what the encoders said and when it arrived.
+
+    A named tuple (immutable, fields by name), not a dataclass: one is made
+    for every packet, 720 a second, and a tuple is made in a fifth of the time.
+    """
 
     seq: int  # host-side sequence number, +1 per decoded packet
     t: float  # time.monotonic() when the packet's last byte was read
@@ -410,6 +414,7 @@ class Arm:
         """
         conn = self._conn
         stats = self.stats
+        # what the readers skipped in the bytes before: counted before waiting again
         stats.decode_errors = self._errors_before + conn.decode_errors
         self._fed_onto = conn.buffered
         data = self._require().read(max_wait)
@@ -417,8 +422,7 @@ class Arm:
             return False
         self._rx_time = time.monotonic()
         stats.bytes_in += len(data)
-        conn.receive_data(data)
-        stats.decode_errors = self._errors_before + conn.decode_errors
+        conn.receive_data(data)  # may drop bytes past the buffer cap: counted next time
         return True
 
     def _sync_errors(self) -> None:
@@ -602,11 +606,12 @@ class Arm:
         header = self._header
         check = self._filter.check if self.plausibility and self._filter is not None else None
         limit = self.timeout if stream.fixed_rate else 2.0 * self.timeout
-        deadline = None if timeout is None else time.monotonic() + timeout
+        mono, need_data = time.monotonic, P.NEED_DATA
+        deadline = None if timeout is None else mono() + timeout
         while True:
             ev = conn.next_event()
-            if ev is P.NEED_DATA:
-                now = time.monotonic()
+            if ev is need_data:
+                now = mono()
                 silent = now - self._last_packet
                 if silent > limit:
                     self._stream_silent()
@@ -619,7 +624,8 @@ class Arm:
                             continue
                         self._sync_errors()
                         return None
-                    wait = min(wait, left)
+                    if left < wait:
+                        wait = left
                 self._feed(wait)
                 continue
             if type(ev) is StandardPacket and ev.command == header:
@@ -687,7 +693,7 @@ class Arm:
         (m0, s0), (m1, s1), (m2, s2), (m3, s3), (m4, s4) = self._angle
         if len(c) < 5:
             raise ArmProtocolError(f"{self.url}: packet has {len(c)} encoder fields, expected 6")
-        return JointReading(
+        return _tuple_new(JointReading, (
             self._seq,
             self._rx_time if t is None else t,
             ev.timer,
@@ -700,7 +706,7 @@ class Arm:
                 (c[4] & m4) * s4,
             ),
             ev.buttons,
-        )
+        ))  # fmt: skip
 
     def _button_events(self, reading: JointReading) -> list[ButtonEvent]:
         old, new = self._buttons, reading.buttons

@@ -3,11 +3,15 @@
 ``serial.serial_for_url`` makes ``/dev/ttyUSB0``, a pseudo-terminal,
 ``socket://host:port``, ``emulator://`` and ``rfc2217://…`` one call, and
 pyserial keeps doing what it is good at: opening and configuring the port.
-Reading bypasses it where the port has a file descriptor: one ``poll`` for as
-long as asked, then one ``os.read`` of everything that has arrived (pyserial's
-``in_waiting`` ioctl and its own ``select`` inside ``read`` would be two more
-system calls per wake-up, per packet at line rate). Short reads are normal;
-the codec reassembles.
+Reading bypasses it where the port has a file descriptor. On a terminal (a
+serial port, a pseudo-terminal) a wait of at least :data:`TTY_WAIT_S` is one
+blocking ``os.read`` that the line discipline itself times out (termios
+``VMIN = 0``, ``VTIME`` = 0.1 s): one system call per wake-up, which at line
+rate is one per packet; the wake-up, not the Python, is most of what a packet
+costs the daemon. Shorter waits, and descriptors that are not terminals
+(``socket://``), take one ``poll`` then one ``os.read`` of everything there.
+pyserial's own ``read`` would add an ``in_waiting`` ioctl and a ``select``
+per wake-up. Short reads are normal; the codec reassembles.
 
 Every pyserial or OS error becomes :class:`ArmConnectionError`, raised from the
 original, because a port that fails mid-session means the cable (or the
@@ -22,6 +26,7 @@ import errno
 import logging
 import os
 import select
+import termios
 import time
 
 import serial
@@ -40,6 +45,11 @@ _FALLBACK_POLL = 0.02
 #: The most one read takes: far more than a wake-up ever finds (a second at 115 200 baud).
 READ_SIZE = 65536
 _POLL_IN = select.POLLIN | select.POLLPRI
+#: The line discipline's read timeout on a terminal (termios VTIME, in tenths of a
+#: second: 0.1 s is its finest): how long one blocking read waits for a first byte.
+TTY_WAIT_S = 0.1
+#: An empty blocking read sooner than this was not a timeout: the line hung up.
+_HANGUP_CHECK_S = TTY_WAIT_S / 2
 
 
 def open_error(url: str, exc: BaseException) -> str:
@@ -71,6 +81,7 @@ class SerialTransport:
         self._port: serial.SerialBase | None = None
         self._fd: int | None = None
         self._poll: select.poll | None = None
+        self._tty = False  # reads block in the line discipline (VMIN 0, VTIME TTY_WAIT_S)
 
     @property
     def is_open(self) -> bool:
@@ -103,7 +114,29 @@ class SerialTransport:
         else:
             self._poll = select.poll()
             self._poll.register(self._fd, _POLL_IN)
+            self._tty = self._make_tty_blocking()
         log.debug("opened %s at %d baud", self.url, self.baudrate)
+
+    def _make_tty_blocking(self) -> bool:
+        """On a terminal: blocking reads that time out after TTY_WAIT_S; False elsewhere.
+
+        pyserial opens non-blocking with VMIN 1, VTIME 0 and rewrites the
+        termios settings whenever it reconfigures (the baud rate): so this runs
+        after opening and after every change.
+        """
+        fd = self._fd
+        if fd is None or not os.isatty(fd):
+            return False
+        try:
+            attrs = termios.tcgetattr(fd)
+            attrs[6][termios.VMIN] = 0
+            attrs[6][termios.VTIME] = round(TTY_WAIT_S * 10)
+            termios.tcsetattr(fd, termios.TCSANOW, attrs)
+            os.set_blocking(fd, True)
+        except (termios.error, OSError) as exc:
+            log.debug("%s: reads stay poll + read (%s)", self.url, exc)
+            return False
+        return True
 
     def _require(self) -> serial.SerialBase:
         if self._port is None:
@@ -124,6 +157,8 @@ class SerialTransport:
             return self._read_without_fd(max_wait)
         fd = self._fd
         assert fd is not None
+        if self._tty and max_wait >= TTY_WAIT_S:
+            return self._read_blocking(fd)
         try:
             ready = poll.poll(max(0.0, max_wait) * 1000.0)
             if not ready:
@@ -140,6 +175,27 @@ class SerialTransport:
                 f"{self.url!r} reports data but returned none (disconnected)"
             ) from EOFError(f"end of file on fd {fd}, poll events 0x{events:x}")
         return data
+
+    def _read_blocking(self, fd: int) -> bytes:
+        """One read: what arrived, or nothing after TTY_WAIT_S; a hung-up line raises.
+
+        A hung-up terminal reads empty at once instead of after the timeout;
+        only then is ``poll`` asked (once, not per packet).
+        """
+        t0 = time.monotonic()
+        try:
+            data = os.read(fd, READ_SIZE)
+        except OSError as exc:
+            raise ArmConnectionError(f"reading {self.url!r} failed: {exc}") from exc
+        if data or time.monotonic() - t0 >= _HANGUP_CHECK_S:
+            return data
+        assert self._poll is not None
+        ready = self._poll.poll(0)
+        if ready and ready[0][1] & (select.POLLHUP | select.POLLERR | select.POLLNVAL):
+            raise ArmConnectionError(
+                f"{self.url!r} reads nothing at once (disconnected)"
+            ) from EOFError(f"end of file on fd {fd}, poll events 0x{ready[0][1]:x}")
+        return b""
 
     def _read_without_fd(self, max_wait: float) -> bytes:
         """Ports with no descriptor to wait on (rfc2217://): pyserial's reads, in short slices."""
@@ -173,10 +229,13 @@ class SerialTransport:
         except (serial.SerialException, OSError, ValueError) as exc:
             raise ArmConnectionError(f"cannot set {self.url!r} to {baudrate} baud: {exc}") from exc
         self.baudrate = baudrate
+        if self._tty:
+            self._tty = self._make_tty_blocking()  # pyserial rewrote VMIN and VTIME
 
     def close(self) -> None:
         """Close the port; idempotent, never raises."""
         port, self._port, self._fd, self._poll = self._port, None, None, None
+        self._tty = False
         if port is not None:
             with contextlib.suppress(Exception):
                 port.close()
