@@ -2,21 +2,40 @@
 
 HCI packets carry no checksum, so a damaged packet can be well formed. The
 filter is pure: it is fed each streamed packet with the host time it arrived
-and whether the byte after it was a header, keeps the previous packet as its
-reference, and says why a packet is implausible (or ``None``). It reads no
-port and no clock, so it is tested with hand-worked numbers.
+and whether the byte after it was a header, keeps what it needs of the
+packets before, and says why a packet is implausible (or ``None``). It reads
+no port and no clock, so it is tested with hand-worked numbers.
 
 * *framing*: the byte after the packet is payload, not a header (a packet that
   lost bytes, padded with the next one's payload);
 * *buttons*: a button the arm does not have is pressed;
-* *timer*: the device timer ran ahead of the host's clock by more than
-  :data:`TIMER_SLACK_S` since the previous packet;
+* *timer*: the device timer says the packet was sent more than
+  :data:`TIMER_SLACK_S` earlier than it could have been, given when the
+  recent accepted packets arrived (see below);
 * *spike*: a joint moved farther than ``max_joint_speed_dps`` allows in the
   time since the previous packet (at least the packet's wire time), plus
   :data:`SPIKE_MARGIN_COUNTS`.
 
+The timer check. The host stamps a packet when it *reads* it, which may be
+late (the daemon starved of CPU) but never early. So the offset
+``v = t_host - t_device`` of a genuine packet is its transit time plus its
+lateness, and the smallest offset of the recent accepted packets is the
+earliest arrival they allow. A packet whose offset is below that minimum by
+more than the slack claims a device time later than it can have been sent:
+its timer is damaged. A flip of bit 5 or above moves it ≥ 35 ms ahead; a flip
+that sets it back behind the packets before it (at 720 packets/s any flip of
+bit 2 or above) reads as ~18 s ahead, the 14-bit timer wrapping. Lateness only
+raises an offset, so a late read costs no genuine packet, neither itself nor
+the next. The timer is unwrapped from the accepted packets before it, so a
+damaged packet is not the reference for the next one. The minimum slides over
+two blocks of :data:`TIMER_BLOCK_S` (O(1) a packet) so that it follows the
+device clock's drift. Two consecutive refusals that agree with each other mean
+the reference was wrong (a first packet read late): it starts afresh at them.
+A stream quiet for half the timer's wrap starts afresh too; its spike check
+then takes host time.
+
 A flip in the low bits of a count that stays within one packet's plausible
-motion cannot be told from motion.
+motion cannot be told from motion, nor a flip of timer bits 0–4 from jitter.
 """
 
 from __future__ import annotations
@@ -31,15 +50,22 @@ from .protocol import LAYOUTS
 MAX_JOINT_SPEED_DPS = 720.0
 #: Counts a joint may move beyond that speed (the encoder's rounding).
 SPIKE_MARGIN_COUNTS = 1
-#: How far the device timer may run ahead of the host's clock between two packets:
-#: the host stamps a packet when it reads it, so one read late shortens the next
-#: interval by that lateness. 20 ms = 18 ticks; a flip of timer bit 5 or above shows.
+#: How much earlier than the recent packets allow a packet's timer may say it was
+#: sent: the timer's tick (1.1 ms) and the spread of the line's transit time fit many
+#: times over. 20 ms = 18 ticks; a flip of timer bit 5 (32 ticks) or above shows.
 TIMER_SLACK_S = 0.02
 #: One tick of the 14-bit device timer (900 Hz, facts sheet §2), and its wrap (18.2 s).
 TIMER_TICK_S = 1.0 / 900.0
 TIMER_WRAP_S = 0x4000 * TIMER_TICK_S
+#: The timer reference is the smallest offset over the current block of this much host
+#: time and the previous one (0.5-1 s of packets). Long enough to hold an on-time packet
+#: through a starved daemon's late reads; short enough that a crystal's drift against the
+#: host clock (100 ppm: 0.1 ms in a second) stays far inside the slack, either way.
+TIMER_BLOCK_S = 0.5
 #: The reasons :meth:`PlausibilityFilter.check` gives.
 REASONS = ("framing", "buttons", "timer", "spike")
+
+_INF = float("inf")
 
 
 class PlausibilityFilter:
@@ -50,7 +76,25 @@ class PlausibilityFilter:
     between two packets.
     """
 
-    __slots__ = ("_buttons_ok", "_byte_s", "_rates", "_ref", "max_joint_speed_dps")
+    __slots__ = (
+        "_b_dev",
+        "_b_t",
+        "_block_end",
+        "_buttons_ok",
+        "_byte_s",
+        "_c_dev",
+        "_c_v",
+        "_counts0",
+        "_dev0",
+        "_l_dev",
+        "_l_t",
+        "_rates",
+        "_t0",
+        "_v_floor",
+        "_v_last",
+        "_v_min",
+        "max_joint_speed_dps",
+    )
 
     def __init__(
         self,
@@ -70,11 +114,28 @@ class PlausibilityFilter:
         self._rates = tuple(turns_per_s * c for c in tuple(counts_per_rev)[:5])
         self._buttons_ok = supported_buttons or 0x7F
         self._byte_s = 10.0 / baudrate
-        self._ref: tuple[float, int | None, tuple[int, ...]] | None = None
+        self.reset()
 
     def reset(self) -> None:
         """A new stream: the next packet has no reference to be compared with."""
-        self._ref = None
+        # the previous framed packet, refused or not: the spike check's reference
+        self._t0: float | None = None
+        self._counts0: tuple[int, ...] = ()
+        self._dev0: int | None = None  # the device time (ticks) the next one counts from
+        # The last accepted packet, and the base the timer is unwrapped from: of the last
+        # two accepted, the one with the earlier device time. Arrival and device time in
+        # ticks (always the packet's timer modulo the wrap).
+        self._l_t = 0.0
+        self._l_dev = 0
+        self._b_t: float | None = None
+        self._b_dev = 0
+        # the offsets: the last accepted one, this block's minimum, the floor below which
+        # a packet is refused (the lesser of this block's and the last one's, less the slack)
+        self._v_last = self._v_min = self._v_floor = _INF
+        self._block_end = 0.0
+        # the previous packet, when it was refused as timer (``_c_v`` None otherwise)
+        self._c_dev = 0
+        self._c_v: float | None = None
 
     def check(
         self,
@@ -87,44 +148,119 @@ class PlausibilityFilter:
     ) -> str | None:
         """Why the packet (header ``command``, arrived at host time ``t``) is implausible, or None.
 
-        Every packet that is framed becomes the reference for the next one,
-        refused or not: after a damaged packet the arm is where the next
-        genuine one says.
+        Every packet that is framed becomes the spike check's reference for the
+        next one, refused or not: after a damaged packet the arm is where the
+        next genuine one says. Only accepted packets move the timer reference.
         """
         if not framed:
             return "framing"  # bytes of two packets: not a reference for the next one
-        ref = self._ref
-        self._ref = (t, timer, counts)
+        t0 = self._t0
+        counts0 = self._counts0
+        dev0 = self._dev0
+        self._t0 = t
+        self._counts0 = counts
+        c_v = self._c_v
+        self._c_v = None
+        timed = timer is not None
+        dev = 0  # the device time in ticks, unwrapped from the base
+        v = 0.0  # the offset: host time less device time
+        judged = False  # the timer is checked against a reference older than this packet
+        if timer is not None:
+            b_t = self._b_t
+            if b_t is None or t - b_t > TIMER_WRAP_S / 2:
+                # a new stream, or a quiet one whose timer may have wrapped: host time
+                # is all there is, and this packet's timer starts the reference
+                dev = timer
+                v = t - dev * TIMER_TICK_S
+                self._anchor(t, dev, v, v)
+                dev0 = None  # counted from another base: the spike check takes host time
+            else:
+                dev = self._b_dev + ((timer - self._b_dev) & 0x3FFF)
+                v = t - dev * TIMER_TICK_S
+                judged = True
         if buttons & ~self._buttons_ok:
+            self._dev0 = self._l_dev if timed else None
             return "buttons"
-        if ref is None:
-            return None
-        t0, timer0, counts0 = ref
-        host_dt = t - t0
-        dt = LAYOUTS[command & 0x3F][0] * self._byte_s  # the wire time: a minimum
-        if host_dt > TIMER_WRAP_S / 2:  # a quiet stream: the timer may have wrapped
-            dt = host_dt
-        elif timer is not None and timer0 is not None:
-            elapsed = ((timer - timer0) & 0x3FFF) * TIMER_TICK_S
-            if elapsed > host_dt + TIMER_SLACK_S:
+        if judged and v < self._v_floor:
+            if self._timer_refused(t, dev, v, c_v):
+                # When this one was sent is unknown, but after the last accepted packet:
+                # its successor counts the time since that one.
+                self._dev0 = self._l_dev
                 return "timer"
-            if elapsed > dt:
-                dt = elapsed
-        elif host_dt > dt:
-            dt = host_dt
-        for c, c0, rate in zip(counts, counts0, self._rates, strict=False):  # 6 fields, 5 rates
-            d = (c - c0) & 0x3FFF
-            if d > 0x2000:
-                d = 0x4000 - d
-            if d > rate * dt + SPIKE_MARGIN_COUNTS:
-                return "spike"
+            judged = False  # the reference starts afresh at this packet
+        self._dev0 = dev if timed else None
+        if t0 is not None:
+            dt = LAYOUTS[command & 0x3F][0] * self._byte_s  # the wire time: a minimum
+            if timed and dev0 is not None:
+                elapsed = (dev - dev0) * TIMER_TICK_S
+                if elapsed > dt:
+                    dt = elapsed
+            elif t - t0 > dt:
+                dt = t - t0
+            for c, c0, rate in zip(counts, counts0, self._rates, strict=False):  # 6 fields, 5 rates
+                d = (c - c0) & 0x3FFF
+                if d > 0x2000:
+                    d = 0x4000 - d
+                if d > rate * dt + SPIKE_MARGIN_COUNTS:
+                    return "spike"
+        if judged:
+            # Accepted: the base becomes the earlier of this and the last accepted. A timer
+            # a few ticks ahead (bits 0-4 flipped, within the slack) is accepted; were it
+            # the base, the genuine packets after it would read as gone back. Likewise the
+            # minimum takes the larger offset of two consecutive accepted packets: such a
+            # packet lowers nothing, a genuine shift (two packets alike) moves it at once.
+            if dev < self._l_dev:
+                self._b_t = t
+                self._b_dev = dev
+            else:
+                self._b_t = self._l_t
+                self._b_dev = self._l_dev
+            self._l_t = t
+            self._l_dev = dev
+            pair = v if v > self._v_last else self._v_last
+            self._v_last = v
+            if t >= self._block_end:  # a new block: the last one's minimum, then forgotten
+                floor = self._v_min
+                self._v_min = pair
+                self._block_end = t + TIMER_BLOCK_S
+                self._v_floor = (pair if pair < floor else floor) - TIMER_SLACK_S
+            elif pair < self._v_min:
+                self._v_min = pair
+                if pair - TIMER_SLACK_S < self._v_floor:
+                    self._v_floor = pair - TIMER_SLACK_S
         return None
+
+    def _timer_refused(self, t: float, dev: int, v: float, c_v: float | None) -> bool:
+        """A packet below the floor: refused (True), or the reference was wrong (False).
+
+        Two consecutive packets below it that agree with each other (the second
+        not behind the first, their offsets within the slack) say the reference
+        came from a packet that was itself read late, not that both are
+        damaged: the reference starts afresh at the second, which is accepted.
+        A single damaged packet costs itself only, a wrong reference one packet.
+        """
+        if c_v is None or dev < self._c_dev or abs(v - c_v) > TIMER_SLACK_S:
+            self._c_dev = dev
+            self._c_v = v
+            return True
+        self._anchor(t, dev, v, v if v > c_v else c_v)
+        return False
+
+    def _anchor(self, t: float, dev: int, v: float, v_min: float) -> None:
+        """Start the timer reference afresh at this packet, with minimum offset ``v_min``."""
+        self._l_t = self._b_t = t
+        self._l_dev = self._b_dev = dev
+        self._v_last = v
+        self._v_min = v_min
+        self._v_floor = v_min - TIMER_SLACK_S
+        self._block_end = t + TIMER_BLOCK_S
 
 
 __all__ = [
     "MAX_JOINT_SPEED_DPS",
     "REASONS",
     "SPIKE_MARGIN_COUNTS",
+    "TIMER_BLOCK_S",
     "TIMER_SLACK_S",
     "TIMER_TICK_S",
     "TIMER_WRAP_S",

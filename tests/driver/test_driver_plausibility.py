@@ -137,19 +137,22 @@ def test_timer_running_ahead_of_the_host_clock(quiet: tuple[Arm, Emulator]) -> N
     jumped = pkt(_counts(sent[3])[:5], 103 + 256)  # bit 1 of the timer's high byte set
     emu.faults.write(b"".join([*sent[:3], jumped, *sent[4:]]))
     got = readings(arm)
-    # 256 ticks = 284 ms ahead of a line that delivered both at once; the successor then
-    # runs backwards (a wrap of ~18 s): refused too
-    assert [r.t_device for r in got] == [100, 101, 102, 105]
-    assert arm.stats.implausible_by == {"timer": 2}
+    # 256 ticks = 284 ms ahead of the packets before it, which arrived within milliseconds:
+    # refused. It does not become the timer's reference, so the genuine 104 after it is
+    # kept (the rule before compared 104 with the jumped packet and refused it too).
+    assert [r.t_device for r in got] == [100, 101, 102, 104, 105]
+    assert arm.stats.implausible_by == {"timer": 1}
 
 
 def test_timer_may_advance_as_far_as_host_time_did(quiet: tuple[Arm, Emulator]) -> None:
     arm, emu = quiet
     emu.faults.write(pkt(BASE, 100))
-    first = readings(arm, 0.05)  # read before the next one comes
+    first = readings(arm, 0.05)  # read, then 50 ms of quiet, before the next one comes
     time.sleep(0.3)
-    emu.faults.write(pkt(BASE, 100 + 250))  # 278 ms later by the device, ≥ 300 ms by the host
-    emu.faults.write(pkt(BASE, 100 + 300))  # 56 ms more by the device, ~1.4 ms by the host
+    emu.faults.write(pkt(BASE, 100 + 250))  # 278 ms later by the device, ≥ 350 ms by the host
+    # 1.39 s after the first by the device, ~0.35 s by the host: a host stalled for over a
+    # second between the two writes would let it pass, so the margin is wide on a busy machine
+    emu.faults.write(pkt(BASE, 100 + 1250))
     got = first + readings(arm)
     assert [r.t_device for r in got] == [100, 350]
     assert arm.stats.implausible_by == {"timer": 1}
