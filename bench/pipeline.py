@@ -9,6 +9,10 @@ stamps each tip on arrival):
 * ``bare``: a Zenoh publisher alone (this script's ``--bare`` mode), declared
   as the daemon declares its tip publisher, putting pre-built tip messages of
   the same form at the line's packet rate: the floor of publishing at all;
+* ``echo``: the floor between the pty and Zenoh (``--echo``): ``poll``,
+  ``os.read`` and one ``put`` per packet of a message pre-built to a tip's
+  length, carrying only the packet's timer and counts (so it is matched like
+  a tip) and the read's stamp: pty + wake-up + Zenoh + the Python subscriber;
 * ``minimal``: the least a daemon can do (this script's ``--minimal`` mode):
   the driver signs on and starts the stream, then a loop of ``select``,
   ``os.read``, slicing, ``tip_and_stylus_one``, one ``%`` format and one
@@ -23,22 +27,37 @@ stamps each tip on arrival):
 Each single-arm phase first measures its process CPU with no subscriber, then
 declares one and measures again, with delivery and latency. Figures:
 
-* CPU: the process's user+system time (all threads) over the window / wall
-  time, as a fraction of one core; ``ratio_to_bare``: with a subscriber, over
-  the bare publisher's with a subscriber;
+* CPU: the sum over the process's threads of ``/proc/<pid>/task/<tid>/schedstat``
+  field 1 (ns on CPU, kept by the scheduler, exact) over the window / wall
+  time, as a fraction of one core; per thread too, grouped by name (``main``:
+  Python's thread; Zenoh's ``tx``, ``rx``, ``net``, ``acc``, ``app`` pools).
+  Beside it, ``*_ticks``: utime + stime from ``/proc/<pid>/stat``, in 10 ms
+  ticks, the method of the figures measured before; ``*_minus_ticks`` the
+  difference, ``*_threads_gone`` threads that ended in the window (their
+  time in it is missing from the schedstat sum, not from the ticks).
+  ``ratio_to_bare``: with a subscriber, over the bare publisher's;
 * delivered: tips received / packets the emulator wrote in the window, each
   tip matched to its packet by (device timer, counts);
 * latency: subscriber callback − the emulator's write of the packet's last
   byte (p50, p99, max); ``time.monotonic`` is the system-wide
-  CLOCK_MONOTONIC on Linux, so stamps compare across processes.
+  CLOCK_MONOTONIC on Linux, so stamps compare across processes;
+* its hops, split at each tip's ``t_ns`` (the publisher's wall-clock stamp
+  of the read that completed the packet, brought back to monotonic with
+  ``time.time() - time.monotonic()`` measured at each end of the window;
+  ``clock_offset_drift_us`` is their difference): *line* (the write → the
+  read stamp: the pty and the publisher's wake-up) and *daemon + Zenoh* (the
+  stamp → the subscriber's callback). ``line_ms_min`` < 0 would say the
+  clocks disagree.
 
 The machine may be shared: compare the phases of one run (ratios), not
 figures of different runs. The single-arm phases run ``--rounds`` times,
 interleaved; each CPU figure is the least of its rounds (the round least
-disturbed, as ``best_of`` in the other benches; every round is in the JSON),
-delivery and latency are over all rounds' tips. Prints JSON, then a readable table.
+disturbed, as ``best_of`` in the other benches; its per-thread split and tick
+figure come from that round; every round is in the JSON), delivery and
+latency are over all rounds' tips. Prints JSON, then a readable table.
 
     python bench/pipeline.py [--seconds 10] [--rounds 3] [--before 8939da3] [--arms 8]
+        [--phases bare,echo,minimal,before,after,arms]
 """
 
 from __future__ import annotations
@@ -50,6 +69,8 @@ import io
 import json
 import multiprocessing as mp
 import os
+import re
+import select
 import signal
 import socket
 import subprocess
@@ -110,12 +131,65 @@ class Feed:
         return journal
 
 
-def _bare_publisher(endpoint: str, rate_hz: float) -> int:
-    """``--bare``: put pre-built tips at ``rate_hz`` until SIGTERM, as the daemon declares them."""
+class _Term:
+    """SIGTERM as a flag the loops look at between packets (never stopping mid-``put``)."""
+
+    def __init__(self) -> None:
+        self.stop = False
+        signal.signal(signal.SIGTERM, self._on_term)
+
+    def _on_term(self, *_: object) -> None:
+        self.stop = True
+
+
+@contextlib.contextmanager
+def _publishing(endpoint: str, name: str, arm: Any = None) -> Iterator[Any]:
+    """A tip publisher on a session listening on ``endpoint``, configured as the daemon's;
+    undeclared, and ``arm`` closed, when the loop ends."""
     import zenoh
 
-    from idcmm.calibration.model import load_preset
     from idcmm.daemon.config import ZenohSettings, zenoh_config_from
+
+    with zenoh.open(zenoh_config_from(ZenohSettings(listen=[endpoint]))) as session:
+        pub = _tip_publisher(session, name)
+        try:
+            yield pub
+        finally:
+            pub.undeclare()
+    if arm is not None:
+        arm.close()
+
+
+def _take_over(port: str, baud: int) -> tuple[Any, int]:
+    """The driver signs on and starts the stream; the caller then reads the port's fd itself."""
+    from idcmm.driver.arm import Arm
+    from idcmm.driver.stream import StreamSettings
+
+    arm = Arm(port, baudrate=baud)
+    arm.open()
+    arm.start_stream(StreamSettings())
+    return arm, arm._transport._fd  # type: ignore[union-attr]  # a bench's liberty
+
+
+def _packets(buf: bytes) -> tuple[list[bytes], bytes]:
+    """The whole 16-byte packets at the front of ``buf``, and what is left after them.
+
+    Out of step, bytes are skipped to the next header (0xA3: the only byte
+    with its top bit set in a packet).
+    """
+    out = []
+    while len(buf) >= PACKET_BYTES:
+        if buf[0] != 0xA3:
+            buf = buf[1:]
+            continue
+        out.append(buf[:PACKET_BYTES])
+        buf = buf[PACKET_BYTES:]
+    return out, buf
+
+
+def _bare_publisher(endpoint: str, rate_hz: float) -> int:
+    """``--bare``: put pre-built tips at ``rate_hz`` until SIGTERM, as the daemon declares them."""
+    from idcmm.calibration.model import load_preset
     from idcmm.daemon.messages import TipEncoder
 
     model = load_preset("paper-true")
@@ -125,27 +199,19 @@ def _bare_publisher(endpoint: str, rate_hz: float) -> int:
         joints = (10.0 + i * 0.01, 20.0, 30.0, 40.0, 50.0)
         tip, axis = model.tip_and_stylus_one(joints)
         messages.append(encoder.encode(i, time.time_ns(), i, tip, axis, joints, 0))
-    stop = False
-
-    def on_term(*_: object) -> None:
-        nonlocal stop
-        stop = True
-
-    signal.signal(signal.SIGTERM, on_term)
-    with zenoh.open(zenoh_config_from(ZenohSettings(listen=[endpoint]))) as session:
-        pub = _tip_publisher(session, "bare")
+    term = _Term()
+    with _publishing(endpoint, "bare") as pub:
         _notify("READY=1")
         period, n = 1.0 / rate_hz, len(messages)
         put, sleep, mono = pub.put, time.sleep, time.monotonic
         t, i = mono(), 0
-        while not stop:
+        while not term.stop:
             t += period
             delay = t - mono()
             if delay > 0:
                 sleep(delay)
             put(messages[i % n])
             i += 1
-        pub.undeclare()
     return 0
 
 
@@ -156,46 +222,25 @@ def _minimal_loop(endpoint: str, port: str, baud: int) -> int:
     ``select``, ``os.read``, slicing 16-byte packets, ``tip_and_stylus_one``,
     one ``%`` format and one ``put`` per packet; no checks, no events, no status.
     """
-    import select
-
-    import zenoh
-
     from idcmm.calibration.model import load_preset
-    from idcmm.daemon.config import ZenohSettings, zenoh_config_from
     from idcmm.daemon.messages import TipEncoder
-    from idcmm.driver.arm import Arm
-    from idcmm.driver.stream import StreamSettings
 
     model = load_preset("paper-true")
     fmt = TipEncoder(model.digest())._fmt  # the daemon's own format string
-    stop = False
-
-    def on_term(*_: object) -> None:
-        nonlocal stop
-        stop = True
-
-    signal.signal(signal.SIGTERM, on_term)
-    arm = Arm(port, baudrate=baud)
-    arm.open()
-    cpr = arm.info.counts_per_rev  # type: ignore[union-attr]
-    arm.start_stream(StreamSettings())
-    fd = arm._transport._fd  # type: ignore[union-attr]  # a bench's liberty: the driver's fd
+    term = _Term()
+    arm, fd = _take_over(port, baud)
+    cpr = arm.info.counts_per_rev
     scale = [360.0 / c for c in cpr[:5]]
     mask = [c - 1 for c in cpr[:5]]
-    with zenoh.open(zenoh_config_from(ZenohSettings(listen=[endpoint]))) as session:
-        pub = _tip_publisher(session, "minimal")
+    with _publishing(endpoint, "minimal", arm) as pub:
         put, tip_one, offset = pub.put, model.tip_and_stylus_one, time.time() - time.monotonic()
         buf, seq, ready = b"", 0, False
-        while not stop:
+        while not term.stop:
             if not select.select([fd], [], [], 0.2)[0]:
                 continue
-            buf += os.read(fd, 4096)
+            packets, buf = _packets(buf + os.read(fd, 4096))
             t = time.monotonic()
-            while len(buf) >= PACKET_BYTES:
-                if buf[0] != 0xA3:  # out of step: to the next header
-                    buf = buf[1:]
-                    continue
-                b, buf = buf[:PACKET_BYTES], buf[PACKET_BYTES:]
+            for b in packets:
                 seq += 1
                 joints = tuple(
                     ((b[4 + 2 * i] << 7 | b[5 + 2 * i]) & mask[i]) * scale[i] for i in range(5)
@@ -207,8 +252,51 @@ def _minimal_loop(endpoint: str, port: str, baud: int) -> int:
             if not ready:
                 ready = True
                 _notify("READY=1")
-        pub.undeclare()
-    arm.close()
+    return 0
+
+
+def _echo_loop(endpoint: str, port: str, baud: int) -> int:
+    """``--echo``: the floor between the pty and Zenoh, for the others' latency and CPU.
+
+    Signs on and starts the stream with the driver, then takes over its port:
+    ``poll``, ``os.read``, and per complete packet one ``put`` of a message
+    pre-built to a tip's length, into which go only what the subscriber
+    matches by (the packet's timer and five counts, as sent) and the read's
+    stamp: no kinematics, no decoding beyond that, no checks.
+    """
+    from idcmm.calibration.model import load_preset
+    from idcmm.daemon.messages import TipEncoder
+
+    model = load_preset("paper-true")
+    joints = (10.0, 20.0, 30.0, 40.0, 50.0)
+    sample = TipEncoder(model.digest()).encode(
+        1, time.time_ns(), 1, *model.tip_and_stylus_one(joints), joints, 0
+    )
+    head = b'{"seq":%d,"t_ns":%d,"t_device":%d,"counts":[%d,%d,%d,%d,%d],"pad":"'
+    pad = len(sample) - len(head % (1, time.time_ns(), 1, 0, 0, 0, 0, 0)) - 2
+    template = head + b"." * max(0, pad) + b'"}'
+    term = _Term()
+    arm, fd = _take_over(port, baud)
+    poller = select.poll()
+    poller.register(fd, select.POLLIN)
+    with _publishing(endpoint, "echo", arm) as pub:
+        put, poll, read, mono = pub.put, poller.poll, os.read, time.monotonic
+        offset = time.time() - mono()
+        buf, seq, ready = b"", 0, False
+        while not term.stop:
+            if not poll(200):
+                continue
+            packets, buf = _packets(buf + read(fd, 4096))
+            ns = int((mono() + offset) * 1e9)
+            for b in packets:
+                seq += 1
+                timer = b[2] << 7 | b[3]
+                c0, c1, c2 = b[4] << 7 | b[5], b[6] << 7 | b[7], b[8] << 7 | b[9]
+                c3, c4 = b[10] << 7 | b[11], b[12] << 7 | b[13]
+                put(template % (seq, ns, timer, c0, c1, c2, c3, c4))
+            if not ready:
+                ready = True
+                _notify("READY=1")
     return 0
 
 
@@ -232,9 +320,139 @@ def _notify(text: str) -> None:
             s.sendto(text.encode(), path)
 
 
+# ------------------------------------------------------------------------ CPU
 def _cpu_seconds(pid: int) -> float:
+    """The process's utime + stime (all threads, living and gone), in 1/CLK_TCK steps."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def parse_schedstat(text: str) -> int:
+    """Nanoseconds on CPU: field 1 of ``/proc/<pid>/task/<tid>/schedstat``.
+
+    The scheduler's own running sum, exact to the nanosecond, where utime and
+    stime come in 10 ms ticks (and the split between them is tick-sampled).
+    """
+    return int(text.split()[0])
+
+
+def thread_group(pid: int, tid: int, comm: str) -> str:
+    """What a thread is counted under: ``main`` for the process's first thread (Python's),
+    else its name without the pool index (Zenoh's ``rx-3`` → ``rx``)."""
+    if tid == pid:
+        return "main"
+    return re.sub(r"-\d+$", "", comm) or comm
+
+
+@dataclass(frozen=True)
+class CpuSample:
+    """One process's CPU at one moment, both ways."""
+
+    pid: int
+    ticks_s: float  # utime + stime
+    threads: dict[int, tuple[str, int]]  # tid -> (name, ns on CPU)
+
+
+def sample_cpu(pid: int) -> CpuSample:
+    """Every thread's schedstat (a thread gone between listing and reading is left out)."""
+    threads: dict[int, tuple[str, int]] = {}
+    task = Path(f"/proc/{pid}/task")
+    for entry in os.listdir(task):
+        tid = int(entry)
+        try:
+            comm = (task / entry / "comm").read_text().strip()
+            ns = parse_schedstat((task / entry / "schedstat").read_text())
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        threads[tid] = (thread_group(pid, tid, comm), ns)
+    return CpuSample(pid, _cpu_seconds(pid), threads)
+
+
+@dataclass(frozen=True)
+class CpuUse:
+    """CPU of one process (or several summed) over a window, as fractions of one core."""
+
+    cpu: float  # schedstat, all threads: the headline
+    ticks: float  # utime + stime, for comparison with the figures measured that way
+    threads: dict[str, float]  # by thread_group
+    threads_new: int  # born within the window: counted whole (they start at 0)
+    threads_gone: int  # ended within the window: their time in it is missing from ``cpu``
+
+    def __add__(self, other: CpuUse) -> CpuUse:
+        threads = dict(self.threads)
+        for name, x in other.threads.items():
+            threads[name] = threads.get(name, 0.0) + x
+        return CpuUse(
+            self.cpu + other.cpu,
+            self.ticks + other.ticks,
+            threads,
+            self.threads_new + other.threads_new,
+            self.threads_gone + other.threads_gone,
+        )
+
+    def figures(self, prefix: str) -> dict[str, Any]:
+        """The JSON figures, ``prefix`` naming the window (``cpu_one_subscriber``)."""
+        return {
+            prefix: self.cpu,
+            f"{prefix}_ticks": self.ticks,
+            f"{prefix}_minus_ticks": self.cpu - self.ticks,
+            f"{prefix}_threads": {k: round(v, 5) for k, v in sorted(self.threads.items())},
+            f"{prefix}_threads_new": self.threads_new,
+            f"{prefix}_threads_gone": self.threads_gone,
+        }
+
+
+NO_CPU = CpuUse(0.0, 0.0, {}, 0, 0)
+
+
+def cpu_use(a: CpuSample, b: CpuSample, wall_s: float) -> CpuUse:
+    """The CPU ``a.pid`` used between samples ``a`` and ``b``, ``wall_s`` apart.
+
+    A thread in ``b`` only was born in the window and counts whole; a thread
+    in ``a`` only ended in it, and its time since ``a`` is lost (the tick
+    figure keeps it: ``figures`` reports the difference). A tid whose name
+    changed or whose sum went back is a new thread on a reused tid.
+    """
+    by_name: dict[str, int] = {}
+    new = 0
+    for tid, (name, ns) in b.threads.items():
+        old = a.threads.get(tid)
+        if old is None or old[0] != name or old[1] > ns:
+            new += 1
+            spent = ns
+        else:
+            spent = ns - old[1]
+        by_name[name] = by_name.get(name, 0) + spent
+    gone = sum(
+        tid not in b.threads or b.threads[tid][0] != name or b.threads[tid][1] < ns
+        for tid, (name, ns) in a.threads.items()
+    )
+    threads = {k: v * 1e-9 / wall_s for k, v in by_name.items()}
+    return CpuUse(sum(threads.values()), (b.ticks_s - a.ticks_s) / wall_s, threads, new, gone)
+
+
+def wall_offset() -> float:
+    """``time.time() - time.monotonic()`` as the daemon's clock takes it, to ~1 µs.
+
+    The read of ``time.time`` bracketed by two of ``time.monotonic``; the
+    narrowest of a few brackets, its middle.
+    """
+    best = (float("inf"), 0.0)
+    for _ in range(5):
+        m0 = time.monotonic()
+        w = time.time()
+        m1 = time.monotonic()
+        best = min(best, (m1 - m0, w - (m0 + m1) / 2))
+    return best[1]
+
+
+def split_hops(t_written: float, t_ns: int, t_recv: float, offset: float) -> tuple[float, float]:
+    """A tip's latency in its two hops, in seconds: *line* (the emulator's write of the
+    last byte → the publisher's read stamp ``t_ns``) and *daemon + Zenoh* (the stamp →
+    the subscriber's callback). ``t_written`` and ``t_recv`` are ``time.monotonic``,
+    ``t_ns`` wall-clock ns, ``offset`` = wall − monotonic."""
+    t_read = (t_ns - round(offset * 1e9)) * 1e-9  # in integer ns first: no 0.2 µs rounding
+    return t_read - t_written, t_recv - t_read
 
 
 def _free_port() -> int:
@@ -291,9 +509,6 @@ class Daemon:
     journal: list[tuple[float, int, tuple[int, ...]]] = field(default_factory=list)
     status: dict[str, Any] = field(default_factory=dict)  # the daemon's last status
 
-    def cpu(self) -> float:
-        return _cpu_seconds(self.proc.pid)
-
 
 def _start(
     name: str,
@@ -302,10 +517,10 @@ def _start(
     baud: int,
     seed: int,
     tree: Path | None,
-    bare_rate: float | None = None,
-    minimal: bool = False,
+    mode: str = "daemon",
 ) -> Daemon:
-    """An emulator and a daemon (or the bare publisher), ready when it returns."""
+    """An emulator and a publisher, ready when it returns: ``mode`` ``daemon`` (``idcmmd
+    run``), ``bare`` (no emulator), ``minimal`` or ``echo`` (this script's loops)."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     notify_path = folder / f"notify-{arm}"
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -316,14 +531,14 @@ def _start(
         env["PYTHONPATH"] = str(tree)
     log = (folder / f"{arm}.log").open("w+")  # a file, not a pipe nobody reads while it runs
     feed = None
-    if bare_rate is not None:
-        cmd = [sys.executable, __file__, "--bare", endpoint, "--rate", str(bare_rate)]
-    elif minimal:
-        link = str(folder / f"{arm}.pty")
+    link = str(folder / f"{arm}.pty")
+    if mode == "bare":
+        rate = baud / 10 / PACKET_BYTES
+        cmd = [sys.executable, __file__, "--bare", endpoint, "--rate", str(rate)]
+    elif mode in ("minimal", "echo"):
         feed = Feed(link, baud, seed)
-        cmd = [sys.executable, __file__, "--minimal", endpoint, "--port", link, "--baud", str(baud)]
+        cmd = [sys.executable, __file__, f"--{mode}", endpoint, "--port", link, "--baud", str(baud)]
     else:
-        link = str(folder / f"{arm}.pty")
         feed = Feed(link, baud, seed)
         cmd = [sys.executable, "-m", "idcmm.daemon", "run", "--port", link, "--baud", str(baud),
                "--calibration", CALIBRATION, "--arm", arm, "--listen", endpoint,
@@ -362,34 +577,51 @@ def _stop(d: Daemon) -> None:
 
 @dataclass
 class Window:
-    """A measuring window: its bounds and CPU fractions of one core."""
+    """A measuring window: its bounds, the wall clock's offset at each end, and CPU."""
 
     t0: float
     t1: float
-    daemons: list[float]  # each publishing process
-    emulators: float  # all the emulator processes together
-    subscriber: float  # this process (the subscriber's callbacks)
+    offset0: float  # wall − monotonic at t0
+    offset1: float  # ... and at t1
+    daemons: list[CpuUse]  # each publishing process
+    emulators: CpuUse  # all the emulator processes together
+    subscriber: CpuUse  # this process (the subscriber's callbacks)
+
+    @property
+    def offset(self) -> float:
+        return (self.offset0 + self.offset1) / 2
 
 
 def _cpu_window(daemons: list[Daemon], seconds: float) -> Window:
     """CPU of the daemons, their emulators and this process over ``seconds``."""
-    pids = [d.feed.pid for d in daemons if d.feed is not None]
+    pids = [d.proc.pid for d in daemons]
+    feeds = [d.feed.pid for d in daemons if d.feed is not None]
+    me = os.getpid()
 
-    def sample() -> tuple[float, list[float], float, float]:
-        me = os.times()
+    def sample() -> tuple[float, list[CpuSample], list[CpuSample], CpuSample]:
         return (
             time.monotonic(),
-            [d.cpu() for d in daemons],
-            sum(_cpu_seconds(p) for p in pids),
-            me.user + me.system,
+            [sample_cpu(p) for p in pids],
+            [sample_cpu(p) for p in feeds],
+            sample_cpu(me),
         )
 
+    off0 = wall_offset()
     t0, d0, e0, s0 = sample()
     time.sleep(seconds)
     t1, d1, e1, s1 = sample()
+    off1 = wall_offset()
     wall = t1 - t0
-    cpus = [(b - a) / wall for a, b in zip(d0, d1, strict=True)]
-    return Window(t0, t1, cpus, (e1 - e0) / wall, (s1 - s0) / wall)
+    emulators = sum((cpu_use(a, b, wall) for a, b in zip(e0, e1, strict=True)), NO_CPU)
+    return Window(
+        t0,
+        t1,
+        off0,
+        off1,
+        [cpu_use(a, b, wall) for a, b in zip(d0, d1, strict=True)],
+        emulators,
+        cpu_use(s0, s1, wall),
+    )
 
 
 @contextlib.contextmanager
@@ -428,8 +660,14 @@ def _subscribed(daemons: list[Daemon]) -> Iterator[None]:
                 s.undeclare()
 
 
-def _match(d: Daemon, t_start: float, t_end: float) -> dict[str, float]:
-    """Delivery and latency of the tips ``d`` published for packets written in the window."""
+def _match(d: Daemon, t_start: float, t_end: float, offset: float) -> dict[str, Any]:
+    """Delivery and latency of the tips ``d`` published for packets written in the window.
+
+    Each tip is matched to its packet by (device timer, counts): from its
+    ``counts`` if it carries them (the echo loop), else from ``joint_deg``.
+    Latency is split in its hops at the tip's ``t_ns`` (see :func:`split_hops`),
+    ``offset`` being the wall clock's offset over the window.
+    """
     from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV as CPR
 
     writes: dict[tuple, list[float]] = {}
@@ -437,49 +675,67 @@ def _match(d: Daemon, t_start: float, t_end: float) -> dict[str, float]:
     for t_written, timer, counts in d.journal:
         writes.setdefault((timer, *counts[:5]), []).append(t_written)
         sent += t_start <= t_written < t_end
-    latencies = []
+    total, line, onward = [], [], []
     for t_recv, payload in d.received:
         msg = json.loads(payload)
-        joints = zip(msg["joint_deg"], CPR, strict=True)
-        counts = tuple(round(q * c / 360.0) & 0x3FFF for q, c in joints)
+        if "counts" in msg:
+            counts = tuple(msg["counts"])
+        else:
+            joints = zip(msg["joint_deg"], CPR, strict=True)
+            counts = tuple(round(q * c / 360.0) & 0x3FFF for q, c in joints)
         times = writes.get((msg["t_device"], *counts))
         if not times:
             continue
         i = bisect.bisect_right(times, t_recv) - 1
         if i >= 0 and t_start <= times[i] < t_end:
-            latencies.append(t_recv - times[i])
-    ms = sorted(x * 1e3 for x in latencies)
-    return {
+            total.append((t_recv - times[i]) * 1e3)
+            hops = split_hops(times[i], msg["t_ns"], t_recv, offset)
+            line.append(hops[0] * 1e3)
+            onward.append(hops[1] * 1e3)
+    out: dict[str, Any] = {
         "packets_sent": sent,
+        "_ms": total,
+        "_line_ms": line,
+        "_onward_ms": onward,
+    }
+    out.update(latency_figures(sent, total, line, onward))
+    # what the daemon itself refused or could not decode (since it started)
+    out.update(
+        daemon_decode_errors=d.status.get("decode_errors"),
+        daemon_implausible_by=d.status.get("implausible_by"),
+        daemon_reconnects=d.status.get("reconnects"),
+    )
+    return out
+
+
+def latency_figures(
+    sent: int, total: list[float], line: list[float], onward: list[float]
+) -> dict[str, Any]:
+    """Delivery, latency and its hops (ms), from each matched tip's figures in any order."""
+    ms, line, onward = sorted(total), sorted(line), sorted(onward)
+    return {
         "tips_delivered": len(ms),
         "delivered_fraction": len(ms) / sent if sent else 0.0,
         "latency_ms_p50": _percentile(ms, 50),
         "latency_ms_p99": _percentile(ms, 99),
         "latency_ms_max": ms[-1] if ms else float("nan"),
-        "_ms": ms,  # for combining rounds; not printed
-        # what the daemon itself refused or could not decode (since it started)
-        "daemon_decode_errors": d.status.get("decode_errors"),
-        "daemon_implausible_by": d.status.get("implausible_by"),
-        "daemon_reconnects": d.status.get("reconnects"),
+        "line_ms_p50": _percentile(line, 50),
+        "line_ms_p99": _percentile(line, 99),
+        "line_ms_min": line[0] if line else float("nan"),  # < 0: the clocks do not agree
+        "daemon_zenoh_ms_p50": _percentile(onward, 50),
+        "daemon_zenoh_ms_p99": _percentile(onward, 99),
     }
 
 
 # --------------------------------------------------------------------- phases
-def single(
-    name: str,
-    seconds: float,
-    baud: int,
-    tree: Path | None,
-    bare: bool = False,
-    minimal: bool = False,
-) -> dict[str, Any]:
+def single(name: str, seconds: float, baud: int, tree: Path | None) -> dict[str, Any]:
     """One publisher: CPU with no subscriber, then CPU, delivery and latency with one."""
+    mode = name if name in ("bare", "minimal", "echo") else "daemon"
     with tempfile.TemporaryDirectory(prefix=f"idcmm-bench-{name}-") as tmp:
-        rate = baud / 10 / PACKET_BYTES
-        d = _start(name, name, Path(tmp), baud, 1, tree, rate if bare else None, minimal)
+        d = _start(name, name, Path(tmp), baud, 1, tree, mode)
         try:
             time.sleep(1.0)  # warm-up
-            (cpu_nosub,) = _cpu_window([d], seconds).daemons
+            (nosub,) = _cpu_window([d], seconds).daemons
             with _subscribed([d]):
                 w = _cpu_window([d], seconds)
         finally:
@@ -487,17 +743,21 @@ def single(
         t0, t1 = w.t0, w.t1
         out: dict[str, Any] = {
             "seconds": round(t1 - t0, 3),
-            "cpu_no_subscriber": cpu_nosub,
-            "cpu_one_subscriber": w.daemons[0],
-            "cpu_emulator": w.emulators,
-            "cpu_subscriber": w.subscriber,
+            **nosub.figures("cpu_no_subscriber"),
+            **w.daemons[0].figures("cpu_one_subscriber"),
+            "cpu_emulator": w.emulators.cpu,
+            "cpu_emulator_ticks": w.emulators.ticks,
+            "cpu_subscriber": w.subscriber.cpu,
+            "cpu_subscriber_ticks": w.subscriber.ticks,
+            "clock_offset_drift_us": (w.offset1 - w.offset0) * 1e6,
         }
-        if bare:
+        if mode == "bare":
+            rate = baud / 10 / PACKET_BYTES
             got = sum(t0 <= t < t1 for t, _ in d.received)
             out["sent_rate_hz"] = rate
             out["delivered_fraction"] = got / (rate * (t1 - t0))
         else:
-            out.update(_match(d, t0, t1))
+            out.update(_match(d, t0, t1, w.offset))
             out["sent_rate_hz"] = out["packets_sent"] / (t1 - t0)
         return out
 
@@ -515,49 +775,56 @@ def many(n: int, seconds: float, baud: int) -> dict[str, Any]:
         finally:
             for d in daemons:
                 _stop(d)
-        per_arm = [_match(d, w.t0, w.t1) for d in daemons]
+        per_arm = [_match(d, w.t0, w.t1, w.offset) for d in daemons]
         for a in per_arm:
-            del a["_ms"]
+            for k in ("_ms", "_line_ms", "_onward_ms"):
+                del a[k]
+    total = sum(w.daemons, NO_CPU)
     return {
         "arms": n,
         "seconds": round(w.t1 - w.t0, 3),
-        "cpu_total": sum(w.daemons),
-        "cpu_per_daemon": w.daemons,
-        "cpu_emulators": w.emulators,
-        "cpu_subscriber": w.subscriber,
+        **total.figures("cpu_total"),
+        "cpu_per_daemon": [u.cpu for u in w.daemons],
+        "cpu_per_daemon_ticks": [u.ticks for u in w.daemons],
+        "cpu_emulators": w.emulators.cpu,
+        "cpu_emulators_ticks": w.emulators.ticks,
+        "cpu_subscriber": w.subscriber.cpu,
+        "cpu_subscriber_ticks": w.subscriber.ticks,
+        "clock_offset_drift_us": (w.offset1 - w.offset0) * 1e6,
         "packets_sent": sum(a["packets_sent"] for a in per_arm),
         "tips_delivered": sum(a["tips_delivered"] for a in per_arm),
         "delivered_fraction_min": min(a["delivered_fraction"] for a in per_arm),
         "latency_ms_p50_max": max(a["latency_ms_p50"] for a in per_arm),
         "latency_ms_p99_max": max(a["latency_ms_p99"] for a in per_arm),
         "latency_ms_max": max(a["latency_ms_max"] for a in per_arm),
+        "line_ms_p99_max": max(a["line_ms_p99"] for a in per_arm),
+        "daemon_zenoh_ms_p99_max": max(a["daemon_zenoh_ms_p99"] for a in per_arm),
         "per_arm": per_arm,
     }
 
 
-PHASES = ("bare", "minimal", "before", "after", "arms")
+#: In the order they run; ``echo``, the floor the others' latency is read against, is on by
+#: default (≈ 2 windows a round): without it a run cannot say what the machine allows.
+PHASES = ("bare", "echo", "minimal", "before", "after", "arms")
+SINGLE = PHASES[:-1]
+PUBLISHERS = ("echo", "minimal", "before", "after")  # compared with ``bare``
 
 
 def _combine(rounds: list[dict[str, Any]]) -> dict[str, Any]:
-    """Rounds of one phase as one figure: the least CPU (the round least disturbed by the
-    machine's other work, as ``best_of``), every tip's delivery and latency together."""
-    out: dict[str, Any] = {
-        "cpu_no_subscriber": min(r["cpu_no_subscriber"] for r in rounds),
-        "cpu_one_subscriber": min(r["cpu_one_subscriber"] for r in rounds),
-        "cpu_one_subscriber_rounds": [round(r["cpu_one_subscriber"], 4) for r in rounds],
-        "cpu_no_subscriber_rounds": [round(r["cpu_no_subscriber"], 4) for r in rounds],
-    }
+    """Rounds of one phase as one figure: each window's CPU from its least round (the one
+    least disturbed by the machine's other work, as ``best_of``; the per-thread split and
+    tick figure of that same round), every tip's delivery and latency together."""
+    out: dict[str, Any] = {}
+    for window in ("cpu_no_subscriber", "cpu_one_subscriber"):
+        best = min(rounds, key=lambda r: r[window])
+        out.update({k: v for k, v in best.items() if k.startswith(window)})
+        out[f"{window}_rounds"] = [round(r[window], 5) for r in rounds]
+        out[f"{window}_ticks_rounds"] = [round(r[f"{window}_ticks"], 5) for r in rounds]
+    out["clock_offset_drift_us_max"] = max(abs(r["clock_offset_drift_us"]) for r in rounds)
     if "packets_sent" in rounds[0]:
-        ms = sorted(x for r in rounds for x in r.pop("_ms"))
+        lists = [[x for r in rounds for x in r.pop(k)] for k in ("_ms", "_line_ms", "_onward_ms")]
         sent = sum(r["packets_sent"] for r in rounds)
-        out.update(
-            packets_sent=sent,
-            tips_delivered=len(ms),
-            delivered_fraction=len(ms) / sent if sent else 0.0,
-            latency_ms_p50=_percentile(ms, 50),
-            latency_ms_p99=_percentile(ms, 99),
-            latency_ms_max=ms[-1] if ms else float("nan"),
-        )
+        out.update(packets_sent=sent, **latency_figures(sent, *lists))
     else:
         out["delivered_fraction"] = min(r["delivered_fraction"] for r in rounds)
     out["rounds"] = rounds
@@ -581,30 +848,27 @@ def run(
         "load_avg_start": [round(x, 2) for x in os.getloadavg()],
         "before_rev": before,
         "rounds": rounds,
+        "cpu_method": "schedstat (ns on CPU, summed over threads); *_ticks: utime+stime",
     }
     runs: dict[str, list[dict[str, Any]]] = {}
     with contextlib.ExitStack() as stack:
         tree = stack.enter_context(package_tree(before)) if before and "before" in phases else None
         for _ in range(rounds):
-            for phase in ("bare", "minimal", "before", "after"):
+            for phase in SINGLE:
                 if phase not in phases or (phase == "before" and tree is None):
                     continue
-                runs.setdefault(phase, []).append(
-                    single(
-                        phase,
-                        seconds,
-                        baud,
-                        tree if phase == "before" else None,
-                        bare=phase == "bare",
-                        minimal=phase == "minimal",
-                    )
-                )
+                phase_tree = tree if phase == "before" else None
+                runs.setdefault(phase, []).append(single(phase, seconds, baud, phase_tree))
     for phase, results in runs.items():
         out[phase] = _combine(results)
-    for phase in ("minimal", "before", "after"):
+    for phase in PUBLISHERS:
         if phase in out and "bare" in out:
-            out[phase]["ratio_to_bare"] = (
-                out[phase]["cpu_one_subscriber"] / out["bare"]["cpu_one_subscriber"]
+            p, b = out[phase], out["bare"]
+            p["ratio_to_bare"] = p["cpu_one_subscriber"] / b["cpu_one_subscriber"]
+            p["ratio_to_bare_ticks"] = (
+                p["cpu_one_subscriber_ticks"] / b["cpu_one_subscriber_ticks"]
+                if b["cpu_one_subscriber_ticks"]
+                else float("nan")
             )
     if arms and "arms" in phases:
         out["arms"] = many(arms, seconds, baud)
@@ -622,42 +886,74 @@ def run(
     return out
 
 
-def table(r: dict[str, Any]) -> str:
-    def pct(x: float, digits: int = 1) -> str:
-        return f"{100 * x:.{digits}f} %"
+def _pct(x: float, digits: int = 1) -> str:
+    return f"{100 * x:.{digits}f} %"
 
+
+def _by_thread(threads: dict[str, float]) -> str:
+    """``main 5.1 · tx 2.9 · rx 0.3 %``: largest first, those under 0.05 % as ``other``."""
+    big = sorted(((v, k) for k, v in threads.items() if v >= 0.0005), reverse=True)
+    rest = sum(threads.values()) - sum(v for v, _ in big)
+    parts = [f"{k} {100 * v:.1f}" for v, k in big]
+    if rest >= 0.00005:
+        parts.append(f"other {100 * rest:.2f}")
+    return " · ".join(parts) + " %"
+
+
+def _cpu_rows(tag: str, p: dict[str, Any], target_nosub: str, target_sub: str) -> list[tuple]:
+    """CPU without and with a subscriber (schedstat, the tick figure beside), where it goes."""
+    ratio = f" = {p['ratio_to_bare']:.2f}× bare" if "ratio_to_bare" in p else ""
+    return [
+        (
+            f"{tag}: CPU, no subscriber",
+            f"{_pct(p['cpu_no_subscriber'], 2)} (ticks {_pct(p['cpu_no_subscriber_ticks'])})",
+            target_nosub,
+        ),
+        (
+            f"{tag}: CPU, one subscriber",
+            f"{_pct(p['cpu_one_subscriber'], 2)}{ratio} "
+            f"(ticks {_pct(p['cpu_one_subscriber_ticks'])})",
+            target_sub,
+        ),
+        (f"{tag}: CPU by thread, no sub", _by_thread(p["cpu_no_subscriber_threads"]), ""),
+        (f"{tag}: CPU by thread, one sub", _by_thread(p["cpu_one_subscriber_threads"]), ""),
+    ]
+
+
+def table(r: dict[str, Any]) -> str:
     rows: list[tuple[str, str, str]] = []
     if "bare" in r:
-        b = r["bare"]
-        rows.append(("bare Zenoh publisher, CPU, no subscriber", pct(b["cpu_no_subscriber"]), ""))
-        rows.append(("bare Zenoh publisher, CPU, one subscriber", pct(b["cpu_one_subscriber"]), ""))
-    for phase in ("minimal", "before", "after"):
+        rows += _cpu_rows("bare Zenoh publisher", r["bare"], "", "")
+    for phase in PUBLISHERS:
         if phase not in r:
             continue
         p = r[phase]
         tag = f"{phase} ({r['before_rev']})" if phase == "before" else phase
-        ratio = f" = {p['ratio_to_bare']:.2f}× bare" if "ratio_to_bare" in p else ""
+        targets = phase == "after"
+        rows += _cpu_rows(
+            tag,
+            p,
+            f"≤ {_pct(TARGET_NOSUB_CPU)}" if targets else "",
+            f"≤ {TARGET_RATIO}× bare" if targets else "",
+        )
         rows += [
             (
-                f"{tag}: CPU, no subscriber",
-                pct(p["cpu_no_subscriber"]),
-                f"≤ {pct(TARGET_NOSUB_CPU)}",
-            ),
-            (
-                f"{tag}: CPU, one subscriber",
-                f"{pct(p['cpu_one_subscriber'])}{ratio}",
-                f"≤ {TARGET_RATIO}× bare",
-            ),
-            (
                 f"{tag}: delivered",
-                f"{p['tips_delivered']}/{p['packets_sent']} = {pct(p['delivered_fraction'], 2)}",
-                "100 %",
+                f"{p['tips_delivered']}/{p['packets_sent']} = {_pct(p['delivered_fraction'], 2)}",
+                "100 %" if targets else "",
             ),
             (
                 f"{tag}: latency p50 / p99 / max",
                 f"{p['latency_ms_p50']:.3f} / {p['latency_ms_p99']:.3f} / "
                 f"{p['latency_ms_max']:.3f} ms",
-                f"≤ {TARGET_P50_MS} / ≤ {TARGET_P99_MS} ms",
+                f"≤ {TARGET_P50_MS} / ≤ {TARGET_P99_MS} ms" if targets else "",
+            ),
+            (
+                f"{tag}: hops p50 / p99",
+                f"line {p['line_ms_p50']:.3f} / {p['line_ms_p99']:.3f}, "
+                f"daemon+Zenoh {p['daemon_zenoh_ms_p50']:.3f} / "
+                f"{p['daemon_zenoh_ms_p99']:.3f} ms",
+                "",
             ),
         ]
     if "arms" in r:
@@ -666,19 +962,29 @@ def table(r: dict[str, Any]) -> str:
             (
                 f"{m['arms']} arms: delivered (worst arm)",
                 f"{m['tips_delivered']}/{m['packets_sent']}, "
-                f"worst {pct(m['delivered_fraction_min'], 2)}",
+                f"worst {_pct(m['delivered_fraction_min'], 2)}",
                 "100 %",
             ),
-            (f"{m['arms']} arms: CPU, all daemons", pct(m["cpu_total"]), "reported"),
+            (
+                f"{m['arms']} arms: CPU, all daemons",
+                f"{_pct(m['cpu_total'])} (ticks {_pct(m['cpu_total_ticks'])})",
+                "reported",
+            ),
+            (f"{m['arms']} arms: CPU by thread", _by_thread(m["cpu_total_threads"]), ""),
             (
                 f"{m['arms']} arms: CPU, emulators / subscriber",
-                f"{pct(m['cpu_emulators'])} / {pct(m['cpu_subscriber'])}",
+                f"{_pct(m['cpu_emulators'])} / {_pct(m['cpu_subscriber'])}",
                 "",
             ),
             (
                 f"{m['arms']} arms: worst p50 / p99",
                 f"{m['latency_ms_p50_max']:.3f} / {m['latency_ms_p99_max']:.3f} ms",
                 "reported",
+            ),
+            (
+                f"{m['arms']} arms: worst p99 line / daemon+Zenoh",
+                f"{m['line_ms_p99_max']:.3f} / {m['daemon_zenoh_ms_p99_max']:.3f} ms",
+                "",
             ),
         ]
     rows.append(("wire time of one packet (floor)", f"{r['wire_time_ms']:.3f} ms", ""))
@@ -705,12 +1011,15 @@ def main() -> int:
     parser.add_argument("--bare", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, default=720.0, help=argparse.SUPPRESS)
     parser.add_argument("--minimal", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    parser.add_argument("--echo", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--port", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.bare:
         return _bare_publisher(args.bare, args.rate)
     if args.minimal:
         return _minimal_loop(args.minimal, args.port, args.baud)
+    if args.echo:
+        return _echo_loop(args.echo, args.port, args.baud)
     phases = tuple(p.strip() for p in args.phases.split(",") if p.strip())
     unknown = sorted(set(phases) - set(PHASES))
     if unknown:
