@@ -94,6 +94,9 @@ TARGET_RATIO = 1.4
 TARGET_NOSUB_CPU = 0.06
 TARGET_P50_MS = 0.2
 TARGET_P99_MS = 0.5
+#: How far the bench's and a publisher's reading of ``time.time() - time.monotonic()``
+#: may disagree when a tip's read stamp is compared with the packets' writes.
+CLOCK_SLACK_S = 50e-6
 
 
 # ------------------------------------------------------------------ processes
@@ -446,12 +449,17 @@ def wall_offset() -> float:
     return best[1]
 
 
+def read_time(t_ns: int, offset: float) -> float:
+    """A publisher's wall-clock stamp ``t_ns`` as ``time.monotonic`` seconds, ``offset`` being
+    wall − monotonic (in integer ns first: no 0.2 µs rounding of a 1.7e9 s float)."""
+    return (t_ns - round(offset * 1e9)) * 1e-9
+
+
 def split_hops(t_written: float, t_ns: int, t_recv: float, offset: float) -> tuple[float, float]:
     """A tip's latency in its two hops, in seconds: *line* (the emulator's write of the
     last byte → the publisher's read stamp ``t_ns``) and *daemon + Zenoh* (the stamp →
-    the subscriber's callback). ``t_written`` and ``t_recv`` are ``time.monotonic``,
-    ``t_ns`` wall-clock ns, ``offset`` = wall − monotonic."""
-    t_read = (t_ns - round(offset * 1e9)) * 1e-9  # in integer ns first: no 0.2 µs rounding
+    the subscriber's callback). ``t_written`` and ``t_recv`` are ``time.monotonic``."""
+    t_read = read_time(t_ns, offset)
     return t_read - t_written, t_recv - t_read
 
 
@@ -665,8 +673,13 @@ def _match(d: Daemon, t_start: float, t_end: float, offset: float) -> dict[str, 
 
     Each tip is matched to its packet by (device timer, counts): from its
     ``counts`` if it carries them (the echo loop), else from ``joint_deg``.
-    Latency is split in its hops at the tip's ``t_ns`` (see :func:`split_hops`),
-    ``offset`` being the wall clock's offset over the window.
+    Of the packets with that key, the last written before the tip's read
+    stamp ``t_ns`` (within :data:`CLOCK_SLACK_S`) that no other tip took: an
+    arm at rest whose emulator, starved, sends two packets within one timer
+    tick gives two packets one key, 1.4 ms apart, and a tip late by more than
+    that must still go to the first. Latency is split in its hops at the same
+    stamp (see :func:`split_hops`), ``offset`` being the wall clock's offset
+    over the window.
     """
     from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV as CPR
 
@@ -676,6 +689,7 @@ def _match(d: Daemon, t_start: float, t_end: float, offset: float) -> dict[str, 
         writes.setdefault((timer, *counts[:5]), []).append(t_written)
         sent += t_start <= t_written < t_end
     total, line, onward = [], [], []
+    taken: set[tuple[tuple, int]] = set()
     for t_recv, payload in d.received:
         msg = json.loads(payload)
         if "counts" in msg:
@@ -683,11 +697,16 @@ def _match(d: Daemon, t_start: float, t_end: float, offset: float) -> dict[str, 
         else:
             joints = zip(msg["joint_deg"], CPR, strict=True)
             counts = tuple(round(q * c / 360.0) & 0x3FFF for q, c in joints)
-        times = writes.get((msg["t_device"], *counts))
+        key = (msg["t_device"], *counts)
+        times = writes.get(key)
         if not times:
             continue
-        i = bisect.bisect_right(times, t_recv) - 1
+        t_read = read_time(msg["t_ns"], offset)
+        i = bisect.bisect_right(times, min(t_recv, t_read + CLOCK_SLACK_S)) - 1
+        while i >= 0 and (key, i) in taken:
+            i -= 1
         if i >= 0 and t_start <= times[i] < t_end:
+            taken.add((key, i))
             total.append((t_recv - times[i]) * 1e3)
             hops = split_hops(times[i], msg["t_ns"], t_recv, offset)
             line.append(hops[0] * 1e3)

@@ -203,3 +203,25 @@ def test_rounds_combine_cpu_from_the_least_round_and_latency_from_all() -> None:
     assert (out["packets_sent"], out["tips_delivered"]) == (4, 4)
     assert out["latency_ms_max"] == 2.0
     assert out["line_ms_p99"] == pytest.approx(0.5)
+
+
+def test_two_packets_of_one_key_each_get_their_own_tip() -> None:
+    """An arm at rest, the emulator starved: two packets with one timer and the same counts,
+    1.4 ms apart; the first one's tip, read before the second was written, arrives after."""
+    offset = 1_700_000_000.0
+    counts = (1, 2, 3, 4, 5)
+    d = pipeline.Daemon("after", "after", "tcp/127.0.0.1:1", None, None)  # type: ignore[arg-type]
+    d.journal = [(10.0000, 5, (*counts, 8416)), (10.0014, 5, (*counts, 8416))]
+    d.received = [
+        (10.0020, _tip(1_700_000_010_000_300_000, 5, counts)),  # read at 10.0003
+        (10.0024, _tip(1_700_000_010_001_600_000, 5, counts)),  # read at 10.0016
+    ]
+    out = pipeline._match(d, 9.0, 11.0, offset)
+    assert out["tips_delivered"] == 2
+    assert out["_ms"] == pytest.approx([2.0, 1.0], abs=1e-6)
+    assert out["_line_ms"] == pytest.approx([0.3, 0.2], abs=1e-6)
+    assert out["line_ms_min"] > 0
+
+    # one tip published twice is delivered once
+    d.received.append((10.0030, d.received[1][1]))
+    assert pipeline._match(d, 9.0, 11.0, offset)["tips_delivered"] == 2
