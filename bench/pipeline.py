@@ -805,6 +805,9 @@ def many(n: int, seconds: float, baud: int) -> dict[str, Any]:
         **total.figures("cpu_total"),
         "cpu_per_daemon": [u.cpu for u in w.daemons],
         "cpu_per_daemon_ticks": [u.ticks for u in w.daemons],
+        "cpu_per_daemon_threads": [
+            {k: round(v, 5) for k, v in sorted(u.threads.items())} for u in w.daemons
+        ],
         "cpu_emulators": w.emulators.cpu,
         "cpu_emulators_ticks": w.emulators.ticks,
         "cpu_subscriber": w.subscriber.cpu,
