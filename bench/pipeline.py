@@ -78,7 +78,7 @@ import sys
 import tarfile
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -97,6 +97,9 @@ TARGET_P99_MS = 0.5
 #: How far the bench's and a publisher's reading of ``time.time() - time.monotonic()``
 #: may disagree when a tip's read stamp is compared with the packets' writes.
 CLOCK_SLACK_S = 50e-6
+#: How often a window samples each process's threads: a thread that ends within it loses
+#: only its time since the last sample (≈ 0.3 ms of the bench's CPU a sample).
+CPU_SAMPLE_S = 1.0
 
 
 # ------------------------------------------------------------------ processes
@@ -408,30 +411,41 @@ class CpuUse:
 NO_CPU = CpuUse(0.0, 0.0, {}, 0, 0)
 
 
-def cpu_use(a: CpuSample, b: CpuSample, wall_s: float) -> CpuUse:
-    """The CPU ``a.pid`` used between samples ``a`` and ``b``, ``wall_s`` apart.
+def cpu_use(samples: Sequence[CpuSample], wall_s: float) -> CpuUse:
+    """The CPU one process used from its first sample to its last, ``wall_s`` apart.
 
-    A thread in ``b`` only was born in the window and counts whole; a thread
-    in ``a`` only ended in it, and its time since ``a`` is lost (the tick
-    figure keeps it: ``figures`` reports the difference). A tid whose name
-    changed or whose sum went back is a new thread on a reused tid.
+    Each thread's time is its last sighting's sum less its first one's; a
+    thread first seen after the first sample was born in the window and
+    counts whole. A thread missing from the last sample ended in the window
+    and its time after its last sighting is lost (the tick figure keeps it:
+    ``figures`` reports the difference), hence samples through the window.
+    A tid whose name changed or whose sum went back is a new thread on a
+    reused tid.
     """
-    by_name: dict[str, int] = {}
-    new = 0
-    for tid, (name, ns) in b.threads.items():
-        old = a.threads.get(tid)
-        if old is None or old[0] != name or old[1] > ns:
-            new += 1
-            spent = ns
-        else:
-            spent = ns - old[1]
-        by_name[name] = by_name.get(name, 0) + spent
-    gone = sum(
-        tid not in b.threads or b.threads[tid][0] != name or b.threads[tid][1] < ns
-        for tid, (name, ns) in a.threads.items()
-    )
+    first: dict[tuple[int, str], int] = {}  # each thread's sum when first seen
+    last: dict[tuple[int, str], int] = {}
+    ended: dict[str, int] = {}  # lives that ended on a tid used again
+    new = gone = 0
+    for k, sample in enumerate(samples):
+        for tid, (name, ns) in sample.threads.items():
+            life = (tid, name)
+            seen = last.get(life)
+            if seen is not None and ns < seen:  # the tid reused under the same name
+                ended[name] = ended.get(name, 0) + seen - first[life]
+                gone += 1
+                seen = None
+            if seen is None:
+                first[life] = ns if k == 0 else 0
+                new += k > 0
+            last[life] = ns
+    final = {(tid, name) for tid, (name, _) in samples[-1].threads.items()}
+    gone += sum(life not in final for life in last)
+    by_name = dict(ended)
+    for life, ns in last.items():
+        by_name[life[1]] = by_name.get(life[1], 0) + ns - first[life]
     threads = {k: v * 1e-9 / wall_s for k, v in by_name.items()}
-    return CpuUse(sum(threads.values()), (b.ticks_s - a.ticks_s) / wall_s, threads, new, gone)
+    ticks = (samples[-1].ticks_s - samples[0].ticks_s) / wall_s
+    return CpuUse(sum(threads.values()), ticks, threads, new, gone)
 
 
 def wall_offset() -> float:
@@ -604,32 +618,20 @@ def _cpu_window(daemons: list[Daemon], seconds: float) -> Window:
     """CPU of the daemons, their emulators and this process over ``seconds``."""
     pids = [d.proc.pid for d in daemons]
     feeds = [d.feed.pid for d in daemons if d.feed is not None]
-    me = os.getpid()
-
-    def sample() -> tuple[float, list[CpuSample], list[CpuSample], CpuSample]:
-        return (
-            time.monotonic(),
-            [sample_cpu(p) for p in pids],
-            [sample_cpu(p) for p in feeds],
-            sample_cpu(me),
-        )
-
+    procs = [*pids, *feeds, os.getpid()]
     off0 = wall_offset()
-    t0, d0, e0, s0 = sample()
-    time.sleep(seconds)
-    t1, d1, e1, s1 = sample()
+    t0 = time.monotonic()
+    samples: list[list[CpuSample]] = [[sample_cpu(p) for p in procs]]
+    t1, end = t0, t0 + seconds
+    while (left := end - t1) > 0:
+        time.sleep(min(CPU_SAMPLE_S, left))
+        t1 = time.monotonic()
+        samples.append([sample_cpu(p) for p in procs])
     off1 = wall_offset()
     wall = t1 - t0
-    emulators = sum((cpu_use(a, b, wall) for a, b in zip(e0, e1, strict=True)), NO_CPU)
-    return Window(
-        t0,
-        t1,
-        off0,
-        off1,
-        [cpu_use(a, b, wall) for a, b in zip(d0, d1, strict=True)],
-        emulators,
-        cpu_use(s0, s1, wall),
-    )
+    uses = [cpu_use(column, wall) for column in zip(*samples, strict=True)]
+    n = len(pids)
+    return Window(t0, t1, off0, off1, uses[:n], sum(uses[n:-1], NO_CPU), uses[-1])
 
 
 @contextlib.contextmanager
@@ -668,6 +670,14 @@ def _subscribed(daemons: list[Daemon]) -> Iterator[None]:
                 s.undeclare()
 
 
+def _last_untaken(times: list[float], before: float, key: tuple, taken: set) -> int:
+    """The index of the last of ``times`` (sorted) not after ``before`` that no tip took, or -1."""
+    i = bisect.bisect_right(times, before) - 1
+    while i >= 0 and (key, i) in taken:
+        i -= 1
+    return i
+
+
 def _match(d: Daemon, t_start: float, t_end: float, offset: float) -> dict[str, Any]:
     """Delivery and latency of the tips ``d`` published for packets written in the window.
 
@@ -679,7 +689,9 @@ def _match(d: Daemon, t_start: float, t_end: float, offset: float) -> dict[str, 
     tick gives two packets one key, 1.4 ms apart, and a tip late by more than
     that must still go to the first. Latency is split in its hops at the same
     stamp (see :func:`split_hops`), ``offset`` being the wall clock's offset
-    over the window.
+    over the window. A stamp earlier than every untaken packet of its key
+    (a publisher's clock offset taken across a preemption) leaves the tip
+    matched by arrival, so delivery never depends on the stamps.
     """
     from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV as CPR
 
@@ -690,6 +702,7 @@ def _match(d: Daemon, t_start: float, t_end: float, offset: float) -> dict[str, 
         sent += t_start <= t_written < t_end
     total, line, onward = [], [], []
     taken: set[tuple[tuple, int]] = set()
+    by_arrival = 0
     for t_recv, payload in d.received:
         msg = json.loads(payload)
         if "counts" in msg:
@@ -702,9 +715,10 @@ def _match(d: Daemon, t_start: float, t_end: float, offset: float) -> dict[str, 
         if not times:
             continue
         t_read = read_time(msg["t_ns"], offset)
-        i = bisect.bisect_right(times, min(t_recv, t_read + CLOCK_SLACK_S)) - 1
-        while i >= 0 and (key, i) in taken:
-            i -= 1
+        i = _last_untaken(times, min(t_recv, t_read + CLOCK_SLACK_S), key, taken)
+        if i < 0:  # a stamp earlier than its packet: delivered all the same, matched by arrival
+            i = _last_untaken(times, t_recv, key, taken)
+            by_arrival += i >= 0
         if i >= 0 and t_start <= times[i] < t_end:
             taken.add((key, i))
             total.append((t_recv - times[i]) * 1e3)
@@ -716,6 +730,7 @@ def _match(d: Daemon, t_start: float, t_end: float, offset: float) -> dict[str, 
         "_ms": total,
         "_line_ms": line,
         "_onward_ms": onward,
+        "matched_by_arrival": by_arrival,  # read stamp before every packet of its key
     }
     out.update(latency_figures(sent, total, line, onward))
     # what the daemon itself refused or could not decode (since it started)
@@ -815,6 +830,7 @@ def many(n: int, seconds: float, baud: int) -> dict[str, Any]:
         "clock_offset_drift_us": (w.offset1 - w.offset0) * 1e6,
         "packets_sent": sum(a["packets_sent"] for a in per_arm),
         "tips_delivered": sum(a["tips_delivered"] for a in per_arm),
+        "matched_by_arrival": sum(a["matched_by_arrival"] for a in per_arm),
         "delivered_fraction_min": min(a["delivered_fraction"] for a in per_arm),
         "latency_ms_p50_max": max(a["latency_ms_p50"] for a in per_arm),
         "latency_ms_p99_max": max(a["latency_ms_p99"] for a in per_arm),
@@ -847,6 +863,7 @@ def _combine(rounds: list[dict[str, Any]]) -> dict[str, Any]:
         lists = [[x for r in rounds for x in r.pop(k)] for k in ("_ms", "_line_ms", "_onward_ms")]
         sent = sum(r["packets_sent"] for r in rounds)
         out.update(packets_sent=sent, **latency_figures(sent, *lists))
+        out["matched_by_arrival"] = sum(r["matched_by_arrival"] for r in rounds)
     else:
         out["delivered_fraction"] = min(r["delivered_fraction"] for r in rounds)
     out["rounds"] = rounds

@@ -61,12 +61,12 @@ def test_cpu_use_counts_new_threads_whole_and_reports_gone_and_reused_ones() -> 
         {
             100: ("main", 1_800_000_000),  # +0.8 s
             101: ("tx", 500_000_000),  # +0.2 s
-            # 102 (rx) ended: its time in the window is lost
+            # 102 (rx) ended: its time after ``a`` is lost
             103: ("net", 40_000_000),  # born in the window: 0.04 s, all of it
         },
     )
-    use = pipeline.cpu_use(a, b, 2.0)
-    assert use.threads == pytest.approx({"main": 0.4, "tx": 0.1, "net": 0.02})
+    use = pipeline.cpu_use([a, b], 2.0)
+    assert use.threads == pytest.approx({"main": 0.4, "tx": 0.1, "net": 0.02, "rx": 0.0})
     assert use.cpu == pytest.approx(0.52)
     assert use.ticks == pytest.approx(0.30)
     assert (use.threads_new, use.threads_gone) == (1, 1)
@@ -74,9 +74,19 @@ def test_cpu_use_counts_new_threads_whole_and_reports_gone_and_reused_ones() -> 
     assert figures["cpu_x_minus_ticks"] == pytest.approx(0.22)
 
     # a tid reused by another thread: not a difference, a gone thread and a new one
-    reused = pipeline.cpu_use(a, _sample(1.0, {102: ("app", 60_000_000)}), 2.0)
-    assert reused.threads == pytest.approx({"app": 0.03})
+    reused = pipeline.cpu_use([a, _sample(1.0, {102: ("app", 60_000_000)})], 2.0)
+    assert reused.threads == pytest.approx({"main": 0, "tx": 0, "rx": 0, "app": 0.03})
     assert (reused.threads_new, reused.threads_gone) == (1, 3)
+
+
+def test_samples_through_the_window_keep_a_gone_threads_time_until_its_last_sighting() -> None:
+    a = _sample(0.0, {100: ("main", 0), 101: ("tx", 100_000_000), 102: ("rx", 0)})
+    mid = _sample(0.0, {100: ("main", 50_000_000), 101: ("tx", 300_000_000), 102: ("rx", 90)})
+    # tx's tid is reused by another tx thread, which has run 10 ms by the end
+    end = _sample(0.0, {100: ("main", 100_000_000), 101: ("tx", 10_000_000)})
+    use = pipeline.cpu_use([a, mid, end], 1.0)
+    assert use.threads == pytest.approx({"main": 0.1, "tx": 0.2 + 0.01, "rx": 90e-9})
+    assert (use.threads_new, use.threads_gone) == (1, 2)
 
 
 def test_cpu_use_sums_across_processes_by_thread_name() -> None:
@@ -103,7 +113,7 @@ def test_sample_cpu_reads_the_main_thread_of_a_real_process() -> None:
     spun = _spin(0.15)
     b = pipeline.sample_cpu(pid)
     wall = time.monotonic() - t0
-    use = pipeline.cpu_use(a, b, wall)
+    use = pipeline.cpu_use([a, b], wall)
     # what it spun (schedstat may lag a running thread by a scheduler tick)
     assert use.threads["main"] * wall == pytest.approx(spun * 1e-9, abs=0.02)
     assert use.ticks * wall == pytest.approx(spun * 1e-9, abs=0.03)  # 10 ms ticks, both ends
@@ -132,7 +142,7 @@ def test_a_thread_alive_at_both_samples_is_counted_under_its_name() -> None:
     finally:
         done.set()
         worker.join()
-    use = pipeline.cpu_use(a, b, wall)
+    use = pipeline.cpu_use([a, b], wall)
     comm = Path(f"/proc/{pid}/comm").read_text().strip()  # Python 3.11 threads inherit it
     assert use.threads[comm] * wall == pytest.approx(spun[0] * 1e-9, abs=0.02)
     assert use.threads["main"] * wall < 0.05  # main slept
@@ -191,6 +201,7 @@ def test_rounds_combine_cpu_from_the_least_round_and_latency_from_all() -> None:
             **use.figures("cpu_one_subscriber"),
             "clock_offset_drift_us": 0.2,
             "packets_sent": len(ms),
+            "matched_by_arrival": 1,
             "_ms": ms,
             "_line_ms": [x / 4 for x in ms],
             "_onward_ms": [3 * x / 4 for x in ms],
@@ -202,6 +213,7 @@ def test_rounds_combine_cpu_from_the_least_round_and_latency_from_all() -> None:
     assert out["cpu_one_subscriber_rounds"] == [0.12, 0.10]
     assert (out["packets_sent"], out["tips_delivered"]) == (4, 4)
     assert out["latency_ms_max"] == 2.0
+    assert out["matched_by_arrival"] == 2
     assert out["line_ms_p99"] == pytest.approx(0.5)
 
 
@@ -225,3 +237,15 @@ def test_two_packets_of_one_key_each_get_their_own_tip() -> None:
     # one tip published twice is delivered once
     d.received.append((10.0030, d.received[1][1]))
     assert pipeline._match(d, 9.0, 11.0, offset)["tips_delivered"] == 2
+
+
+def test_a_stamp_before_its_packet_is_still_delivered_matched_by_arrival() -> None:
+    offset = 1_700_000_000.0
+    d = pipeline.Daemon("after", "after", "tcp/127.0.0.1:1", None, None)  # type: ignore[arg-type]
+    d.journal = [(10.0000, 5, (1, 2, 3, 4, 5, 8416))]
+    # the publisher's offset taken across a 0.2 ms preemption: its stamp 0.1 ms before the write
+    d.received = [(10.0005, _tip(1_700_000_009_999_900_000, 5, (1, 2, 3, 4, 5)))]
+    out = pipeline._match(d, 9.0, 11.0, offset)
+    assert (out["tips_delivered"], out["matched_by_arrival"]) == (1, 1)
+    assert out["_ms"] == pytest.approx([0.5], abs=1e-6)
+    assert out["line_ms_min"] == pytest.approx(-0.1, abs=1e-6)
