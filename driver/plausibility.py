@@ -32,7 +32,8 @@ two blocks of :data:`TIMER_BLOCK_S` (O(1) a packet) so that it follows the
 device clock's drift. Two consecutive refusals that agree with each other mean
 the reference was wrong (a first packet read late): it starts afresh at them.
 A stream quiet for half the timer's wrap starts afresh too; its spike check
-then takes host time.
+then takes host time. The price: a packet read late by L hides a forward flip
+of up to L plus the slack.
 
 A flip in the low bits of a count that stays within one packet's plausible
 motion cannot be told from motion, nor a flip of timer bits 0–4 from jitter.
@@ -193,6 +194,10 @@ class PlausibilityFilter:
             dt = LAYOUTS[command & 0x3F][0] * self._byte_s  # the wire time: a minimum
             if timed and dev0 is not None:
                 elapsed = (dev - dev0) * TIMER_TICK_S
+                # nor more than the host's time and the slack: a timer ahead by less than
+                # the timer check sees (a late read hides as much) does not loosen this one
+                if elapsed > t - t0 + TIMER_SLACK_S:
+                    elapsed = t - t0 + TIMER_SLACK_S
                 if elapsed > dt:
                     dt = elapsed
             elif t - t0 > dt:

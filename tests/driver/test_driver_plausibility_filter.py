@@ -221,6 +221,23 @@ def test_the_successor_of_a_refused_timer_counts_time_from_the_last_accepted() -
         assert f.check(HEADER, 0, 100, moved(d0=d0), packets[4][1]) == (None if ok else "spike")
 
 
+def test_a_timer_ahead_hidden_by_a_late_read_does_not_loosen_the_spike_check() -> None:
+    # on time, 10 ms apart, offset 9.928889 s; then packets 3-6 are read together at
+    # 10.06, packet 4 (sent at 10.04, 20 ms late) with its timer 32 ticks ahead: offset
+    # 10.06 - (100 + 32)/900 = 9.913333, within 20 ms of the reference, accepted
+    packets = every(0.01, 7)
+    packets[3:7] = [(timer, 10.06) for timer, _ in packets[3:7]]
+    packets[4] = (100 + 32, 10.06)
+    f = make()
+    assert at_rest(f, packets[:4]) == [None] * 4
+    # the timer says 41 ticks (45.6 ms) since packet 3, the host 0 s: the joint may move
+    # what 20 ms (the slack) allow, 2 × 16384 × 0.02 + 1 = 656.4 counts, not 1494
+    assert f.check(HEADER, 0, 100 + 32, moved(d0=657), 10.06) == "spike"
+    f = make()
+    at_rest(f, packets[:4])
+    assert f.check(HEADER, 0, 100 + 32, moved(d0=656), 10.06) is None
+
+
 def test_a_timer_refusal_is_bounded_by_the_slack() -> None:
     # the offset of a packet may be below the reference by the slack, not more
     f = make()
