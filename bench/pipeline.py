@@ -33,8 +33,9 @@ declares one and measures again, with delivery and latency. Figures:
   Python's thread; Zenoh's ``tx``, ``rx``, ``net``, ``acc``, ``app`` pools).
   Beside it, ``*_ticks``: utime + stime from ``/proc/<pid>/stat``, in 10 ms
   ticks, the method of the figures measured before; ``*_minus_ticks`` the
-  difference, ``*_threads_gone`` threads that ended in the window (their
-  time in it is missing from the schedstat sum, not from the ticks).
+  difference, ``*_threads_gone`` threads that ended in the window (each
+  window samples every thread once a second: a thread's time after its
+  last sighting is missing from the schedstat sum, not from the ticks).
   ``ratio_to_bare``: with a subscriber, over the bare publisher's;
 * delivered: tips received / packets the emulator wrote in the window, each
   tip matched to its packet by (device timer, counts);
