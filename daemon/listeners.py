@@ -45,7 +45,18 @@ class WallClock:
         self.resync()
 
     def resync(self) -> None:
-        self.offset = time.time() - time.monotonic()
+        """Take the offset from ``time.time()`` read between two ``time.monotonic()``: the
+        narrowest of three brackets, so a preemption between the reads (a loaded
+        machine) does not shift every stamp until the next resync."""
+        mono, wall = time.monotonic, time.time
+        best_width, offset = float("inf"), 0.0
+        for _ in range(3):
+            m0 = mono()
+            w = wall()
+            m1 = mono()
+            if m1 - m0 < best_width:
+                best_width, offset = m1 - m0, w - 0.5 * (m0 + m1)
+        self.offset = offset
 
     def ns(self, t: float) -> int:
         return int((t + self.offset) * 1e9)

@@ -46,3 +46,16 @@ def test_counters_count_every_reading_and_measure_the_rate_over_half_a_second_or
     for i in range(72):
         c.on_tip(_reading(301 + i, 100.6 + i / 720), TIP, AXIS)
     assert c.update_rate(101.6) == pytest.approx(72 / 1.0)
+
+
+def test_wall_clock_offset_lies_between_two_independent_readings_of_the_clocks():
+    import time
+
+    before = time.time() - time.monotonic()
+    clock = WallClock()
+    after = time.time() - time.monotonic()
+    # each independent reading is off by at most the gap between its two calls (µs), so
+    # the offset lies within a millisecond of both; a sign error would be ~2 × 1.7e9 s off
+    assert abs(clock.offset - before) < 1e-3 and abs(clock.offset - after) < 1e-3
+    t = time.monotonic()
+    assert abs(clock.ns(t) / 1e9 - time.time()) < 1e-2
