@@ -59,3 +59,41 @@ def test_one_read_takes_everything_that_has_arrived() -> None:
         t.close()
         os.close(master)
         os.close(slave)
+
+
+def test_on_a_terminal_a_long_wait_is_one_blocking_read_that_never_outlasts_it() -> None:
+    import termios
+    import threading
+
+    master, slave = os.openpty()
+    t = SerialTransport(os.ttyname(slave), baudrate=115200)
+    t.open()
+    try:
+        fd = t._port.fileno()  # type: ignore[union-attr]
+        cc = termios.tcgetattr(fd)[6]
+        assert os.get_blocking(fd) and cc[termios.VMIN] == 0 and cc[termios.VTIME] == 1
+        # a byte written while the read waits ends the wait at once, not at the timeout
+        writer = threading.Timer(0.03, os.write, (master, b"\xa3abc"))
+        start = time.monotonic()
+        writer.start()
+        assert t.read(5.0) == b"\xa3abc"
+        assert time.monotonic() - start < 0.09
+        # nothing comes: the read returns empty after the line discipline's 0.1 s,
+        # however long the caller allows (the caller decides whether to wait on)
+        start = time.monotonic()
+        assert t.read(5.0) == b""
+        assert 0.08 <= time.monotonic() - start < 0.5
+        # pyserial rewrites VMIN/VTIME when the baud rate changes: set again
+        t.set_baudrate(9600)
+        cc = termios.tcgetattr(fd)[6]
+        assert cc[termios.VMIN] == 0 and cc[termios.VTIME] == 1
+        # the far end gone (the pty's master closed): reported, not an endless empty read
+        os.close(master)
+        master = -1
+        with pytest.raises(ArmConnectionError):
+            t.read(5.0)
+    finally:
+        t.close()
+        if master >= 0:
+            os.close(master)
+        os.close(slave)
