@@ -7,8 +7,7 @@ Reading bypasses it where the port has a file descriptor. On a terminal (a
 serial port, a pseudo-terminal) a wait of at least :data:`TTY_WAIT_S` is one
 blocking ``os.read`` that the line discipline itself times out (termios
 ``VMIN = 0``, ``VTIME`` = 0.1 s): one system call per wake-up, which at line
-rate is one per packet; the wake-up, not the Python, is most of what a packet
-costs the daemon. Shorter waits, and descriptors that are not terminals
+rate is one per packet. Shorter waits, and descriptors that are not terminals
 (``socket://``), take one ``poll`` then one ``os.read`` of everything there.
 pyserial's own ``read`` would add an ``in_waiting`` ioctl and a ``select``
 per wake-up. Short reads are normal; the codec reassembles.
