@@ -105,8 +105,8 @@ class IgtlClient:
 def run(seconds: float, rate: float) -> dict:
     import zenoh
 
-    from idcmm.daemon import rmw_zenoh as rmw
-    from idcmm.daemon.bridge_ros2 import POSE
+    from idcmm.daemon.bridges import rmw_zenoh as rmw
+    from idcmm.daemon.bridges.ros2 import POSE
     from idcmm.daemon.config import ZenohSettings, zenoh_config_from
 
     zport, igtl_port, ros_port = _free_port(), _free_port(), _free_port()

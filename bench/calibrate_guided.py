@@ -32,7 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-from idcmm.calibration.model import KinematicModel, load_preset
+from idcmm.calibration.files import read_calibration
+from idcmm.calibration.model import KinematicModel
+from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import read_session
 
 
@@ -68,7 +70,7 @@ def run_once(
         q0, q1, _ = s.pairs(validation=True)
         d = s.hole_distance_mm
         before = held_out_mean(load_preset("paper-nominal"), q0, q1, d)
-        after = held_out_mean(KinematicModel.load(target), q0, q1, d)
+        after = held_out_mean(read_calibration(target), q0, q1, d)
         floor = held_out_mean(load_preset("paper-true"), q0, q1, d)
         verify = [
             sys.executable, "-m", "idcmm.daemon", "verify", "--emulate", "--yes",

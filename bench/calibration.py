@@ -44,18 +44,16 @@ from typing import Any
 import numpy as np
 from _common import best_of
 
+from idcmm.calibration.fixture import PAPER_BOUNDS_MM, PAPER_HOLE_DISTANCE_MM
 from idcmm.calibration.ik import wrap_clearance
-from idcmm.calibration.model import INDEX_D, PARAMETER_NAMES, KinematicModel, load_preset
-from idcmm.calibration.plan import plan_cone_seats
+from idcmm.calibration.model import INDEX_D, PARAMETER_NAMES, KinematicModel
+from idcmm.calibration.planning.articulations import plan_cone_seats
+from idcmm.calibration.planning.placements import plan_placements
+from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import SessionWriter, read_session
-from idcmm.calibration.simulate import (
-    PAPER_BOUNDS_MM,
-    PAPER_HOLE_DISTANCE_MM,
-    VirtualArm,
-    plan_placements,
-    simulate_preset,
-)
-from idcmm.calibration.solve import calibrate_session, validation_errors
+from idcmm.calibration.simulation.experiment import simulate_preset
+from idcmm.calibration.simulation.virtual_arm import VirtualArm
+from idcmm.calibration.solver.solve import calibrate_session, validation_errors
 from idcmm.calibration.verify import spat_test
 
 METHODS: dict[str, dict[str, Any]] = {
@@ -283,7 +281,7 @@ def command_time(train: Path, nominal: Path, out: Path, repeat: int) -> dict[str
         "command_s": timed(solve_argv),
         "python_startup_s": timed([exe, "-c", "pass"]),
         "import_solver_s": timed(
-            [exe, "-c", "import idcmm.calibration.report, idcmm.calibration.session"]
+            [exe, "-c", "import idcmm.calibration.solver.report, idcmm.calibration.session"]
         ),
     }
 

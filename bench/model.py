@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from idcmm.calibration.model import load_preset
+from idcmm.calibration.presets import load_preset
 
 
 def best_of(fn, repeat: int, number: int) -> float:

@@ -196,7 +196,7 @@ def _packets(buf: bytes) -> tuple[list[bytes], bytes]:
 
 def _bare_publisher(endpoint: str, rate_hz: float) -> int:
     """``--bare``: put pre-built tips at ``rate_hz`` until SIGTERM, as the daemon declares them."""
-    from idcmm.calibration.model import load_preset
+    from idcmm.calibration.presets import load_preset
     from idcmm.daemon.messages import TipEncoder
 
     model = load_preset("paper-true")
@@ -229,7 +229,7 @@ def _minimal_loop(endpoint: str, port: str, baud: int) -> int:
     ``select``, ``os.read``, slicing 16-byte packets, ``tip_and_stylus_one``,
     one ``%`` format and one ``put`` per packet; no checks, no events, no status.
     """
-    from idcmm.calibration.model import load_preset
+    from idcmm.calibration.presets import load_preset
     from idcmm.daemon.messages import TipEncoder
 
     model = load_preset("paper-true")
@@ -271,7 +271,7 @@ def _echo_loop(endpoint: str, port: str, baud: int) -> int:
     matches by (the packet's timer and five counts, as sent) and the read's
     stamp: no kinematics, no decoding beyond that, no checks.
     """
-    from idcmm.calibration.model import load_preset
+    from idcmm.calibration.presets import load_preset
     from idcmm.daemon.messages import TipEncoder
 
     model = load_preset("paper-true")
@@ -308,7 +308,7 @@ def _echo_loop(endpoint: str, port: str, baud: int) -> int:
 
 
 def _tip_publisher(session: Any, arm: str) -> Any:
-    """A tip publisher declared as :class:`idcmm.daemon.publish.Channels` declares it."""
+    """A tip publisher declared as :class:`idcmm.daemon.service.publish.Channels` declares it."""
     import zenoh
 
     from idcmm.daemon.messages import key

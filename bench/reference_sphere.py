@@ -31,9 +31,9 @@ import numpy as np
 import zenoh
 from _common import figure_table
 
-from idcmm.calibration.model import load_preset
-from idcmm.calibration.simulate import PAPER_NOISE_DEG
-from idcmm.daemon.guide import MAIN_PEDAL, emulated_arm
+from idcmm.calibration.presets import load_preset
+from idcmm.calibration.simulation.virtual_arm import PAPER_NOISE_DEG
+from idcmm.daemon.bench.guide import MAIN_PEDAL, emulated_arm
 
 #: Where the sphere sits: on the plate (30 mm), in front of the arm, left of straight ahead.
 CENTRE_XY_MM = (320.0, 80.0)

@@ -23,15 +23,12 @@ import numpy as np
 from _common import best_of
 
 from idcmm.calibration.ik import gamma_from_readings
-from idcmm.calibration.model import load_preset
+from idcmm.calibration.planning.placements import plan_placements
+from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import read_session
-from idcmm.calibration.simulate import (
-    DemoArm,
-    VirtualArm,
-    hole_distance_errors,
-    plan_placements,
-    simulate_preset,
-)
+from idcmm.calibration.simulation.demo_arm import DemoArm
+from idcmm.calibration.simulation.experiment import simulate_preset
+from idcmm.calibration.simulation.virtual_arm import VirtualArm, hole_distance_errors
 
 
 def validation_errors(folder: Path) -> dict[str, tuple[float, float]]:

@@ -452,7 +452,7 @@ def run_soak(
     plausibility: bool = True,
 ) -> dict[str, Any]:
     """Run the soak for ``seconds``; returns the figures (see the module docstring)."""
-    from idcmm.calibration.model import load_preset
+    from idcmm.calibration.presets import load_preset
     from idcmm.daemon.emulated import build_emulator
     from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV
 

@@ -25,10 +25,11 @@ from pathlib import Path
 import numpy as np
 from _common import best_of
 
-from idcmm.calibration.model import load_preset
+from idcmm.calibration.planning.verification import plan_verification
+from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import SessionWriter, read_session
-from idcmm.calibration.simulate import VirtualArm
-from idcmm.calibration.verify import plan_verification, verify_session
+from idcmm.calibration.simulation.virtual_arm import VirtualArm
+from idcmm.calibration.verify import verify_session
 
 
 def simulated_session(path: Path, locations: int, places: int) -> None:
@@ -85,7 +86,7 @@ def main() -> None:
     parser.add_argument("--no-emulated", action="store_true")
     args = parser.parse_args()
 
-    from idcmm.daemon.verification_flow import simulated_calibration
+    from idcmm.daemon.bench.verification_flow import simulated_calibration
 
     truth = load_preset("paper-true")
     nominal = load_preset("paper-nominal")

@@ -10,59 +10,22 @@ message names the file, the field path and what was expected.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from idcmm.calibration.fileio import (
+    FileFormatError,
+    atomic_write_text,
+    problems_from,
+)
+
 if TYPE_CHECKING:
-    from .model import KinematicModel
+    from idcmm.calibration.model import KinematicModel
 
 CALIBRATION_FORMAT = "idcmm-calibration/1"
-
-
-class FileFormatError(ValueError):
-    """A file that idcmm refuses to use, with where and why.
-
-    ``problems`` is a list of ``(field_path, reason)``; ``line`` is set for
-    line-oriented files (sessions).
-    """
-
-    def __init__(
-        self, path: str | Path, problems: list[tuple[str, str]], *, line: int | None = None
-    ) -> None:
-        self.path = str(path)
-        self.problems = problems
-        self.line = line
-        where = f"{self.path}:{line}" if line is not None else self.path
-        text = "; ".join(f"{field}: {reason}" if field else reason for field, reason in problems)
-        super().__init__(f"{where}: {text}")
-
-
-def _field_path(loc: tuple[int | str, ...]) -> str:
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += f".{part}" if out else str(part)
-    return out
-
-
-def problems_from(error: ValidationError) -> list[tuple[str, str]]:
-    """Turn a pydantic error into ``(field path, reason)`` pairs a user can act on."""
-    out = []
-    for e in error.errors(include_url=False):
-        loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and p.startswith("function-")))
-        reason = e["msg"]
-        if "input" in e and e["type"] not in ("missing", "json_invalid"):
-            shown = repr(e["input"])
-            reason += f" (got {shown if len(shown) <= 60 else shown[:57] + '...'})"
-        out.append((_field_path(loc), reason))
-    return out
 
 
 class _Strict(BaseModel):
@@ -136,7 +99,7 @@ def calibration_document(model: KinematicModel) -> dict[str, Any]:
 
 
 def model_from_document(doc: CalibrationDoc) -> KinematicModel:
-    from .model import Joint, KinematicModel
+    from idcmm.calibration.model import Joint, KinematicModel
 
     return KinematicModel(
         joints=tuple(Joint(**j.model_dump()) for j in doc.joints),
@@ -173,38 +136,3 @@ def write_calibration(model: KinematicModel, path: str | Path) -> None:
     text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
     parse_calibration(text, path)  # never write a file we would refuse to read
     atomic_write_text(path, text)
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Replace ``path`` by ``text`` so that a crash leaves either the old or the new file."""
-    target = Path(path)
-    folder = target.parent if str(target.parent) else Path(".")
-    # One fixed temporary name per target: a writer killed mid-write leaves at
-    # most this one file, which the next write reuses.
-    tmp = folder / f".{target.name}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    fsync_directory(folder)
-
-
-def fsync_directory(folder: Path) -> None:
-    """Make a rename in ``folder`` durable (no-op where directories cannot be opened)."""
-    try:
-        dfd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dfd)
-    except OSError:
-        pass
-    finally:
-        os.close(dfd)

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .model import N_JOINTS, KinematicModel
+from idcmm.calibration.model import N_JOINTS, KinematicModel
 
 #: A converged IK answer puts the tip within this of the target (mm) and the
 #: axis within this of the wanted axis (as a vector difference, so radians).

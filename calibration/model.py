@@ -36,7 +36,6 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -357,46 +356,8 @@ class KinematicModel:
             zx, zy, zz = cg * wx - sg * wy, sg * wx + cg * wy, wz
         return (px, py, pz), (zx, zy, zz)
 
-    # ------------------------------------------------------------------------ files
-    @classmethod
-    def load(cls, path: str | Path) -> KinematicModel:
-        """Read and validate an ``idcmm-calibration/1`` file.
-
-        Raises :class:`idcmm.calibration.files.FileFormatError` naming the file,
-        the field and what was expected.
-        """
-        from .files import read_calibration
-
-        return read_calibration(path)
-
-    def save(self, path: str | Path) -> None:
-        """Write an ``idcmm-calibration/1`` file atomically (temporary, fsync, rename)."""
-        from .files import write_calibration
-
-        write_calibration(self, path)
-
-    def to_document(self) -> dict[str, Any]:
-        """The file's JSON document for this model."""
-        from .files import calibration_document
-
-        return calibration_document(self)
-
     def digest(self) -> str:
         """A short stable fingerprint of the numbers that affect measurements."""
         numbers = [*self.to_vector().tolist(), *self.beta_deg]
         blob = json.dumps([repr(float(v)) for v in numbers]).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
-
-
-def preset_path(name: str) -> Path:
-    """Path of a calibration file shipped with the package (``paper-nominal``, ``paper-true``)."""
-    path = Path(__file__).with_name("presets") / f"{name}.json"
-    if not path.exists():
-        available = sorted(p.stem for p in path.parent.glob("*.json"))
-        raise ValueError(f"no preset named {name!r}; available: {', '.join(available)}")
-    return path
-
-
-def load_preset(name: str) -> KinematicModel:
-    """A calibration file shipped with the package, as a model."""
-    return KinematicModel.load(preset_path(name))

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .model import N_JOINTS, Joint, KinematicModel
+from idcmm.calibration.model import N_JOINTS, Joint, KinematicModel
 
 MM_PER_MIL = 0.0254
 #: The ball tip is 0.242 in shorter than the point tip (SDK).

@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
-from .files import FileFormatError, fsync_directory, problems_from
+from idcmm.calibration.fileio import FileFormatError, fsync_directory, problems_from
 
 SESSION_FORMAT = "idcmm-session/1"
 

@@ -16,7 +16,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from . import __version__
+from idcmm.daemon import __version__
 
 #: Subcommand modules of :mod:`idcmm.daemon.commands`, in the order ``--help`` lists them.
 COMMANDS: tuple[str, ...] = (

@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from idcmm.calibration.files import FileFormatError, problems_from
+from idcmm.calibration.fileio import FileFormatError, problems_from
 from idcmm.driver.stream import StreamSettings as DriverStreamSettings
 
 log = logging.getLogger(__name__)

@@ -27,9 +27,9 @@ PAPER_IDENTITY = {"model_name": "paper", "serial": "paper", "comment": "Standard
 
 def paper(seed: int | None) -> EmulatedArm:
     """The paper's arm: nominal Table 1 in EEPROM, joints of the true Table 2 arm."""
-    from idcmm.calibration.model import load_preset
+    from idcmm.calibration.presets import load_preset
     from idcmm.calibration.sdk import dh05_from_model
-    from idcmm.calibration.simulate import DemoArm
+    from idcmm.calibration.simulation.demo_arm import DemoArm
     from idcmm.driver.params import DH05Block
     from idcmm.driver.urlhandler.protocol_emulator import EmulatedArm
 
@@ -44,7 +44,7 @@ def paper(seed: int | None) -> EmulatedArm:
 def dx3(seed: int | None) -> EmulatedArm:
     """DAN's 3DX: its identity and block, joints of the arm that block describes."""
     from idcmm.calibration.sdk import model_from_dh05
-    from idcmm.calibration.simulate import DemoArm
+    from idcmm.calibration.simulation.demo_arm import DemoArm
     from idcmm.driver.params import DAN_3DX_BLOCK as b
     from idcmm.driver.urlhandler.protocol_emulator import EmulatedArm
 

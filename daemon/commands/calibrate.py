@@ -1,7 +1,7 @@
 """``idcmmd calibrate``: the guided calibration at the bench, and its offline verbs.
 
 ``idcmmd calibrate [--port URL | --emulate] ...`` runs the technician's guided
-flow (:mod:`idcmm.daemon.calibration_flow`); ``calibrate simulate`` writes a
+flow (:mod:`idcmm.daemon.bench.calibration_flow`); ``calibrate simulate`` writes a
 simulated experiment and ``calibrate solve`` solves a recorded session. Only
 argument handling lives here; the solvers are imported when a verb runs.
 """
@@ -14,7 +14,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..bench_options import add_arm_options, add_still_options
+from idcmm.calibration.files import read_calibration, write_calibration
+from idcmm.daemon.bench.options import add_arm_options, add_still_options
 
 log = logging.getLogger(__name__)
 
@@ -166,8 +167,8 @@ def run(args: argparse.Namespace) -> int:
     ):
         args.calibrate_parser.print_help()
         return 2
-    from ..calibration_flow import CalibrationFlow
-    from ..guide import Display
+    from idcmm.daemon.bench.calibration_flow import CalibrationFlow
+    from idcmm.daemon.bench.guide import Display
 
     display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
     return CalibrationFlow(args, display).execute()
@@ -277,10 +278,10 @@ def _register_simulate(verbs: Any) -> None:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    from idcmm.calibration.files import FileFormatError
-    from idcmm.calibration.model import KinematicModel
+    from idcmm.calibration.fileio import FileFormatError
     from idcmm.calibration.session import read_session
-    from idcmm.calibration.simulate import PRESET_FILES, hole_distance_errors, simulate_preset
+    from idcmm.calibration.simulation.experiment import PRESET_FILES, simulate_preset
+    from idcmm.calibration.simulation.virtual_arm import hole_distance_errors
     from idcmm.calibration.verify import spat_test
 
     out: Path = args.out
@@ -320,7 +321,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         d = session.hole_distance_mm
         places = {p: q for p, (_, q) in session.spat_readings().items()}
         for role in ("nominal", "truth"):
-            model = KinematicModel.load(paths[role])
+            model = read_calibration(paths[role])
             if q0.shape[0]:
                 err = hole_distance_errors(model, q0, q1, d)
                 print(
@@ -402,13 +403,11 @@ def _register_solve(verbs: Any) -> None:
 
 
 def run_solve(args: argparse.Namespace) -> int:
-    from idcmm.calibration.files import FileFormatError
-    from idcmm.calibration.model import KinematicModel
-    from idcmm.calibration.report import format_table, plot, report_json
+    from idcmm.calibration.fileio import FileFormatError
     from idcmm.calibration.session import read_session
-    from idcmm.calibration.solve import calibrate_session
-
-    from ..outputs import OutputError, check_output, check_plot
+    from idcmm.calibration.solver.report import format_table, plot, report_json
+    from idcmm.calibration.solver.solve import calibrate_session
+    from idcmm.daemon.bench.outputs import OutputError, check_output, check_plot
 
     try:  # before solving: a report that cannot be written is refused now, not after
         check_output("--out", args.out)
@@ -418,7 +417,7 @@ def run_solve(args: argparse.Namespace) -> int:
         print(f"idcmmd calibrate solve: {exc}", file=sys.stderr)
         return 2
     try:
-        nominal = KinematicModel.load(args.nominal)
+        nominal = read_calibration(args.nominal)
         session = read_session(args.session)
         validate = read_session(args.validate) if args.validate else None
     except FileFormatError as exc:
@@ -456,7 +455,7 @@ def run_solve(args: argparse.Namespace) -> int:
     try:
         if args.plot:
             plot(cal, args.plot)
-        cal.model.save(args.out)
+        write_calibration(cal.model, args.out)
     except OSError as exc:  # checked before solving; the disk can still fill meanwhile
         print(f"idcmmd calibrate solve: cannot write: {exc.strerror or exc}", file=sys.stderr)
         return 1

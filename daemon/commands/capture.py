@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from ..config import add_zenoh_arguments
+from idcmm.daemon.config import add_zenoh_arguments
 
 NAME = "idcmmd capture"
 
@@ -79,12 +79,11 @@ def check_output(path: Path, *, overwrite: bool) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.calibration.files import FileFormatError
-
-    from ..config import ConfigError
-    from ..digitise import PartTransform, no_daemon, open_viewer, query_status
-    from ..framefile import read_frame
-    from ..pointfiles import PointWriter, format_of
+    from idcmm.calibration.fileio import FileFormatError
+    from idcmm.daemon.config import ConfigError
+    from idcmm.daemon.digitising.client import PartTransform, no_daemon, open_viewer, query_status
+    from idcmm.daemon.digitising.framefile import read_frame
+    from idcmm.daemon.digitising.pointfiles import PointWriter, format_of
 
     out = Path(args.out)
     try:
@@ -151,8 +150,8 @@ def run(args: argparse.Namespace) -> int:
 def _collect(
     session: Any, args: argparse.Namespace, writer: Any, transform: Any, status: dict[str, Any]
 ) -> int:
-    from ..digitise import Feed, StateWatch, scatter_mm
-    from ..pointfiles import CapturedPoint
+    from idcmm.daemon.digitising.client import Feed, StateWatch, scatter_mm
+    from idcmm.daemon.digitising.pointfiles import CapturedPoint
 
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}

@@ -45,10 +45,9 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.calibration.files import FileFormatError
+    from idcmm.calibration.fileio import FileFormatError
     from idcmm.calibration.geometry import FITS, GeometryError, offset_plane, orient
-
-    from ..pointfiles import read_points
+    from idcmm.daemon.digitising.pointfiles import read_points
 
     if args.ball_radius < 0:
         print(f"{NAME}: --ball-radius must not be negative", file=sys.stderr)

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..config import add_zenoh_arguments
+from idcmm.daemon.config import add_zenoh_arguments
 
 NAME = "idcmmd frame define"
 #: The fewest points of each live feature, and the most (the origin is one point).
@@ -86,13 +86,12 @@ def _calibration_of(comments: dict[str, str]) -> str | None:
 
 
 def run_define(args: argparse.Namespace) -> int:
-    from idcmm.calibration.files import FileFormatError
+    from idcmm.calibration.fileio import FileFormatError
     from idcmm.calibration.geometry import GeometryError, frame_3point, frame_321
-
-    from ..config import ConfigError
-    from ..framefile import frame_document, write_frame
-    from ..pointfiles import read_points
-    from .capture import check_output
+    from idcmm.daemon.commands.capture import check_output
+    from idcmm.daemon.config import ConfigError
+    from idcmm.daemon.digitising.framefile import frame_document, write_frame
+    from idcmm.daemon.digitising.pointfiles import read_points
 
     names = ("plane", "line", "origin") if args.method == "3-2-1" else ("origin", "x", "xy")
     other = {"plane", "line", "x", "xy"} - set(names)
@@ -176,7 +175,13 @@ def take_live(args: argparse.Namespace, names: list[str]) -> tuple[str | None, d
     """Prompt for each feature and take its points with the pedal from the running daemon."""
     import numpy as np
 
-    from ..digitise import Feed, PartTransform, no_daemon, open_viewer, query_status
+    from idcmm.daemon.digitising.client import (
+        Feed,
+        PartTransform,
+        no_daemon,
+        open_viewer,
+        query_status,
+    )
 
     session, settings = open_viewer(args)
     try:

@@ -61,13 +61,13 @@ def parse_host_port(text: str) -> tuple[str, int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.daemon.bridge_feed import (
+    from idcmm.daemon.bridges.fanout import FanOutServer
+    from idcmm.daemon.bridges.feed import (
         bridge_zenoh_settings,
         check_arm_name,
         run_until_stopped,
     )
-    from idcmm.daemon.bridge_igtl import IgtlBridge, IgtlNames
-    from idcmm.daemon.fanout import FanOutServer
+    from idcmm.daemon.bridges.igtl import IgtlBridge, IgtlNames
 
     try:
         check_arm_name(args.arm)

@@ -13,6 +13,8 @@ import json
 import sys
 from typing import TYPE_CHECKING, Any
 
+from idcmm.calibration.files import write_calibration
+
 if TYPE_CHECKING:  # imported when run, so that building the parser stays fast
     from idcmm.driver.arm import ArmInfo
 
@@ -82,7 +84,7 @@ def _text(info: ArmInfo) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.calibration.files import FileFormatError
+    from idcmm.calibration.fileio import FileFormatError
     from idcmm.calibration.sdk import model_from_dh05
     from idcmm.driver.arm import Arm
     from idcmm.driver.errors import ArmError
@@ -111,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
             model = model_from_dh05(
                 b.alpha_raw, b.a_mils, b.d_mils, b.beta_raw, tip=args.tip, arm=info.identity()
             )
-            model.save(args.nominal_out)
+            write_calibration(model, args.nominal_out)
         except (ValueError, OSError, FileFormatError) as exc:
             print(f"idcmmd info: cannot write {args.nominal_out}: {exc}", file=sys.stderr)
             return 1

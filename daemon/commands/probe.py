@@ -1,7 +1,7 @@
 """``idcmmd probe``: the stylus; ``probe pivot`` finds a new stylus's tip offset.
 
 Argument handling only; the guided pivot lives in
-:mod:`idcmm.daemon.pivot_flow`, imported when the command runs.
+:mod:`idcmm.daemon.bench.pivot_flow`, imported when the command runs.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import argparse
 import sys
 from typing import Any
 
-from ..bench_options import add_arm_options, add_still_options
+from idcmm.daemon.bench.options import add_arm_options, add_still_options
 
 PIVOT_DESCRIPTION = """\
 Find the tip offset of a new stylus by pivoting: put its tip in a conical seat
@@ -97,7 +97,7 @@ def run_pivot(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    from ..guide import Display
-    from ..pivot_flow import run_pivot as flow
+    from idcmm.daemon.bench.guide import Display
+    from idcmm.daemon.bench.pivot_flow import run_pivot as flow
 
     return flow(args, Display(sys.stdout, assume_yes=args.yes))

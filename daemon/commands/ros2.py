@@ -52,12 +52,12 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.daemon.bridge_feed import (
+    from idcmm.daemon.bridges.feed import (
         bridge_zenoh_settings,
         check_arm_name,
         run_until_stopped,
     )
-    from idcmm.daemon.bridge_ros2 import Ros2Bridge, Ros2Names
+    from idcmm.daemon.bridges.ros2 import Ros2Bridge, Ros2Names
 
     try:
         check_arm_name(args.arm)

@@ -14,7 +14,7 @@ import sys
 import threading
 from typing import Any
 
-from ..config import (
+from idcmm.daemon.config import (
     DEFAULT_ENDPOINT,
     ConfigError,
     ZenohSettings,
@@ -22,7 +22,7 @@ from ..config import (
     open_session,
     zenoh_settings_from,
 )
-from ..sdnotify import Notifier
+from idcmm.daemon.sdnotify import Notifier
 
 
 def register(subparsers: Any) -> None:

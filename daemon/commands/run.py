@@ -1,7 +1,7 @@
 """``idcmmd run``: the measurement daemon.
 
 Settings come from the TOML file, flags override them; this module only
-resolves them and hands them to :func:`idcmm.daemon.serving.serve`, which
+resolves them and hands them to :func:`idcmm.daemon.service.serving.serve`, which
 wires the parts (arm connector, Zenoh channels, service loop, signals). The
 parts are imported when the command runs, not when the parser is built, so
 ``idcmmd --help`` stays fast. Exit status: 0 after
@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..config import (
+from idcmm.daemon.config import (
     DEFAULT_CONFIG_PATH,
     EMULATE_CALIBRATION,
     ConfigError,
@@ -30,7 +30,7 @@ from ..config import (
 )
 
 if TYPE_CHECKING:
-    from ..service import Calibration
+    from idcmm.daemon.service.loop import Calibration
 
 log = logging.getLogger(__name__)
 
@@ -93,9 +93,8 @@ def resolve_calibration(settings: Settings) -> Calibration | None:
         spec = EMULATE_CALIBRATION
     if spec == "arm":
         return None
-    from idcmm.calibration.files import FileFormatError
-
-    from ..service import load_calibration
+    from idcmm.calibration.fileio import FileFormatError
+    from idcmm.daemon.service.loop import load_calibration
 
     try:
         return load_calibration(spec)
@@ -123,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
         calibration = resolve_calibration(settings)
         if not settings.emulate and not settings.port:
             raise ConfigError("no arm: set `port` in idcmmd.toml, or pass --port URL or --emulate")
-        from ..serving import emulated_arm, serve, zenoh_logs_to_stderr
+        from idcmm.daemon.service.serving import emulated_arm, serve, zenoh_logs_to_stderr
 
         zenoh_logs_to_stderr()
         if settings.emulate:

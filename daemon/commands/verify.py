@@ -1,7 +1,7 @@
 """``idcmmd verify``: the arm's performance verification (length and articulation tests).
 
 Argument handling only; the guided collection and the evaluation live in
-:mod:`idcmm.daemon.verification_flow`, imported when the command runs.
+:mod:`idcmm.daemon.bench.verification_flow`, imported when the command runs.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import argparse
 import sys
 from typing import Any
 
-from ..bench_options import add_arm_options, add_still_options
+from idcmm.daemon.bench.options import add_arm_options, add_still_options
 
 DESCRIPTION = """\
 Verify the arm after ISO 10360-12 / ASME B89.4.22, guided step by step.
@@ -116,8 +116,8 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    from ..guide import Display
-    from ..verification_flow import VerificationFlow
+    from idcmm.daemon.bench.guide import Display
+    from idcmm.daemon.bench.verification_flow import VerificationFlow
 
     display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
     return VerificationFlow(args, display, sys.stdout).execute()

@@ -22,7 +22,7 @@ import threading
 import time
 from typing import Any
 
-from ..config import (
+from idcmm.daemon.config import (
     DEFAULT_ENDPOINT,
     ConfigError,
     ZenohSettings,
@@ -30,7 +30,7 @@ from ..config import (
     open_session,
     zenoh_settings_from,
 )
-from ..messages import key
+from idcmm.daemon.messages import key
 
 REFRESH_S = 0.5
 
@@ -96,13 +96,12 @@ def _state(st: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from idcmm.calibration.files import FileFormatError
-
-    from ..digitise import STATUS_TIMEOUT_S, scatter_mm
+    from idcmm.calibration.fileio import FileFormatError
+    from idcmm.daemon.digitising.client import STATUS_TIMEOUT_S, scatter_mm
 
     frame = None
     if args.frame:
-        from ..framefile import read_frame
+        from idcmm.daemon.digitising.framefile import read_frame
 
         try:
             frame, _ = read_frame(args.frame)

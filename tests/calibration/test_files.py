@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from idcmm.calibration.files import FileFormatError
-from idcmm.calibration.model import KinematicModel, load_preset, preset_path
+from idcmm.calibration.fileio import FileFormatError
+from idcmm.calibration.files import read_calibration, write_calibration
+from idcmm.calibration.presets import load_preset, preset_path
 
 
 def good_doc() -> dict:
@@ -33,8 +34,8 @@ def test_round_trip_keeps_numbers_beta_arm_and_provenance(tmp_path):
         provenance={"method": "test", "stats": {"mean_mm": 0.03}},
     )
     path = tmp_path / "out.json"
-    model.save(path)
-    back = KinematicModel.load(path)
+    write_calibration(model, path)
+    back = read_calibration(path)
     assert back == model
     assert back.joints[2].beta_deg == 0.0165
     assert json.loads(path.read_text())["format"] == "idcmm-calibration/1"
@@ -42,9 +43,9 @@ def test_round_trip_keeps_numbers_beta_arm_and_provenance(tmp_path):
 
 def test_save_replaces_atomically_and_leaves_no_temporary_file(tmp_path):
     path = tmp_path / "cal.json"
-    load_preset("paper-nominal").save(path)
-    load_preset("paper-true").save(path)
-    assert KinematicModel.load(path) == load_preset("paper-true")
+    write_calibration(load_preset("paper-nominal"), path)
+    write_calibration(load_preset("paper-true"), path)
+    assert read_calibration(path) == load_preset("paper-true")
     assert [p.name for p in tmp_path.iterdir()] == ["cal.json"]
 
 
@@ -70,7 +71,7 @@ def test_bad_files_are_refused_with_file_field_and_reason(tmp_path, mutate, fiel
     mutate(doc)
     path = write(tmp_path, doc)
     with pytest.raises(FileFormatError) as err:
-        KinematicModel.load(path)
+        read_calibration(path)
     message = str(err.value)
     assert str(path) in message
     assert f"{field}:" in message
@@ -81,22 +82,22 @@ def test_non_finite_numbers_are_refused(tmp_path):
     text = preset_path("paper-true").read_text().replace('"d_mm": 211.24', '"d_mm": NaN')
     path = write(tmp_path, text)
     with pytest.raises(FileFormatError, match=r"joints\[0\]\.d_mm"):
-        KinematicModel.load(path)
+        read_calibration(path)
     text = preset_path("paper-true").read_text().replace('"scale": 0.999', '"scale": Infinity')
     with pytest.raises(FileFormatError, match=r"joints\[0\]\.scale"):
-        KinematicModel.load(write(tmp_path, text, "inf.json"))
+        read_calibration(write(tmp_path, text, "inf.json"))
 
 
 def test_not_json_and_missing_file_are_clear_errors(tmp_path):
     with pytest.raises(FileFormatError, match="Invalid JSON"):
-        KinematicModel.load(write(tmp_path, "{ nope"))
+        read_calibration(write(tmp_path, "{ nope"))
     with pytest.raises(FileFormatError, match="cannot read"):
-        KinematicModel.load(tmp_path / "absent.json")
+        read_calibration(tmp_path / "absent.json")
 
 
 def test_wrong_joint_count_message_names_the_joints_field(tmp_path):
     doc = good_doc()
     doc["joints"] = doc["joints"][:4]
     with pytest.raises(FileFormatError) as err:
-        KinematicModel.load(write(tmp_path, doc))
+        read_calibration(write(tmp_path, doc))
     assert err.value.problems[0][0] == "joints"

@@ -20,7 +20,7 @@ from idcmm.calibration.geometry import (
     pivot,
     tilt_spread_deg,
 )
-from idcmm.calibration.model import load_preset
+from idcmm.calibration.presets import load_preset
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:

@@ -7,13 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from idcmm.calibration.model import (
-    N_PARAMETERS,
-    PARAMETER_NAMES,
-    Joint,
-    KinematicModel,
-    load_preset,
-)
+from idcmm.calibration.model import N_PARAMETERS, PARAMETER_NAMES, Joint, KinematicModel
+from idcmm.calibration.presets import load_preset
 
 
 def planar(a=(1.0, 2.0, 3.0, 4.0, 5.0), d1=10.0, hz=7.0) -> KinematicModel:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from idcmm.calibration.files import FileFormatError
+from idcmm.calibration.fileio import FileFormatError
 from idcmm.calibration.session import SessionWriter, read_session
 
 

@@ -27,7 +27,8 @@ from daemon_helpers import (
     wait_for,
 )
 
-from idcmm.calibration.model import load_preset
+from idcmm.calibration.files import write_calibration
+from idcmm.calibration.presets import load_preset
 from idcmm.daemon.emulated import build_emulator
 from idcmm.daemon.messages import PointMessage, StatusMessage, TipMessage
 from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV, Emulator
@@ -229,7 +230,7 @@ def test_sighup_reloads_and_a_bad_file_is_refused(tmp_path: Path):
             n = viewer.n()
             wait_for(lambda: viewer.n() > n + 100, what="tips after the refusal")
             assert viewer.tips[ARM][-1]["calibration"] == load_preset("paper-true").digest()
-            nominal.save(cal)
+            write_calibration(nominal, cal)
             os.kill(child.proc.pid, signal.SIGHUP)
             wait_for(
                 lambda: viewer.tips[ARM][-1]["calibration"] == nominal.digest(),

@@ -44,7 +44,7 @@ def test_watch_shows_the_last_error_of_a_disconnected_arm(tmp_path):
 
 def test_watch_frame_shows_part_coordinates(tmp_path):
     from idcmm.calibration.geometry import frame_3point
-    from idcmm.daemon.framefile import frame_document, write_frame
+    from idcmm.daemon.digitising.framefile import frame_document, write_frame
 
     frame = frame_3point([[100, 0, 0.0]], [[100, 50, 0.0]], [[0, 0, 0.0]])  # X = base +Y
     path = tmp_path / "f.json"

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from driver_helpers import ControlledSource
 
-from idcmm.calibration.model import KinematicModel, load_preset
+from idcmm.calibration.files import read_calibration
+from idcmm.calibration.presets import load_preset
 from idcmm.calibration.sdk import dh05_from_model, model_from_dh05
 from idcmm.driver.arm import Arm
 from idcmm.driver.emulator import Emulator
@@ -120,7 +121,7 @@ def test_info_prints_identity_and_writes_the_nominal_calibration(tmp_path: Path)
             4096,
         ]
         assert doc["dh05"]["d_mils"] == list(DAN_3DX_BLOCK.d_mils)
-        model = KinematicModel.load(out)
+        model = read_calibration(out)
         assert model.arm == {"product": "MicroScribe3D", "model": "DX", "serial": "40937"}
         b = DAN_3DX_BLOCK
         ref = model_from_dh05(b.alpha_raw, b.a_mils, b.d_mils, b.beta_raw)

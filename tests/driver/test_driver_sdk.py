@@ -7,7 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from idcmm.calibration.model import KinematicModel, load_preset
+from idcmm.calibration.files import read_calibration, write_calibration
+from idcmm.calibration.model import KinematicModel
+from idcmm.calibration.presets import load_preset
 from idcmm.calibration.sdk import (
     dh05_from_model,
     model_from_dh05,
@@ -180,7 +182,7 @@ def test_models_the_block_cannot_hold_are_refused() -> None:
 def test_nominal_model_saves_as_a_calibration_file(tmp_path) -> None:
     m = model_from_dh05(*DAN, arm={"product": "MicroScribe3D", "model": "DX", "serial": "40937"})
     path = tmp_path / "nominal.json"
-    m.save(path)
-    back = KinematicModel.load(path)
+    write_calibration(m, path)
+    back = read_calibration(path)
     assert back.digest() == m.digest()
     assert back.beta_deg[1] == pytest.approx(3 / 32768 * 180)

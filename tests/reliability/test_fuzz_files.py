@@ -17,8 +17,10 @@ from pathlib import Path
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from idcmm.calibration.files import FileFormatError, parse_calibration
-from idcmm.calibration.model import KinematicModel, preset_path
+from idcmm.calibration.fileio import FileFormatError
+from idcmm.calibration.files import parse_calibration
+from idcmm.calibration.model import KinematicModel
+from idcmm.calibration.presets import preset_path
 from idcmm.calibration.session import read_session
 
 GOOD_CAL = json.loads(preset_path("paper-true").read_text())

@@ -18,14 +18,15 @@ import sys
 import textwrap
 import time
 
-from idcmm.calibration.model import KinematicModel
+from idcmm.calibration.files import read_calibration
 from idcmm.calibration.session import SessionWriter, read_session
 
 CHILD = textwrap.dedent(
     """
     import sys
     from pathlib import Path
-    from idcmm.calibration.model import load_preset
+    from idcmm.calibration.files import write_calibration
+    from idcmm.calibration.presets import load_preset
     from idcmm.calibration.session import SessionWriter
     cal, sess, start = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
     base = load_preset("paper-true")
@@ -33,7 +34,7 @@ CHILD = textwrap.dedent(
     i = start
     print("ready", flush=True)
     while True:
-        base.replace(provenance={"version": i}).save(cal)
+        write_calibration(base.replace(provenance={"version": i}), cal)
         w.insertion(location=i, hole=0, joint_deg=[i, 1, 2, 3, 4],
                     joint_std_deg=[0.001] * 5, samples=40)
         i += 1
@@ -59,7 +60,7 @@ def test_kill_at_random_moments_leaves_whole_files(tmp_path):
         child.wait()
 
         if cal.exists():
-            version = KinematicModel.load(cal).provenance["version"]
+            version = read_calibration(cal).provenance["version"]
             assert 0 <= version < next_record + 10_000
         session = read_session(sess)
         locations = sorted(loc for loc, _ in session.insertions)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from idcmm.calibration.model import load_preset
+from idcmm.calibration.presets import load_preset
 from idcmm.daemon.messages import TipEncoder
 from idcmm.driver import protocol as P
 from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV, PacketRecord

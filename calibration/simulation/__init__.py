@@ -1,0 +1,1 @@
+"""Simulation: the virtual arm, the virtual operator and the simulated experiment."""

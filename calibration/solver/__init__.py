@@ -1,0 +1,1 @@
+"""Solvers: the fixture costs, the weighted problem, identifiability, SPSA, the fit, reports."""

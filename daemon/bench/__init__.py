@@ -1,0 +1,1 @@
+"""The guided commands at the bench: the shared workflow, the three flows, the guide, install."""

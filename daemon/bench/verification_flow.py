@@ -1,0 +1,443 @@
+"""The verification run behind ``idcmmd verify``, after ISO 10360-12 / ASME B89.4.22.
+
+The length test (the cuboid's certified length at locations spread over
+heights, orientations and out to near the reach limit) and the single-point
+articulation test (the stylus tip in a conical seat, the arm swung through
+several articulations at several places), evaluated with the nominal and
+with the calibrated model from the same readings, side by side, with a
+pass/fail against the maximum permissible errors given; an emulated run adds
+the true arm's figures on the same readings (what a perfect calibration gives).
+
+The collection is the bench workflow (:class:`~idcmm.daemon.bench.workflow.Workflow`)
+that ``idcmmd calibrate`` extends too: every still pedal press is checked and
+recorded before the next prompt, so ``--resume FILE`` continues a killed run
+exactly where it stopped; ``--resume`` without an arm evaluates a complete
+session again. The calibration verified is the one given (``--calibration``),
+else the one installed (the daemon's settings; for ``--emulate`` where
+``idcmmd calibrate --emulate --install`` puts it); an emulated arm with none
+installed gets a demonstration calibration solved from a simulated session,
+and the report says so.
+
+:meth:`VerificationFlow.run` returns the command's exit status: 0 done (and
+passed, when MPEs are given), 1 a test failed its MPE.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+
+from idcmm.calibration.files import (
+    calibration_document,
+    parse_calibration,
+    read_calibration,
+    write_calibration,
+)
+from idcmm.calibration.fixture import PAPER_BOUNDS_MM, PAPER_HOLE_DISTANCE_MM
+from idcmm.calibration.model import KinematicModel
+from idcmm.calibration.planning.verification import (
+    VerificationPlan,
+    describe_length_location,
+    plan_verification,
+)
+from idcmm.calibration.presets import load_preset
+from idcmm.calibration.session import Session, SessionWriter, read_session
+from idcmm.calibration.verify import Verification, format_report, verify_session
+from idcmm.daemon.bench.guide import (
+    Display,
+    GuideError,
+    Outcome,
+    SpatStep,
+    Step,
+    describe_step,
+    next_step,
+    spat_steps,
+)
+from idcmm.daemon.bench.outputs import check_plot
+from idcmm.daemon.bench.workflow import Workflow, command_line, emulated_install_path
+
+log = logging.getLogger(__name__)
+
+TOOL = "idcmmd verify"
+TESTS = {"length": ("length",), "spat": ("spat",), "all": ("length", "spat")}
+#: The demonstration calibration's source, as the report names it.
+DEMONSTRATION = "a demonstration calibration solved from a simulated paper session"
+
+__all__ = ["SpatStep", "VerificationFlow", "make_steps", "run_verify", "simulated_calibration"]
+
+
+def _check_counts(args: argparse.Namespace) -> None:
+    for flag, value, least in (
+        ("--locations", args.locations, 1),
+        ("--places", args.places, 1),
+        ("--articulations", args.articulations, 2),
+    ):
+        if value < least:
+            raise GuideError(f"{flag}: at least {least}, got {value}")
+
+
+# ------------------------------------------------------------------ steps, records
+def make_steps(plan: VerificationPlan, tests: Sequence[str]) -> list[Step]:
+    """Length locations (hole 0, hole 1) first, then every articulation of every place."""
+    steps: list[Step] = []
+    if "length" in tests:
+        for j, placement in enumerate(plan.length):
+            for hole in (0, 1):
+                steps.append(Step(len(steps), "insertion", j, hole, placement))
+    if "spat" in tests:
+        steps.extend(spat_steps(plan.spat, start=len(steps), validation=True))
+    return steps
+
+
+class VerificationFlow(Workflow):
+    """``idcmmd verify``'s run: length pairs and articulations, then the report."""
+
+    tool = TOOL
+    noun = "readings"
+    folder_prefix = "idcmm-verify-"
+    file_prefix = "verify-"
+
+    def __init__(self, args: argparse.Namespace, display: Display, out: TextIO) -> None:
+        super().__init__(args, display)
+        self.out = out
+        self.plan: VerificationPlan | None = None
+        self.tests: tuple[str, ...] = TESTS[args.test]
+        self.calibrated: tuple[KinematicModel, str] | None = None
+
+    # ----------------------------------------------------------------- checks
+    def check_args(self) -> None:
+        _check_counts(self.args)
+        super().check_args()
+        if self.args.plot:
+            check_plot("--plot", self.args.plot)
+
+    @property
+    def live(self) -> bool:
+        """An arm to collect from (else ``--resume`` evaluates a complete session)."""
+        return bool(self.args.port or self.args.emulate)
+
+    def prepare(self) -> None:
+        self.calibrated = self.choose_calibration(emulated=bool(self.args.emulate))
+
+    def run(self) -> int:
+        if self.live:
+            return super().run()
+        self.check_args()
+        self.session_path, self.workdir = self.paths()
+        session, self.nominal, self.tests, self.nominal_source = recorded(self.args)
+        emulated = bool(session.header.meta.get("emulated"))
+        self.calibrated = self.choose_calibration(emulated=emulated)
+        return self.report(session, emulated=emulated)
+
+    def choose_calibration(self, *, emulated: bool) -> tuple[KinematicModel, str]:
+        """The model under verification and where it came from (before anything starts)."""
+        spec = self.args.calibration
+        if spec is not None and spec != "simulated":
+            return load_model(spec), spec
+        if spec is None:
+            installed = installed_calibration(self.args, emulated=emulated)
+            if installed is not None:
+                self.display.line(f"calibration: the installed one, {installed}")
+                return read_calibration(installed), str(installed)
+            if not emulated:
+                raise GuideError(
+                    "no calibration to verify: none is installed (the daemon's settings name "
+                    "no calibration file); name one with --calibration CAL"
+                )
+        elif not emulated:
+            raise GuideError("--calibration simulated only makes sense for an emulated arm")
+        self.display.line(
+            f"calibration: none given or installed for the emulated arm; verifying {DEMONSTRATION} "
+            "(run idcmmd calibrate --emulate --install to verify your own)"
+        )
+        model = simulated_calibration(self.args.seed or 0, self.workdir)
+        return model, DEMONSTRATION
+
+    # ---------------------------------------------------------------- session
+    def open_session(self, path: Path, identity: dict[str, str]) -> SessionWriter:
+        assert self.nominal is not None
+        writer, self.plan, self.tests = open_session(
+            self.args,
+            path,
+            identity,
+            self.planning_model(),
+            self.tests,
+            (self.nominal, self.nominal_source),
+            self,
+        )
+        return writer
+
+    def make_steps(self) -> list[Step]:
+        assert self.plan is not None
+        return make_steps(self.plan, self.tests)
+
+    def plan_line(self) -> str:
+        plan = self.plan
+        assert plan is not None
+        return (
+            f"plan: {len(plan.length)} length locations on heights {list(plan.heights_mm)} mm "
+            f"out to near the reach limit, {len(plan.spat)} articulation places × "
+            f"{len(plan.spat[0].articulations) if plan.spat else 0} articulations"
+        )
+
+    # ---------------------------------------------------------------- prompts
+    def prompt(self, step: Step, attempt: int) -> str:
+        plan = self.plan
+        assert plan is not None
+        if isinstance(step, SpatStep):
+            return self.spat_prompt(step, attempt, places=len(plan.spat), plate_mm=plan.plate_mm)
+        again = " (again)" if attempt else ""
+        where = ""
+        if step.hole == 0:
+            where = f" — place the cuboid {describe_length_location(plan, step.location)}"
+        return (
+            f"Length test, location {step.location + 1} of {len(plan.length)}{where}\n"
+            f"  insert in hole {step.hole}, press the pedal{again}   [other pedal or 'u': undo]"
+        )
+
+    def progress(self, outcome: Outcome) -> str | None:
+        if outcome.kind not in ("recorded", "undone"):
+            return None
+        session = self.session
+        n_length = sum(1 for s in self.steps if s.kind == "insertion") // 2
+        n_spat = sum(1 for s in self.steps if s.kind == "spat")
+        return (
+            f"length {len(session.complete_locations())}/{n_length} locations · "
+            f"articulations {len(session.spat)}/{n_spat}"
+        )
+
+    # ----------------------------------------------------------------- finish
+    def finish(self) -> int:
+        assert self.session_path is not None
+        return self.report(read_session(self.session_path), emulated=bool(self.args.emulate))
+
+    def report(self, session: Session, *, emulated: bool) -> int:
+        assert self.nominal is not None and self.calibrated is not None
+        models = {"nominal": self.nominal}
+        sources = {"nominal": self.nominal_source}
+        if emulated:  # what a perfect calibration would give on the same readings
+            models["true arm"] = load_preset("paper-true")
+            sources["true arm"] = "the emulated arm's true model (paper Table 2)"
+        models["calibrated"], sources["calibrated"] = self.calibrated  # last: the one verified
+        verification = verify_session(
+            session,
+            models,
+            tests=self.tests,
+            mpe_length_mm=self.args.mpe_length,
+            mpe_spat_mm=self.args.mpe_spat,
+            sources=sources,
+        )
+        if self.args.json:
+            self.out.write(json.dumps(verification.to_json(), indent=2) + "\n")
+        else:
+            self.out.write(format_report(verification) + "\n")
+        self.out.flush()
+        if self.args.plot:
+            plot_verification(verification, self.args.plot)
+            self.display.line(f"plot written to {self.args.plot}")
+        return 1 if verification.passed is False else 0
+
+    def finish_command(self) -> str:
+        cal = self.calibrated[1] if self.calibrated else "CAL.json"
+        spec = self.args.calibration or (cal if Path(cal).exists() else None)
+        return command_line(
+            "idcmmd", "verify", "--resume", self.session_path,
+            *(("--calibration", spec) if spec else ()),
+            *(("--plot", self.args.plot) if self.args.plot else ()),
+            "--json" if self.args.json else None,
+        )  # fmt: skip
+
+
+def installed_calibration(args: argparse.Namespace, *, emulated: bool) -> Path | None:
+    """The calibration file the daemon would use (``--config``'s), if there is one.
+
+    An emulated arm's is where ``idcmmd calibrate --emulate --install`` puts it.
+    """
+    if emulated and not getattr(args, "config", None):
+        path = emulated_install_path()
+        return path if path.is_file() else None
+    from idcmm.daemon.config import ConfigError, load_settings
+
+    try:
+        settings, _ = load_settings(getattr(args, "config", None))
+    except ConfigError as exc:
+        raise GuideError(str(exc)) from None
+    spec = settings.calibration
+    if spec is None or spec == "arm" or spec.startswith("preset:"):
+        return None
+    path = Path(spec)
+    if not path.is_file():
+        raise GuideError(f"the installed calibration {path} (the daemon's settings) does not exist")
+    return path
+
+
+def load_model(spec: str) -> KinematicModel:
+    """A model from a calibration file or ``preset:NAME``."""
+    if spec.startswith("preset:"):
+        try:
+            return load_preset(spec.removeprefix("preset:"))
+        except ValueError as exc:
+            raise GuideError(f"--calibration: {exc}") from None
+    return read_calibration(spec)
+
+
+def simulated_calibration(seed: int, workdir: Path) -> KinematicModel:
+    """The paper's experiment simulated and solved as ``idcmmd calibrate solve`` does.
+
+    45 training and 15 validation locations on the plate and the 80 mm block,
+    the wrist turned over at every other one; written to ``workdir``.
+    """
+    from idcmm.calibration.simulation.experiment import simulate_preset
+    from idcmm.calibration.solver.solve import calibrate_session
+
+    folder = workdir / "simulated-calibration"
+    paths = simulate_preset(
+        folder, seed=seed, heights_mm=(30.0, 80.0), wrist_flip="alternate", overwrite=True
+    )
+    cal = calibrate_session(
+        read_session(paths["train"]),
+        read_calibration(paths["nominal"]),
+        method="spsa+lm",
+        seed=0,
+        validate=read_session(paths["validate"]),
+    )
+    out = folder / "calibration.json"
+    write_calibration(cal.model, out)
+    log.info("simulated calibration written to %s", out)
+    return cal.model
+
+
+# --------------------------------------------------------------------- sessions
+def open_session(
+    args: argparse.Namespace,
+    path: Path,
+    identity: dict[str, str],
+    planning_model: KinematicModel,
+    tests: Sequence[str],
+    nominal: tuple[KinematicModel, str],
+    flow: Workflow,
+) -> tuple[SessionWriter, VerificationPlan, tuple[str, ...]]:
+    """Create the session with its plan, or reopen ``--resume`` after checking it."""
+    if args.resume:
+        writer = SessionWriter.resume(path)
+        try:
+            meta = writer.session.header.meta
+            if meta.get("tool") != TOOL:
+                raise ValueError("no verification plan in its header")
+            plan = VerificationPlan.from_json(meta["plan"])
+            recorded_tests = tuple(str(t) for t in meta["tests"])
+        except (KeyError, TypeError, ValueError) as exc:
+            writer.close()
+            raise GuideError(f"{path}: not a session of {TOOL} ({exc})") from None
+        flow.refuse_other_arm(writer, identity)
+        return writer, plan, recorded_tests
+    d = args.hole_distance or PAPER_HOLE_DISTANCE_MM
+    plan = plan_verification(
+        planning_model,
+        seed=args.seed or 0,
+        locations=args.locations if "length" in tests else 0,
+        places=args.places if "spat" in tests else 0,
+        articulations=args.articulations,
+        hole_distance_mm=d,
+    )
+    bounds = (
+        PAPER_BOUNDS_MM if PAPER_BOUNDS_MM[0] <= d <= PAPER_BOUNDS_MM[1] else (d - 0.25, d + 0.25)
+    )
+    meta = {
+        "tool": TOOL,
+        "tests": list(tests),
+        "emulated": bool(args.emulate),
+        "nominal": calibration_document(nominal[0]),
+        "nominal_source": nominal[1],
+        "plan": plan.to_json(),
+    }
+    try:
+        writer = SessionWriter.create(
+            path, hole_distance_mm=d, bounds_mm=bounds, arm=identity, meta=meta
+        )
+    except FileExistsError:
+        raise GuideError(f"{path} exists: continue it with --resume {path}") from None
+    return writer, plan, tuple(tests)
+
+
+def recorded(args: argparse.Namespace) -> tuple[Session, KinematicModel, tuple[str, ...], str]:
+    """A complete session evaluated without an arm: (session, nominal, tests, nominal source)."""
+    session = read_session(args.resume)
+    meta = session.header.meta
+    try:
+        if meta.get("tool") != TOOL:
+            raise ValueError("no verification plan in its header")
+        plan = VerificationPlan.from_json(meta["plan"])
+        tests = tuple(str(t) for t in meta["tests"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise GuideError(f"{args.resume}: not a session of {TOOL} ({exc})") from None
+    todo = next_step(make_steps(plan, tests), session)
+    if todo is not None:
+        raise GuideError(
+            f"{args.resume} is not complete ({describe_step(todo)} is next): "
+            "continue it with --port URL or --emulate"
+        )
+    if args.nominal:
+        return session, read_calibration(args.nominal), tests, args.nominal
+    if "nominal" not in meta:
+        raise GuideError(f"{args.resume}: no nominal model in its header; pass --nominal CAL")
+    nominal = parse_calibration(
+        json.dumps(meta["nominal"]), source=f"{args.resume}: header meta.nominal"
+    )
+    return session, nominal, tests, str(meta.get("nominal_source", "the session header"))
+
+
+def run_verify(args: argparse.Namespace, display: Display, out: TextIO) -> int:
+    """The verification (raises :class:`GuideError` where the command exits 2)."""
+    return VerificationFlow(args, display, out).run()
+
+
+def plot_verification(v: Verification, path: str | Path) -> None:
+    """Per-location errors of every model, length test above, SPAT below (matplotlib)."""
+    import matplotlib  # checked before the run (outputs.check_plot)
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(v.models)
+    panels = [t for t in ("length", "spat") if getattr(v, t)]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(10, 3.6 * len(panels)), squeeze=False)
+    width = 0.8 / len(names)
+    for ax, test in zip(axes[:, 0], panels, strict=True):
+        if test == "length":
+            first = v.length[names[0]]
+            x = np.arange(first.n)
+            for i, n in enumerate(names):
+                ax.bar(x + i * width, v.length[n].errors_mm, width, label=n)
+            if first.mpe_mm is not None:
+                for s in (1, -1):
+                    ax.axhline(s * first.mpe_mm, color="k", ls="--", lw=0.8)
+            ax.set_xticks(x + width * (len(names) - 1) / 2, [str(loc) for loc in first.locations])
+            ax.set_xlabel("length-test location")
+            ax.set_ylabel("E = measured − certified (mm)")
+            ax.axhline(0.0, color="k", lw=0.5)
+            ax.set_title(f"Length test, certified {first.certified_mm:.3f} mm")
+        else:
+            first_s = v.spat[names[0]]
+            labels = [f"{p.place}.{a}" for p in first_s.places for a in p.articulations]
+            x = np.arange(len(labels))
+            for i, n in enumerate(names):
+                dev = np.concatenate([p.deviations_mm for p in v.spat[n].places])
+                ax.bar(x + i * width, dev, width, label=n)
+            if first_s.mpe_mm is not None:
+                ax.axhline(first_s.mpe_mm, color="k", ls="--", lw=0.8)
+            ax.set_xticks(x + width * (len(names) - 1) / 2, labels, rotation=90, fontsize=7)
+            ax.set_xlabel("place.articulation")
+            ax.set_ylabel("δ from the place's mean (mm)")
+            ax.set_yscale("log")
+            ax.set_title("Single-point articulation test")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

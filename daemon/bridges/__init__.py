@@ -1,0 +1,1 @@
+"""Bridges: one daemon's stream for OpenIGTLink and ROS 2 consumers."""

@@ -1,0 +1,1 @@
+"""Digitising from a running daemon: the client, point files and frame files."""

@@ -1,0 +1,335 @@
+"""Point files: what ``idcmmd capture`` writes and ``frame``/``fit`` read.
+
+The format follows the file's extension:
+
+* ``.csv``: ``#`` comment lines (what was captured, how), then a header row
+  ``n,t_ns,kind,pedal,x_mm,y_mm,z_mm,ax,ay,az,std_mm,samples`` and one row a
+  point; any CSV with ``x_mm,y_mm,z_mm`` (and ``ax,ay,az`` where a direction
+  is needed) is read back;
+* ``.xyz``: ``#`` comments, then ``x y z ax ay az`` per line;
+* ``.ply``: ASCII PLY with the stylus direction as the normal (``nx ny nz``);
+  the vertex count in the header is padded to a fixed width and rewritten in
+  place after every point, so the file is a complete PLY at every moment;
+* ``.jsonl``: a first line ``{"idcmm_points": 1, ...}`` (the comments), then
+  one JSON object a point.
+
+Every point is flushed and fsynced before :meth:`PointWriter.add` returns:
+whatever happens next (Ctrl-C, a crash, the power), the file holds every
+point the operator was shown, and no half line.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from idcmm.calibration.fileio import FileFormatError
+
+FORMATS = (".csv", ".xyz", ".ply", ".jsonl")
+CSV_COLUMNS = (
+    "n",
+    "t_ns",
+    "kind",
+    "pedal",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "ax",
+    "ay",
+    "az",
+    "std_mm",
+    "samples",
+)
+#: Width of the PLY vertex count, rewritten in place as points arrive.
+PLY_COUNT_WIDTH = 10
+
+
+@dataclass(frozen=True)
+class CapturedPoint:
+    """One point as written: where, the stylus direction, how it was taken."""
+
+    n: int
+    t_ns: int
+    kind: str  # "press" (a still pedal press) or "scan" (--auto-mm)
+    pedal: str
+    tip_mm: tuple[float, float, float]
+    axis: tuple[float, float, float]
+    std_mm: float  # the 3-D scatter of the still samples (0 for a scan point)
+    samples: int
+
+
+@dataclass
+class PointSet:
+    """Points read from a file; ``axes`` is None when the file has no directions."""
+
+    path: Path
+    xyz_mm: NDArray[np.float64]
+    axes: NDArray[np.float64] | None
+    comments: dict[str, str] = field(default_factory=dict)
+
+    def require_axes(self, why: str) -> NDArray[np.float64]:
+        if self.axes is None:
+            raise FileFormatError(self.path, [("ax,ay,az", f"stylus directions needed {why}")])
+        return self.axes
+
+
+def format_of(path: str | Path) -> str:
+    """The extension that picks the format; a ValueError names the known ones."""
+    ext = Path(path).suffix.lower()
+    if ext not in FORMATS:
+        raise ValueError(
+            f"{path}: unknown point format {ext or '(none)'!r}; use {', '.join(FORMATS)}"
+        )
+    return ext
+
+
+def _num(v: float) -> str:
+    return f"{v:.4f}"
+
+
+def _dir(v: float) -> str:
+    return f"{v:.7f}"
+
+
+class PointWriter:
+    """Appends points to a new file, each one on disk before :meth:`add` returns."""
+
+    def __init__(self, path: str | Path, comments: dict[str, str], *, overwrite: bool = False):
+        self.path = Path(path)
+        self.ext = format_of(self.path)
+        self.count = 0
+        mode = "w" if overwrite else "x"
+        self._f = open(self.path, mode, encoding="utf-8", newline="")  # noqa: SIM115
+        self._count_at = -1
+        self._f.write(self._header(comments))
+        self._sync()
+
+    def _header(self, comments: dict[str, str]) -> str:
+        if self.ext == ".jsonl":
+            return json.dumps({"idcmm_points": 1, **comments}) + "\n"
+        lines = [f"{k}: {v}" for k, v in comments.items()]
+        if self.ext == ".ply":
+            head = "ply\nformat ascii 1.0\n" + "".join(f"comment {c}\n" for c in lines)
+            head += "element vertex "
+            self._count_at = len(head.encode())
+            head += "0" * PLY_COUNT_WIDTH + "\n"
+            head += "".join(f"property float {p}\n" for p in ("x", "y", "z", "nx", "ny", "nz"))
+            return head + "end_header\n"
+        text = "".join(f"# {c}\n" for c in lines)
+        if self.ext == ".csv":
+            text += ",".join(CSV_COLUMNS) + "\n"
+        else:
+            text += "# x_mm y_mm z_mm ax ay az\n"
+        return text
+
+    def _line(self, p: CapturedPoint) -> str:
+        xyz = [_num(v) for v in p.tip_mm]
+        axis = [_dir(v) for v in p.axis]
+        if self.ext == ".csv":
+            row = [str(p.n), str(p.t_ns), p.kind, p.pedal, *xyz, *axis, _num(p.std_mm)]
+            return ",".join([*row, str(p.samples)]) + "\n"
+        if self.ext == ".jsonl":
+            doc = {
+                "n": p.n,
+                "t_ns": p.t_ns,
+                "kind": p.kind,
+                "pedal": p.pedal,
+                "tip_mm": [round(v, 4) for v in p.tip_mm],
+                "axis": [round(v, 7) for v in p.axis],
+                "std_mm": round(p.std_mm, 4),
+                "samples": p.samples,
+            }
+            return json.dumps(doc) + "\n"
+        return " ".join([*xyz, *axis]) + "\n"
+
+    def add(self, point: CapturedPoint) -> None:
+        self._f.seek(0, io.SEEK_END)
+        self._f.write(self._line(point))
+        self._sync()
+        self.count += 1
+        if self._count_at >= 0:
+            self._f.seek(self._count_at)
+            self._f.write(f"{self.count:0{PLY_COUNT_WIDTH}d}")
+            self._sync()
+
+    def _sync(self) -> None:
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+    def __enter__(self) -> PointWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------------ reading
+def _floats(values: Iterable[str], path: Path, line: int, names: Iterable[str]) -> list[float]:
+    out = []
+    for name, v in zip(names, values, strict=True):
+        try:
+            x = float(v)
+        except (TypeError, ValueError):  # TypeError: a CSV row short of this column
+            raise FileFormatError(
+                path, [(name, f"expected a number, got {v!r}")], line=line
+            ) from None
+        if not math.isfinite(x):
+            raise FileFormatError(path, [(name, f"expected a finite number, got {v!r}")], line=line)
+        out.append(x)
+    return out
+
+
+def _comment(text: str, into: dict[str, str]) -> None:
+    key, sep, value = text.partition(":")
+    if sep:
+        into[key.strip()] = value.strip()
+
+
+def _read_csv(path: Path, text: str, comments: dict[str, str]) -> tuple[list, list | None]:
+    lines = text.splitlines()
+    start = 0
+    while start < len(lines) and (lines[start].startswith("#") or not lines[start].strip()):
+        _comment(lines[start].lstrip("# "), comments)
+        start += 1
+    reader = csv.DictReader(lines[start:])
+    fields = reader.fieldnames or []
+    missing = [c for c in ("x_mm", "y_mm", "z_mm") if c not in fields]
+    if missing:
+        have = ", ".join(fields) or "none"
+        raise FileFormatError(
+            path, [("header", f"needs columns x_mm, y_mm, z_mm (missing {', '.join(missing)}; "
+                              f"has {have})")], line=start + 1)  # fmt: skip
+    has_axes = all(c in fields for c in ("ax", "ay", "az"))
+    xyz, axes = [], []
+    for i, row in enumerate(reader, start=start + 2):
+        xyz.append(
+            _floats((row["x_mm"], row["y_mm"], row["z_mm"]), path, i, ("x_mm", "y_mm", "z_mm"))
+        )
+        if has_axes:
+            axes.append(_floats((row["ax"], row["ay"], row["az"]), path, i, ("ax", "ay", "az")))
+    return xyz, axes if has_axes else None
+
+
+def _read_columns(path: Path, rows: list[tuple[int, list[str]]]) -> tuple[list, list | None]:
+    xyz, axes = [], []
+    names = ("x", "y", "z", "ax", "ay", "az")
+    width = None
+    for line, parts in rows:
+        if len(parts) not in (3, 6) or (width is not None and len(parts) != width):
+            raise FileFormatError(
+                path, [("", f"expected 3 or 6 numbers per line, got {len(parts)}")], line=line
+            )
+        width = len(parts)
+        v = _floats(parts, path, line, names[: len(parts)])
+        xyz.append(v[:3])
+        if width == 6:
+            axes.append(v[3:])
+    return xyz, axes if width == 6 else None
+
+
+def _read_xyz(path: Path, text: str, comments: dict[str, str]) -> tuple[list, list | None]:
+    rows = []
+    for i, line in enumerate(text.splitlines(), start=1):
+        if line.startswith("#"):
+            _comment(line.lstrip("# "), comments)
+        elif line.strip():
+            rows.append((i, line.replace(",", " ").split()))
+    return _read_columns(path, rows)
+
+
+def _read_ply(path: Path, text: str, comments: dict[str, str]) -> tuple[list, list | None]:
+    """ASCII PLY: the first element must be ``vertex`` (x y z first); later ones are ignored."""
+    lines = text.splitlines()
+    if not lines or lines[0].strip() != "ply":
+        raise FileFormatError(path, [("", "not a PLY file (no 'ply' first line)")], line=1)
+    count, props, end, element = None, [], None, None
+    for i, line in enumerate(lines[1:], start=2):
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "format" and words[1:2] != ["ascii"]:
+            raise FileFormatError(path, [("format", "only ASCII PLY is read")], line=i)
+        if words[0] == "comment":
+            _comment(line.partition(" ")[2], comments)
+        elif words[0] == "element":
+            element = words[1] if len(words) > 1 else ""
+            if count is None and element != "vertex":
+                raise FileFormatError(path, [("element", "the first must be vertex")], line=i)
+            if element == "vertex":
+                if len(words) != 3 or not words[2].isdigit():
+                    raise FileFormatError(path, [("element vertex", "expected a count")], line=i)
+                count = int(words[2])
+        elif words[0] == "property" and element == "vertex":
+            props.append(words[-1])
+        elif words[0] == "end_header":
+            end = i
+            break
+    if count is None or end is None or props[:3] != ["x", "y", "z"]:
+        raise FileFormatError(path, [("header", "needs 'element vertex N', x y z, end_header")])
+    body = [(end + 1 + k, lines[end + k].split()) for k in range(min(count, len(lines) - end))]
+    if len(body) < count:
+        raise FileFormatError(path, [("element vertex", f"says {count}, found {len(body)}")])
+    has_n = props[3:6] == ["nx", "ny", "nz"]
+    rows = [(i, w[:6] if has_n else w[:3]) for i, w in body]
+    return _read_columns(path, rows)
+
+
+def _read_jsonl(path: Path, text: str, comments: dict[str, str]) -> tuple[list, list | None]:
+    xyz, axes = [], []
+    for i, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            doc = json.loads(line)
+        except ValueError as exc:
+            raise FileFormatError(path, [("", f"not JSON: {exc}")], line=i) from None
+        if not isinstance(doc, dict):
+            raise FileFormatError(path, [("", "expected a JSON object")], line=i)
+        if "idcmm_points" in doc:
+            comments.update({k: str(v) for k, v in doc.items() if k != "idcmm_points"})
+            continue
+        tip, axis = doc.get("tip_mm"), doc.get("axis")
+        if not isinstance(tip, list) or len(tip) != 3:
+            raise FileFormatError(path, [("tip_mm", "expected 3 numbers")], line=i)
+        xyz.append(_floats(map(str, tip), path, i, ("tip_mm[0]", "tip_mm[1]", "tip_mm[2]")))
+        if isinstance(axis, list) and len(axis) == 3:
+            axes.append(_floats(map(str, axis), path, i, ("axis[0]", "axis[1]", "axis[2]")))
+    return xyz, axes if axes and len(axes) == len(xyz) else None
+
+
+READERS = {".csv": _read_csv, ".xyz": _read_xyz, ".ply": _read_ply, ".jsonl": _read_jsonl}
+
+
+def read_points(path: str | Path) -> PointSet:
+    """Read a point file of any of :data:`FORMATS`; a bad one is a FileFormatError."""
+    p = Path(path)
+    try:
+        ext = format_of(p)
+    except ValueError as exc:
+        raise FileFormatError(p, [("", str(exc).partition(": ")[2])]) from None
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise FileFormatError(p, [("", f"cannot read: {exc.strerror or exc}")]) from None
+    except UnicodeDecodeError:
+        raise FileFormatError(p, [("", "not a UTF-8 text file")]) from None
+    comments: dict[str, str] = {}
+    xyz, axes = READERS[ext](p, text, comments)
+    if not xyz:
+        raise FileFormatError(p, [("", "holds no points")])
+    arr = np.array(xyz, dtype=np.float64)
+    ax = np.array(axes, dtype=np.float64) if axes is not None else None
+    return PointSet(p, arr, ax, comments)

@@ -1,0 +1,1 @@
+"""The measurement service: the loop, its listeners, pedal points, Zenoh publishing, serving."""
