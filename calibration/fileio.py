@@ -57,21 +57,34 @@ def problems_from(error: ValidationError) -> list[tuple[str, str]]:
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Replace ``path`` by ``text`` so that a crash leaves either the old or the new file."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Replace ``path`` by ``data`` so that a crash leaves either the old or the new file.
+
+    An error names ``path``, never the temporary file next to it.
+    """
     target = Path(path)
     folder = target.parent if str(target.parent) else Path(".")
     # One fixed temporary name per target: a writer killed mid-write leaves at
     # most this one file, which the next write reuses.
     tmp = folder / f".{target.name}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror, str(target)) from exc
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.filename == str(tmp):
+            raise OSError(exc.errno, exc.strerror, str(target)) from exc
         raise
     fsync_directory(folder)
 

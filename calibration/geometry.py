@@ -35,8 +35,19 @@ Array = NDArray[np.float64]
 MIN_POINTS = {"plane": 3, "line": 2, "circle": 3, "sphere": 4, "cylinder": 5}
 
 
+#: The least distance between the points that fix a frame's direction (3-point: the X
+#: point from the origin, the XY point from the X axis; 3-2-1: the plane's and the line's
+#: extent). A digitised point is good to about 0.1 mm, so 5 mm still leaves a direction
+#: good to about a degree; the farther apart, the better.
+MIN_SEPARATION_MM = 5.0
+
+
 class GeometryError(ValueError):
     """Points that do not determine what was asked (too few, collinear, no tilt)."""
+
+
+class BallRadiusError(GeometryError):
+    """A ball compensation that leaves no surface: the ball is larger than the feature."""
 
 
 def _points(points: ArrayLike, kind: str, name: str = "points") -> Array:
@@ -224,7 +235,7 @@ def fit_sphere(points: ArrayLike, ball_radius_mm: float = 0.0, *, inside: bool =
     cov = _covariance(jac, r)
     if not np.all(np.isfinite(cov)) or np.linalg.matrix_rank(jac) < 4:
         raise GeometryError("the points do not determine a sphere (coplanar?)")
-    surface = x[3] + (ball_radius_mm if inside else -ball_radius_mm)
+    surface = _surface_radius("sphere", x[3], ball_radius_mm, inside)
     return Fit(
         "sphere",
         {
@@ -241,6 +252,24 @@ def fit_sphere(points: ArrayLike, ball_radius_mm: float = 0.0, *, inside: bool =
             "diameter_mm": 2 * math.sqrt(cov[3, 3]),
         },
     )
+
+
+def _surface_radius(kind: str, fitted_mm: float, ball_radius_mm: float, inside: bool) -> float:
+    """The surface's radius from the ball centres' (``fitted_mm``); refuses a ball that
+    could not have touched the surface from outside (it is larger than the feature)."""
+    if not math.isfinite(ball_radius_mm) or ball_radius_mm < 0:
+        raise BallRadiusError(
+            f"the ball radius must be a finite distance >= 0, got {ball_radius_mm}"
+        )
+    if inside:
+        return fitted_mm + ball_radius_mm
+    if ball_radius_mm >= fitted_mm:
+        raise BallRadiusError(
+            f"a ball of radius {ball_radius_mm:g} mm cannot have touched a {kind} whose ball "
+            f"centres lie on a radius of {fitted_mm:.3f} mm (the ball is larger than the "
+            "feature); check --ball-radius, or --inside for a bore or socket"
+        )
+    return fitted_mm - ball_radius_mm
 
 
 def _circle_2d(uv: Array) -> tuple[Array, Array, Array]:
@@ -270,7 +299,7 @@ def fit_circle(points: ArrayLike, ball_radius_mm: float = 0.0, *, inside: bool =
     uv = np.column_stack(((p - c) @ u, (p - c) @ v))
     x, r, jac = _circle_2d(uv)
     cov = _covariance(jac, r)
-    surface = x[2] + (ball_radius_mm if inside else -ball_radius_mm)
+    surface = _surface_radius("circle", x[2], ball_radius_mm, inside)
     return Fit(
         "circle",
         {
@@ -328,7 +357,7 @@ def fit_cylinder(points: ArrayLike, ball_radius_mm: float = 0.0, *, inside: bool
     axis_point = c + x[0] * u + x[1] * v
     axis_point = axis_point + ((c - axis_point) @ d) * d
     cov = _covariance(jac, r)
-    surface = x[4] + (ball_radius_mm if inside else -ball_radius_mm)
+    surface = _surface_radius("cylinder", x[4], ball_radius_mm, inside)
     return Fit(
         "cylinder",
         {
@@ -415,9 +444,11 @@ def frame_321(
     perpendicular to X meet.
     """
     plane = orient(fit_plane(plane_mm), plane_axes)
+    _require_extent(plane_mm, "plane", "the plane's points", in_plane=True)
     z = plane.params["normal"]
     line_pts = _points(line_mm, "line", "line_mm")
     projected = line_pts - np.outer((line_pts - plane.params["point_mm"]) @ z, z)
+    _require_extent(projected, "line", "the line's points, seen on the plane")
     line = fit_line(projected)
     x = _unit(line.params["direction"] - (line.params["direction"] @ z) * z)
     if abs(float(line.params["direction"] @ z)) > math.cos(math.radians(1.0)):
@@ -428,17 +459,40 @@ def frame_321(
     return Frame(frame_from_axes(x, y, z, origin), {"plane": plane, "line": fit_line(line_pts)})
 
 
+def _require_extent(points: ArrayLike, kind: str, what: str, *, in_plane: bool = False) -> None:
+    """Refuse points that span less than :data:`MIN_SEPARATION_MM` along their main direction
+    (and, ``in_plane``, across it too): the direction they give would be noise."""
+    p = _points(points, kind)
+    centred = p - p.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    spans = [float(np.ptp(centred @ v)) for v in vt[: 2 if in_plane else 1]]
+    if min(spans) < MIN_SEPARATION_MM:
+        across = " across it" if in_plane and spans[0] >= MIN_SEPARATION_MM else ""
+        raise GeometryError(
+            f"{what} span {min(spans):.3f} mm{across}; at least {MIN_SEPARATION_MM:g} mm is "
+            f"needed for a {kind} that fixes a direction (spread them farther apart)"
+        )
+
+
 def frame_3point(origin_mm: ArrayLike, x_mm: ArrayLike, xy_mm: ArrayLike) -> Frame:
     """Origin at O, X towards the X point, the XY point on the +Y side of the XY plane."""
     o = _points(origin_mm, "point", "origin_mm").mean(axis=0)
     xp = _points(x_mm, "point", "x_mm").mean(axis=0)
     xyp = _points(xy_mm, "point", "xy_mm").mean(axis=0)
-    if np.linalg.norm(xp - o) < 1e-6:
-        raise GeometryError("the X point coincides with the origin")
+    gap = float(np.linalg.norm(xp - o))
+    if gap < MIN_SEPARATION_MM:
+        raise GeometryError(
+            f"the X point is {gap:.3f} mm from the origin; at least {MIN_SEPARATION_MM:g} mm "
+            "is needed for a direction (the farther, the better)"
+        )
     x = _unit(xp - o)
     zv = np.cross(x, xyp - o)
-    if np.linalg.norm(zv) < 1e-6 * max(np.linalg.norm(xyp - o), 1.0):
-        raise GeometryError("the XY point lies on the X axis: it gives no plane")
+    off_axis = float(np.linalg.norm(zv))  # the XY point's distance from the X axis
+    if off_axis < MIN_SEPARATION_MM:
+        raise GeometryError(
+            f"the XY point is {off_axis:.3f} mm from the X axis; at least "
+            f"{MIN_SEPARATION_MM:g} mm is needed for the XY plane (the farther, the better)"
+        )
     z = _unit(zv)
     return Frame(frame_from_axes(x, np.cross(z, x), z, o))
 

@@ -4,8 +4,13 @@ Each subcommand is the module ``idcmm.daemon.commands.<name>``, with
 ``register(subparsers)`` (adds its parser and sets ``run``) and
 ``run(args) -> int``. Importing a module only defines things: heavy imports
 (zenoh, the solvers) happen inside ``run``, so ``idcmmd --help`` stays fast.
-Exit status of every command: 0 done, 1 failed, 2 bad usage or configuration,
-130 interrupted (Ctrl-C).
+
+One error path: a command that cannot go on raises
+(:mod:`idcmm.daemon.errors`), and :func:`main` prints one line,
+``idcmmd COMMAND: why``, and exits with the error's status. Exit status of
+every command: 0 done, 1 failed, 2 bad usage, configuration or input (a file
+refused on load included), 130 interrupted (Ctrl-C). A closed stdout ends the
+output, not the command (:mod:`idcmm.daemon.console`).
 """
 
 from __future__ import annotations
@@ -15,8 +20,11 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
-from idcmm.daemon import __version__
+from idcmm.calibration.fileio import FileFormatError
+from idcmm.daemon import __version__, console
+from idcmm.daemon.errors import CommandError
 
 #: Subcommand modules of :mod:`idcmm.daemon.commands`, in the order ``--help`` lists them.
 COMMANDS: tuple[str, ...] = (
@@ -36,8 +44,16 @@ COMMANDS: tuple[str, ...] = (
 )
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``idcmmd capture: argument --count: expected …``);
+    its subcommands' parsers are of this class too."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="idcmmd",
         description="Driver, measurement daemon and calibration tool for articulated CMM arms.",
     )
@@ -48,7 +64,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(f"{__package__}.commands.{name}").register(sub)
+    _name_commands(parser)
     return parser
+
+
+def _name_commands(parser: argparse.ArgumentParser) -> None:
+    """Each (sub)command's ``prog`` as ``args.command_prog``, the name its errors start with
+    (a verb's defaults override its command's, so the innermost name wins)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                sub.set_defaults(command_prog=sub.prog)
+                _name_commands(sub)
 
 
 def setup_logging(verbosity: int) -> None:
@@ -64,11 +91,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "run", None):
         parser.print_help()
         return 2
-    setup_logging(args.verbose + getattr(args, "extra_verbosity", 0))
+    with console.guarded():
+        setup_logging(args.verbose + getattr(args, "extra_verbosity", 0))
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
+    """The command, and the one place an error becomes a line on stderr and a status."""
+    name = getattr(args, "command_prog", "idcmmd")
     try:
         return int(args.run(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except CommandError as exc:
+        if exc.usage:
+            sys.stderr.write(exc.usage)
+        print(f"{name}: {exc}", file=sys.stderr)
+        return exc.exit_status
+    except FileFormatError as exc:  # a file refused on load is bad input
+        print(f"{name}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

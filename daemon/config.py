@@ -20,13 +20,19 @@ import json
 import logging
 import re
 import tomllib
+from dataclasses import dataclass
+from enum import Enum, StrEnum
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from idcmm.calibration.fileio import FileFormatError, problems_from
+from idcmm.daemon.errors import Failure, UsageError
 from idcmm.driver.stream import StreamSettings as DriverStreamSettings
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -37,12 +43,12 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 EMULATE_CALIBRATION = "preset:paper-true"
 
 
-class ConfigError(ValueError):
+class ConfigError(UsageError):
     """A setting ``idcmmd`` refuses; the message names the file or flag, the key and why."""
 
 
-class ZenohUnreachable(ConfigError):
-    """Client mode found no router at its endpoints: not a configuration error, retry."""
+class ZenohUnreachable(Failure):
+    """Client mode found no router at its endpoints: not a configuration error, retry (exit 1)."""
 
 
 class _Section(BaseModel):
@@ -92,13 +98,60 @@ class ReconnectSettings(_Section):
     backoff_max_s: float = Field(0.5, gt=0.0)
 
 
+class ZenohMode(StrEnum):
+    """How a Zenoh session takes part in the network."""
+
+    PEER = "peer"
+    CLIENT = "client"
+    ROUTER = "router"
+
+
+#: ``<protocol>/<address>[?<metadata>][#<config>]``, as Zenoh writes an endpoint.
+_ENDPOINT = re.compile(r"^(?P<proto>[a-z][a-z0-9-]*)/(?P<address>[^?#]+)(\?[^#]*)?(#.*)?$")
+#: The protocols whose address is HOST:PORT.
+_HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def endpoint_problem(text: str) -> str | None:
+    """Why ``text`` is not a Zenoh endpoint (checked before Zenoh sees it), or None."""
+    example = "tcp/HOST:PORT, e.g. tcp/127.0.0.1:7447"
+    m = _ENDPOINT.match(text)
+    if m is None:
+        host_port = re.fullmatch(r"(\[[^\]]+\]|[^/:\s]+):(\d+)", text)
+        if host_port:
+            return f"{text!r} is not an endpoint: write tcp/{text}"
+        return f"{text!r} is not an endpoint: expected {example}"
+    if m["proto"] in _HOST_PORT:
+        host, sep, port = m["address"].rpartition(":")
+        if not sep or not host or not port.isdigit() or int(port) > 65535:
+            return f"{text!r}: expected {m['proto']}/HOST:PORT with a port 0-65535"
+    return None
+
+
+def endpoint_argument(text: str) -> str:
+    """argparse type of ``--listen`` and ``--connect``."""
+    problem = endpoint_problem(text)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
+
+
 class ZenohSettings(_Section):
-    mode: Literal["peer", "client", "router"] = "peer"
+    mode: ZenohMode = ZenohMode.PEER
     listen: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
     connect: list[str] = Field(default_factory=list)
     multicast_scouting: bool = False
     gossip: bool = False
     config: Path | None = Field(None, description="a Zenoh JSON5 configuration file")
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, value: list[str]) -> list[str]:
+        for ep in value:
+            problem = endpoint_problem(ep)
+            if problem:
+                raise ValueError(problem)
+        return value
 
 
 class Settings(_Section):
@@ -158,23 +211,32 @@ def load_settings(
 
 
 # ------------------------------------------------------------------------ Zenoh
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
-    """The Zenoh flags every session-opening subcommand shares."""
+def add_zenoh_arguments(
+    parser: argparse.ArgumentParser, modes: tuple[ZenohMode, ...] = tuple(ZenohMode)
+) -> None:
+    """The Zenoh flags every session-opening subcommand shares (``modes``: the ones that make
+    sense for it)."""
     g = parser.add_argument_group("Zenoh")
     g.add_argument(
         "--zenoh-config", metavar="FILE", type=Path, help="Zenoh JSON5 configuration file"
     )
-    g.add_argument("--mode", choices=("peer", "client", "router"), help="Zenoh session mode")
+    g.add_argument(
+        "--mode",
+        choices=[m.value for m in modes],
+        help="Zenoh session mode" if len(modes) > 1 else f"Zenoh session mode: {modes[0]} only",
+    )
     g.add_argument(
         "--listen",
         metavar="ENDPOINT",
         action="append",
+        type=endpoint_argument,
         help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; replaces the default)",
     )
     g.add_argument(
         "--connect",
         metavar="ENDPOINT",
         action="append",
+        type=endpoint_argument,
         help="endpoint to connect to, e.g. tcp/router:7447 (repeatable)",
     )
     g.add_argument(
@@ -211,11 +273,20 @@ def zenoh_settings_from(args: argparse.Namespace, defaults: ZenohSettings) -> Ze
         raise ConfigError(str(FileFormatError("command line", problems_from(exc)))) from None
 
 
-def zenoh_config_from(settings: ZenohSettings) -> Any:
+def viewer_settings(args: argparse.Namespace) -> ZenohSettings:
+    """A viewer's (``watch``, ``capture``, the bridges): a peer that connects to the daemon
+    (``--connect``, default the local one) and listens nowhere, unless the flags say otherwise."""
+    return zenoh_settings_from(
+        args, ZenohSettings(mode=ZenohMode.PEER, listen=[], connect=[DEFAULT_ENDPOINT])
+    )
+
+
+def zenoh_config_from(settings: ZenohSettings) -> zenoh.Config:
     """Build and validate the ``zenoh.Config`` for ``settings``.
 
     Unknown keys in a JSON5 file are refused by Zenoh itself; the error is
-    re-raised as :class:`ConfigError` naming the file.
+    re-raised as :class:`ConfigError` naming the file, in Zenoh's words without
+    its Rust internals.
     """
     import zenoh
 
@@ -230,20 +301,22 @@ def zenoh_config_from(settings: ZenohSettings) -> Any:
         try:
             conf = zenoh.Config.from_json5(text)
         except zenoh.ZError as exc:
-            raise ConfigError(f"{settings.config}: not a valid Zenoh configuration: {exc}") from exc
+            raise ConfigError(
+                f"{settings.config}: not a valid Zenoh configuration: {zenoh_message(exc)}"
+            ) from exc
         wanted = explicit | _unset_scouting(conf)
     else:
         conf = zenoh.Config()
         wanted = set(ZenohSettings.model_fields)
     mode = settings.mode
-    if mode == "client":
+    if mode is ZenohMode.CLIENT:
         if "listen" in explicit and settings.listen:
             raise ConfigError("zenoh.listen: a client does not listen; use mode peer or router")
         if not settings.connect and settings.config is None:
             raise ConfigError("zenoh.connect: client mode needs an endpoint to connect to")
     values = {
-        "mode": ("mode", mode),
-        "listen": ("listen/endpoints", [] if mode == "client" else settings.listen),
+        "mode": ("mode", mode.value),
+        "listen": ("listen/endpoints", [] if mode is ZenohMode.CLIENT else settings.listen),
         "connect": ("connect/endpoints", settings.connect),
         "multicast_scouting": ("scouting/multicast/enabled", settings.multicast_scouting),
         "gossip": ("scouting/gossip/enabled", settings.gossip),
@@ -254,51 +327,116 @@ def zenoh_config_from(settings: ZenohSettings) -> Any:
         try:
             conf.insert_json5(key, json.dumps(value))
         except zenoh.ZError as exc:
-            raise ConfigError(f"zenoh.{name}: {exc} (got {value!r})") from exc
+            raise ConfigError(f"zenoh.{name}: {zenoh_message(exc)} (got {value!r})") from exc
     return conf
 
 
-def _unset_scouting(conf: Any) -> set[str]:
+def _unset_scouting(conf: zenoh.Config) -> set[str]:
     """Scouting keys a Zenoh file leaves out: they get the daemon's defaults (off), not
     Zenoh's own (multicast on), so a file that only adds TLS does not start announcing."""
     keys = {"multicast_scouting": "scouting/multicast/enabled", "gossip": "scouting/gossip/enabled"}
     return {name for name, key in keys.items() if conf.get_json(key) == "null"}
 
 
+# ------------------------------------------------------------ what Zenoh says
+class ZenohFault(Enum):
+    """What went wrong, as far as Zenoh's error text tells (it has no error codes)."""
+
+    ADDRESS_IN_USE = "another process listens there already (another idcmmd run?)"
+    NO_SUCH_ADDRESS = "this machine has no such address"
+    UNREACHABLE = "nothing answers there"
+    BAD_ENDPOINT = "not an endpoint"
+    OTHER = "other"
+
+
+#: (what Zenoh's text holds, what it means): the one place Zenoh's words are read.
+_SYMPTOMS = (
+    ("Address already in use", ZenohFault.ADDRESS_IN_USE),
+    ("Cannot assign requested address", ZenohFault.NO_SUCH_ADDRESS),
+    ("Unable to connect", ZenohFault.UNREACHABLE),
+    ("not supported for", ZenohFault.BAD_ENDPOINT),
+    ("Endpoints must be of the form", ZenohFault.BAD_ENDPOINT),
+)
+#: What to do about each.
+_HINTS = {
+    ZenohFault.ADDRESS_IN_USE: "another process listens there already (another idcmmd run?): "
+    "--listen another port, or give this arm its own name with --arm and its own port",
+    ZenohFault.NO_SUCH_ADDRESS: "this machine has no such address: --listen one of its own "
+    "(tcp/127.0.0.1:PORT, or tcp/0.0.0.0:PORT for every network)",
+    ZenohFault.UNREACHABLE: "nothing answers there: is idcmmd run (or the router) running?",
+    ZenohFault.BAD_ENDPOINT: "endpoints look like tcp/HOST:PORT (or tls/, udp/, quic/)",
+}
+
+
+def classify(exc: BaseException) -> ZenohFault:
+    """The kind of a Zenoh error."""
+    text = str(exc)
+    return next((fault for symptom, fault in _SYMPTOMS if symptom in text), ZenohFault.OTHER)
+
+
 #: Zenoh's messages end in Rust source locations (`` at /root/.cargo/…/tcp.rs:61.``).
 _RUST_SOURCE = re.compile(r"\s*\bat \S+\.rs:\d+\.?")
-#: (what Zenoh says, what to do about it)
-_HINTS = (
-    (
-        "Address already in use",
-        "another process listens there already (another idcmmd run?): --listen another port, "
-        "or give this arm its own name with --arm and its own port",
-    ),
-    (
-        "Cannot assign requested address",
-        "this machine has no such address: --listen one of its own (tcp/127.0.0.1:PORT, or "
-        "tcp/0.0.0.0:PORT for every network)",
-    ),
-    ("Unable to connect", "nothing answers there: is idcmmd run (or the router) running?"),
-    ("not supported for", "endpoints look like tcp/HOST:PORT (or tls/, udp/, quic/)"),
-)
+#: A JSON5 error wraps the message: ``Json5Err(Message { msg: "…", location: … })``.
+_JSON5_MESSAGE = re.compile(r'Json5Err\(Message \{ msg: "(?P<msg>.*?)", location: .*', re.DOTALL)
 LOOPBACK_HOSTS = ("localhost", "::1", "[::1]")
 
 
 def zenoh_message(exc: BaseException) -> str:
     """Zenoh's error text without Rust source paths, with a hint where one is known."""
-    text = _RUST_SOURCE.sub("", str(exc)).strip().rstrip(".! ")
+    raw = str(exc)
+    wrapped = _JSON5_MESSAGE.search(raw)
+    text = wrapped["msg"] if wrapped else raw
+    text = _RUST_SOURCE.sub("", text).strip().rstrip(".! ")
     text = re.sub(r"\s+", " ", text).replace("[", "").replace("]", "")
-    for symptom, hint in _HINTS:
-        if symptom in str(exc):
-            return f"{text} — {hint}"
-    return text
+    hint = _HINTS.get(classify(exc))
+    return f"{text} — {hint}" if hint else text
+
+
+# ------------------------------------------------------------ where a session is
+@dataclass(frozen=True)
+class Endpoints:
+    """Where a session really listens and connects: its configuration as Zenoh will use it
+    (a JSON5 file's endpoints included, Zenoh's own defaults where nothing is said)."""
+
+    mode: ZenohMode
+    listen: tuple[str, ...]
+    connect: tuple[str, ...]
+
+    def describe(self) -> str:
+        """``zenoh peer listening on …, connecting to …``."""
+        parts = []
+        if self.mode is not ZenohMode.CLIENT:
+            parts.append(f"listening on {', '.join(self.listen) or 'nothing'}")
+        if self.connect or self.mode is ZenohMode.CLIENT:
+            parts.append(f"connecting to {', '.join(self.connect) or 'nothing'}")
+        return f"zenoh {self.mode.value} " + ", ".join(parts)
+
+    def reached_via(self) -> str:
+        """How a viewer's messages name the way to the daemon."""
+        return ", ".join(self.connect) or "the Zenoh network"
+
+
+def endpoints_of(settings: ZenohSettings) -> Endpoints:
+    """The endpoints of the session ``settings`` open (raises ConfigError as
+    :func:`zenoh_config_from`)."""
+    conf = zenoh_config_from(settings)
+    mode = ZenohMode(json.loads(conf.get_json("mode")) or ZenohMode.PEER.value)
+
+    def listed(key: str) -> tuple[str, ...]:
+        value = json.loads(conf.get_json(key))
+        if isinstance(value, dict):  # Zenoh's per-mode defaults
+            value = value.get(mode.value, [])
+        return tuple(str(v) for v in value or ())
+
+    return Endpoints(mode, listed("listen/endpoints"), listed("connect/endpoints"))
 
 
 def exposed_endpoints(settings: ZenohSettings) -> list[str]:
     """The listen endpoints that are not on the loopback (reachable from a network)."""
     out = []
-    for ep in [] if settings.mode == "client" else settings.listen:
+    for ep in endpoints_of(settings).listen:
+        if endpoint_problem(ep) is not None:
+            continue
         _, _, address = ep.partition("/")
         host = address.rpartition(":")[0] or address
         host = host.split("#")[0]
@@ -307,8 +445,9 @@ def exposed_endpoints(settings: ZenohSettings) -> list[str]:
     return out
 
 
-def open_session(settings: ZenohSettings) -> Any:
-    """Open a Zenoh session; a refused endpoint is a configuration error, not a traceback.
+def open_zenoh(settings: ZenohSettings) -> zenoh.Session:
+    """Open a Zenoh session; a refused endpoint is a configuration error, not a traceback,
+    and no router to connect to (client mode) is :class:`ZenohUnreachable`.
 
     Listening off the loopback is allowed but said out loud (a warning on
     stderr): every tip and point is then readable from that network.
@@ -316,14 +455,13 @@ def open_session(settings: ZenohSettings) -> Any:
     import zenoh
 
     conf = zenoh_config_from(settings)
+    where = endpoints_of(settings).describe()
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        where = f" (listen {', '.join(settings.listen) or 'none'}"
-        where += f", connect {', '.join(settings.connect) or 'none'})"
-        unreachable = settings.mode == "client" and "Unable to connect" in str(exc)
+        unreachable = settings.mode is ZenohMode.CLIENT and classify(exc) is ZenohFault.UNREACHABLE
         cls = ZenohUnreachable if unreachable else ConfigError
-        raise cls(f"zenoh: cannot open the session{where}: {zenoh_message(exc)}") from exc
+        raise cls(f"zenoh: cannot open the session ({where}): {zenoh_message(exc)}") from exc
     warning = exposure_warning(settings)
     if warning:
         log.warning("%s", warning)

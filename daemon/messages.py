@@ -105,6 +105,15 @@ class State(StrEnum):
     STOPPING = "stopping"  # SIGTERM/SIGINT: the last status before the process exits
 
 
+def state_of(status: dict[str, object]) -> State | None:
+    """The state a status message (as parsed JSON) reports; None when it is missing or one
+    this program does not know (a newer daemon's)."""
+    try:
+        return State(status.get("state"))
+    except ValueError:
+        return None
+
+
 class StatusMessage(_Message):
     """``idcmm/<arm>/status``: published on every change of state and every status interval."""
 

@@ -46,7 +46,6 @@ from idcmm.calibration.planning.articulations import (
 from idcmm.calibration.planning.design import Plan, condition_number, location_jacobians, make_plan
 from idcmm.calibration.session import Session, SessionWriter
 from idcmm.daemon.bench.guide import Display, GuideError, Outcome, SpatStep, Step, spat_steps
-from idcmm.daemon.bench.outputs import check_output
 from idcmm.daemon.bench.workflow import (
     EMULATED_SERIAL,
     Phase,
@@ -54,6 +53,7 @@ from idcmm.daemon.bench.workflow import (
     command_line,
     emulated_install_path,
 )
+from idcmm.daemon.outputs import check_output, keep_backup
 
 log = logging.getLogger(__name__)
 
@@ -196,7 +196,7 @@ class CalibrationFlow(Workflow):
         if args.no_solve:
             return
         self.out = Path(args.out) if args.out else self.default_out()
-        check_output("--out", self.out)
+        check_output("--out", self.out, overwrite=True)
         if args.install:
             _check_installable(install_target(args, self.workdir))
 
@@ -554,6 +554,7 @@ def solve_and_report(
         display.line(format_table(cal))
     if not cal.result.success:  # no calibration at --out that a script could take for one
         raise GuideError(f"the solve did not converge ({cal.result.message}); {out} not written")
+    keep_backup(out)
     write_calibration(cal.model, out)
     for item in cal.outliers:
         display.line(

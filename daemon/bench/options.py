@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from idcmm.daemon.argtypes import number, seconds
+
 
 def add_arm_options(parser: Any, *, emulate_help: str) -> None:
     """``--port | --emulate``, ``--baud``, ``--emulate-serial``, ``--home`` on a parser or group."""
@@ -28,13 +30,13 @@ def add_still_options(parser: Any) -> None:
     """``--window-s`` and ``--max-spread-deg``: when a pedal press counts as still."""
     parser.add_argument(
         "--window-s",
-        type=float,
+        type=seconds,
         metavar="S",
         help="still window before a press, seconds (0.25; 0.1 emulated)",
     )
     parser.add_argument(
         "--max-spread-deg",
-        type=float,
+        type=number("degrees", above=0.0),
         default=0.05,
         metavar="DEG",
         help="largest joint motion allowed in the still window, degrees (0.05)",

@@ -32,8 +32,8 @@ from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.planning.articulations import plan_articulations
 from idcmm.calibration.session import SessionWriter, read_session
 from idcmm.daemon.bench.guide import Display, GuideError, Outcome, SpatStep, Step, spat_steps
-from idcmm.daemon.bench.outputs import check_output
 from idcmm.daemon.bench.workflow import Workflow, command_line
+from idcmm.daemon.outputs import check_output, keep_backup
 
 TOOL = "idcmmd probe pivot"
 #: Where the seat goes: in front of the arm, on the plate (mm, base frame).
@@ -61,7 +61,7 @@ class PivotFlow(Workflow):
         if not (math.isfinite(self.args.max_residual) and self.args.max_residual > 0):
             raise GuideError("--max-residual must be a positive distance in mm")
         super().check_args()
-        check_output("--out", self.args.out)
+        check_output("--out", self.args.out, overwrite=True)
         if self.args.install:
             from idcmm.daemon.bench.calibration_flow import _check_installable, install_target
 
@@ -212,6 +212,7 @@ class PivotFlow(Workflow):
             **{k: v for k, v in self.result.items() if k != "previous_tip_mm"},
         }
         model = self.nominal.replace(tip_mm=tip, provenance=provenance)
+        keep_backup(self.args.out)
         write_calibration(model, self.args.out)
         self.display.line(f"calibration with the new tip written to {self.args.out}")
         if self.args.install:

@@ -59,8 +59,8 @@ from idcmm.daemon.bench.guide import (
     next_step,
     spat_steps,
 )
-from idcmm.daemon.bench.outputs import check_plot
 from idcmm.daemon.bench.workflow import Workflow, command_line, emulated_install_path
+from idcmm.daemon.outputs import check_plot
 
 log = logging.getLogger(__name__)
 

@@ -52,7 +52,7 @@ from idcmm.daemon.bench.guide import (
     connect,
     emulated_arm,
 )
-from idcmm.daemon.bench.outputs import check_output
+from idcmm.daemon.outputs import check_output
 
 log = logging.getLogger(__name__)
 
@@ -115,7 +115,7 @@ class Workflow:
         if session and Path(session).exists():
             raise GuideError(f"{session} exists: continue it with --resume {session}")
         if session:
-            check_output("--session", session)
+            check_output("--session", session, overwrite=False)
         if resume and not Path(resume).is_file():
             raise GuideError(f"--resume {resume}: no such session file")
 

@@ -20,7 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from idcmm.daemon.messages import key
+from idcmm.daemon.messages import State, key, state_of
 
 log = logging.getLogger(__name__)
 
@@ -82,11 +82,11 @@ def parse_point(payload: bytes) -> Point:
 
 def describe_status(status: dict[str, Any]) -> tuple[bool, str]:
     """(live, a one-line reason) for a daemon status message."""
-    state = status.get("state", "?")
-    if state == "connected":
+    if state_of(status) is State.CONNECTED:
         return True, "connected"
+    said = status.get("state", "?")
     why = status.get("last_error")
-    return False, f"arm {state}: {why}" if why else f"arm {state}"
+    return False, f"arm {said}: {why}" if why else f"arm {said}"
 
 
 class DaemonFeed:
@@ -186,16 +186,6 @@ class DaemonFeed:
 
 
 # ------------------------------------------------------------- running a bridge
-def bridge_zenoh_settings(args: Any) -> Any:
-    """A bridge's Zenoh settings: a peer that connects to the daemon on the loopback,
-    listens nowhere, unless the shared Zenoh flags say otherwise."""
-    from idcmm.daemon.config import DEFAULT_ENDPOINT, ZenohSettings, zenoh_settings_from
-
-    return zenoh_settings_from(
-        args, ZenohSettings(mode="peer", listen=[], connect=[DEFAULT_ENDPOINT])
-    )
-
-
 def run_until_stopped(
     seconds: float | None, failed: Callable[[], str | None] | None = None
 ) -> str | None:

@@ -2,7 +2,8 @@
 
 What clients get (device names configurable, OpenIGTLink header version 1):
 
-* ``TRANSFORM StylusTipToTracker`` at a fixed rate, the newest tip only: the
+* ``TRANSFORM StylusTipToTracker`` at a fixed rate, the newest tip only (or,
+  with rate 0, every tip as it arrives): the
   translation is the tip in mm, the rotation a right-handed frame whose z axis is
   the published stylus axis (handle → tip), x carried along continuously
   (:mod:`.stylus_frame`). The message timestamp is the tip's ``t_ns`` (the host
@@ -98,11 +99,12 @@ class IgtlBridge:
         rate_hz: float = 60.0,
         names: IgtlNames | None = None,
     ) -> None:
-        if not rate_hz > 0:
-            raise ValueError(f"`rate_hz` must be positive, got {rate_hz}")
+        if not rate_hz >= 0 or rate_hz == float("inf"):
+            raise ValueError(f"`rate_hz` must be >= 0 (0: every tip), got {rate_hz}")
         self.names = names or IgtlNames()
         self.server = server
-        self.period_s = 1.0 / rate_hz
+        #: 0: no timer, every tip is sent as it arrives
+        self.period_s = 1.0 / rate_hz if rate_hz > 0 else 0.0
         self.frame = StylusFrame()
         self._lock = threading.Lock()
         self._latest: Tip | None = None
@@ -118,14 +120,19 @@ class IgtlBridge:
         self.transforms_out = 0
         server.greeting = self._greeting
         self.feed = DaemonFeed(session, arm, self)
-        self._thread = threading.Thread(target=self._run, name="igtl-transforms", daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
+        if self.period_s:
+            self._thread = threading.Thread(target=self._run, name="igtl-transforms", daemon=True)
+            self._thread.start()
 
     # ------------------------------------------------------------ FeedListener
     def on_tip(self, tip: Tip) -> None:
         with self._lock:
-            self._latest = tip
             self.tips_in += 1
+            if self.period_s:
+                self._latest = tip
+            elif self._live:
+                self._send(tip)
 
     def on_point(self, point: Point) -> None:
         with self._lock:
@@ -157,7 +164,6 @@ class IgtlBridge:
         return out
 
     def _run(self) -> None:
-        key = ("TRANSFORM", self.names.transform)
         next_t = time.monotonic()
         while True:
             next_t += self.period_s
@@ -171,9 +177,13 @@ class IgtlBridge:
                 tip, self._latest = self._latest, None
                 if tip is None or not self._live:
                     continue
-                msg = transform_bytes(tip, self.frame, self.names.transform)
-                self.server.send(msg, key=key)
-                self.transforms_out += 1
+                self._send(tip)
+
+    def _send(self, tip: Tip) -> None:
+        """One TRANSFORM (under ``_lock``)."""
+        msg = transform_bytes(tip, self.frame, self.names.transform)
+        self.server.send(msg, key=("TRANSFORM", self.names.transform))
+        self.transforms_out += 1
 
     @property
     def points(self) -> list[Point]:
@@ -182,5 +192,6 @@ class IgtlBridge:
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(2.0)
+        if self._thread is not None:
+            self._thread.join(2.0)
         self.feed.close()

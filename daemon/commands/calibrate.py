@@ -12,10 +12,17 @@ import argparse
 import logging
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from idcmm.calibration.fileio import FileFormatError
 from idcmm.calibration.files import read_calibration, write_calibration
+from idcmm.daemon.argtypes import integer, numbers, positive_mm
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
+from idcmm.daemon.errors import Failure, UsageError
+from idcmm.daemon.outputs import check_output, check_output_folder, check_plot, keep_backup
+
+if TYPE_CHECKING:
+    from idcmm.calibration.session import Session
 
 log = logging.getLogger(__name__)
 
@@ -56,16 +63,59 @@ Exit 1: not converged, nothing written. Exit 2: a bad file or option.
 """
 
 
+USAGE = """\
+idcmmd calibrate (--port URL | --emulate | --resume SESSION) [options]
+       idcmmd calibrate simulate --out DIR [options]
+       idcmmd calibrate solve SESSION --nominal CAL --out CAL [options]"""
+
+
+class _Steps(argparse._SubParsersAction):  # type: ignore[type-arg]
+    """The offline steps; an option of the guided calibration given before one is refused
+    (it would be ignored: ``calibrate --install solve …`` installs nothing).
+
+    ``guided`` maps the guided options' destinations to their flag and default.
+    """
+
+    def __init__(self, *args: Any, guided: dict[str, tuple[str, Any]], **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.guided = guided
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        step = values[0] if values else "?"
+        for dest, (flag, default) in self.guided.items():
+            if getattr(namespace, dest, default) != default:
+                parser.error(f"{flag} belongs to the guided calibration, not to 'calibrate {step}'")
+        super().__call__(parser, namespace, values, option_string)
+
+
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "calibrate",
         help="calibrate the arm with the two-hole fixture (guided), or simulate / solve",
         description=DESCRIPTION,
+        usage=USAGE,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _add_guided_options(parser)
-    parser.set_defaults(run=run, calibrate_parser=parser)
-    verbs = parser.add_subparsers(dest="calibrate_command", metavar="STEP")
+    guided = {
+        a.dest: (a.option_strings[-1], a.default)
+        for a in parser._actions
+        if a.option_strings and a.dest != "help"
+    }
+    parser.set_defaults(run=run)
+    verbs = parser.add_subparsers(
+        dest="calibrate_command",
+        metavar="STEP",
+        action=_Steps,
+        guided=guided,
+        title="offline steps",
+    )
     _register_simulate(verbs)
     _register_solve(verbs)
 
@@ -99,7 +149,7 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
         "--seed", type=int, help="placement plan (and emulation) seed (0; resumed: the session's)"
     )
     flow.add_argument(
-        "--hole-distance", type=float, metavar="MM", help="certified D of the fixture (40.05)"
+        "--hole-distance", type=positive_mm, metavar="MM", help="certified D of the fixture (40.05)"
     )
     flow.add_argument("--bounds", metavar="LO,HI", help="D's tolerance band in mm (39.80,40.20)")
     flow.add_argument("--fixture", metavar="NAME", help="the fixture's name or serial number")
@@ -111,7 +161,7 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     )
     flow.add_argument(
         "--max-distance-error",
-        type=float,
+        type=positive_mm,
         default=3.0,
         metavar="MM",
         help="reject an insertion whose hole distance is this far off D under the nominal (3)",
@@ -161,12 +211,15 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """The guided flow; without an arm (and no verb) the command's help."""
+    """The guided flow; without an arm (and no step) say what is missing."""
     if getattr(args, "calibrate_command", None) is None and not (
         args.port or args.emulate or args.resume
     ):
-        args.calibrate_parser.print_help()
-        return 2
+        raise UsageError(
+            "no arm: pass --port URL (e.g. /dev/microscribe) or --emulate for the guided "
+            "calibration, --resume SESSION to continue one, or a step: simulate, solve "
+            "(idcmmd calibrate --help shows every option)"
+        )
     from idcmm.daemon.bench.calibration_flow import CalibrationFlow
     from idcmm.daemon.bench.guide import Display
 
@@ -175,31 +228,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------- simulate
-def _heights(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated plate heights in mm such as 30,80, got {text!r}"
-        ) from None
-    if not values:
-        raise argparse.ArgumentTypeError("expected at least one plate height, e.g. 30")
-    return values
-
-
-def _count(minimum: int) -> Any:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
-        return value
-
-    return parse
-
-
 def _noise(text: str) -> float:
     try:
         value = float(text)
@@ -234,10 +262,13 @@ def _register_simulate(verbs: Any) -> None:
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="folder to write")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument(
-        "--locations", type=_count(1), default=45, help="training locations (default 45)"
+        "--locations", type=integer(minimum=1), default=45, help="training locations (default 45)"
     )
     parser.add_argument(
-        "--validation", type=_count(0), default=15, help="validation locations (default 15)"
+        "--validation",
+        type=integer(minimum=0),
+        default=15,
+        help="validation locations (default 15)",
     )
     parser.add_argument(
         "--noise-deg",
@@ -248,7 +279,7 @@ def _register_simulate(verbs: Any) -> None:
     )
     parser.add_argument(
         "--heights",
-        type=_heights,
+        type=numbers("mm", minimum=0.0),
         default=None,
         metavar="H[,H...]",
         help="plate heights in mm above the base, used in turn (default: the design's, "
@@ -263,38 +294,40 @@ def _register_simulate(verbs: Any) -> None:
     )
     parser.add_argument(
         "--places",
-        type=_count(0),
+        type=integer(minimum=0),
         default=None,
         help="cone-seat places for training, 8 articulations each (default: 4 guided, 0 paper)",
     )
     parser.add_argument(
         "--held-out-places",
-        type=_count(0),
+        type=integer(minimum=0),
         default=None,
         help="cone-seat places kept for validation (default: 3 guided, 0 paper)",
     )
-    parser.add_argument("--force", action="store_true", help="replace files already in DIR")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the simulation files already in DIR (the old ones are kept as NAME.bak)",
+    )
+    parser.add_argument("--force", action="store_true", help="the same as --overwrite")
     parser.set_defaults(run=run_simulate)
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    from idcmm.calibration.fileio import FileFormatError
     from idcmm.calibration.session import read_session
     from idcmm.calibration.simulation.experiment import PRESET_FILES, simulate_preset
-    from idcmm.calibration.simulation.virtual_arm import hole_distance_errors
-    from idcmm.calibration.verify import spat_test
 
     out: Path = args.out
-    if out.exists() and not out.is_dir():
-        print(f"idcmmd calibrate simulate: {out} exists and is not a folder", file=sys.stderr)
-        return 2
-    if out.is_dir() and any(out.iterdir()) and not args.force:
-        print(
-            f"idcmmd calibrate simulate: {out} already holds files; "
-            "choose an empty folder or pass --force to replace the simulation files",
-            file=sys.stderr,
+    overwrite = args.overwrite or args.force
+    check_output_folder("--out", out)  # before simulating: a folder that cannot be made
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise UsageError(
+            f"--out {out} already holds files; choose an empty folder or pass --overwrite to "
+            "replace the simulation files (the old ones are kept as NAME.bak)"
         )
-        return 2
+    if overwrite:
+        for name in PRESET_FILES.values():
+            keep_backup(out / name)
     try:
         paths = simulate_preset(
             out,
@@ -308,39 +341,45 @@ def run_simulate(args: argparse.Namespace) -> int:
             wrist_flip=None if args.wrist_flip is None else _wrist_flip(args.wrist_flip),
             places=args.places,
             held_out_places=args.held_out_places,
-            overwrite=args.force,
+            overwrite=overwrite,
         )
-    except (ValueError, OSError) as exc:
-        print(f"idcmmd calibrate simulate: {exc}", file=sys.stderr)
-        return 1
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise Failure(f"cannot write the simulation: {exc.strerror or exc}{where}") from None
     for role in PRESET_FILES:
         print(f"wrote {paths[role]}  ({role})")
     try:
-        session = read_session(paths["validate"])
-        q0, q1, _ = session.pairs()
-        d = session.hole_distance_mm
-        places = {p: q for p, (_, q) in session.spat_readings().items()}
-        for role in ("nominal", "truth"):
-            model = read_calibration(paths[role])
-            if q0.shape[0]:
-                err = hole_distance_errors(model, q0, q1, d)
-                print(
-                    f"validation |D - |p0 - p1||, {role:7s} model: mean {err.mean():.4f} mm, "
-                    f"std {err.std():.4f} mm, max {err.max():.4f} mm ({err.size} locations)"
-                )
-            if places:
-                spat = spat_test(model, places)
-                print(
-                    f"validation articulation, {role:7s} model: largest deviation "
-                    f"{spat.max_mm:.4f} mm, 2 sigma {spat.two_sigma_mm:.4f} mm "
-                    f"({len(places)} cone-seat places)"
-                )
+        _print_validation(read_session(paths["validate"]), paths)
     except FileFormatError as exc:
-        print(
-            f"idcmmd calibrate simulate: cannot read back what was written: {exc}", file=sys.stderr
-        )
-        return 1
+        raise Failure(f"cannot read back what was written: {exc}") from None
     return 0
+
+
+def _print_validation(session: Session, paths: dict[str, Path]) -> None:
+    """The validation figures of the nominal and the true model: what a calibration must reach."""
+    from idcmm.calibration.simulation.virtual_arm import hole_distance_errors
+    from idcmm.calibration.verify import spat_test
+
+    q0, q1, _ = session.pairs()
+    d = session.hole_distance_mm
+    places = {p: q for p, (_, q) in session.spat_readings().items()}
+    for role in ("nominal", "truth"):
+        model = read_calibration(paths[role])
+        if q0.shape[0]:
+            err = hole_distance_errors(model, q0, q1, d)
+            print(
+                f"validation |D - |p0 - p1||, {role:7s} model: mean {err.mean():.4f} mm, "
+                f"std {err.std():.4f} mm, max {err.max():.4f} mm ({err.size} locations)"
+            )
+        if places:
+            spat = spat_test(model, places)
+            print(
+                f"validation articulation, {role:7s} model: largest deviation "
+                f"{spat.max_mm:.4f} mm, 2 sigma {spat.two_sigma_mm:.4f} mm "
+                f"({len(places)} cone-seat places)"
+            )
 
 
 # ---------------------------------------------------------------------- solve
@@ -354,6 +393,11 @@ def _register_solve(verbs: Any) -> None:
     p.add_argument("session", help="the session file (idcmm-session/1) to solve")
     p.add_argument("--nominal", required=True, metavar="CAL", help="calibration file to start from")
     p.add_argument("--out", required=True, metavar="CAL", help="calibration file to write")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace CAL (and the --plot) if it exists (the old one is kept as CAL.bak)",
+    )
     p.add_argument(
         "--method",
         choices=("spsa", "lm", "spsa+lm"),
@@ -371,11 +415,17 @@ def _register_solve(verbs: Any) -> None:
         action="store_true",
         help="SPSA with scaling, gain calibration, averaging and blocking",
     )
-    p.add_argument("--iterations", type=int, default=700, help="SPSA iterations K (700)")
+    p.add_argument(
+        "--iterations", type=integer(minimum=1), default=700, help="SPSA iterations K (700)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of SPSA's perturbations (0)")
     group = p.add_mutually_exclusive_group()
     group.add_argument(
-        "--holdout", type=int, default=0, metavar="K", help="keep K locations out of training"
+        "--holdout",
+        type=integer(minimum=0),
+        default=0,
+        metavar="K",
+        help="keep K locations out of training",
     )
     group.add_argument(
         "--validate",
@@ -388,7 +438,7 @@ def _register_solve(verbs: Any) -> None:
     )
     p.add_argument(
         "--hole-distance",
-        type=float,
+        type=positive_mm,
         default=None,
         metavar="MM",
         help="certified D (default: the session header's)",
@@ -403,26 +453,17 @@ def _register_solve(verbs: Any) -> None:
 
 
 def run_solve(args: argparse.Namespace) -> int:
-    from idcmm.calibration.fileio import FileFormatError
     from idcmm.calibration.session import read_session
     from idcmm.calibration.solver.report import format_table, plot, report_json
     from idcmm.calibration.solver.solve import calibrate_session
-    from idcmm.daemon.bench.outputs import OutputError, check_output, check_plot
 
-    try:  # before solving: a report that cannot be written is refused now, not after
-        check_output("--out", args.out)
-        if args.plot:
-            check_plot("--plot", args.plot)
-    except OutputError as exc:
-        print(f"idcmmd calibrate solve: {exc}", file=sys.stderr)
-        return 2
-    try:
-        nominal = read_calibration(args.nominal)
-        session = read_session(args.session)
-        validate = read_session(args.validate) if args.validate else None
-    except FileFormatError as exc:
-        print(f"idcmmd calibrate solve: {exc}", file=sys.stderr)
-        return 2
+    # before solving: a result that cannot be written is refused now, not after
+    check_output("--out", args.out, overwrite=args.overwrite)
+    if args.plot:
+        check_plot("--plot", args.plot, overwrite=args.overwrite)
+    nominal = read_calibration(args.nominal)
+    session = read_session(args.session)
+    validate = read_session(args.validate) if args.validate else None
     method = args.method or ("spsa" if args.paper else "spsa+lm")
     fix = [f.strip() for f in args.fix.split(",") if f.strip()]
     try:
@@ -441,24 +482,21 @@ def run_solve(args: argparse.Namespace) -> int:
             hole_distance_mm=args.hole_distance,
         )
     except ValueError as exc:
-        print(f"idcmmd calibrate solve: {exc}", file=sys.stderr)
-        return 2
-    print(report_json(cal) if args.json else format_table(cal))
+        raise UsageError(str(exc)) from None
+    if cal.result.success:  # the results on disk first: a closed stdout costs nothing
+        try:
+            if args.plot:
+                keep_backup(args.plot)
+                plot(cal, args.plot)
+            keep_backup(args.out)
+            write_calibration(cal.model, args.out)
+        except OSError as exc:  # checked before solving; the disk can still fill meanwhile
+            raise Failure(f"cannot write: {exc.strerror or exc}") from None
+    print(report_json(cal) if args.json else format_table(cal))  # the table lists the warnings
+    if args.json:  # said once for a person too, where the JSON is not read
+        for w in cal.warnings:
+            log.warning("%s", w)
     if not cal.result.success:
         # a calibration that did not converge is no calibration: nothing new at --out
-        print(
-            f"idcmmd calibrate solve: the solve did not converge ({cal.result.message}); "
-            f"{args.out} not written",
-            file=sys.stderr,
-        )
-        return 1
-    try:
-        if args.plot:
-            plot(cal, args.plot)
-        write_calibration(cal.model, args.out)
-    except OSError as exc:  # checked before solving; the disk can still fill meanwhile
-        print(f"idcmmd calibrate solve: cannot write: {exc.strerror or exc}", file=sys.stderr)
-        return 1
-    for w in cal.warnings:
-        log.warning("%s", w)
+        raise Failure(f"the solve did not converge ({cal.result.message}); {args.out} not written")
     return 0

@@ -9,14 +9,21 @@ point every D mm of tip travel while a pedal is held (scanning a curve).
 from __future__ import annotations
 
 import argparse
-import os
-import signal
 import sys
-import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from idcmm.daemon.argtypes import integer, millimetres, positive_mm
 from idcmm.daemon.config import add_zenoh_arguments
+from idcmm.daemon.console import stdout_closed
+from idcmm.daemon.errors import Failure, UsageError
+from idcmm.daemon.messages import State, state_of
+from idcmm.daemon.outputs import OutputError, check_output, keep_backup
+from idcmm.daemon.signals import StopSignals
+
+if TYPE_CHECKING:
+    from idcmm.daemon.digitising.client import PartTransform
+    from idcmm.daemon.digitising.pointfiles import CapturedPoint, PointWriter
 
 NAME = "idcmmd capture"
 
@@ -36,10 +43,10 @@ def register(subparsers: Any) -> None:
         help="the file to write: .csv, .xyz, .ply (with normals) or .jsonl",
     )
     p.add_argument("--arm", default="arm0", metavar="NAME", help="the arm's name (default arm0)")
-    p.add_argument("--count", type=int, metavar="N", help="stop after N points")
+    p.add_argument("--count", type=integer(minimum=1), metavar="N", help="stop after N points")
     p.add_argument(
         "--auto-mm",
-        type=float,
+        type=positive_mm,
         metavar="D",
         help="while a pedal is held, also add a point every D mm of tip travel (scanning)",
     )
@@ -48,39 +55,22 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--ball-radius",
-        type=float,
+        type=millimetres,
         default=0.0,
         metavar="R",
         help="move each point R mm along the stylus, from the ball's centre to its contact "
         "point (for points taken with the stylus normal to the surface)",
     )
-    p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace FILE if it exists (the old one is kept as FILE.bak)",
+    )
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
 
 
-def _fail(message: str, code: int) -> int:
-    print(f"{NAME}: {message}", file=sys.stderr)
-    return code
-
-
-def check_output(path: Path, *, overwrite: bool) -> str | None:
-    """Why ``path`` cannot be written (before anything is collected), or None."""
-    folder = path.parent if str(path.parent) else Path(".")
-    if path.is_dir():
-        return f"--out {path}: is a folder"
-    if path.exists() and not overwrite:
-        return f"--out {path}: exists (choose another name, or --overwrite)"
-    if not folder.is_dir():
-        return f"--out {path}: the folder {folder} does not exist"
-    if not os.access(folder, os.W_OK):
-        return f"--out {path}: the folder {folder} is not writable"
-    return None
-
-
 def run(args: argparse.Namespace) -> int:
-    from idcmm.calibration.fileio import FileFormatError
-    from idcmm.daemon.config import ConfigError
     from idcmm.daemon.digitising.client import PartTransform, no_daemon, open_viewer, query_status
     from idcmm.daemon.digitising.framefile import read_frame
     from idcmm.daemon.digitising.pointfiles import PointWriter, format_of
@@ -89,34 +79,21 @@ def run(args: argparse.Namespace) -> int:
     try:
         format_of(out)
     except ValueError as exc:
-        return _fail(str(exc), 2)
-    if args.count is not None and args.count < 1:
-        return _fail("--count must be at least 1", 2)
-    if args.auto_mm is not None and not args.auto_mm > 0:
-        return _fail("--auto-mm must be a positive distance in mm", 2)
-    if args.ball_radius < 0:
-        return _fail("--ball-radius must not be negative", 2)
+        raise UsageError(str(exc)) from None
     if "*" in args.arm or "$" in args.arm:
-        return _fail("--arm must name one arm (no patterns): points of two arms do not mix", 2)
-    problem = check_output(out, overwrite=args.overwrite)
-    if problem:
-        return _fail(problem, 2)
+        raise UsageError("--arm must name one arm (no patterns): points of two arms do not mix")
+    check_output("--out", out, overwrite=args.overwrite)
     frame = frame_doc = None
     if args.frame:
-        try:
-            frame, frame_doc = read_frame(args.frame)
-        except FileFormatError as exc:
-            return _fail(str(exc), 2)
-    try:
-        session, settings = open_viewer(args)
-    except ConfigError as exc:
-        return _fail(str(exc), 2)
+        frame, frame_doc = read_frame(args.frame)
+    session, settings = open_viewer(args)
     try:
         status = query_status(session, args.arm)
         if status is None:
-            return _fail(no_daemon(args.arm, settings), 1)
+            raise Failure(no_daemon(args.arm, settings))
         digest = (status.get("calibration") or {}).get("digest")
-        if status.get("state") != "connected":
+        state = state_of(status)
+        if state is not State.CONNECTED:
             why = f" ({status['last_error']})" if status.get("last_error") else ""
             print(f"{NAME}: the arm is {status.get('state')}{why}; points come when it is "
                   "connected", file=sys.stderr, flush=True)  # fmt: skip
@@ -136,72 +113,86 @@ def run(args: argparse.Namespace) -> int:
                 f"the daemon uses {digest}",
                 file=sys.stderr,
             )
+        if args.overwrite:
+            keep_backup(out)
         try:
             writer = PointWriter(out, comments, overwrite=args.overwrite)
         except OSError as exc:
-            return _fail(f"--out {out}: cannot create: {exc.strerror or exc}", 2)
+            raise OutputError(f"--out {out}: cannot create: {exc.strerror or exc}") from None
         with writer:
             transform = PartTransform(frame, args.ball_radius)
-            return _collect(session, args, writer, transform, status)
+            return _collect(session, args, writer, transform, state)
     finally:
         session.close()
 
 
 def _collect(
-    session: Any, args: argparse.Namespace, writer: Any, transform: Any, status: dict[str, Any]
+    session: Any,
+    args: argparse.Namespace,
+    writer: PointWriter,
+    transform: PartTransform,
+    state: State | None,
 ) -> int:
-    from idcmm.daemon.digitising.client import Feed, StateWatch, scatter_mm
-    from idcmm.daemon.digitising.pointfiles import CapturedPoint
+    """Points into ``writer`` until --count, a stop signal or a closed stdout."""
+    from idcmm.daemon.digitising.client import Feed, StateWatch
 
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
     feed = Feed(session, args.arm, tips=args.auto_mm is not None, status=True)
-    state = StateWatch(status.get("state"))
+    watch = StateWatch(state)
     live = Live(sys.stdout)
     scan = Scanner(args.auto_mm) if args.auto_mm else None
     print(f"capturing points of {args.arm} into {writer.path} (Ctrl-C ends)", flush=True)
     try:
-        while not stop.is_set() and (args.count is None or writer.count < args.count):
-            item = feed.get(0.2)
-            if item is None:
-                continue
-            leaf, msg = item
-            if leaf == "status":
-                said = state.change(msg)
-                if said:
-                    live.end()
-                    print(f"{NAME}: {said}", file=sys.stderr, flush=True)
-                continue
-            if leaf == "tip":
-                taken = scan.feed(msg) if scan else None
-                if taken is None:
+        with StopSignals() as stop:
+            while not stop.is_set() and (args.count is None or writer.count < args.count):
+                if stdout_closed():  # `capture | head`: the output ends, the file is complete
+                    break
+                item = feed.get(0.2)
+                if item is None:
                     continue
-                kind, pedal, tip, axis, std, samples = (
-                    "scan",
-                    taken,
-                    msg["tip_mm"],
-                    msg["axis"],
-                    0.0,
-                    1,
-                )
-            else:
-                kind, pedal, tip, axis = "press", msg["pedal"], msg["tip_mm"], msg["axis"]
-                std, samples = scatter_mm(msg["std_mm"]), msg["n"]
-            p, a = transform.apply(tip, axis)
-            point = CapturedPoint(writer.count + 1, msg["t_ns"], kind, pedal, p, a, std, samples)
-            writer.add(point)  # on disk before it is shown
-            live.show(point, writer.count)
+                leaf, msg = item
+                if leaf == "status":
+                    said = watch.change(msg)
+                    if said:
+                        live.end()
+                        print(f"{NAME}: {said}", file=sys.stderr, flush=True)
+                    continue
+                point = _point(leaf, msg, scan, transform, writer.count + 1)
+                if point is not None:
+                    writer.add(point)  # on disk before it is shown
+                    live.show(point, writer.count)
     except OSError as exc:
         live.end()
-        return _fail(f"writing {writer.path} failed: {exc.strerror or exc} "
-                     f"({writer.count} points are in it)", 1)  # fmt: skip
+        raise Failure(f"writing {writer.path} failed: {exc.strerror or exc} "
+                      f"({writer.count} points are in it)") from None  # fmt: skip
     finally:
         feed.close()
-        for s, h in old.items():
-            signal.signal(s, h)
     live.end()
-    print(f"{writer.count} points in {writer.path}", flush=True)
+    where = sys.stderr if stdout_closed() else sys.stdout
+    print(f"{writer.count} points in {writer.path}", file=where, flush=True)
     return 0
+
+
+def _point(
+    leaf: str,
+    msg: dict[str, Any],
+    scan: Scanner | None,
+    transform: PartTransform,
+    n: int,
+) -> CapturedPoint | None:
+    """The point a ``point`` message (a pedal press) or a ``tip`` (a scan step) makes, if any."""
+    from idcmm.daemon.digitising.client import scatter_mm
+    from idcmm.daemon.digitising.pointfiles import CapturedPoint, PointKind
+
+    if leaf == "tip":
+        pedal = scan.feed(msg) if scan else None
+        if pedal is None:
+            return None
+        kind, tip, axis, std, samples = PointKind.SCAN, msg["tip_mm"], msg["axis"], 0.0, 1
+    else:
+        kind, pedal, tip, axis = PointKind.PRESS, msg["pedal"], msg["tip_mm"], msg["axis"]
+        std, samples = scatter_mm(msg["std_mm"]), msg["n"]
+    p, a = transform.apply(tip, axis)
+    return CapturedPoint(n, msg["t_ns"], kind, pedal, p, a, std, samples)
 
 
 class Scanner:

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import sys
-import threading
 from typing import Any
+
+from idcmm.daemon.errors import Failure, UsageError
+from idcmm.daemon.signals import StopSignals
 
 log = logging.getLogger(__name__)
 
@@ -56,38 +56,30 @@ def run(args: argparse.Namespace) -> int:
     from idcmm.driver.protocol import AUTOBAUD_RATES
 
     if args.baud not in AUTOBAUD_RATES:
-        print(f"idcmmd emulate: --baud must be one of {AUTOBAUD_RATES}", file=sys.stderr)
-        return 2
+        raise UsageError(f"--baud must be one of {AUTOBAUD_RATES}")
     try:
         tcp = parse_host_port(args.tcp) if args.tcp else None
     except ValueError as exc:
-        print(f"idcmmd emulate: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     if tcp and args.link:
-        print("idcmmd emulate: --link applies to --pty only", file=sys.stderr)
-        return 2
+        raise UsageError("--link applies to --pty only")
     emu = build_emulator(args.preset, seed=args.seed, baudrate=args.baud)
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with StopSignals() as stop:
         try:
-            if tcp:
-                host, port = emu.serve_tcp(*tcp)
-                address = f"socket://{host}:{port}"
-            else:
-                path = emu.serve_pty(args.link)
-                address = args.link or path
-        except OSError as exc:
-            print(f"idcmmd emulate: cannot serve: {exc}", file=sys.stderr)
-            return 1
-        print(address, flush=True)
-        log.info("emulated %s arm on %s at %d baud", args.preset, address, args.baud)
-        while not stop.wait(0.5):
-            if emu.exception is not None:
-                print(f"idcmmd emulate: emulator failed: {emu.exception!r}", file=sys.stderr)
-                return 1
-        return 0
-    finally:
-        emu.stop()
-        for s, h in old.items():
-            signal.signal(s, h)
+            try:
+                if tcp:
+                    host, port = emu.serve_tcp(*tcp)
+                    address = f"socket://{host}:{port}"
+                else:
+                    path = emu.serve_pty(args.link)
+                    address = args.link or path
+            except OSError as exc:
+                raise Failure(f"cannot serve: {exc}") from None
+            print(address, flush=True)
+            log.info("emulated %s arm on %s at %d baud", args.preset, address, args.baud)
+            while not stop.wait(0.5):
+                if emu.exception is not None:
+                    raise Failure(f"emulator failed: {emu.exception!r}")
+            return 0
+        finally:
+            emu.stop()

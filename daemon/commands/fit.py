@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from typing import Any
+
+from idcmm.daemon.argtypes import millimetres
+from idcmm.daemon.errors import Failure, UsageError
 
 KINDS = ("plane", "line", "circle", "sphere", "cylinder")
 NAME = "idcmmd fit"
@@ -29,7 +31,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("points", metavar="POINTS", help="the point file")
     p.add_argument(
         "--ball-radius",
-        type=float,
+        type=millimetres,
         default=0.0,
         metavar="R",
         help="the points are centres of a ball of radius R mm: take it off the size (a sphere's, "
@@ -45,18 +47,16 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.calibration.fileio import FileFormatError
-    from idcmm.calibration.geometry import FITS, GeometryError, offset_plane, orient
+    from idcmm.calibration.geometry import (
+        FITS,
+        BallRadiusError,
+        GeometryError,
+        offset_plane,
+        orient,
+    )
     from idcmm.daemon.digitising.pointfiles import read_points
 
-    if args.ball_radius < 0:
-        print(f"{NAME}: --ball-radius must not be negative", file=sys.stderr)
-        return 2
-    try:
-        points = read_points(args.points)
-    except FileFormatError as exc:
-        print(f"{NAME}: {exc}", file=sys.stderr)
-        return 2
+    points = read_points(args.points)
     try:
         if args.kind in ("plane", "line"):
             fit = FITS[args.kind](points.xyz_mm)
@@ -66,14 +66,15 @@ def run(args: argparse.Namespace) -> int:
             fit = orient(fit, points.axes)  # the normal out of the material
         if args.kind == "plane" and args.ball_radius:
             if points.axes is None:
-                raise GeometryError(
-                    "--ball-radius on a plane needs the stylus directions (ax,ay,az) to know "
-                    "which side the material is"
+                raise UsageError(
+                    f"{args.points}: --ball-radius on a plane needs the stylus directions "
+                    "(ax,ay,az) to know which side the material is"
                 )
             fit = offset_plane(fit, -args.ball_radius)
-    except GeometryError as exc:
-        print(f"{NAME}: {args.points}: {exc}", file=sys.stderr)
-        return 1
+    except BallRadiusError as exc:  # an impossible --ball-radius: bad input
+        raise UsageError(f"{args.points}: {exc}") from None
+    except GeometryError as exc:  # points that do not determine the shape
+        raise Failure(f"{args.points}: {exc}") from None
     doc = {"points": str(points.path), **fit.to_json()}
     if args.json:
         print(json.dumps(doc, indent=2))

@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import argparse
 import re
-import sys
-from pathlib import Path
 from typing import Any
 
+from idcmm.daemon.argtypes import millimetres
 from idcmm.daemon.config import add_zenoh_arguments
+from idcmm.daemon.errors import Failure, UsageError
+from idcmm.daemon.outputs import check_output, keep_backup
 
 NAME = "idcmmd frame define"
 #: The fewest points of each live feature, and the most (the origin is one point).
@@ -35,7 +36,7 @@ def register(subparsers: Any) -> None:
         help="define a part coordinate system from digitised points",
         description="Part coordinate systems (frame files) for capture and watch.",
     )
-    p.set_defaults(run=run, frame_parser=p)
+    p.set_defaults(run=run)
     verbs = p.add_subparsers(dest="verb", metavar="VERB")
     d = verbs.add_parser(
         "define",
@@ -57,10 +58,15 @@ def register(subparsers: Any) -> None:
     d.add_argument("--x", metavar="X", help="3-point: a point on +X (file or -)")
     d.add_argument("--xy", metavar="XY", help="3-point: a point in the XY plane, +Y side")
     d.add_argument("--out", required=True, metavar="FRAME.json", help="the frame file to write")
+    d.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace FRAME.json if it exists (the old one is kept as FRAME.json.bak)",
+    )
     d.add_argument("--arm", default="arm0", metavar="NAME", help="the arm, for live points")
     d.add_argument(
         "--ball-radius",
-        type=float,
+        type=millimetres,
         default=0.0,
         metavar="R",
         help="for live points: move each R mm along the stylus (ball centre to contact)",
@@ -70,14 +76,8 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """``idcmmd frame`` without a verb: its help."""
-    args.frame_parser.print_help()
-    return 2
-
-
-def _fail(message: str, code: int) -> int:
-    print(f"{NAME}: {message}", file=sys.stderr)
-    return code
+    """``idcmmd frame`` without a verb: say what is missing."""
+    raise UsageError("name a verb: define (idcmmd frame define --help shows its options)")
 
 
 def _calibration_of(comments: dict[str, str]) -> str | None:
@@ -86,10 +86,7 @@ def _calibration_of(comments: dict[str, str]) -> str | None:
 
 
 def run_define(args: argparse.Namespace) -> int:
-    from idcmm.calibration.fileio import FileFormatError
     from idcmm.calibration.geometry import GeometryError, frame_3point, frame_321
-    from idcmm.daemon.commands.capture import check_output
-    from idcmm.daemon.config import ConfigError
     from idcmm.daemon.digitising.framefile import frame_document, write_frame
     from idcmm.daemon.digitising.pointfiles import read_points
 
@@ -97,56 +94,49 @@ def run_define(args: argparse.Namespace) -> int:
     other = {"plane", "line", "x", "xy"} - set(names)
     given = [n for n in other if getattr(args, n) is not None]
     if given:
-        return _fail(f"--{given[0]} does not belong to --method {args.method}", 2)
+        raise UsageError(f"--{given[0]} does not belong to --method {args.method}")
     missing = [n for n in names if getattr(args, n) is None]
     if missing:
-        return _fail(f"--method {args.method} needs --{' --'.join(missing)}", 2)
-    problem = check_output(Path(args.out), overwrite=True)
-    if problem:
-        return _fail(problem, 2)
+        raise UsageError(f"--method {args.method} needs --{' --'.join(missing)}")
+    check_output("--out", args.out, overwrite=args.overwrite)
     sets: dict[str, Any] = {}
     digests: set[str | None] = set()
-    try:
-        for name in names:
-            if getattr(args, name) != "-":
-                ps = read_points(getattr(args, name))
-                sets[name] = (ps.xyz_mm, ps.axes)
-                digests.add(_calibration_of(ps.comments))
-        live = [n for n in names if getattr(args, n) == "-"]
-        if live:
-            digest, taken = take_live(args, live)
-            digests.add(digest)
-            sets.update(taken)
-    except FileFormatError as exc:
-        return _fail(str(exc), 2)
-    except ConfigError as exc:
-        return _fail(str(exc), 2)
-    except LiveError as exc:
-        return _fail(str(exc), 1)
+    for name in names:
+        if getattr(args, name) != "-":
+            ps = read_points(getattr(args, name))
+            sets[name] = (ps.xyz_mm, ps.axes)
+            digests.add(_calibration_of(ps.comments))
+    live = [n for n in names if getattr(args, n) == "-"]
+    if live:
+        digest, taken = take_live(args, live)
+        digests.add(digest)
+        sets.update(taken)
     known = digests - {None}
     if len(known) > 1:
-        return _fail(f"the points come from different calibrations: {', '.join(sorted(known))}", 1)
+        raise Failure(f"the points come from different calibrations: {', '.join(sorted(known))}")
     try:
         if args.method == "3-2-1":
             axes = sets["plane"][1]
             if axes is None:
-                return _fail(f"--plane {args.plane}: has no stylus directions (ax,ay,az): they "
-                             "say which side of the plane the material is", 2)  # fmt: skip
+                raise UsageError(f"--plane {args.plane}: has no stylus directions (ax,ay,az): "
+                                 "they say which side of the plane the material is")  # fmt: skip
             frame = frame_321(sets["plane"][0], axes, sets["line"][0], sets["origin"][0])
         else:
             frame = frame_3point(sets["origin"][0], sets["x"][0], sets["xy"][0])
-    except GeometryError as exc:
-        return _fail(str(exc), 1)
+    except GeometryError as exc:  # points that do not determine a frame
+        raise Failure(str(exc)) from None
     doc = frame_document(
         frame,
         args.method,
         calibration=next(iter(known), None),
         points={name: xyz for name, (xyz, _) in sets.items()},
     )
+    if args.overwrite:
+        keep_backup(args.out)
     try:
         write_frame(args.out, doc)
     except OSError as exc:
-        return _fail(f"--out {args.out}: cannot write: {exc.strerror or exc}", 1)
+        raise Failure(f"--out {args.out}: cannot write: {exc.strerror or exc}") from None
     print(describe_frame(doc, args.out))
     return 0
 
@@ -155,7 +145,8 @@ def describe_frame(doc: dict[str, Any], path: str) -> str:
     o = doc["origin_mm"]
     m = doc["matrix"]
     lines = [
-        f"frame {path} ({doc['method']}, calibration {doc['calibration']})",
+        f"frame {path} ({doc['method']}, calibration "
+        f"{doc['calibration'] or 'unknown: the point files do not name one'})",
         f"  origin (base mm)  ({o[0]:.3f}, {o[1]:.3f}, {o[2]:.3f})",
     ]
     for i, axis in enumerate("XYZ"):
@@ -165,10 +156,6 @@ def describe_frame(doc: dict[str, Any], path: str) -> str:
             f"  {name:6s} n={r['n']:<3d} rms {r['rms_mm']:.4f} mm, form {r['form_mm']:.4f} mm"
         )
     return "\n".join(lines)
-
-
-class LiveError(RuntimeError):
-    """Live points could not be taken (no daemon, interrupted)."""
 
 
 def take_live(args: argparse.Namespace, names: list[str]) -> tuple[str | None, dict[str, Any]]:
@@ -187,7 +174,7 @@ def take_live(args: argparse.Namespace, names: list[str]) -> tuple[str | None, d
     try:
         status = query_status(session, args.arm)
         if status is None:
-            raise LiveError(no_daemon(args.arm, settings))
+            raise Failure(no_daemon(args.arm, settings))
         digest = (status.get("calibration") or {}).get("digest")
         feed = Feed(session, args.arm)
         transform = PartTransform(None, args.ball_radius)

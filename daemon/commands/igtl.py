@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from typing import Any
 
-from idcmm.daemon.config import DEFAULT_ENDPOINT, ConfigError, add_zenoh_arguments, open_session
+from idcmm.daemon.argtypes import rate_hz, seconds
+from idcmm.daemon.config import DEFAULT_ENDPOINT, add_zenoh_arguments, open_zenoh, viewer_settings
+from idcmm.daemon.errors import Failure, UsageError
 
 DEFAULT_LISTEN = "127.0.0.1:18944"
 
@@ -34,7 +35,11 @@ def register(subparsers: Any) -> None:
         help=f"OpenIGTLink address to listen on (default {DEFAULT_LISTEN}; 0.0.0.0 for the lab)",
     )
     p.add_argument(
-        "--rate", type=float, default=60.0, metavar="HZ", help="transforms per second (60)"
+        "--rate",
+        type=rate_hz,
+        default=60.0,
+        metavar="HZ",
+        help="at most HZ transforms a second, the newest tip each; 0: every tip (default 60)",
     )
     p.add_argument(
         "--transform-name",
@@ -47,7 +52,7 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--status-name", default="Status", metavar="NAME", help="status STRING name (Status)"
     )
-    p.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--seconds", type=seconds, metavar="S", help="stop after S seconds")
     p.set_defaults(run=run)
 
 
@@ -62,36 +67,26 @@ def parse_host_port(text: str) -> tuple[str, int]:
 
 def run(args: argparse.Namespace) -> int:
     from idcmm.daemon.bridges.fanout import FanOutServer
-    from idcmm.daemon.bridges.feed import (
-        bridge_zenoh_settings,
-        check_arm_name,
-        run_until_stopped,
-    )
+    from idcmm.daemon.bridges.feed import check_arm_name, run_until_stopped
     from idcmm.daemon.bridges.igtl import IgtlBridge, IgtlNames
 
     try:
         check_arm_name(args.arm)
         host, port = parse_host_port(args.igtl_listen)
         names = IgtlNames(args.transform_name, args.points_name, args.pedal_name, args.status_name)
-        if not 0 < args.rate <= 1000:
-            raise ValueError(f"--rate must be in (0, 1000] Hz, got {args.rate}")
-        settings = bridge_zenoh_settings(args)
-    except (ValueError, ConfigError) as exc:
-        print(f"idcmmd igtl: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    settings = viewer_settings(args)
     try:
         server = FanOutServer(host, port)
     except OSError as exc:
-        print(f"idcmmd igtl: cannot listen on {host}:{port}: {exc.strerror or exc}",
-              file=sys.stderr)  # fmt: skip
-        return 1
-    try:
-        session = open_session(settings)
-    except ConfigError as exc:
-        server.close()
-        print(f"idcmmd igtl: {exc}", file=sys.stderr)
-        return 2
+        raise Failure(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
     bridge = None
+    try:
+        session = open_zenoh(settings)
+    except BaseException:
+        server.close()
+        raise
     try:
         server.start()
         bridge = IgtlBridge(session, args.arm, server, rate_hz=args.rate, names=names)
@@ -103,8 +98,7 @@ def run(args: argparse.Namespace) -> int:
 
         why = run_until_stopped(args.seconds, failed)
         if why:
-            print(f"idcmmd igtl: {why}", file=sys.stderr)
-            return 1
+            raise Failure(why)
         return 0
     finally:
         if bridge is not None:

@@ -3,17 +3,21 @@
 Signs on, prints the identity strings, counts per revolution and the DH0.5
 block (raw, and in the SDK's own units), and with ``--nominal-out`` writes the
 block converted to the paper's convention as an ``idcmm-calibration/1`` file:
-a starting model for a real arm without typing a table.
+a starting model for a real arm without typing a table. Exit status: 0 done,
+1 the arm has no DH0.5 block or the file cannot be written, 2 bad input or no
+arm (a port that will not open, no sign-on), as ``calibrate``, ``verify`` and
+``probe``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from typing import TYPE_CHECKING, Any
 
 from idcmm.calibration.files import write_calibration
+from idcmm.daemon.errors import Failure, UsageError
+from idcmm.daemon.outputs import check_output, keep_backup
 
 if TYPE_CHECKING:  # imported when run, so that building the parser stays fast
     from idcmm.driver.arm import ArmInfo
@@ -30,7 +34,18 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--baud", type=int, default=115200, help="line rate (default 115200)")
     p.add_argument("--nominal-out", metavar="CAL", help="write the nominal calibration file here")
-    p.add_argument("--tip", choices=("point", "ball"), default="point", help="stylus tip (point)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace CAL if it exists (the old one is kept as CAL.bak)",
+    )
+    p.add_argument(
+        "--tip",
+        choices=("point", "ball"),
+        default="point",
+        help="the stylus the nominal calibration's tip is for: the arm's pointed tip, or its "
+        "ball tip, 0.242 in (6.15 mm) shorter (point)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON document instead of text")
     p.set_defaults(run=run)
 
@@ -84,39 +99,37 @@ def _text(info: ArmInfo) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.calibration.fileio import FileFormatError
     from idcmm.calibration.sdk import model_from_dh05
     from idcmm.driver.arm import Arm
     from idcmm.driver.errors import ArmError
 
+    if args.nominal_out:  # before signing on: a file that cannot be written is refused now
+        check_output("--nominal-out", args.nominal_out, overwrite=args.overwrite)
     try:
         with Arm(args.port, baudrate=args.baud) as arm:
             info = arm.info
-    except ValueError as exc:
-        print(f"idcmmd info: {exc}", file=sys.stderr)
-        return 2
-    except ArmError as exc:
-        print(f"idcmmd info: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+    except (ArmError, ValueError) as exc:  # no arm there: exit 2, as calibrate, verify, probe
+        raise UsageError(str(exc)) from None
     assert info is not None
-    print(json.dumps(describe(info), indent=2) if args.json else _text(info))
-    if args.nominal_out:
+    if args.nominal_out:  # written before anything is printed (a closed stdout costs nothing)
         if info.dh05 is None:
-            print(
-                f"idcmmd info: the arm's parameters are {info.param_format!r}, not 'Format DH0.5';"
-                " no nominal calibration written",
-                file=sys.stderr,
+            raise Failure(
+                f"the arm's parameters are {info.param_format!r}, not 'Format DH0.5'; "
+                "no nominal calibration written"
             )
-            return 1
         b = info.dh05
+        model = model_from_dh05(
+            b.alpha_raw, b.a_mils, b.d_mils, b.beta_raw, tip=args.tip, arm=info.identity()
+        )
+        if args.overwrite:
+            keep_backup(args.nominal_out)
         try:
-            model = model_from_dh05(
-                b.alpha_raw, b.a_mils, b.d_mils, b.beta_raw, tip=args.tip, arm=info.identity()
-            )
             write_calibration(model, args.nominal_out)
-        except (ValueError, OSError, FileFormatError) as exc:
-            print(f"idcmmd info: cannot write {args.nominal_out}: {exc}", file=sys.stderr)
-            return 1
-        if not args.json:
-            print(f"nominal calibration written to {args.nominal_out}")
+        except OSError as exc:
+            raise Failure(
+                f"--nominal-out {args.nominal_out}: cannot write: {exc.strerror or exc}"
+            ) from None
+    print(json.dumps(describe(info), indent=2) if args.json else _text(info))
+    if args.nominal_out and not args.json:
+        print(f"nominal calibration written to {args.nominal_out}")
     return 0

@@ -10,7 +10,9 @@ import argparse
 import sys
 from typing import Any
 
+from idcmm.daemon.argtypes import number, positive_mm
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
+from idcmm.daemon.errors import UsageError
 
 PIVOT_DESCRIPTION = """\
 Find the tip offset of a new stylus by pivoting: put its tip in a conical seat
@@ -37,7 +39,7 @@ def register(subparsers: Any) -> None:
         help="stylus tools: find a new stylus's tip offset by pivoting",
         description="Stylus tools.",
     )
-    p.set_defaults(run=run, probe_parser=p)
+    p.set_defaults(run=run)
     verbs = p.add_subparsers(dest="probe_command", metavar="VERB")
     v = verbs.add_parser(
         "pivot",
@@ -62,14 +64,14 @@ def register(subparsers: Any) -> None:
     v.add_argument("--readings", type=int, default=30, help="articulations to take (30, ≥ 20)")
     v.add_argument(
         "--min-spread",
-        type=float,
+        type=number("degrees", above=0.0),
         default=20.0,
         metavar="DEG",
         help="refuse a swing narrower than this in either direction, degrees (20)",
     )
     v.add_argument(
         "--max-residual",
-        type=float,
+        type=positive_mm,
         default=0.5,
         metavar="MM",
         help="refuse the result when a reading's tip is this far from the seat, mm (0.5)",
@@ -84,19 +86,16 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """``idcmmd probe`` without a verb: its help."""
-    args.probe_parser.print_help()
-    return 2
+    """``idcmmd probe`` without a verb: say what is missing."""
+    raise UsageError("name a verb: pivot (idcmmd probe pivot --help shows its options)")
 
 
 def run_pivot(args: argparse.Namespace) -> int:
     if not (args.port or args.emulate or args.resume):
-        print(
-            "idcmmd probe pivot: no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
-            "(or --resume FILE to solve a complete session again)",
-            file=sys.stderr,
+        raise UsageError(
+            "no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
+            "(or --resume FILE to solve a complete session again)"
         )
-        return 2
     from idcmm.daemon.bench.guide import Display
     from idcmm.daemon.bench.pivot_flow import run_pivot as flow
 

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from typing import Any
 
-from idcmm.daemon.config import DEFAULT_ENDPOINT, ConfigError, add_zenoh_arguments, open_session
+from idcmm.daemon.argtypes import rate_hz, seconds
+from idcmm.daemon.config import DEFAULT_ENDPOINT, add_zenoh_arguments, open_zenoh, viewer_settings
+from idcmm.daemon.errors import UsageError
 
 
 def register(subparsers: Any) -> None:
@@ -41,22 +42,18 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--rate",
-        type=float,
+        type=rate_hz,
         default=0.0,
         metavar="HZ",
-        help="at most HZ poses a second (default 0: every tip)",
+        help="at most HZ poses a second; 0: every tip (default 0)",
     )
-    p.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--seconds", type=seconds, metavar="S", help="stop after S seconds")
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.daemon.bridges.feed import (
-        bridge_zenoh_settings,
-        check_arm_name,
-        run_until_stopped,
-    )
+    from idcmm.daemon.bridges.feed import check_arm_name, run_until_stopped
     from idcmm.daemon.bridges.ros2 import Ros2Bridge, Ros2Names
 
     try:
@@ -68,13 +65,9 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"ROS_DOMAIN_ID {text!r}: expected a number")
             domain = int(text)
         names = Ros2Names(domain, args.namespace, args.node, args.frame_id)
-        if args.rate < 0:
-            raise ValueError(f"--rate must not be negative, got {args.rate}")
-        settings = bridge_zenoh_settings(args)
-        session = open_session(settings)
-    except (ValueError, ConfigError) as exc:
-        print(f"idcmmd ros2: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    session = open_zenoh(viewer_settings(args))
     bridge = None
     try:
         bridge = Ros2Bridge(session, args.arm, names, rate_hz=args.rate)

@@ -9,20 +9,21 @@ not listen. A real ``zenohd`` on the same endpoint works the same.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 from typing import Any
 
 from idcmm.daemon.config import (
     DEFAULT_ENDPOINT,
     ConfigError,
+    ZenohMode,
     ZenohSettings,
     add_zenoh_arguments,
-    open_session,
+    endpoints_of,
+    open_zenoh,
     zenoh_settings_from,
 )
 from idcmm.daemon.sdnotify import Notifier
+from idcmm.daemon.signals import StopSignals
 
 
 def register(subparsers: Any) -> None:
@@ -31,35 +32,30 @@ def register(subparsers: Any) -> None:
         help="run a Zenoh router (for daemons and viewers in client mode)",
         description=f"A Zenoh router; listens on {DEFAULT_ENDPOINT} unless told otherwise.",
     )
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, modes=(ZenohMode.ROUTER,))
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        defaults = ZenohSettings(mode="router", listen=[DEFAULT_ENDPOINT], connect=[])
-        settings = zenoh_settings_from(args, defaults)
-        if settings.mode != "router":
-            raise ConfigError("--mode: `idcmmd router` runs in router mode only")
-        session = open_session(settings)
-    except ConfigError as exc:
-        print(f"idcmmd router: {exc}", file=sys.stderr)
-        return 2
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    defaults = ZenohSettings(mode=ZenohMode.ROUTER, listen=[DEFAULT_ENDPOINT], connect=[])
+    settings = zenoh_settings_from(args, defaults)
+    if settings.mode is not ZenohMode.ROUTER:  # a JSON5 file cannot make it another
+        raise ConfigError("--mode: `idcmmd router` runs in router mode only")
     notifier = Notifier()
-    try:
-        where = ", ".join(settings.listen)
-        print(
-            f"idcmmd router: zenoh router {session.zid()} on {where}", file=sys.stderr, flush=True
-        )
-        notifier.ready(f"router listening on {where}")
-        while not stop.wait(notifier.watchdog_interval or 3600.0):
-            notifier.watchdog()
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        notifier.stopping()
-        notifier.close()
-        session.close()
+    with StopSignals() as stop:
+        session = open_zenoh(settings)
+        try:
+            where = ", ".join(endpoints_of(settings).listen)
+            print(
+                f"idcmmd router: zenoh router {session.zid()} on {where}",
+                file=sys.stderr,
+                flush=True,
+            )
+            notifier.ready(f"router listening on {where}")
+            while not stop.wait(notifier.watchdog_interval or 3600.0):
+                notifier.watchdog()
+        finally:
+            notifier.stopping()
+            notifier.close()
+            session.close()
     return 0

@@ -25,6 +25,7 @@ from idcmm.daemon.config import (
     ConfigError,
     Settings,
     add_zenoh_arguments,
+    endpoints_of,
     load_settings,
     zenoh_overrides,
 )
@@ -104,12 +105,10 @@ def resolve_calibration(settings: Settings) -> Calibration | None:
 
 def banner(settings: Settings, calibration: Calibration | None, url: str) -> None:
     """One line on stderr once the daemon serves: which arm, which calibration, where."""
-    z = settings.zenoh
-    where = ", ".join(z.listen if z.mode != "client" else z.connect) or "-"
     print(
         f"idcmmd run: arm {url}, calibration "
         f"{calibration.source if calibration else 'from the arm'}, "
-        f"publishing idcmm/{settings.arm}/ (zenoh {z.mode} on {where})",
+        f"publishing idcmm/{settings.arm}/ ({endpoints_of(settings.zenoh).describe()})",
         file=sys.stderr,
         flush=True,
     )
@@ -117,21 +116,15 @@ def banner(settings: Settings, calibration: Calibration | None, url: str) -> Non
 
 def run(args: argparse.Namespace) -> int:
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1`: where is it stuck?
-    try:
-        settings = settings_from(args)
-        calibration = resolve_calibration(settings)
-        if not settings.emulate and not settings.port:
-            raise ConfigError("no arm: set `port` in idcmmd.toml, or pass --port URL or --emulate")
-        from idcmm.daemon.service.serving import emulated_arm, serve, zenoh_logs_to_stderr
+    settings = settings_from(args)
+    calibration = resolve_calibration(settings)
+    if not settings.emulate and not settings.port:
+        raise ConfigError("no arm: set `port` in idcmmd.toml, or pass --port URL or --emulate")
+    from idcmm.daemon.service.serving import emulated_pty, serve, zenoh_logs_to_stderr
 
-        zenoh_logs_to_stderr()
-        if settings.emulate:
-            with emulated_arm(settings, args.seed) as path:
-                return serve(
-                    settings, calibration, path, lambda: banner(settings, calibration, path)
-                )
-        url = settings.port or ""
-        return serve(settings, calibration, url, lambda: banner(settings, calibration, url))
-    except ConfigError as exc:
-        print(f"idcmmd run: {exc}", file=sys.stderr)
-        return 2
+    zenoh_logs_to_stderr()
+    if settings.emulate:
+        with emulated_pty(settings, args.seed) as path:
+            return serve(settings, calibration, path, lambda: banner(settings, calibration, path))
+    url = settings.port or ""
+    return serve(settings, calibration, url, lambda: banner(settings, calibration, url))

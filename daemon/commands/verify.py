@@ -10,7 +10,9 @@ import argparse
 import sys
 from typing import Any
 
+from idcmm.daemon.argtypes import positive_mm
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
+from idcmm.daemon.errors import UsageError
 
 DESCRIPTION = """\
 Verify the arm after ISO 10360-12 / ASME B89.4.22, guided step by step.
@@ -38,16 +40,6 @@ would reach.
 Exit status: 0 done (and passed, when MPEs are given), 1 a test failed its
 MPE, 2 bad input or no arm, 130 interrupted.
 """
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected millimetres, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive value in mm, got {value}")
-    return value
 
 
 def register(subparsers: Any) -> None:
@@ -87,17 +79,17 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--hole-distance",
-        type=_positive,
+        type=positive_mm,
         metavar="MM",
         help="certified length D of the cuboid (40.05)",
     )
-    p.add_argument("--mpe-length", type=_positive, metavar="MM", help="MPE of the length error")
-    p.add_argument("--mpe-spat", type=_positive, metavar="MM", help="MPE of the SPAT deviation")
+    p.add_argument("--mpe-length", type=positive_mm, metavar="MM", help="MPE of the length error")
+    p.add_argument("--mpe-spat", type=positive_mm, metavar="MM", help="MPE of the SPAT deviation")
     p.add_argument("--seed", type=int, help="plan (and emulation) seed (0; resumed: the session's)")
     add_still_options(p)
     p.add_argument(
         "--max-distance-error",
-        type=float,
+        type=positive_mm,
         default=3.0,
         metavar="MM",
         help="reject a hole pair this far off D under the nominal model (3)",
@@ -110,12 +102,10 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if not (args.port or args.emulate or args.resume):
-        print(
-            "idcmmd verify: no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
-            "(or --resume FILE to evaluate a complete session)",
-            file=sys.stderr,
+        raise UsageError(
+            "no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
+            "(or --resume FILE to evaluate a complete session)"
         )
-        return 2
     from idcmm.daemon.bench.guide import Display
     from idcmm.daemon.bench.verification_flow import VerificationFlow
 

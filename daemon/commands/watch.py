@@ -6,8 +6,10 @@ latest tip, the tip rate seen here, the daemon's state; every digitised
 point gets a line of its own as it arrives. ``--points`` prints only points;
 ``--frame`` shows part coordinates. When no daemon answers within 3 s it says
 so, naming the endpoint, and keeps waiting; a disconnected arm's line shows
-the daemon's last error. Zenoh callbacks only store the newest message; this
-thread prints.
+the daemon's last error; a calibration reload the daemon refused, and a
+daemon measuring with the arm's own uncalibrated model, are said on stderr.
+Zenoh callbacks only store the newest message; this thread prints, and ends
+when its stdout is closed (``watch | head``).
 """
 
 from __future__ import annotations
@@ -16,21 +18,21 @@ import argparse
 import json
 import queue
 import re
-import signal
 import sys
-import threading
 import time
 from typing import Any
 
 from idcmm.daemon.config import (
     DEFAULT_ENDPOINT,
-    ConfigError,
-    ZenohSettings,
     add_zenoh_arguments,
-    open_session,
-    zenoh_settings_from,
+    endpoints_of,
+    open_zenoh,
+    viewer_settings,
 )
-from idcmm.daemon.messages import key
+from idcmm.daemon.console import stdout_closed
+from idcmm.daemon.errors import UsageError
+from idcmm.daemon.messages import State, key, state_of
+from idcmm.daemon.signals import StopSignals
 
 REFRESH_S = 0.5
 
@@ -59,6 +61,8 @@ class _Board:
         self.counts: dict[str, int] = {}
         self.status: dict[str, dict[str, Any]] = {}
         self.points: queue.SimpleQueue[tuple[str, dict[str, Any]]] = queue.SimpleQueue()
+        #: anything at all arrived (a tip, a point, a status): a daemon answers
+        self.heard = False
 
     def on_sample(self, sample: Any) -> None:
         parts = str(sample.key_expr).split("/")
@@ -69,6 +73,9 @@ class _Board:
             msg = json.loads(sample.payload.to_bytes())
         except ValueError:
             return
+        if not isinstance(msg, dict):
+            return
+        self.heard = True
         if leaf == "tip":
             self.tips[arm] = msg
             self.counts[arm] = self.counts.get(arm, 0) + 1
@@ -87,102 +94,132 @@ def _part(frame: Any, tip: Any) -> Any:
 
 
 def _state(st: dict[str, Any]) -> str:
-    state = st.get("state", "?")
-    if state == "disconnected" and st.get("last_error"):
-        return f"{state} ({st['last_error']})"
-    return state
+    state = state_of(st)
+    if state is None:
+        return str(st.get("state", "?"))
+    if state is State.DISCONNECTED and st.get("last_error"):
+        return f"{state.value} ({st['last_error']})"
+    return state.value
+
+
+def calibration_label(status: dict[str, Any], tip: dict[str, Any]) -> str:
+    """``cal DIGEST`` for the arm's line, marked when it is the arm's own nominal model
+    or when the daemon refused a reload (the old calibration still in force)."""
+    cal = status.get("calibration") or {}
+    text = f"cal {cal.get('digest', tip.get('calibration', '?'))}"
+    if cal.get("source") == "arm":
+        text += " UNCALIBRATED (the arm's own nominal model)"
+    if cal.get("error"):
+        text += " (reload refused)"
+    return text
+
+
+class Notices:
+    """What the daemon's status says about its calibration, each said once on stderr."""
+
+    def __init__(self) -> None:
+        self._said: dict[tuple[str, str], str] = {}
+
+    def lines(self, arm: str, status: dict[str, Any]) -> list[str]:
+        cal = status.get("calibration") or {}
+        found = {
+            "source": "measuring UNCALIBRATED with the arm's own nominal model "
+            "(--calibration arm): tips can be millimetres off"
+            if cal.get("source") == "arm"
+            else "",
+            "error": f"a calibration reload was refused; {cal.get('digest')} stays in force: "
+            f"{cal['error']}"
+            if cal.get("error")
+            else "",
+            "warning": f"calibration warning: {cal['warning']}" if cal.get("warning") else "",
+        }
+        out = []
+        for kind, text in found.items():
+            if text and self._said.get((arm, kind)) != text:
+                out.append(f"idcmmd watch: {arm}: {text}")
+            self._said[(arm, kind)] = text
+        return out
 
 
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from idcmm.calibration.fileio import FileFormatError
     from idcmm.daemon.digitising.client import STATUS_TIMEOUT_S, scatter_mm
 
     frame = None
     if args.frame:
         from idcmm.daemon.digitising.framefile import read_frame
 
-        try:
-            frame, _ = read_frame(args.frame)
-        except FileFormatError as exc:
-            print(f"idcmmd watch: {exc}", file=sys.stderr)
-            return 2
-    try:
-        defaults = ZenohSettings(mode="peer", listen=[], connect=[DEFAULT_ENDPOINT])
-        settings = zenoh_settings_from(args, defaults)
-        session = open_session(settings)
-    except ConfigError as exc:
-        print(f"idcmmd watch: {exc}", file=sys.stderr)
-        return 2
+        frame, _ = read_frame(args.frame)
     arm = args.arm if args.arm == "*" else re.sub(r"(?<!\$)\*", "$*", args.arm)  # left-* → left-$*
     try:
         zenoh.KeyExpr(key(arm, "tip"))
     except zenoh.ZError as exc:
-        session.close()
-        print(f"idcmmd watch: --arm {args.arm!r} is not a usable name or pattern: {exc}",
-              file=sys.stderr)  # fmt: skip
-        return 2
+        raise UsageError(f"--arm {args.arm!r} is not a usable name or pattern: {exc}") from None
+    settings = viewer_settings(args)
     board = _Board()
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
-    leaves = ("point",) if args.points else ("tip", "point", "status")
+    notices = Notices()
+    leaves = ("point", "status") if args.points else ("tip", "point", "status")
     subs = []
-    try:
-        subs = [session.declare_subscriber(key(arm, leaf), board.on_sample) for leaf in leaves]
-        if not args.points:
+    with StopSignals() as stop:
+        session = open_zenoh(settings)
+        try:
+            subs = [session.declare_subscriber(key(arm, leaf), board.on_sample) for leaf in leaves]
             for reply in session.get(key(arm, "status"), timeout=2.0):
                 if reply.ok is not None:
                     board.on_sample(reply.ok)
-        where = ", ".join(settings.connect) or "the Zenoh network"
-        coords = f" in part coordinates of {args.frame}" if frame is not None else ""
-        print(f"watching {key(arm, '*')} via {where}{coords}", flush=True)
-        started = time.monotonic()
-        deadline = started + args.seconds if args.seconds else None
-        silent = True
-        last_counts: dict[str, int] = {}
-        last_t = time.monotonic()
-        while not stop.wait(REFRESH_S):
-            now = time.monotonic()
-            heard = bool(board.tips or board.status or not board.points.empty())
-            if silent and not heard and now - started >= STATUS_TIMEOUT_S:
-                print(
-                    f"idcmmd watch: no daemon answers for {key(arm, '*')} via {where} after "
-                    f"{STATUS_TIMEOUT_S:.0f} s: is `idcmmd run` running there (and --arm the "
-                    "same name)? Still waiting; Ctrl-C stops.",
-                    file=sys.stderr,
-                    flush=True,
-                )
-                silent = False
-            while not board.points.empty():
-                name, p = board.points.get()
-                where_mm = _fmt3(_part(frame, p["tip_mm"]))
-                # per-axis scatter is the base frame's; in part axes only its size is kept
-                spread = _fmt3(p["std_mm"]) if frame is None else f"{scatter_mm(p['std_mm']):.3f}"
-                print(
-                    f"{name} POINT #{p['seq']} {p['pedal']:5s} {where_mm} mm ± {spread} n={p['n']}",
-                    flush=True,
-                )
-            if not args.points:
-                for name in sorted(set(board.tips) | set(board.status)):
-                    n = board.counts.get(name, 0)
-                    rate = (n - last_counts.get(name, 0)) / (now - last_t)
-                    last_counts[name] = n
-                    st = board.status.get(name, {})
-                    tip = board.tips.get(name, {})
-                    cal = (st.get("calibration") or {}).get("digest", tip.get("calibration", "?"))
+            where = endpoints_of(settings).reached_via()
+            coords = f" in part coordinates of {args.frame}" if frame is not None else ""
+            print(f"watching {key(arm, '*')} via {where}{coords}", flush=True)
+            started = time.monotonic()
+            deadline = started + args.seconds if args.seconds else None
+            silent = True
+            last_counts: dict[str, int] = {}
+            last_t = time.monotonic()
+            while not stop.wait(REFRESH_S) and not stdout_closed():
+                now = time.monotonic()
+                if silent and not board.heard and now - started >= STATUS_TIMEOUT_S:
                     print(
-                        f"{name} {_state(st):12s} tip {_fmt3(_part(frame, tip.get('tip_mm')))} mm "
-                        f"{rate:6.1f} Hz  points {st.get('points', 0)}  cal {cal}",
+                        f"idcmmd watch: no daemon answers for {key(arm, '*')} via {where} after "
+                        f"{STATUS_TIMEOUT_S:.0f} s: is `idcmmd run` running there (and --arm the "
+                        "same name)? Still waiting; Ctrl-C stops.",
+                        file=sys.stderr,
                         flush=True,
                     )
-            last_t = now
-            if deadline is not None and now >= deadline:
-                break
-    finally:
-        for sub in subs:
-            sub.undeclare()
-        for s, h in old.items():
-            signal.signal(s, h)
-        session.close()
+                    silent = False
+                for name in sorted(board.status):
+                    for line in notices.lines(name, board.status[name]):
+                        print(line, file=sys.stderr, flush=True)
+                while not board.points.empty():
+                    name, p = board.points.get()
+                    where_mm = _fmt3(_part(frame, p["tip_mm"]))
+                    # per-axis scatter is the base frame's; in part axes only its size is kept
+                    spread = (
+                        _fmt3(p["std_mm"]) if frame is None else f"{scatter_mm(p['std_mm']):.3f}"
+                    )
+                    print(
+                        f"{name} POINT #{p['seq']} {p['pedal']:5s} {where_mm} mm ± {spread} "
+                        f"n={p['n']}",
+                        flush=True,
+                    )
+                if not args.points:
+                    for name in sorted(set(board.tips) | set(board.status)):
+                        n = board.counts.get(name, 0)
+                        rate = (n - last_counts.get(name, 0)) / (now - last_t)
+                        last_counts[name] = n
+                        st = board.status.get(name, {})
+                        tip = board.tips.get(name, {})
+                        print(
+                            f"{name} {_state(st):12s} tip "
+                            f"{_fmt3(_part(frame, tip.get('tip_mm')))} mm {rate:6.1f} Hz  "
+                            f"points {st.get('points', 0)}  {calibration_label(st, tip)}",
+                            flush=True,
+                        )
+                last_t = now
+                if deadline is not None and now >= deadline:
+                    break
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            session.close()
     return 0

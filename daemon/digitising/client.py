@@ -20,27 +20,25 @@ import json
 import math
 import queue
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from idcmm.calibration.geometry import Frame
-from idcmm.daemon.config import DEFAULT_ENDPOINT, ZenohSettings, open_session, zenoh_settings_from
-from idcmm.daemon.messages import key
+from idcmm.daemon.config import ZenohSettings, endpoints_of, open_zenoh, viewer_settings
+from idcmm.daemon.messages import State, key, state_of
+
+if TYPE_CHECKING:
+    import zenoh
 
 #: How long a viewer waits for the daemon's status before saying there is none.
 STATUS_TIMEOUT_S = 3.0
 
 
-def open_viewer(args: argparse.Namespace) -> tuple[Any, ZenohSettings]:
+def open_viewer(args: argparse.Namespace) -> tuple[zenoh.Session, ZenohSettings]:
     """A session that connects to the daemon (``--connect``, default the local one)."""
-    defaults = ZenohSettings(mode="peer", listen=[], connect=[DEFAULT_ENDPOINT])
-    settings = zenoh_settings_from(args, defaults)
-    return open_session(settings), settings
-
-
-def endpoints(settings: ZenohSettings) -> str:
-    return ", ".join(settings.connect) or "the Zenoh network"
+    settings = viewer_settings(args)
+    return open_zenoh(settings), settings
 
 
 def query_status(
@@ -58,7 +56,7 @@ def query_status(
 
 def no_daemon(arm: str, settings: ZenohSettings) -> str:
     return (
-        f"no daemon answers for arm {arm!r} via {endpoints(settings)} within "
+        f"no daemon answers for arm {arm!r} via {endpoints_of(settings).reached_via()} within "
         f"{STATUS_TIMEOUT_S:.0f} s: is `idcmmd run` running there (and --arm the same name)?"
     )
 
@@ -117,19 +115,19 @@ def _t3(v: np.ndarray) -> tuple[float, float, float]:
 class StateWatch:
     """Says when the arm behind the daemon goes away and comes back (from ``status``)."""
 
-    def __init__(self, state: str | None) -> None:
+    def __init__(self, state: State | None) -> None:
         self.state = state
 
     def change(self, status: dict[str, Any]) -> str | None:
-        """A line to show when the state changed to or from ``connected``, else None."""
-        state = status.get("state")
+        """A line to show when the state changed to or from connected, else None."""
+        state = state_of(status)
         before, self.state = self.state, state
-        if state == before:
+        if state is before:
             return None
-        if state == "disconnected":
+        if state is State.DISCONNECTED:
             why = status.get("last_error") or "no reason given"
             return f"the arm is disconnected ({why}); points resume when it is back"
-        if state == "connected" and before is not None:
+        if state is State.CONNECTED and before is not None:
             return "the arm is connected again"
         return None
 

@@ -27,6 +27,7 @@ import math
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -53,13 +54,20 @@ CSV_COLUMNS = (
 PLY_COUNT_WIDTH = 10
 
 
+class PointKind(StrEnum):
+    """How a captured point was taken (the ``kind`` column)."""
+
+    PRESS = "press"  # a still pedal press
+    SCAN = "scan"  # a step of --auto-mm while a pedal is held
+
+
 @dataclass(frozen=True)
 class CapturedPoint:
     """One point as written: where, the stylus direction, how it was taken."""
 
     n: int
     t_ns: int
-    kind: str  # "press" (a still pedal press) or "scan" (--auto-mm)
+    kind: PointKind
     pedal: str
     tip_mm: tuple[float, float, float]
     axis: tuple[float, float, float]

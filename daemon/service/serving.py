@@ -10,24 +10,28 @@ reverse order on the way out.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
-import signal
 import sys
-import threading
 from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
-from idcmm.daemon.config import Settings, ZenohUnreachable, open_session
+from idcmm.daemon.config import ConfigError, Settings, ZenohUnreachable, open_zenoh
+from idcmm.daemon.messages import key
+from idcmm.daemon.sdnotify import Notifier
+from idcmm.daemon.signals import StopSignals
 
 if TYPE_CHECKING:
-    from idcmm.daemon.service.loop import Calibration, Service
+    import zenoh
+
+    from idcmm.daemon.service.loop import Calibration
 
 log = logging.getLogger(__name__)
 
 
 @contextlib.contextmanager
-def emulated_arm(settings: Settings, seed: int | None) -> Iterator[str]:
+def emulated_pty(settings: Settings, seed: int | None) -> Iterator[str]:
     """The paper's arm on a pseudo-terminal: nominal Table 1 in EEPROM, true Table 2 joints."""
     from idcmm.daemon.emulated import build_emulator
 
@@ -40,39 +44,55 @@ def emulated_arm(settings: Settings, seed: int | None) -> Iterator[str]:
         emu.stop()
 
 
-class Signals:
-    """SIGTERM/SIGINT stop, SIGHUP reloads; forwarded to the service once there is one.
+class ArmNameTaken(ConfigError):
+    """Another daemon publishes this arm's name: two daemons would merge into one stream."""
 
-    Installed before the Zenoh session is opened, so a daemon still waiting
-    for its router stops as promptly as a running one. Restored on exit.
+
+#: How long the start waits for another daemon's liveliness token of the same arm name.
+ALIVE_QUERY_S = 1.0
+
+
+def check_arm_name_free(session: zenoh.Session, arm: str) -> None:
+    """Refuse to start when another daemon on the network already publishes ``arm``.
+
+    Its liveliness token (``idcmm/<arm>/alive``) says it is there; its status
+    says which arm it serves, for the message. Two daemons under one name would
+    interleave their tips and points into one stream no viewer could untangle.
     """
-
-    def __init__(self) -> None:
-        self.stop = threading.Event()
-        self.service: Service | None = None
-        self._old: dict[int, Any] = {}
-
-    def _on_stop(self, *_: object) -> None:
-        self.stop.set()
-        if self.service is not None:
-            self.service.request_stop()
-
-    def _on_hup(self, *_: object) -> None:
-        if self.service is not None:
-            self.service.request_reload()
-
-    def __enter__(self) -> Signals:
-        for sig, h in ((signal.SIGTERM, self._on_stop), (signal.SIGINT, self._on_stop),
-                       (signal.SIGHUP, self._on_hup)):  # fmt: skip
-            self._old[sig] = signal.signal(sig, h)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, h in self._old.items():
-            signal.signal(sig, h)
+    for reply in session.liveliness().get(key(arm, "alive"), timeout=ALIVE_QUERY_S):
+        if reply.ok is None:
+            continue
+        other = ""
+        for status_reply in session.get(key(arm, "status"), timeout=ALIVE_QUERY_S):
+            if status_reply.ok is not None:
+                other = _describe_other(status_reply.ok.payload.to_bytes())
+                break
+        raise ArmNameTaken(
+            f"another idcmmd already publishes arm {arm!r} on this Zenoh network{other}; "
+            "stop it, or give this one its own name with --arm NAME"
+        )
 
 
-def open_when_reachable(settings: Settings, signals: Signals, notifier: Any) -> Any:
+def _describe_other(payload: bytes) -> str:
+    """`` (its arm on /dev/ttyUSB0, serial 1234, up 35 s)`` from the other daemon's status."""
+    try:
+        st = json.loads(payload)
+    except ValueError:
+        return ""
+    if not isinstance(st, dict):
+        return ""
+    parts = [f"its arm on {st['port']}"] if st.get("port") else []
+    serial = (st.get("device") or {}).get("serial")
+    if serial:
+        parts.append(f"serial {serial}")
+    if isinstance(st.get("uptime_s"), int | float):
+        parts.append(f"up {st['uptime_s']:.0f} s")
+    return f" ({', '.join(parts)})" if parts else ""
+
+
+def open_when_reachable(
+    settings: Settings, signals: StopSignals, notifier: Notifier
+) -> zenoh.Session | None:
     """Open the Zenoh session; in client mode, wait (with backoff) for the router.
 
     A router that is down is not a configuration error: the daemon waits for
@@ -81,12 +101,12 @@ def open_when_reachable(settings: Settings, signals: Signals, notifier: Any) -> 
     delay = 0.5
     while True:
         try:
-            return open_session(settings.zenoh)
+            return open_zenoh(settings.zenoh)
         except ZenohUnreachable as exc:
             log.warning("%s; retrying in %.1f s", exc, delay)
         if notifier.watchdog_interval:
             notifier.watchdog()
-        if signals.stop.wait(delay):
+        if signals.wait(delay):
             return None
         delay = min(2 * delay, 5.0)
 
@@ -112,17 +132,17 @@ def serve(
     ``on_serving`` is called once the service is built, before it runs (the
     command line prints its one-line summary there).
     """
-    from idcmm.daemon.sdnotify import Notifier
     from idcmm.daemon.service.loop import Service, arm_connector
     from idcmm.daemon.service.publish import Channels
 
     notifier = Notifier()
-    with Signals() as signals:
+    with StopSignals(reload=True) as signals:
         session = open_when_reachable(settings, signals, notifier)
         if session is None:
             notifier.close()
             return 0
         try:
+            check_arm_name_free(session, settings.arm)
             channels = Channels(session, settings.arm)
             try:
                 service = Service(
@@ -135,9 +155,8 @@ def serve(
                 )
                 if on_serving is not None:
                     on_serving()
-                signals.service = service
-                if signals.stop.is_set():
-                    service.request_stop()
+                signals.on_stop(service.request_stop)
+                signals.on_reload(service.request_reload)
                 service.run()
             finally:
                 channels.close()

@@ -79,10 +79,57 @@ def test_building_the_parser_imports_no_heavy_library():
     assert r.stdout.strip() == ""
 
 
-@pytest.mark.parametrize("argv", [[], ["calibrate"]])
-def test_no_command_prints_help_and_exits_2(argv, capsys):
-    assert main(argv) == 2
+def test_no_command_prints_help_and_exits_2(capsys):
+    assert main([]) == 2
     assert "usage: idcmmd" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv, missing",
+    [
+        (["calibrate"], "--port URL"),
+        (["frame"], "define"),
+        (["probe"], "pivot"),
+        (["probe", "pivot", "--out", "x.json"], "--port URL"),
+        (["verify"], "--port URL"),
+    ],
+)
+def test_a_command_without_what_it_needs_says_what_is_missing_and_exits_2(argv, missing, capsys):
+    # issue 19, item 11: was the whole help on stdout, saying nothing of what was missing
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert out == "" and len(lines) == 1 and missing in lines[0], err
+    assert lines[0].startswith(f"idcmmd {' '.join(argv[:2] if argv[0] == 'probe' else argv[:1])}")
+
+
+def test_usage_errors_are_one_line_naming_the_option(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["capture", "--out", "x.csv", "--ball-radius", "nan"])
+    assert exc.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "--ball-radius" in lines[0] and "finite" in lines[0], lines
+
+
+def test_calibrate_help_shows_the_steps_as_alternatives_not_a_required_argument():
+    parser = build_parser()
+    calibrate = next(p for name, p in _parsers(parser) if name == "idcmmd calibrate")
+    usage = calibrate.format_usage()
+    assert "STEP ..." not in usage and "calibrate solve SESSION" in usage, usage
+
+
+def test_a_guided_option_before_a_step_is_refused_not_ignored(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["calibrate", "--install", "solve", "s.jsonl", "--nominal", "n.json", "--out", "c"])
+    assert exc.value.code == 2
+    assert "--install belongs to the guided calibration" in capsys.readouterr().err
+
+
+def test_router_offers_no_mode_but_router():
+    parser = build_parser()
+    router = next(p for name, p in _parsers(parser) if name == "idcmmd router")
+    mode = next(a for a in router._actions if "--mode" in a.option_strings)
+    assert tuple(mode.choices) == ("router",)
 
 
 def test_bad_usage_exits_2():

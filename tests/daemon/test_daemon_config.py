@@ -147,3 +147,61 @@ def test_idcmmd_run_refuses_a_bad_calibration_file(tmp_path: Path):
     assert p.wait() == 2
     err = p.stderr
     assert str(cal) in err and "joints" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("flag", ["--listen", "--connect"])
+def test_an_endpoint_without_its_protocol_is_refused_before_zenoh_sees_it(flag, capsys):
+    # issue 19, item 8: was a raw Json5Err with Rust source paths
+    from idcmm.daemon.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["watch", flag, "127.0.0.1:7447", "--seconds", "1"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "write tcp/127.0.0.1:7447" in err[0], err
+    assert "Json5Err" not in err[0] and ".rs" not in err[0]
+
+
+@pytest.mark.parametrize(
+    "endpoint, problem",
+    [
+        ("127.0.0.1:27449", "write tcp/127.0.0.1:27449"),
+        ("[::1]:7447", "write tcp/[::1]:7447"),
+        ("localhost", "expected tcp/HOST:PORT"),
+        ("tcp/127.0.0.1", "HOST:PORT"),
+        ("tcp/127.0.0.1:99999", "port 0-65535"),
+        ("tcp/127.0.0.1:7447", None),
+        ("tls/lab.example:7447", None),
+        ("unixsock-stream//tmp/z.sock", None),
+    ],
+)
+def test_endpoint_problems(endpoint, problem):
+    from idcmm.daemon.config import endpoint_problem
+
+    got = endpoint_problem(endpoint)
+    assert got is None if problem is None else problem in got
+
+
+def test_a_toml_endpoint_without_its_protocol_names_the_key(tmp_path: Path):
+    toml = tmp_path / "idcmmd.toml"
+    toml.write_text('[zenoh]\nlisten = ["127.0.0.1:7447"]\n')
+    with pytest.raises(ConfigError) as e:
+        load_settings(toml)
+    assert "zenoh.listen" in str(e.value) and "write tcp/127.0.0.1:7447" in str(e.value)
+
+
+def test_endpoints_are_those_zenoh_will_use_a_json5_files_included(tmp_path: Path):
+    from idcmm.daemon.config import endpoints_of
+
+    assert endpoints_of(ZenohSettings(listen=["tcp/127.0.0.1:1"])).describe() == (
+        "zenoh peer listening on tcp/127.0.0.1:1"
+    )
+    client = ZenohSettings(mode="client", listen=[], connect=["tcp/127.0.0.1:2"])
+    assert endpoints_of(client).describe() == "zenoh client connecting to tcp/127.0.0.1:2"
+    f = tmp_path / "z.json5"
+    f.write_text('{ listen: { endpoints: ["tcp/127.0.0.1:27480"] } }')
+    ends = endpoints_of(ZenohSettings(config=f))
+    assert ends.listen == ("tcp/127.0.0.1:27480",) and ends.connect == ()
+    bare = tmp_path / "bare.json5"
+    bare.write_text("{ }")  # Zenoh's own per-mode default
+    assert endpoints_of(ZenohSettings(config=bare)).listen == ("tcp/[::]:0",)

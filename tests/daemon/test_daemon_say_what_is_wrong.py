@@ -6,9 +6,11 @@ from __future__ import annotations
 import json
 import os
 import socket
+import time
 
 import numpy as np
-from daemon_helpers import FakeDaemon, endpoint, free_port, idcmmd
+import pytest
+from daemon_helpers import FakeDaemon, copy_calibration, endpoint, free_port, idcmmd
 
 from idcmm.daemon.config import (
     ZenohSettings,
@@ -104,3 +106,64 @@ def test_listening_off_the_loopback_is_said_out_loud():
         exposure_warning(ZenohSettings(mode="client", listen=[], connect=["tcp/10.0.0.1:1"]))
         is None
     )
+
+
+@pytest.mark.parametrize("command", ["watch", "igtl", "ros2"])
+def test_no_router_in_client_mode_is_a_failure_not_a_configuration_error(command):
+    # issue 19, item 12: was exit 2 (ZenohUnreachable was a ConfigError)
+    port = free_port()
+    child = idcmmd(command, "--mode", "client", "--connect", endpoint(port), "--seconds", "1")
+    assert child.wait(30) == 1, child.stderr
+    err = child.stderr.strip().splitlines()
+    assert len(err) == 1 and "nothing answers there" in err[0] and endpoint(port) in err[0], err
+
+
+def point_msg(seq: int) -> dict:
+    return {"seq": seq, "t_ns": seq, "pedal": "right", "button": 0, "tip_mm": [1.0, 2.0, 3.0],
+            "std_mm": [0.01, 0.01, 0.01], "axis": [0, 0, -1.0], "n": 9, "window_s": 0.25,
+            "calibration": "feed"}  # fmt: skip
+
+
+def test_watch_points_does_not_say_no_daemon_while_points_arrive():
+    # issue 19, item 6: "no daemon answers" came after 3 s whatever arrived
+    d = FakeDaemon(ARM, "feed")
+    try:
+        watch = idcmmd("watch", "--points", "--arm", ARM, "--connect", endpoint(d.port),
+                       "--seconds", "5")  # fmt: skip
+        d.wait_subscriber(d.point)
+        for i in range(8):
+            d.point.put(json.dumps(point_msg(i + 1)))
+            time.sleep(0.5)
+        assert watch.wait(30) == 0, watch.stderr
+    finally:
+        d.close()
+    assert "POINT #1" in watch.stdout
+    assert "no daemon answers" not in watch.stderr
+
+
+def test_watch_says_a_refused_reload_and_an_uncalibrated_daemon_plainly(tmp_path):
+    # issue 19, item 9: both were invisible in watch
+    port, raw_port = free_port(), free_port()
+    cal = copy_calibration(tmp_path)
+    run = idcmmd("run", "--emulate", "--arm", ARM, "--listen", endpoint(port), "--calibration",
+                 str(cal))  # fmt: skip
+    raw = idcmmd("run", "--emulate", "--arm", f"{ARM}-raw", "--listen", endpoint(raw_port),
+                 "--calibration", "arm")  # fmt: skip
+    try:
+        run.wait_stderr("publishing")
+        raw.wait_stderr("publishing")
+        cal.write_text("{ not a calibration")  # the daemon refuses the reload, keeps the old
+        run.wait_stderr("calibration refused")
+        watch = idcmmd("watch", "--connect", endpoint(port), "--connect", endpoint(raw_port),
+                       "--seconds", "4", "--arm", f"{ARM}*")  # fmt: skip
+        assert watch.wait(30) == 0, watch.stderr
+    finally:
+        assert raw.stop() == 0, raw.stderr
+        assert run.stop() == 0, run.stderr
+    err = watch.stderr
+    assert f"{ARM}: a calibration reload was refused" in err and str(cal) in err, err
+    assert f"{ARM}-raw: measuring UNCALIBRATED" in err, err
+    assert err.count("reload was refused") == 1  # said once, not every refresh
+    lines = [ln for ln in watch.stdout.splitlines() if " tip " in ln]  # not the POINT lines
+    assert "UNCALIBRATED" in next(ln for ln in lines if ln.startswith(f"{ARM}-raw "))
+    assert "(reload refused)" in next(ln for ln in lines if ln.startswith(f"{ARM} "))

@@ -144,5 +144,8 @@ def test_info_reports_a_missing_port(tmp_path: Path) -> None:
         text=True,
         timeout=30,
     )
-    assert r.returncode == 1
-    assert "ArmConnectionError" in r.stderr and "cannot open" in r.stderr
+    # exit 2 as calibrate, verify and probe do for a port that will not open (issue 19,
+    # item 12; was 1), and the message without the class name (item 10)
+    assert r.returncode == 2
+    assert "cannot open" in r.stderr and "ArmConnectionError" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
