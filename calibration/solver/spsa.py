@@ -36,6 +36,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -84,6 +85,194 @@ def _positive(name: str, value: float) -> float:
     if not math.isfinite(v) or v <= 0:
         raise ValueError(f"`{name}` must be a positive finite number, got {value!r}")
     return v
+
+
+def _start(x0: ArrayLike) -> NDArray[np.float64]:
+    x = np.array(x0, dtype=np.float64)
+    if x.ndim != 1 or x.size == 0:
+        raise ValueError(f"`x0` must be a non-empty 1-D array, got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("`x0` must be finite")
+    return x
+
+
+@dataclass(frozen=True)
+class _Gains:
+    """The validated gains of Eqs. 9 and 10 (R apart: it may be calibrated)."""
+
+    iterations: int
+    C: float
+    B: float
+    alpha: float
+    gamma: float
+    average: int
+
+    def settings(
+        self, R: float, *, blocking: bool, scaled: bool, gain_step: float | None
+    ) -> dict[str, Any]:
+        """The gains actually used, for the result's ``settings``."""
+        return {
+            "method": "spsa",
+            "iterations": self.iterations,
+            "R": float(R),
+            "C": self.C,
+            "B": self.B,
+            "alpha": self.alpha,
+            "gamma": self.gamma,
+            "average": self.average,
+            "blocking": bool(blocking),
+            "scaled": scaled,
+            "gain_step": gain_step,
+        }
+
+
+@dataclass
+class _Best:
+    """The lowest cost seen so far and where."""
+
+    x: NDArray[np.float64]
+    f: float
+
+    def offer(self, x: NDArray[np.float64], f: float) -> None:
+        if f < self.f:
+            self.x, self.f = x.copy(), f
+
+
+def _gains(
+    iterations: int, C: float, B: float | None, alpha: float, gamma: float, average: int
+) -> _Gains:
+    if int(iterations) != iterations or iterations < 1:
+        raise ValueError(f"`iterations` must be a positive integer, got {iterations!r}")
+    b = 0.1 * int(iterations) if B is None else float(B)
+    if not math.isfinite(b) or b < 0:
+        raise ValueError(f"`B` must be a non-negative finite number, got {B!r}")
+    if int(average) != average or average < 1:
+        raise ValueError(f"`average` must be a positive integer, got {average!r}")
+    return _Gains(
+        iterations=int(iterations),
+        C=_positive("C", C),
+        B=b,
+        alpha=_positive("alpha", alpha),
+        gamma=_positive("gamma", gamma),
+        average=int(average),
+    )
+
+
+class _Evaluator:
+    """The cost on a batch of points (P, n) -> (P,), counting evaluations."""
+
+    def __init__(self, fun: Callable[..., Any], vectorized: bool) -> None:
+        self.fun = fun
+        self.vectorized = vectorized
+        self.count = 0
+
+    def __call__(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        self.count += points.shape[0]
+        if not self.vectorized:
+            return np.array([float(self.fun(p)) for p in points])
+        values = np.asarray(self.fun(points), dtype=np.float64).reshape(-1)
+        if values.shape != (points.shape[0],):
+            raise ValueError(
+                f"vectorized `fun` returned shape {values.shape} for {points.shape[0]} points"
+            )
+        return values
+
+
+def _calibrated_r(
+    evaluate: _Evaluator,
+    x: NDArray[np.float64],
+    s: NDArray[np.float64],
+    gains: _Gains,
+    gain_step: float,
+    gain_samples: int,
+    gen: np.random.Generator,
+) -> float:
+    """Spall's gain calibration: the R whose first step has magnitude ``gain_step``."""
+    b = _positive("gain_step", gain_step)
+    if int(gain_samples) != gain_samples or gain_samples < 1:
+        raise ValueError(f"`gain_samples` must be a positive integer, got {gain_samples!r}")
+    half = int(gain_samples)
+    deltas = 2.0 * gen.integers(0, 2, size=(half, x.size)) - 1.0
+    c = gains.C
+    vals = evaluate(np.concatenate((x + c * s * deltas, x - c * s * deltas)))
+    magnitude = float(np.mean(np.abs(vals[:half] - vals[half:]))) / (2.0 * c)
+    if not math.isfinite(magnitude) or magnitude == 0.0:
+        raise ValueError(
+            "gain calibration failed: the cost does not change under perturbations of size C"
+        )
+    return b * (gains.B + 1.0) ** gains.alpha / magnitude
+
+
+@dataclass(frozen=True)
+class _Walk:
+    """How the iterates move: scaling, bounds, perturbations, blocking, history, callback."""
+
+    s: NDArray[np.float64]
+    lo: NDArray[np.float64]
+    hi: NDArray[np.float64]
+    gen: np.random.Generator
+    blocking: bool
+    blocking_tol: float
+    evaluate_iterates: bool
+    callback: Callable[[OptimizeResult], Any] | None
+
+
+def _iterate(
+    evaluate: _Evaluator, x: NDArray[np.float64], gains: _Gains, R: float, walk: _Walk
+) -> tuple[NDArray[np.float64], int, int, NDArray[np.float64], _Best]:
+    """Eqs. 6–10, 15, 16 for K iterations: the final x, nit, status, history, best."""
+    n = x.size
+    history = np.full(gains.iterations + 1, np.nan)
+    best = _Best(x.copy(), np.inf)
+    status = 1
+    nit = 0
+    average = gains.average
+    for k in range(1, gains.iterations + 1):
+        ck = gains.C / k**gains.gamma
+        rk = R / (gains.B + k) ** gains.alpha
+        deltas = 2.0 * walk.gen.integers(0, 2, size=(average, n)) - 1.0  # Eq. 7: Bernoulli ±1
+        step = ck * walk.s * deltas
+        if walk.evaluate_iterates:  # x_k rides along with the perturbations, for the history
+            vals = evaluate(np.concatenate((x + step, x - step, x[None, :])))
+            f_current = float(vals[-1])
+            best.offer(x, f_current)
+        else:
+            pts = np.concatenate((x + step, x - step))
+            vals = evaluate(pts)
+            if k == 1:  # the start, once
+                best = _Best(x.copy(), float(evaluate(x[None, :])[0]))
+            low = int(np.argmin(vals))
+            f_current = float(vals[low])
+            best.offer(pts[low], f_current)
+        history[k - 1] = f_current
+        if not np.all(np.isfinite(vals)):
+            status = 2
+            nit = k - 1
+            break
+        diff = vals[:average] - vals[average : 2 * average]
+        g = np.mean(diff[:, None] / (2.0 * ck * deltas), axis=0)  # gradient in y = x / s
+        proposal = np.clip(x - rk * walk.s * g, walk.lo, walk.hi)  # Eq. 15, then Eq. 16
+        if not walk.blocking:
+            x = proposal
+        else:
+            f_new = evaluate(proposal[None, :])[0]
+            if math.isfinite(f_new) and f_new <= f_current + walk.blocking_tol:
+                x = proposal
+        nit = k
+        if walk.callback is not None:
+            try:
+                walk.callback(OptimizeResult(x=x.copy(), fun=f_current, nit=k))
+            except StopIteration:
+                status = -2
+                break
+    f_final = float(evaluate(x[None, :])[0])
+    history[nit] = f_final
+    if math.isfinite(f_final):
+        best.offer(x, f_final)
+    else:
+        status = 2
+    history = history[: nit + 1]
+    return x, nit, status, history, best
 
 
 def minimize_spsa(
@@ -147,142 +336,50 @@ def minimize_spsa(
         k = 0…nit), ``x_best``/``fun_best`` (the lowest cost seen in the
         history) and ``settings`` (the gains actually used).
     """
-    x = np.array(x0, dtype=np.float64)
-    if x.ndim != 1 or x.size == 0:
-        raise ValueError(f"`x0` must be a non-empty 1-D array, got shape {x.shape}")
-    if not np.all(np.isfinite(x)):
-        raise ValueError("`x0` must be finite")
+    x = _start(x0)
     n = x.size
-    if int(iterations) != iterations or iterations < 1:
-        raise ValueError(f"`iterations` must be a positive integer, got {iterations!r}")
-    iterations = int(iterations)
-    C = _positive("C", C)
-    alpha = _positive("alpha", alpha)
-    gamma = _positive("gamma", gamma)
-    B = 0.1 * iterations if B is None else float(B)
-    if not math.isfinite(B) or B < 0:
-        raise ValueError(f"`B` must be a non-negative finite number, got {B!r}")
-    if int(average) != average or average < 1:
-        raise ValueError(f"`average` must be a positive integer, got {average!r}")
-    average = int(average)
+    gains = _gains(iterations, C, B, alpha, gamma, average)
     s = np.ones(n) if scale is None else np.asarray(scale, dtype=np.float64)
     if s.shape != (n,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
         raise ValueError(f"`scale` must be {n} positive finite numbers")
     if R is None and gain_step is None:
         raise ValueError("give `R` (Eq. 9) or `gain_step` (Spall's gain calibration)")
-    if R is not None:
-        R = _positive("R", R)
     lo, hi = _bounds_arrays(bounds, n)
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-
-    nfev = 0
-
-    def evaluate(points: NDArray[np.float64]) -> NDArray[np.float64]:
-        nonlocal nfev
-        nfev += points.shape[0]
-        if vectorized:
-            values = np.asarray(fun(points), dtype=np.float64).reshape(-1)
-            if values.shape != (points.shape[0],):
-                raise ValueError(
-                    f"vectorized `fun` returned shape {values.shape} for {points.shape[0]} points"
-                )
-            return values
-        return np.array([float(fun(p)) for p in points])
-
+    if R is not None:
+        R = _positive("R", R)
+    evaluate = _Evaluator(fun, vectorized)
     x = np.clip(x, lo, hi)
     if gain_step is not None:
-        b = _positive("gain_step", gain_step)
-        if int(gain_samples) != gain_samples or gain_samples < 1:
-            raise ValueError(f"`gain_samples` must be a positive integer, got {gain_samples!r}")
-        deltas = 2.0 * gen.integers(0, 2, size=(int(gain_samples), n)) - 1.0
-        pts = np.concatenate((x + C * s * deltas, x - C * s * deltas))
-        vals = evaluate(pts)
-        half = int(gain_samples)
-        magnitude = float(np.mean(np.abs(vals[:half] - vals[half:]))) / (2.0 * C)
-        if not math.isfinite(magnitude) or magnitude == 0.0:
-            raise ValueError(
-                "gain calibration failed: the cost does not change under perturbations of size C"
-            )
-        R = b * (B + 1.0) ** alpha / magnitude
+        R = _calibrated_r(evaluate, x, s, gains, gain_step, gain_samples, gen)
     assert R is not None
 
-    history = np.full(iterations + 1, np.nan)
-    best_x, best_f = x.copy(), np.inf
-    status = 1
-    f_current = np.nan
-    nit = 0
-    for k in range(1, iterations + 1):
-        ck = C / k**gamma
-        rk = R / (B + k) ** alpha
-        deltas = 2.0 * gen.integers(0, 2, size=(average, n)) - 1.0  # Eq. 7: Bernoulli ±1
-        step = ck * s * deltas
-        if evaluate_iterates:  # x_k rides along with the perturbations, for the history
-            pts = np.concatenate((x + step, x - step, x[None, :]))
-            vals = evaluate(pts)
-            f_current = vals[-1]
-            history[k - 1] = f_current
-            if f_current < best_f:
-                best_x, best_f = x.copy(), float(f_current)
-        else:
-            pts = np.concatenate((x + step, x - step))
-            vals = evaluate(pts)
-            if k == 1:  # the start, once
-                best_x, best_f = x.copy(), float(evaluate(x[None, :])[0])
-            low = int(np.argmin(vals))
-            f_current = float(vals[low])
-            history[k - 1] = f_current
-            if f_current < best_f:
-                best_x, best_f = pts[low].copy(), f_current
-        if not np.all(np.isfinite(vals)):
-            status = 2
-            nit = k - 1
-            break
-        diff = vals[:average] - vals[average : 2 * average]
-        g = np.mean(diff[:, None] / (2.0 * ck * deltas), axis=0)  # gradient in y = x / s
-        proposal = np.clip(x - rk * s * g, lo, hi)  # Eq. 15, then Eq. 16
-        if blocking:
-            f_new = evaluate(proposal[None, :])[0]
-            if math.isfinite(f_new) and f_new <= f_current + blocking_tol:
-                x = proposal
-        else:
-            x = proposal
-        nit = k
-        if callback is not None:
-            try:
-                callback(OptimizeResult(x=x.copy(), fun=float(f_current), nit=k))
-            except StopIteration:
-                status = -2
-                break
-    f_final = evaluate(x[None, :])[0]
-    history[nit] = f_final
-    if math.isfinite(f_final) and f_final < best_f:
-        best_x, best_f = x.copy(), float(f_final)
-    if not math.isfinite(f_final):
-        status = 2
-    history = history[: nit + 1]
-    log.debug("SPSA: %d iterations, %d evaluations, F %.6g -> %.6g", nit, nfev, history[0], f_final)
+    x, nit, status, history, best = _iterate(
+        evaluate,
+        x,
+        gains,
+        R,
+        _Walk(s, lo, hi, gen, blocking, blocking_tol, evaluate_iterates, callback),
+    )
+    f_final = float(history[-1])
+    log.debug(
+        "SPSA: %d iterations, %d evaluations, F %.6g -> %.6g",
+        nit,
+        evaluate.count,
+        history[0],
+        f_final,
+    )
+    settings = gains.settings(R, blocking=blocking, scaled=scale is not None, gain_step=gain_step)
     return OptimizeResult(
         x=x,
-        fun=float(f_final),
+        fun=f_final,
         nit=nit,
-        nfev=nfev,
+        nfev=evaluate.count,
         status=status,
         success=status > 0 and status != 2,
         message=STATUS_MESSAGES[status],
         history=history,
-        x_best=best_x,
-        fun_best=best_f,
-        settings={
-            "method": "spsa",
-            "iterations": iterations,
-            "R": float(R),
-            "C": C,
-            "B": B,
-            "alpha": alpha,
-            "gamma": gamma,
-            "average": average,
-            "blocking": bool(blocking),
-            "scaled": scale is not None,
-            "gain_step": gain_step,
-        },
+        x_best=best.x,
+        fun_best=best.f,
+        settings=settings,
     )
