@@ -285,13 +285,15 @@ _HINTS = (
 LOOPBACK_HOSTS = ("localhost", "::1", "[::1]")
 
 
-def zenoh_message(exc: BaseException) -> str:
-    """Zenoh's error text without Rust source paths, with a hint where one is known."""
+def zenoh_message(exc: BaseException, hint: str | None = None) -> str:
+    """Zenoh's error text without Rust source paths, with ``hint`` or one known for it."""
     text = _RUST_SOURCE.sub("", str(exc)).strip().rstrip(".! ")
     text = re.sub(r"\s+", " ", text).replace("[", "").replace("]", "")
-    for symptom, hint in _HINTS:
+    if hint:
+        return f"{text} — {hint}"
+    for symptom, known in _HINTS:
         if symptom in str(exc):
-            return f"{text} — {hint}"
+            return f"{text} — {known}"
     return text
 
 
@@ -315,6 +317,8 @@ def open_session(settings: ZenohSettings) -> Any:
     """
     import zenoh
 
+    from .zenoh_probe import who_holds
+
     conf = zenoh_config_from(settings)
     try:
         session = zenoh.open(conf)
@@ -323,11 +327,21 @@ def open_session(settings: ZenohSettings) -> Any:
         where += f", connect {', '.join(settings.connect) or 'none'})"
         unreachable = settings.mode == "client" and "Unable to connect" in str(exc)
         cls = ZenohUnreachable if unreachable else ConfigError
-        raise cls(f"zenoh: cannot open the session{where}: {zenoh_message(exc)}") from exc
+        held = None
+        if "Address already in use" in str(exc):
+            held = who_holds(listen_endpoints(conf))
+        raise cls(f"zenoh: cannot open the session{where}: {zenoh_message(exc, held)}") from exc
     warning = exposure_warning(settings)
     if warning:
         log.warning("%s", warning)
     return session
+
+
+def listen_endpoints(conf: Any) -> list[str]:
+    """The endpoints a ``zenoh.Config`` listens on (Zenoh allows one list per mode)."""
+    value = json.loads(conf.get_json("listen/endpoints"))
+    mode = json.loads(conf.get_json("mode")) or "peer"
+    return list(value.get(mode, []) if isinstance(value, dict) else value)
 
 
 def exposure_warning(settings: ZenohSettings) -> str | None:

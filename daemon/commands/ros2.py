@@ -7,7 +7,14 @@ import os
 import sys
 from typing import Any
 
-from idcmm.daemon.config import DEFAULT_ENDPOINT, ConfigError, add_zenoh_arguments, open_session
+from idcmm.daemon.config import (
+    DEFAULT_ENDPOINT,
+    ConfigError,
+    ZenohSettings,
+    add_zenoh_arguments,
+    open_session,
+    zenoh_settings_from,
+)
 
 
 def register(subparsers: Any) -> None:
@@ -18,8 +25,9 @@ def register(subparsers: Any) -> None:
             "Subscribe to a running daemon over Zenoh and publish, as a ROS 2 node seen by "
             "every rmw_zenoh system on the same Zenoh network, geometry_msgs/msg/PoseStamped "
             "on /NS/stylus and geometry_msgs/msg/PointStamped on /NS/points (metres). "
-            f"Connects to {DEFAULT_ENDPOINT} by default; to reach ROS nodes through their "
-            "router use --mode client --connect tcp/ROUTER:7447."
+            f"Connects to {DEFAULT_ENDPOINT} by default. Without --mode, --listen or "
+            "--zenoh-config it asks what answers there: a Zenoh router (rmw_zenohd) makes the "
+            "bridge its client, so that ROS nodes see it; a peer (idcmmd run) its peer."
         ),
     )
     p.add_argument("--arm", default="arm0", metavar="NAME", help="arm name (default arm0)")
@@ -52,11 +60,7 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.daemon.bridge_feed import (
-        bridge_zenoh_settings,
-        check_arm_name,
-        run_until_stopped,
-    )
+    from idcmm.daemon.bridge_feed import check_arm_name, run_until_stopped
     from idcmm.daemon.bridge_ros2 import Ros2Bridge, Ros2Names
 
     try:
@@ -70,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         names = Ros2Names(domain, args.namespace, args.node, args.frame_id)
         if args.rate < 0:
             raise ValueError(f"--rate must not be negative, got {args.rate}")
-        settings = bridge_zenoh_settings(args)
+        settings, how = ros2_zenoh_settings(args)
         session = open_session(settings)
     except (ValueError, ConfigError) as exc:
         print(f"idcmmd ros2: {exc}", file=sys.stderr)
@@ -81,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"ROS 2 node {names.namespace.rstrip('/')}/{names.node} (domain {names.domain}): "
             f"{bridge.stylus.topic}, {bridge.points.topic} for arm {args.arm} "
-            f"({bridge.feed.why})",
+            f"({bridge.feed.why}); zenoh {how}",
             flush=True,
         )
         run_until_stopped(args.seconds)
@@ -90,3 +94,31 @@ def run(args: argparse.Namespace) -> int:
         if bridge is not None:
             bridge.close()
         session.close()
+
+
+def ros2_zenoh_settings(
+    args: argparse.Namespace, default_connect: str = DEFAULT_ENDPOINT
+) -> tuple[ZenohSettings, str]:
+    """The bridge's Zenoh settings, and how they were chosen, in words.
+
+    rmw_zenoh's nodes are peers that meet through their router with failover
+    brokering off: a peer of the router is invisible to them, a client is not.
+    Unless ``--mode``, ``--listen`` or ``--zenoh-config`` says otherwise, each
+    connect endpoint (``default_connect`` when none is given) is probed: a router
+    there makes the bridge its client; otherwise the bridge stays a peer that
+    connects and does not listen, as every bridge is by default.
+    """
+    from idcmm.daemon.zenoh_probe import Answer, probe
+
+    defaults = ZenohSettings(mode="peer", listen=[], connect=[default_connect])
+    settings = zenoh_settings_from(args, defaults)
+    if args.mode is not None or args.listen is not None or args.zenoh_config is not None:
+        return settings, f"{settings.mode} as configured"
+    routers = [ep for ep in settings.connect if probe(ep) is Answer.ROUTER]
+    if routers:
+        client = settings.model_copy(update={"mode": "client", "listen": [], "connect": routers})
+        return client, f"client of the router on {', '.join(routers)}: ROS 2 nodes on it see this"
+    return settings, (
+        f"peer of {', '.join(settings.connect)}: no Zenoh router answers there, so ROS 2 "
+        "nodes behind rmw_zenohd do not see this (docs/bridges.md)"
+    )
