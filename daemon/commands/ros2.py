@@ -5,16 +5,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from idcmm.daemon.config import (
-    DEFAULT_ENDPOINT,
-    ConfigError,
-    ZenohSettings,
-    add_zenoh_arguments,
-    open_session,
-    zenoh_settings_from,
-)
+from idcmm.daemon.config import DEFAULT_ENDPOINT, ConfigError, add_zenoh_arguments, open_session
+
+if TYPE_CHECKING:
+    from idcmm.daemon.config import ZenohSettings
 
 
 def register(subparsers: Any) -> None:
@@ -108,6 +104,7 @@ def ros2_zenoh_settings(
     there makes the bridge its client; otherwise the bridge stays a peer that
     connects and does not listen, as every bridge is by default.
     """
+    from idcmm.daemon.config import ZenohSettings, zenoh_settings_from
     from idcmm.daemon.zenoh_probe import Answer, probe
 
     defaults = ZenohSettings(mode="peer", listen=[], connect=[default_connect])
