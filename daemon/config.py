@@ -98,7 +98,7 @@ class ZenohSettings(_Section):
     connect: list[str] = Field(default_factory=list)
     multicast_scouting: bool = False
     gossip: bool = False
-    config: Path | None = Field(None, description="a Zenoh JSON5 configuration file")
+    config: Path | None = Field(default=None, description="a Zenoh JSON5 configuration file")
 
 
 class Settings(_Section):
