@@ -77,7 +77,6 @@ SPIKE_GAP_S = 0.02
 #: (the soak sees write and arrival times, not the daemon's read times).
 TIMER_CLEAR_S = 0.01
 WIRE_S = 16 * 10 / 115200  # one 0x23 packet at 115200 baud
-KINDS = ("unplug", "power_cycle", "garbage", "drop", "corrupt", "stall")
 
 
 @dataclass
@@ -404,11 +403,13 @@ def _dist(a: Any, b: Any) -> float:
     return sum((x - y) ** 2 for x, y in zip(a, b, strict=True)) ** 0.5
 
 
-def _inject(emu: Any, kind: str, rng: random.Random, checker: Checker, stop: float) -> Episode:
-    """Strike one fault; returns when the arm is back (its ``back`` time set)."""
+def _inject(emu: Any, fault: Any, rng: random.Random, checker: Checker, stop: float) -> Episode:
+    """Strike one fault (a ``Fault``); returns when the arm is back (its ``back`` time set)."""
+    from idcmm.driver.emulator import Fault
+
     f = emu.faults
     now = time.monotonic()
-    ep = Episode(kind, now)
+    ep = Episode(fault.value, now)
     checker.episodes.append(ep)
 
     def hold(seconds: float) -> None:
@@ -417,23 +418,23 @@ def _inject(emu: Any, kind: str, rng: random.Random, checker: Checker, stop: flo
             checker.process(time.monotonic())
             time.sleep(0.05)
 
-    if kind == "unplug":
+    if fault is Fault.UNPLUG:
         ep.detail["off_s"] = off = round(rng.uniform(0.2, 3.0), 3)
         f.unplug()
         hold(off)
         f.replug()
-    elif kind == "power_cycle":
+    elif fault is Fault.POWER_CYCLE:
         f.power_cycle()
-    elif kind == "garbage":
+    elif fault is Fault.GARBAGE:
         ep.detail["bytes"] = n = rng.randint(1, 400)
         f.garbage(n)
-    elif kind in ("drop", "corrupt"):
+    elif fault in (Fault.DROP, Fault.CORRUPT):
         ep.detail["rate"] = rate = round(10 ** rng.uniform(-3.0, -1.7), 5)
         ep.detail["for_s"] = length = round(rng.uniform(0.3, 2.0), 3)
-        setattr(f, f"{kind}_rate", rate)
+        f.set_rate(fault, rate)
         hold(length)
-        setattr(f, f"{kind}_rate", 0.0)
-    elif kind == "stall":
+        f.set_rate(fault, 0.0)
+    elif fault is Fault.STALL:
         ep.detail["for_s"] = length = round(rng.uniform(0.1, 2.5), 3)
         f.stall(length)
         hold(length)
@@ -446,7 +447,7 @@ def run_soak(
     *,
     seed: int = 1,
     gap_s: tuple[float, float] = (2.0, 6.0),
-    kinds: tuple[str, ...] = KINDS,
+    kinds: tuple[str, ...] | None = None,
     workdir: Path | None = None,
     log=None,
     plausibility: bool = True,
@@ -454,8 +455,9 @@ def run_soak(
     """Run the soak for ``seconds``; returns the figures (see the module docstring)."""
     from idcmm.calibration.model import load_preset
     from idcmm.daemon.emulated import build_emulator
-    from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV
+    from idcmm.driver.emulator import DEFAULT_COUNTS_PER_REV, Fault
 
+    schedule = list(Fault) if kinds is None else [Fault(k) for k in kinds]
     rng = random.Random(seed)
     tmp = tempfile.TemporaryDirectory(prefix="idcmm-soak-") if workdir is None else None
     folder = Path(tmp.name) if tmp is not None else workdir
@@ -517,9 +519,10 @@ def run_soak(
                 break
             rss["max"] = max(rss["max"], _rss_mb(child.pid))
             if now >= next_fault:
-                kind = rng.choice(kinds)
+                fault = rng.choice(schedule)
+                kind = fault.value
                 faults[kind] += 1
-                episode = _inject(emu, kind, rng, checker, stop)
+                episode = _inject(emu, fault, rng, checker, stop)
                 # past the end too: the last fault's recovery counts like the others
                 while episode.first_tip is None and time.monotonic() < episode.back + GIVE_UP_S:
                     checker.process(time.monotonic())

@@ -4,7 +4,10 @@ Modules, from the wire up:
 
 * :mod:`.protocol`: the sans-I/O codec, ``Connection(HOST)`` and ``Connection(DEVICE)``;
 * :mod:`.params`: the EEPROM's DH0.5 block as raw integers;
-* :mod:`.transport`: a pyserial port opened by URL;
+* :mod:`.transport`: what an arm asks of its line (``Transport``), and a pyserial port by URL;
+* :mod:`.memory`: an in-memory line (two byte pipes in one process), for tests and tools;
+* :mod:`.readings`: the values a session hands out (readings, pedal events, info, counters);
+* :mod:`.signon`: the SDK's sign-on and what is asked right after it;
 * :mod:`.arm`: :class:`Arm`, the session (sign-on, info, samples, streams);
 * :mod:`.stream`, :mod:`.plausibility`: stream settings, the checks on streamed packets;
 * :mod:`.errors`: the exception tree;
@@ -24,10 +27,10 @@ from typing import Any
 
 _EXPORTS = {
     "Arm": "arm",
-    "ArmInfo": "arm",
-    "ArmStats": "arm",
-    "ButtonEvent": "arm",
-    "JointReading": "arm",
+    "ArmInfo": "readings",
+    "ArmStats": "readings",
+    "ButtonEvent": "readings",
+    "JointReading": "readings",
     "ArmConnectionError": "errors",
     "ArmError": "errors",
     "ArmProtocolError": "errors",
@@ -36,6 +39,7 @@ _EXPORTS = {
     "SignOnError": "errors",
     "DH05Block": "params",
     "Emulator": "emulator",
+    "Fault": "emulator",
     "FaultInjector": "emulator",
     "JointSource": "emulator",
     "PacketRecord": "emulator",
@@ -43,8 +47,13 @@ _EXPORTS = {
     "WanderingSource": "emulator",
     "Connection": "protocol",
     "NEED_DATA": "protocol",
+    "MemoryLine": "memory",
+    "MemoryTransport": "memory",
     "PlausibilityFilter": "plausibility",
+    "Reason": "plausibility",
     "StreamSettings": "stream",
+    "SerialTransport": "transport",
+    "Transport": "transport",
 }
 
 __all__ = sorted(_EXPORTS)

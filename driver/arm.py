@@ -1,21 +1,22 @@
 """The arm session: sign-on, identity, parameters, single samples and streaming.
 
-:class:`Arm` sits on the sans-I/O codec (:mod:`.protocol`) and one serial
-transport (:mod:`.transport`); it owns every clock and every timeout. The
+:class:`Arm` sits on the sans-I/O codec (:mod:`.protocol`) and one transport
+(:mod:`.transport`: a pyserial port by URL, or one handed in, such as the
+in-memory line of :mod:`.memory`); it owns every clock and every timeout. The
 sequence follows the facts sheet (``shared/protocol/HCI.md`` §1–4):
 
-1. sign-on: ``C5 IMMC`` repeated every 15 ms until the echo (3 s at most),
-   flush, ``BEGIN``, product id checked against ``MSCR``;
+1. sign-on (:mod:`.signon`): ``C5 IMMC`` repeated every 15 ms until the echo
+   (3 s at most), flush, ``BEGIN``, product id checked against ``MSCR``;
 2. identity strings, GET_MAXES (counts per revolution), GET_PARAMS (DH0.5)
    and, when the comment says "Beta", GET_EXT_PARAMS;
-3. samples (``0x23``: timer and six encoder fields) or REPORT_MOTION streams.
+3. samples (``0x23``: timer and six encoder fields) or REPORT_MOTION streams,
+   handed out as the values of :mod:`.readings`.
 
 Streamed packets pass :class:`~.plausibility.PlausibilityFilter` before they
-become readings (HCI packets carry no checksum, so a damaged packet can be well
-formed); refused packets are counted in ``stats.implausible`` by reason. The
-only I/O the checks need is the driver's: when a packet ends the bytes read so
-far and was completed by a later read, the driver waits a few byte times for
-the byte after it, so the filter can be told whether the packet was framed.
+become readings (HCI packets carry no checksum); refused ones are counted in
+``stats.implausible`` by reason. The one I/O the checks need: a packet that
+ends the bytes read so far, completed by a later read, waits a few byte times
+for the byte after it, so the filter can be told whether it was framed.
 
 Faults come out typed (:mod:`.errors`). When a request goes unanswered the
 driver probes once: a device that answers ``IMMC`` again has been power-cycled
@@ -36,9 +37,8 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Any, NamedTuple
+from typing import Any, TypeVar
 
 from . import protocol as P
 from .errors import (
@@ -49,41 +49,35 @@ from .errors import (
     ArmTimeoutError,
     SignOnError,
 )
-from .params import DH05_BLOCK_SIZE, DH05Block
-from .plausibility import MAX_JOINT_SPEED_DPS, PlausibilityFilter
+from .plausibility import MAX_JOINT_SPEED_DPS, PlausibilityFilter, Reason
 from .protocol import (
     Begin,
     ConfigRequest,
     Echo,
     EndSession,
     Event,
-    ExtParams,
     InsertMarker,
     LocalProtocolError,
     MarkerEcho,
-    Maxes,
     MotionStarted,
-    ParamBlock,
     ProductId,
     ReplyError,
     ReportMotion,
-    SignOnAttempt,
-    SignOnEcho,
     StandardPacket,
     StandardRequest,
     StringReply,
 )
+from .readings import ArmInfo, ArmStats, ButtonEvent, JointReading
+from .signon import PRODUCT_ID, SIGNON_PAUSE, SIGNON_TIMEOUT, lock_on, read_info
 from .stream import StreamSettings
-from .transport import SerialTransport
+from .transport import SerialTransport, Transport
 
 log = logging.getLogger(__name__)
 _tuple_new = tuple.__new__
+E = TypeVar("E", bound=Event)
 
-PRODUCT_ID = "MSCR"
-DH05_FORMAT = "Format DH0.5"
-SIGNON_PAUSE = 0.015
+#: After END_SESSION and after SET_BAUD, before the line is touched again (the SDK's END_PAUSE).
 END_PAUSE = 0.015
-SIGNON_TIMEOUT = 3.0
 #: How long a reset probe keeps trying to sign on before calling the device dead.
 PROBE_TIMEOUT = 0.4
 #: How long the probe waits for the GET_PROD_ID reply (six bytes, under 1 ms at 115 200
@@ -94,81 +88,14 @@ SAMPLE_COMMAND = 0x23
 #: A packet that ends the bytes read so far, and was completed by a later read,
 #: waits this many byte times for the byte after it (87 µs a byte at 115200 baud).
 FRAMING_WAIT_BYTES = 4
-#: Identity strings, in the order they are asked for.
-IDENTITY_COMMANDS = (
-    ("product_name", P.GET_PROD_NAME),
-    ("product_id", P.GET_PROD_ID),
-    ("model_name", P.GET_MODEL_NAME),
-    ("serial", P.GET_SERNUM),
-    ("comment", P.GET_COMMENT),
-    ("param_format", P.GET_PRM_FORMAT),
-    ("version", P.GET_VERSION),
-)
-
-
-class JointReading(NamedTuple):
-    """One decoded packet: what the encoders said and when it arrived.
-
-    A named tuple (immutable, fields by name), not a dataclass: one is made
-    for every packet, 720 a second, and a tuple is made in a fifth of the time.
-    """
-
-    seq: int  # host-side sequence number, +1 per decoded packet
-    t: float  # time.monotonic() when the packet's last byte was read
-    t_device: int | None  # 14-bit device timer ticks when requested, else None
-    counts: tuple[int, ...]  # raw encoder counts as received (6 fields on a 5-DOF arm)
-    joint_deg: tuple[float, float, float, float, float]  # (count & max)·360/cpr
-    buttons: int  # bit 0 right/single pedal, bit 1 left pedal
-
-
-@dataclass(frozen=True, slots=True)
-class ButtonEvent:
-    """A pedal pressed or released, emitted before the reading that carried it."""
-
-    seq: int
-    t: float
-    button: int  # bit index (0 = right/single pedal, 1 = left)
-    pressed: bool
-    buttons: int  # the new full bitmask
-
-
-@dataclass(frozen=True)
-class ArmInfo:
-    """Everything sign-on and the info queries learned about the arm."""
-
-    product_id: str
-    product_name: str
-    model_name: str
-    serial: str
-    comment: str
-    param_format: str
-    version: str
-    counts_per_rev: tuple[int, ...]
-    supported_buttons: int
-    dh05: DH05Block | None
-
-    def identity(self) -> dict[str, str]:
-        """The identity strings, e.g. for a calibration file's ``arm`` section."""
-        return {"product": self.product_name, "model": self.model_name, "serial": self.serial}
-
-
-@dataclass(slots=True)
-class ArmStats:
-    """Counters since the ``Arm`` was made (they survive closing and opening again)."""
-
-    packets: int = 0
-    decode_errors: int = 0
-    bytes_in: int = 0
-    #: streamed packets refused as implausible, and by reason
-    #: (``framing``, ``buttons``, ``timer``, ``spike``)
-    implausible: int = 0
-    implausible_by: dict[str, int] = field(default_factory=dict)
 
 
 class Arm:
-    """A MicroScribe-style arm on a serial line named by URL.
+    """A MicroScribe-style arm on a serial line named by URL, or on a transport handed in.
 
-    ``timeout`` bounds every reply; sign-on has its own bound
+    ``transport`` replaces the pyserial port the URL would open (``url`` then
+    defaults to the transport's); it is opened at ``baudrate`` on every
+    :meth:`open`. ``timeout`` bounds every reply; sign-on has its own bound
     (``signon_timeout``, 3 s as in the SDK). ``plausibility`` checks streamed
     packets (module docstring), with joints limited to ``max_joint_speed_dps``.
     """
@@ -177,14 +104,19 @@ class Arm:
 
     def __init__(
         self,
-        url: str,
+        url: str | None = None,
         *,
+        transport: Transport | None = None,
         baudrate: int = 115200,
         timeout: float = 1.0,
         signon_timeout: float = SIGNON_TIMEOUT,
         plausibility: bool = True,
         max_joint_speed_dps: float = MAX_JOINT_SPEED_DPS,
     ) -> None:
+        if url is None:
+            if transport is None:
+                raise ValueError("an Arm needs a url or a transport")
+            url = transport.url
         if baudrate not in P.AUTOBAUD_RATES:
             raise ValueError(f"baudrate must be one of {P.AUTOBAUD_RATES}, got {baudrate}")
         if timeout <= 0 or signon_timeout <= 0:
@@ -200,7 +132,8 @@ class Arm:
         self.signon_timeout = signon_timeout
         self.info: ArmInfo | None = None
         self.stats = ArmStats()
-        self._transport: SerialTransport | None = None
+        self._given = transport  # None: a SerialTransport of the URL, made at each open()
+        self._transport: Transport | None = None  # the open one
         self._conn = P.Connection(P.HOST)
         self._errors_before = 0  # decode errors of earlier connections
         self._pending: deque[JointReading | ButtonEvent] = deque()
@@ -211,7 +144,7 @@ class Arm:
         self._buttons = 0
         self._seq = 0
         self._marker = 0
-        self._angle = ((0, 0.0),) * 5
+        self._angle: tuple[tuple[int, float], ...] = ((0, 0.0),) * 5
         self._fed_onto = 0  # bytes already buffered when the last read arrived
         self._filter: PlausibilityFilter | None = None  # made at sign-on, from GET_MAXES
 
@@ -261,10 +194,12 @@ class Arm:
     def _open_session(self) -> ArmInfo:
         self._errors_before += self._conn.decode_errors
         self._conn = P.Connection(P.HOST)
-        self._transport = SerialTransport(self.url, baudrate=self.baudrate)
-        self._transport.open()
+        tr = self._given or SerialTransport(self.url, baudrate=self.baudrate)
+        tr.baudrate = self.baudrate  # a transport handed in opens at the arm's rate too
+        tr.open()
+        self._transport = tr
         self._signon()
-        info = self._read_info()
+        info = read_info(self._request, self.url)
         if self.info is not None and info.serial != self.info.serial:
             log.warning("%s: serial changed from %s to %s", self.url, self.info.serial, info.serial)
         self.info = info
@@ -273,15 +208,8 @@ class Arm:
             (cpr[i] - 1, 360.0 / cpr[i]) if i < len(cpr) and cpr[i] else (0, 0.0) for i in range(5)
         )
         self._make_filter()
-        log.info(
-            "%s: %s %s serial %s (%s), counts/rev %s",
-            self.url,
-            info.product_name,
-            info.model_name,
-            info.serial,
-            info.version,
-            list(cpr),
-        )
+        what = (info.product_name, info.model_name, info.serial, info.version, list(cpr))
+        log.info("%s: %s %s serial %s (%s), counts/rev %s", self.url, *what)
         return info
 
     def _make_filter(self) -> None:
@@ -315,34 +243,16 @@ class Arm:
     # ------------------------------------------------------------------ sign-on
     def _signon(self) -> None:
         tr, conn = self._require(), self._conn
-        conn.start_signon()
         tr.flush_input()
-        start = time.monotonic()
-        deadline = start + self.signon_timeout
-        attempts = 0
-        seen = bytearray()
-        while True:
-            tr.write(conn.send(SignOnAttempt()))
-            attempts += 1
-            end = time.monotonic() + SIGNON_PAUSE
-            found = False
-            while not found:
-                data = tr.read(max(0.0, end - time.monotonic()))
-                if data:
-                    self.stats.bytes_in += len(data)
-                    seen += data[: max(0, 64 - len(seen))]
-                    conn.receive_data(data)
-                    found = isinstance(conn.next_event(), SignOnEcho)
-                if time.monotonic() >= end:
-                    break
-            if found:
-                break
-            if time.monotonic() >= deadline:
-                got = seen.hex(" ") if seen else "nothing"
-                raise SignOnError(
-                    f"{self.url}: no IMMC echo at {self.baudrate} baud after {attempts} "
-                    f"attempts in {self.signon_timeout:.1f} s; expected 49 4d 4d 43, received {got}"
-                )
+        heard = bytearray()
+        until = time.monotonic() + self.signon_timeout
+        locked, attempts = lock_on(tr, conn, until, self.stats, heard)
+        if not locked:
+            got = heard.hex(" ") if heard else "nothing"
+            raise SignOnError(
+                f"{self.url}: no IMMC echo at {self.baudrate} baud after {attempts} "
+                f"attempts in {self.signon_timeout:.1f} s; expected 49 4d 4d 43, received {got}"
+            )
         log.debug("%s: IMMC echo after %d attempts", self.url, attempts)
         time.sleep(SIGNON_PAUSE)
         tr.flush_input()
@@ -364,43 +274,8 @@ class Arm:
                 "(another Immersion product?)"
             )
 
-    def _read_info(self) -> ArmInfo:
-        strings: dict[str, str] = {}
-        for name, cmd in IDENTITY_COMMANDS:
-            ev = self._request(ConfigRequest(cmd), StringReply, f"the reply to 0x{cmd:02X}")
-            strings[name] = ev.text
-        maxes = self._request(ConfigRequest(P.GET_MAXES), Maxes, "the GET_MAXES reply")
-        cpr = tuple(m + 1 if m else 0 for m in maxes.encoder_max)
-        dh05 = None
-        if strings["param_format"] == DH05_FORMAT:
-            block = self._request(ConfigRequest(P.GET_PARAMS), ParamBlock, "GET_PARAMS")
-            if len(block.data) != DH05_BLOCK_SIZE:
-                raise ArmProtocolError(
-                    f"{self.url}: GET_PARAMS returned {len(block.data)} bytes; "
-                    f"{DH05_FORMAT!r} has {DH05_BLOCK_SIZE}"
-                )
-            beta = None
-            if "Beta" in strings["comment"]:
-                ext = self._request(ConfigRequest(P.GET_EXT_PARAMS), ExtParams, "GET_EXT_PARAMS")
-                if len(ext.data) != 2:
-                    raise ArmProtocolError(
-                        f"{self.url}: GET_EXT_PARAMS returned {len(ext.data)} bytes, expected 2"
-                    )
-                beta = ext.data
-            dh05 = DH05Block.from_bytes(block.data, beta)
-        else:
-            log.warning(
-                "%s: parameter format %r is not %r; no DH parameters read",
-                self.url,
-                strings["param_format"],
-                DH05_FORMAT,
-            )
-        return ArmInfo(
-            counts_per_rev=cpr, supported_buttons=maxes.buttons_mask, dh05=dh05, **strings
-        )
-
     # ------------------------------------------------------------------ requests
-    def _require(self) -> SerialTransport:
+    def _require(self) -> Transport:
         if self._transport is None:
             raise ArmConnectionError(f"{self!r} is not open")
         return self._transport
@@ -449,7 +324,7 @@ class Arm:
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         while True:
             ev = conn.next_event()
-            if ev is P.NEED_DATA:
+            if not isinstance(ev, Event):  # NEED_DATA
                 left = deadline - time.monotonic()
                 if left <= 0:
                     conn.abandon()
@@ -468,9 +343,11 @@ class Arm:
             if isinstance(ev, StandardPacket):
                 self._note_buttons(ev.buttons)
 
-    def _request(self, request: Event, kind: type[Any], what: str) -> Any:
+    def _request(self, request: Event, kind: type[E], what: str) -> E:
         self._require().write(self._conn.send(request))
-        return self._await((kind,), what)
+        ev = self._await((kind,), what)
+        assert isinstance(ev, kind)
+        return ev
 
     def _silence_error(self, what: str, probe: bool) -> ArmError:
         """Why the device did not answer: power-cycled, or just silent."""
@@ -496,17 +373,8 @@ class Arm:
                 return False
             if ev is P.NEED_DATA:
                 self._feed(end - time.monotonic())
-        conn.start_signon()
-        end = time.monotonic() + PROBE_TIMEOUT
-        while time.monotonic() < end:
-            tr.write(conn.send(SignOnAttempt()))
-            stop = time.monotonic() + SIGNON_PAUSE
-            while time.monotonic() < stop:
-                if self._feed(stop - time.monotonic()) and isinstance(
-                    conn.next_event(), SignOnEcho
-                ):
-                    return True
-        return False
+        locked, _ = lock_on(tr, conn, time.monotonic() + PROBE_TIMEOUT, self.stats)
+        return locked
 
     # ------------------------------------------------------------------ commands
     def home(self) -> None:
@@ -665,7 +533,7 @@ class Arm:
                 return True
         return nxt >= P.PACKET_MARKER
 
-    def _refuse(self, ev: StandardPacket, reason: str) -> None:
+    def _refuse(self, ev: StandardPacket, reason: Reason) -> None:
         stats = self.stats
         stats.implausible += 1
         stats.implausible_by[reason] = stats.implausible_by.get(reason, 0) + 1
@@ -722,4 +590,5 @@ class Arm:
         self._buttons = buttons
 
 
+#: The value types live in :mod:`.readings`; their old home still names them.
 __all__ = ["Arm", "ArmInfo", "ArmStats", "ButtonEvent", "JointReading"]

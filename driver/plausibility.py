@@ -41,6 +41,7 @@ motion cannot be told from motion, nor a flip of timer bits 0–4 from jitter.
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Sequence
 
 from .protocol import LAYOUTS
@@ -63,8 +64,20 @@ TIMER_WRAP_S = 0x4000 * TIMER_TICK_S
 #: through a starved daemon's late reads; short enough that a crystal's drift against the
 #: host clock (100 ppm: 0.1 ms in a second) stays far inside the slack, either way.
 TIMER_BLOCK_S = 0.5
+
+
+class Reason(enum.StrEnum):
+    """Why :meth:`PlausibilityFilter.check` refused a packet (a ``str``: it keys counters)."""
+
+    FRAMING = "framing"
+    BUTTONS = "buttons"
+    TIMER = "timer"
+    SPIKE = "spike"
+
+
 #: The reasons :meth:`PlausibilityFilter.check` gives.
-REASONS = ("framing", "buttons", "timer", "spike")
+REASONS = tuple(Reason)
+_FRAMING, _BUTTONS, _TIMER, _SPIKE = REASONS
 
 _INF = float("inf")
 
@@ -146,7 +159,7 @@ class PlausibilityFilter:
         counts: tuple[int, ...],
         t: float,
         framed: bool = True,
-    ) -> str | None:
+    ) -> Reason | None:
         """Why the packet (header ``command``, arrived at host time ``t``) is implausible, or None.
 
         Every packet that is framed becomes the spike check's reference for the
@@ -154,7 +167,7 @@ class PlausibilityFilter:
         next genuine one says. Only accepted packets move the timer reference.
         """
         if not framed:
-            return "framing"  # bytes of two packets: not a reference for the next one
+            return _FRAMING  # bytes of two packets: not a reference for the next one
         t0 = self._t0
         counts0 = self._counts0
         dev0 = self._dev0
@@ -181,13 +194,13 @@ class PlausibilityFilter:
                 judged = True
         if buttons & ~self._buttons_ok:
             self._dev0 = self._l_dev if timed else None
-            return "buttons"
+            return _BUTTONS
         if judged and v < self._v_floor:
             if self._timer_refused(t, dev, v, c_v):
                 # When this one was sent is unknown, but after the last accepted packet:
                 # its successor counts the time since that one.
                 self._dev0 = self._l_dev
-                return "timer"
+                return _TIMER
             judged = False  # the reference starts afresh at this packet
         self._dev0 = dev if timed else None
         if t0 is not None:
@@ -207,7 +220,7 @@ class PlausibilityFilter:
                 if d > 0x2000:
                     d = 0x4000 - d
                 if d > rate * dt + SPIKE_MARGIN_COUNTS:
-                    return "spike"
+                    return _SPIKE
         if judged:
             # Accepted: the base becomes the earlier of this and the last accepted. A timer
             # a few ticks ahead (bits 0-4 flipped, within the slack) is accepted; were it
@@ -270,4 +283,5 @@ __all__ = [
     "TIMER_TICK_S",
     "TIMER_WRAP_S",
     "PlausibilityFilter",
+    "Reason",
 ]

@@ -1,4 +1,8 @@
-"""The serial line under the driver: one pyserial port opened by URL.
+"""The serial line under the driver: the :class:`Transport` an arm reads, and pyserial's.
+
+:class:`Transport` is what :class:`~.arm.Arm` asks of a line; it builds a
+:class:`SerialTransport` for its URL unless it is handed one
+(``Arm(transport=…)``, e.g. the in-memory line of :mod:`.memory`).
 
 ``serial.serial_for_url`` makes ``/dev/ttyUSB0``, a pseudo-terminal,
 ``socket://host:port``, ``emulator://`` and ``rfc2217://…`` one call, and
@@ -27,9 +31,11 @@ import os
 import select
 import termios
 import time
+from typing import Protocol
 
 import serial
 
+from ._fd import READ_SIZE, hung_up, poll_read
 from .errors import ArmConnectionError
 
 log = logging.getLogger(__name__)
@@ -41,14 +47,41 @@ if __package__ and _HANDLERS not in serial.protocol_handler_packages:
 
 #: Slice of a blocking wait on ports without a file descriptor (rfc2217://).
 _FALLBACK_POLL = 0.02
-#: The most one read takes: far more than a wake-up ever finds (a second at 115 200 baud).
-READ_SIZE = 65536
 _POLL_IN = select.POLLIN | select.POLLPRI
 #: The line discipline's read timeout on a terminal (termios VTIME, in tenths of a
 #: second: 0.1 s is its finest): how long one blocking read waits for a first byte.
 TTY_WAIT_S = 0.1
 #: An empty blocking read sooner than this was not a timeout: the line hung up.
 _HANGUP_CHECK_S = TTY_WAIT_S / 2
+
+
+class Transport(Protocol):
+    """A byte pipe to the arm, owned by one thread.
+
+    ``open()`` at ``baudrate`` (set it first); ``read(max_wait)`` waits up to
+    that long for the first byte and returns everything there (``b""`` after
+    the wait); a line that vanished raises
+    :class:`~.errors.ArmConnectionError` from every method but ``close()``,
+    which is idempotent and never raises.
+    """
+
+    url: str
+    baudrate: int
+
+    @property
+    def is_open(self) -> bool: ...
+
+    def open(self) -> None: ...
+
+    def write(self, data: bytes) -> None: ...
+
+    def read(self, max_wait: float) -> bytes: ...
+
+    def flush_input(self) -> None: ...
+
+    def set_baudrate(self, baudrate: int) -> None: ...
+
+    def close(self) -> None: ...
 
 
 def open_error(url: str, exc: BaseException) -> str:
@@ -77,7 +110,7 @@ class SerialTransport:
         self.url = url
         self.baudrate = baudrate
         self.write_timeout = write_timeout
-        self._port: serial.SerialBase | None = None
+        self._port: serial.Serial | None = None
         self._fd: int | None = None
         self._poll: select.poll | None = None
         self._tty = False  # reads block in the line discipline (VMIN 0, VTIME TTY_WAIT_S)
@@ -137,7 +170,7 @@ class SerialTransport:
             return False
         return True
 
-    def _require(self) -> serial.SerialBase:
+    def _require(self) -> serial.Serial:
         if self._port is None:
             raise ArmConnectionError(f"{self.url!r} is not open")
         return self._port
@@ -158,22 +191,7 @@ class SerialTransport:
         assert fd is not None
         if self._tty and max_wait >= TTY_WAIT_S:
             return self._read_blocking(fd)
-        try:
-            ready = poll.poll(max(0.0, max_wait) * 1000.0)
-            if not ready:
-                return b""
-            data = os.read(fd, READ_SIZE)
-        except BlockingIOError:
-            return b""  # woken for nothing (a signal, a flushed buffer)
-        except OSError as exc:
-            raise ArmConnectionError(f"reading {self.url!r} failed: {exc}") from exc
-        if not data:
-            # readable but nothing came: a hung-up pty or a closed socket
-            events = ready[0][1]
-            raise ArmConnectionError(
-                f"{self.url!r} reports data but returned none (disconnected)"
-            ) from EOFError(f"end of file on fd {fd}, poll events 0x{events:x}")
-        return data
+        return poll_read(self.url, fd, poll, max_wait)
 
     def _read_blocking(self, fd: int) -> bytes:
         """One read: what arrived, or nothing after TTY_WAIT_S; a hung-up line raises.
@@ -191,9 +209,7 @@ class SerialTransport:
         assert self._poll is not None
         ready = self._poll.poll(0)
         if ready and ready[0][1] & (select.POLLHUP | select.POLLERR | select.POLLNVAL):
-            raise ArmConnectionError(
-                f"{self.url!r} reads nothing at once (disconnected)"
-            ) from EOFError(f"end of file on fd {fd}, poll events 0x{ready[0][1]:x}")
+            raise hung_up(self.url, fd, ready[0][1], "reads nothing at once")
         return b""
 
     def _read_without_fd(self, max_wait: float) -> bytes:

@@ -5,7 +5,7 @@
 * :mod:`._emulator`: :class:`Emulator`, that device served on a line by one
   thread, with the clock, the pacing and the journal;
 * :mod:`._lines`: the pseudo-terminal and TCP ends of the line;
-* :mod:`._faults`: :class:`FaultInjector`, what a bad cable or a power cut does;
+* :mod:`._faults`: :class:`FaultInjector`, what a bad cable or a power cut does (:class:`Fault`);
 * :mod:`._sources`: the joint sources the driver ships (static, wandering).
 
 Build emulated arms by URL (``emulator://?preset=NAME``, see
@@ -14,13 +14,14 @@ picks a preset's joint source, identity and parameter block.
 """
 
 from ._emulator import DEFAULT_COUNTS_PER_REV, DEFAULT_IDENTITY, Emulator, PacketRecord
-from ._faults import FaultInjector
+from ._faults import Fault, FaultInjector
 from ._sources import JointSource, StaticSource, WanderingSource
 
 __all__ = [
     "DEFAULT_COUNTS_PER_REV",
     "DEFAULT_IDENTITY",
     "Emulator",
+    "Fault",
     "FaultInjector",
     "JointSource",
     "PacketRecord",

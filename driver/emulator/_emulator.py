@@ -2,10 +2,11 @@
 
 The device model (:mod:`._device`) decides what the arm answers; this module
 owns the rest: the line (:mod:`._lines`), the clock, the pacing and the faults
-(:mod:`._faults`). Output is paced at 10 bits per byte at the device's current
-baud rate, and a reply starts only after the request's last byte has arrived
-(the host's bytes cost line time too), so rates and latencies measured against
-it are those of a real line. Every standard packet is journalled with the
+(:mod:`._faults`, which submit what they do to this thread as callables).
+Output is paced at 10 bits per byte at the device's current baud rate, and a
+reply starts only after the request's last byte has arrived (the host's bytes
+cost line time too), so rates and latencies measured against it are those of a
+real line. Every standard packet is journalled with the
 monotonic time its last byte was written. Faults are applied on the device's
 output, except a stall, which also swallows input.
 """
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .. import protocol as P
+from ..memory import MemoryDeviceEnd, MemoryLine, MemoryTransport
 from ..params import DH05Block
 from ._device import (
     AUTOBAUD_ATTEMPTS,
@@ -36,7 +38,7 @@ from ._device import (
     Packet,
 )
 from ._faults import FaultInjector
-from ._lines import PtyLine, TcpLine
+from ._lines import Line, PtyLine, TcpLine
 from ._sources import JointSource
 
 log = logging.getLogger(__name__)
@@ -59,7 +61,7 @@ class PacketRecord:
 
 # ------------------------------------------------------------------------ lines
 class Emulator:
-    """An arm on a pseudo-terminal or a TCP port, serving counts from a joint source."""
+    """An arm on a pseudo-terminal, a TCP port or an in-memory line, serving a joint source."""
 
     def __init__(
         self,
@@ -88,20 +90,20 @@ class Emulator:
         self.journal = journal
         #: Sees every byte on the line: ``tap(">", host bytes)``, ``tap("<", device bytes)``.
         self.tap = tap
-        self.faults = FaultInjector(self)
+        self._rng = random.Random(seed)
+        self.faults = FaultInjector(self, self._rng)
         self.packets_sent = 0
         self.exception: BaseException | None = None
-        self._rng = random.Random(seed)
         self._next_due = 0.0
         self._last_sent = 0.0
         self._last_start = 0.0
         self._line_free = 0.0
         self._heard = 0.0  # when the host's last byte finished arriving (its line time)
-        self._line: PtyLine | TcpLine | None = None
-        self._line_factory: Callable[[], PtyLine | TcpLine] | None = None
+        self._line: Line | None = None
+        self._line_factory: Callable[[], Line] | None = None
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
-        self._calls: queue.Queue[tuple[str, tuple[Any, ...], threading.Event]] = queue.Queue()
+        self._calls: queue.Queue[tuple[Callable[[], object], threading.Event]] = queue.Queue()
         self._wake_r, self._wake_w = os.pipe()
         self._lock = threading.Lock()
         self._closed = False
@@ -141,8 +143,18 @@ class Emulator:
     def serve_pty(self, link: str | None = None) -> str:
         """Serve on a new pseudo-terminal; returns the slave path (or ``link``, kept current)."""
         self._start(lambda: PtyLine(link))
-        assert self._line is not None
+        assert isinstance(self._line, PtyLine)
         return self._line.path
+
+    def serve_memory(self, *, baudrate: int = 115200) -> MemoryTransport:
+        """Serve on an in-memory line; returns the host's end, unopened (``Arm(transport=…)``).
+
+        ``baudrate`` is the rate the host's end opens at (the rate an ``Arm``
+        signs on at is its own: it sets the transport's before opening).
+        """
+        line = MemoryLine()
+        self._start(lambda: MemoryDeviceEnd(line))
+        return MemoryTransport(line, baudrate=baudrate)
 
     def serve_tcp(self, host: str = "127.0.0.1", port: int = 0) -> tuple[str, int]:
         """Serve on a TCP port (``socket://host:port`` for pyserial); returns (host, port)."""
@@ -158,7 +170,7 @@ class Emulator:
         line = self._line
         return None if line is None else line.address
 
-    def _start(self, factory: Callable[[], PtyLine | TcpLine]) -> None:
+    def _start(self, factory: Callable[[], Line]) -> None:
         if self._thread is not None:
             raise RuntimeError("an Emulator serves one line; make another for a second one")
         self._line_factory = factory
@@ -193,14 +205,15 @@ class Emulator:
         with contextlib.suppress(OSError):
             os.write(self._wake_w, b"x")
 
-    def _call(self, name: str, *args: Any) -> None:
+    def submit(self, action: Callable[[], object], what: str) -> None:
+        """Run ``action`` on the emulator's thread (between two turns of its loop); wait for it."""
         if self._thread is None or not self._thread.is_alive():
             raise RuntimeError("the emulator is not serving")
         done = threading.Event()
-        self._calls.put((name, args, done))
+        self._calls.put((action, done))
         self._wake()
         if not done.wait(5.0):
-            raise RuntimeError(f"the emulator did not carry out {name!r}")
+            raise RuntimeError(f"the emulator did not carry out {what!r}")
 
     # --------------------------------------------------------------------- loop
     def _run(self) -> None:
@@ -228,34 +241,32 @@ class Emulator:
     def _run_calls(self) -> None:
         while True:
             try:
-                name, args, done = self._calls.get_nowait()
+                action, done = self._calls.get_nowait()
             except queue.Empty:
                 return
             try:
-                getattr(self, f"_do_{name}")(*args)
+                action()
             finally:
                 done.set()
 
-    def _do_garbage(self, n: int) -> None:
-        self._send(bytes(self._rng.randrange(256) for _ in range(n)))
-
-    def _do_write(self, data: bytes) -> None:
-        self._send(data)
-
-    def _do_unplug(self) -> None:
+    # ------------------------------------------- what faults do (emulator thread)
+    def unplug_line(self) -> None:
+        """Close the line (the pty and its link, or the TCP port, vanish)."""
         if self._line is not None:
             self._line.close()
             self._line = None
 
-    def _do_replug(self) -> None:
+    def replug_line(self) -> None:
+        """A new line where the old one was (a new pty behind the same link)."""
         if self._line is None and self._line_factory is not None:
             self._line = self._line_factory()
 
-    def _do_power_cycle(self) -> None:
+    def power_cycle(self) -> None:
+        """The device loses power and comes back (see :meth:`Device.power_cycle`)."""
         self.device.power_cycle(time.monotonic())
 
     def _stalled(self) -> bool:
-        return time.monotonic() < self.faults.stall_until
+        return self.faults.stalled(time.monotonic())
 
     def _wait_time(self) -> float:
         if self.device.stream is None:
@@ -263,7 +274,7 @@ class Emulator:
         return max(0.0, self._next_due - time.monotonic())
 
     # ------------------------------------------------------------------- output
-    def _send(self, data: bytes, before_write: Callable[[float], None] | None = None) -> float:
+    def send(self, data: bytes, before_write: Callable[[float], None] | None = None) -> float:
         """Write ``data`` when the line would have finished sending it (10 bits a byte).
 
         Returns the monotonic time taken just before the write: the moment the
@@ -281,17 +292,7 @@ class Emulator:
         if done > now:
             time.sleep(done - now)
         self._line_free = done
-        f = self.faults
-        if f.drop_rate or f.corrupt_rate:
-            out = bytearray()
-            rnd = self._rng.random
-            for b in data:
-                if f.drop_rate and rnd() < f.drop_rate:
-                    continue
-                if f.corrupt_rate and rnd() < f.corrupt_rate:
-                    b ^= 1 << self._rng.randrange(8)
-                out.append(b)
-            data = bytes(out)
+        data = self.faults.damage(data)
         t_written = time.monotonic()
         if before_write is not None:
             before_write(t_written)
@@ -309,7 +310,7 @@ class Emulator:
             elif isinstance(out, BaudChange):
                 self.device.baudrate = out.baud
             else:
-                self._send(out)
+                self.send(out)
 
     def _emit_packet(self, pkt: Packet) -> None:
         journal = self.journal
@@ -319,7 +320,7 @@ class Emulator:
             def record(t_written: float) -> None:
                 journal(PacketRecord(t_written, pkt.counts, pkt.joint_deg, pkt.buttons, pkt.data))
 
-        self._last_sent = self._send(pkt.data, record)
+        self._last_sent = self.send(pkt.data, record)
         self.packets_sent += 1
         self._last_start = pkt.t
 
@@ -355,7 +356,7 @@ class Emulator:
         conn.receive_data(data)
         while True:
             ev = conn.next_event()
-            if ev is P.NEED_DATA:
+            if not isinstance(ev, P.Event):  # NEED_DATA
                 return
             line = self._line
             now = time.monotonic()

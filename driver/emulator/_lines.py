@@ -1,8 +1,9 @@
-"""The emulator's end of the line: a pseudo-terminal or a TCP port.
+"""The emulator's end of the line: a pseudo-terminal or a TCP port (or memory, :mod:`..memory`).
 
-Each line offers the same small surface to the emulator's loop: descriptors to
-wait on, ``on_readable(fd) -> bytes``, ``write(data)``, the host's baud rate
-where the line knows it (a pty's termios settings), and ``close()``. A pty keeps
+Each line offers the same small surface to the emulator's loop (:class:`Line`):
+descriptors to wait on, ``on_readable(fd) -> bytes``, ``write(data)``, the
+host's baud rate where the line knows it (a pty's termios settings), and
+``close()``. A pty keeps
 its own slave descriptor open so it survives the host closing and reopening it,
 and can keep a symlink to the current slave (unplug/replug keeps one path).
 """
@@ -15,7 +16,7 @@ import os
 import socket
 import termios
 import tty
-from typing import Any
+from typing import Any, Protocol
 
 #: termios speed constants -> baud, for every rate the platform names.
 _TERMIOS_BAUD = {
@@ -23,6 +24,25 @@ _TERMIOS_BAUD = {
     for r in (300, 600, 1200, 1800, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 57600, 115200)
     if hasattr(termios, f"B{r}")
 }
+
+
+class Line(Protocol):
+    """What the emulator's loop asks of the line it serves."""
+
+    @property
+    def address(self) -> str:
+        """The path or URL a host opens."""
+        ...
+
+    def read_fds(self) -> list[Any]: ...
+
+    def on_readable(self, fd: Any) -> bytes: ...
+
+    def write(self, data: bytes) -> None: ...
+
+    def host_baud(self) -> int | None: ...
+
+    def close(self) -> None: ...
 
 
 class PtyLine:
@@ -103,7 +123,7 @@ class TcpLine:
             self.client = client
             return b""
         try:
-            data = fd.recv(4096)
+            data: bytes = fd.recv(4096)
         except (BlockingIOError, InterruptedError):
             return b""
         except OSError:

@@ -14,7 +14,6 @@ away drops its oldest bytes (counted) instead of growing without bound.
 
 from __future__ import annotations
 
-from collections import deque
 from typing import Final
 
 from ._commands import (
@@ -43,7 +42,7 @@ from ._events import (
     StandardPacket,
     StandardRequest,
 )
-from ._readers import NEED_DATA, READERS, Kind, _NeedData
+from ._readers import READERS, Kind, ReadState, _NeedData
 from ._state import DEVICE, HOST, LocalProtocolError, Role, State, transition
 from ._writers import WRITERS
 
@@ -64,6 +63,8 @@ class Connection:
     Counters: ``decode_errors`` (bytes or packets the readers had to skip),
     ``bytes_received``, ``overflow_bytes`` (dropped by the buffer cap).
     ``stream_command`` is the header of the packets a running stream sends.
+    The readers work on a :class:`~._readers.ReadState` of their own; this
+    object moves the protocol state for the events they return.
     """
 
     def __init__(self, our_role: Role, *, max_buffer: int = DEFAULT_MAX_BUFFER) -> None:
@@ -75,14 +76,11 @@ class Connection:
         self._readers = READERS[self.their_role]
         self.state = State.SIGNON
         self.stream_command: int | None = None
-        self.decode_errors = 0
         self.bytes_received = 0
         self.overflow_bytes = 0
-        self._buf = bytearray()
-        self._pos = 0
-        self._expect: deque[tuple[Kind, int, int]] = deque()  # host: (kind, echo, extra)
-        self._ready: deque[StandardPacket] = deque()  # a run of packets decoded at once
-        self._password_command = 0  # the password command in flight
+        self._rs = rs = ReadState()
+        self._expect = rs.expect  # host: (kind, echo, extra); the same deques, never replaced
+        self._ready = rs.ready  # a run of packets decoded at once
 
     @property
     def state(self) -> State:
@@ -97,48 +95,52 @@ class Connection:
     def __repr__(self) -> str:
         return f"Connection({self.our_role.name}, state={self.state.name})"
 
+    @property
+    def decode_errors(self) -> int:
+        """Bytes or packets the readers skipped, and overflows of the buffer cap."""
+        return self._rs.decode_errors
+
     # ---------------------------------------------------------------- sending
     def send(self, event: Event) -> bytes:
         """The bytes of ``event``; ``LocalProtocolError`` if the state does not allow it."""
         new = transition(self.our_role, self.state, event)
-        if new is None:
+        writer = WRITERS.get(type(event))
+        if new is None or writer is None:
             raise LocalProtocolError(
                 f"cannot send {event!r} in state {self.state.name} as the {self.our_role.value}"
             )
         if self.our_role is HOST:
             self._expect_reply(event)
-        elif type(event) is MotionStarted:
+        elif isinstance(event, MotionStarted):
             self.stream_command = event.command
-        data = WRITERS[type(event)](event)
+        data = writer(event)
         self._enter(new)
         return data
 
     def _expect_reply(self, ev: Event) -> None:
         ex = self._expect
-        t = type(ev)
-        if t is StandardRequest:
-            ex.append((Kind.PACKET, ev.command, 0))  # type: ignore[attr-defined]
-        elif t is ReportMotion:
-            assert isinstance(ev, ReportMotion)
+        if isinstance(ev, StandardRequest):
+            ex.append((Kind.PACKET, ev.command, 0))
+        elif isinstance(ev, ReportMotion):
             if ev.command & 0x40:
                 raise LocalProtocolError(
                     f"REPORT_MOTION needs a standard command byte, got 0x{ev.command:02X}"
                 )
             ex.append((Kind.MOTION, REPORT_MOTION, ev.command))
-        elif t is InsertMarker:
-            ex.append((Kind.MARKER, INSERT_MARKER, ev.marker))  # type: ignore[attr-defined]
-        elif t is SetBaud:
+        elif isinstance(ev, InsertMarker):
+            ex.append((Kind.MARKER, INSERT_MARKER, ev.marker))
+        elif isinstance(ev, SetBaud):
             ex.append((Kind.ECHO, SET_BAUD, 0))
-        elif t is EndSession:
+        elif isinstance(ev, EndSession):
             if self.state not in _NO_SESSION:
                 ex.append((Kind.ECHO, END_SESSION, 0))
-        elif t is ConfigRequest:
-            cmd = ev.command  # type: ignore[attr-defined]
+        elif isinstance(ev, ConfigRequest):
+            cmd = ev.command
             ex.append((_CONFIG_KIND.get(cmd, Kind.ECHO), cmd, 0))
             if cmd in PASSWORD_COMMANDS:
-                self._password_command = cmd
-        elif t is PasswordSubmitted:
-            ex.append((Kind.PASSWORD, ev.command, 0))  # type: ignore[attr-defined]
+                self._rs.password_command = cmd
+        elif isinstance(ev, PasswordSubmitted):
+            ex.append((Kind.PASSWORD, ev.command, 0))
         # SignOnAttempt, Begin, UnknownCommand and PasswordArguments get no reply in a session
 
     def _enter(self, new: State) -> None:
@@ -156,15 +158,17 @@ class Connection:
     def receive_data(self, data: bytes) -> None:
         """Buffer received bytes; never parses (call ``next_event()``)."""
         self.bytes_received += len(data)
-        if self._pos:
-            del self._buf[: self._pos]
-            self._pos = 0
-        self._buf += data
-        excess = len(self._buf) - self.max_buffer
+        rs = self._rs
+        buf = rs.buf
+        if rs.pos:
+            del buf[: rs.pos]
+            rs.pos = 0
+        buf += data
+        excess = len(buf) - self.max_buffer
         if excess > 0:
-            del self._buf[:excess]
+            del buf[:excess]
             self.overflow_bytes += excess
-            self.decode_errors += 1
+            rs.decode_errors += 1
 
     def next_event(self) -> Event | _NeedData:
         """The peer's next complete event, or :data:`NEED_DATA`; never raises on bad input.
@@ -174,13 +178,13 @@ class Connection:
         """
         if self._ready:
             return self._ready.popleft()
-        ev = self._read(self)
-        if type(ev) is StandardPacket or ev is NEED_DATA:
+        ev = self._read(self._rs)
+        if type(ev) is StandardPacket or isinstance(ev, _NeedData):
             return ev  # a packet never changes the state (tested against the table)
-        new = transition(self.their_role, self.state, ev)  # type: ignore[arg-type]
+        new = transition(self.their_role, self.state, ev)
         if new is not None:
-            if type(ev) is MotionStarted:
-                self.stream_command = ev.command  # type: ignore[union-attr]
+            if isinstance(ev, MotionStarted):
+                self.stream_command = ev.command
             self._enter(new)
         return ev
 
@@ -198,9 +202,10 @@ class Connection:
 
     def clear(self) -> None:
         """Forget everything buffered (after the host flushed its input)."""
-        self._buf.clear()
-        self._pos = 0
-        self._ready.clear()
+        rs = self._rs
+        rs.buf.clear()
+        rs.pos = 0
+        rs.ready.clear()
 
     @property
     def expecting(self) -> int:
@@ -210,7 +215,8 @@ class Connection:
     @property
     def buffered(self) -> int:
         """Bytes received and not yet handed out as events."""
-        n = len(self._buf) - self._pos
+        rs = self._rs
+        n = len(rs.buf) - rs.pos
         if self._ready:
             n += sum(LAYOUTS[p.command & 0x3F][0] for p in self._ready)
         return n
@@ -219,21 +225,5 @@ class Connection:
         """The byte after the last event returned, or None (the driver's framing check)."""
         if self._ready:
             return self._ready[0].command  # the next packet of a run: a header
-        return self._buf[self._pos] if self._pos < len(self._buf) else None
-
-    # -------------------------------------------------------- for the readers
-    def _skip_to(self, token: bytes) -> bool:
-        """Consume through ``token`` if buffered; else keep only a possible prefix of it."""
-        buf, pos = self._buf, self._pos
-        i = buf.find(token, pos)
-        if i < 0:
-            self._pos = max(pos, len(buf) - len(token) + 1)
-            return False
-        self._pos = i + len(token)
-        return True
-
-    def _give_up(self, state: State) -> None:
-        """A runaway the readers cannot frame: drop what is buffered, count it, carry on."""
-        self._pos = len(self._buf)
-        self.decode_errors += 1
-        self._enter(state)
+        rs = self._rs
+        return rs.buf[rs.pos] if rs.pos < len(rs.buf) else None

@@ -41,9 +41,10 @@ class Event:
 def parsed(cls: type[E], *values: Any) -> E:
     """An event the codec decoded itself: its fields are valid by construction, not checked."""
     if issubclass(cls, tuple):
-        return tuple.__new__(cls, values)  # type: ignore[return-value]
+        return tuple.__new__(cls, values)
     ev = object.__new__(cls)
-    for name, value in zip(cls.__slots__, values, strict=True):  # type: ignore[attr-defined]
+    names: tuple[str, ...] = cls.__slots__
+    for name, value in zip(names, values, strict=True):
         object.__setattr__(ev, name, value)
     return ev
 
@@ -398,6 +399,15 @@ class PasswordSubmitted(Event):
 
 
 @dataclass(frozen=True, slots=True)
+class PasswordRunaway(Event):
+    """The host's password ran past 64 bytes with no NUL: the device drops the password flow.
+
+    Only ever received (the device's reader makes it of the bytes it dropped);
+    nothing sends it.
+    """
+
+
+@dataclass(frozen=True, slots=True)
 class PasswordArguments(Event):
     """The argument bytes that follow an accepted password."""
 
@@ -433,6 +443,7 @@ __all__ = [
     "ParamBlock",
     "PasswordArguments",
     "PasswordReply",
+    "PasswordRunaway",
     "PasswordSubmitted",
     "ProductId",
     "ReplyError",

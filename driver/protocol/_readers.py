@@ -1,9 +1,12 @@
 """Readers: buffered bytes to events, one reader per (peer's role, state).
 
-A reader looks at the connection's receive buffer from its read position and
-returns one event, having consumed its bytes, or :data:`NEED_DATA` (h11's
-``None``). ``READERS[their_role][state]`` picks it. The host's readers parse
-device replies, the device's readers host requests.
+A reader looks at a :class:`ReadState` (the receive buffer, the read position,
+the replies expected, the counters) and returns one event, having consumed its
+bytes, or :data:`NEED_DATA` (h11's ``None``). ``READERS[their_role][state]``
+picks it. The host's readers parse device replies, the device's readers host
+requests. A reader moves no protocol state: what it returns does, through the
+table in :mod:`._state` (a runaway password is the event
+:class:`~._events.PasswordRunaway`).
 
 Framing follows the facts sheet (``shared/protocol/HCI.md`` §2–3). A standard
 packet is self-describing: its header is the command byte with bit 7 set, its
@@ -21,8 +24,9 @@ from __future__ import annotations
 import enum
 import re
 import struct
+from collections import deque
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Final
+from typing import Final
 
 from ._commands import (
     BEGIN,
@@ -56,6 +60,7 @@ from ._events import (
     ParamBlock,
     PasswordArguments,
     PasswordReply,
+    PasswordRunaway,
     PasswordSubmitted,
     ProductId,
     ReplyError,
@@ -70,9 +75,6 @@ from ._events import (
     parsed,
 )
 from ._state import DEVICE, HOST, Role, State
-
-if TYPE_CHECKING:
-    from ._connection import Connection
 
 
 class _NeedData:
@@ -106,6 +108,37 @@ class Kind(enum.Enum):
     PASSWORD = 9
 
 
+class ReadState:
+    """What the readers read and move, apart from the protocol state (``Connection`` owns that).
+
+    ``buf[pos:]`` is what is not yet handed out; ``expect`` the host's queue of
+    expected replies, ``(kind, echo byte, extra)``, filled by ``Connection.send``;
+    ``ready`` the rest of a run of packets decoded at once; ``decode_errors``
+    the bytes or packets skipped; ``password_command`` the password command in
+    flight.
+    """
+
+    __slots__ = ("buf", "decode_errors", "expect", "password_command", "pos", "ready")
+
+    def __init__(self) -> None:
+        self.buf = bytearray()
+        self.pos = 0
+        self.expect: deque[tuple[Kind, int, int]] = deque()
+        self.ready: deque[StandardPacket] = deque()
+        self.decode_errors = 0
+        self.password_command = 0
+
+    def skip_to(self, token: bytes) -> bool:
+        """Consume through ``token`` if buffered; else keep only a possible prefix of it."""
+        buf, pos = self.buf, self.pos
+        i = buf.find(token, pos)
+        if i < 0:
+            self.pos = max(pos, len(buf) - len(token) + 1)
+            return False
+        self.pos = i + len(token)
+        return True
+
+
 def decode_maxes(body: bytes) -> Maxes:
     """The 24 bytes after GET_MAXES' echo."""
     v = _MAXES.unpack(body)
@@ -119,48 +152,48 @@ def decode_report_motion(args: bytes) -> ReportMotion:
 
 
 # ------------------------------------------------------------- host's readers
-def _signon_echo(conn: Connection) -> Event | _NeedData:
-    return SignOnEcho() if conn._skip_to(SIGNON) else NEED_DATA
+def _signon_echo(rs: ReadState) -> Event | _NeedData:
+    return SignOnEcho() if rs.skip_to(SIGNON) else NEED_DATA
 
 
-def _locked(conn: Connection) -> Event | _NeedData:
-    conn._pos = len(conn._buf)  # extra echoes; the host flushes here anyway
+def _locked(rs: ReadState) -> Event | _NeedData:
+    rs.pos = len(rs.buf)  # extra echoes; the host flushes here anyway
     return NEED_DATA
 
 
-def _product_id(conn: Connection) -> Event | _NeedData:
-    buf, pos, n = conn._buf, conn._pos, len(conn._buf)
+def _product_id(rs: ReadState) -> Event | _NeedData:
+    buf, pos, n = rs.buf, rs.pos, len(rs.buf)
     while buf.startswith(SIGNON, pos):  # a late extra echo
         pos += len(SIGNON)
-    conn._pos = pos
+    rs.pos = pos
     i = buf.find(0, pos, pos + MAX_STRING + 1)
     if i < 0:
         if n - pos > MAX_STRING:
-            conn._pos = n
-            conn.decode_errors += 1
+            rs.pos = n
+            rs.decode_errors += 1
             return ReplyError(None, "product id longer than 64 bytes", bytes(buf[pos:n]))
         return NEED_DATA
-    conn._pos = i + 1
+    rs.pos = i + 1
     return parsed(ProductId, buf[pos:i].decode("latin-1"))
 
 
-def _reply(conn: Connection) -> Event | _NeedData:
+def _reply(rs: ReadState) -> Event | _NeedData:
     """Session replies: standard packets by the bit-7 rule, config replies when expected."""
-    buf = conn._buf
+    buf = rs.buf
     n = len(buf)
-    ex = conn._expect
+    ex = rs.expect
     while True:
-        pos = conn._pos
+        pos = rs.pos
         if pos >= n:
             return NEED_DATA
         b = buf[pos]
         if ex and ex[0][0] is Kind.PASSWORD:  # one plain byte: 0xFF = accepted
-            conn._pos = pos + 1
+            rs.pos = pos + 1
             return parsed(PasswordReply, ex.popleft()[1], b == 0xFF)
         if b < PACKET_MARKER:  # garbage: skip to the next possible header
             m = _HIGH.search(buf, pos)
-            conn._pos = m.start() if m else n
-            conn.decode_errors += 1
+            rs.pos = m.start() if m else n
+            rs.decode_errors += 1
             continue
         if not b & CONFIG_BIT:
             size, has_timer, n_an, a_bytes, n_enc = LAYOUTS[b & 0x3F]
@@ -170,27 +203,27 @@ def _reply(conn: Connection) -> Event | _NeedData:
                 m = _HIGH.search(buf, pos + 1)
                 if m is None:
                     return NEED_DATA
-                conn._pos = m.start()
-                conn.decode_errors += 1
+                rs.pos = m.start()
+                rs.decode_errors += 1
                 continue
             payload = buf[pos + 1 : end]
             if not payload.isascii():  # truncated packet: restart at the high byte
-                conn._pos = pos + 1 + _HIGH.search(payload).start()  # type: ignore[union-attr]
-                conn.decode_errors += 1
+                rs.pos = pos + 1 + _HIGH.search(payload).start()  # type: ignore[union-attr]
+                rs.decode_errors += 1
                 continue
-            conn._pos = end
+            rs.pos = end
             if ex:
                 if ex[0][1] == b and ex[0][0] is Kind.PACKET:
                     ex.popleft()
             elif end + size <= n and buf[end] == b:
-                return _packet_run(conn, buf, pos, b, has_timer, n_an, a_bytes, n_enc, size)
+                return _packet_run(rs, buf, pos, b, has_timer, n_an, a_bytes, n_enc, size)
             return _packet(buf, pos, b, has_timer, n_an, a_bytes, n_enc)
         # a config byte: only meaningful as the echo we are waiting for
         if not ex or ex[0][1] != b or ex[0][0] is Kind.PACKET:
-            conn._pos = pos + 1
-            conn.decode_errors += 1
+            rs.pos = pos + 1
+            rs.decode_errors += 1
             continue
-        ev = _config_reply(conn, ex[0], pos, n)
+        ev = _config_reply(rs, ex[0], pos, n)
         if ev is not NEED_DATA:
             ex.popleft()
         return ev
@@ -232,7 +265,7 @@ def _packet(
 
 
 def _packet_run(
-    conn: Connection,
+    rs: ReadState,
     buf: bytearray,
     pos: int,
     b: int,
@@ -249,132 +282,134 @@ def _packet_run(
     byte, else the run stops and the general reader takes over there.
     """
     first = _packet(buf, pos, b, has_timer, n_an, a_bytes, n_enc)
-    ready = conn._ready
+    ready = rs.ready
     n = len(buf)
     end = pos + size
     while end + size <= n and buf[end] == b and buf[end + 1 : end + size].isascii():
         ready.append(_packet(buf, end, b, has_timer, n_an, a_bytes, n_enc))
         end += size
-    conn._pos = end
+    rs.pos = end
     return first
 
 
 def _config_reply(
-    conn: Connection, expected: tuple[Kind, int, int], pos: int, n: int
+    rs: ReadState, expected: tuple[Kind, int, int], pos: int, n: int
 ) -> Event | _NeedData:
     kind, cmd, extra = expected
-    buf = conn._buf
+    buf = rs.buf
     if kind is Kind.STRING:
         i = buf.find(0, pos + 1, pos + 2 + MAX_STRING)
         if i < 0:
             if n - pos - 1 > MAX_STRING:
-                conn._pos = pos + 1
-                conn.decode_errors += 1
+                rs.pos = pos + 1
+                rs.decode_errors += 1
                 return ReplyError(cmd, "string reply longer than 64 bytes", bytes(buf[pos:n]))
             return NEED_DATA
-        conn._pos = i + 1
+        rs.pos = i + 1
         return parsed(StringReply, cmd, buf[pos + 1 : i].decode("latin-1"))
     if kind is Kind.PARAMS or kind is Kind.EXT:
         if n - pos < 2:
             return NEED_DATA
         length = buf[pos + 1]
         if length > MAX_BLOCK:
-            conn._pos = pos + 2
-            conn.decode_errors += 1
+            rs.pos = pos + 2
+            rs.decode_errors += 1
             return ReplyError(
                 cmd, f"block length {length} > {MAX_BLOCK}", bytes(buf[pos : pos + 2])
             )
         end = pos + 2 + length
         if end > n:
             return NEED_DATA
-        conn._pos = end
+        rs.pos = end
         data = bytes(buf[pos + 2 : end])
         return parsed(ParamBlock, data) if kind is Kind.PARAMS else parsed(ExtParams, data)
     if kind is Kind.MAXES:
         end = pos + 25
         if end > n:
             return NEED_DATA
-        conn._pos = end
+        rs.pos = end
         return decode_maxes(bytes(buf[pos + 1 : end]))
     if kind is Kind.HOMEREF:
         end = pos + 13
         if end > n:
             return NEED_DATA
-        conn._pos = end
+        rs.pos = end
         return parsed(HomeRef, _HOME_REF.unpack(buf[pos + 1 : end]))
     if kind is Kind.MARKER:
         if n - pos < 2:
             return NEED_DATA
-        conn._pos = pos + 2
+        rs.pos = pos + 2
         if buf[pos + 1] != extra:
-            conn.decode_errors += 1
+            rs.decode_errors += 1
             return ReplyError(
                 cmd, f"marker {buf[pos + 1]} echoed, {extra} sent", bytes(buf[pos : pos + 2])
             )
         return parsed(MarkerEcho, extra)
-    conn._pos = pos + 1
+    rs.pos = pos + 1
     if kind is Kind.MOTION:
         return parsed(MotionStarted, extra)
     return parsed(Echo, cmd)
 
 
 # ----------------------------------------------------------- device's readers
-def _signon_attempt(conn: Connection) -> Event | _NeedData:
-    return SignOnAttempt() if conn._skip_to(SIGNON) else NEED_DATA
+def _signon_attempt(rs: ReadState) -> Event | _NeedData:
+    return SignOnAttempt() if rs.skip_to(SIGNON) else NEED_DATA
 
 
-def _begin(conn: Connection) -> Event | _NeedData:
-    buf, pos, n = conn._buf, conn._pos, len(conn._buf)
+def _begin(rs: ReadState) -> Event | _NeedData:
+    buf, pos, n = rs.buf, rs.pos, len(rs.buf)
     i = buf.find(BEGIN, pos)
     j = buf.find(END_SESSION, pos, i if i >= 0 else n)
     if j >= 0:
-        conn._pos = j + 1
+        rs.pos = j + 1
         return EndSession()
     if i < 0:
-        conn._pos = max(pos, n - len(BEGIN) + 1)
+        rs.pos = max(pos, n - len(BEGIN) + 1)
         return NEED_DATA
-    conn._pos = i + len(BEGIN)
+    rs.pos = i + len(BEGIN)
     return Begin()
 
 
-def _nothing(conn: Connection) -> Event | _NeedData:
+def _nothing(rs: ReadState) -> Event | _NeedData:
     """The peer must wait for us (our verdict, our product id): its bytes stay buffered."""
     return NEED_DATA
 
 
-def _password(conn: Connection) -> Event | _NeedData:
-    buf, pos, n = conn._buf, conn._pos, len(conn._buf)
+def _password(rs: ReadState) -> Event | _NeedData:
+    buf, pos, n = rs.buf, rs.pos, len(rs.buf)
     i = buf.find(0, pos)
     if i < 0:
-        if n - pos > MAX_STRING:  # runaway: give up the password flow
-            conn._give_up(State.SESSION)
+        if n - pos > MAX_STRING:  # runaway: drop it, count it; the event ends the flow
+            rs.pos = n
+            rs.decode_errors += 1
+            return PasswordRunaway()
         return NEED_DATA
-    conn._pos = i + 1
-    return parsed(PasswordSubmitted, conn._password_command, bytes(buf[pos:i]))
+    rs.pos = i + 1
+    return parsed(PasswordSubmitted, rs.password_command, bytes(buf[pos:i]))
 
 
-def _arguments(conn: Connection) -> Event | _NeedData:
-    buf, pos, n = conn._buf, conn._pos, len(conn._buf)
-    command = conn._password_command
+def _arguments(rs: ReadState) -> Event | _NeedData:
+    buf, pos, n = rs.buf, rs.pos, len(rs.buf)
+    command = rs.password_command
     need = PASSWORD_ARGUMENTS[command]
     if n - pos < need:
         return NEED_DATA
-    conn._pos = pos + need
+    rs.pos = pos + need
     return parsed(PasswordArguments, command, bytes(buf[pos : pos + need]))
 
 
-def _request(conn: Connection) -> Event | _NeedData:
-    buf, pos, n = conn._buf, conn._pos, len(conn._buf)
+def _request(rs: ReadState) -> Event | _NeedData:
+    buf, pos, n = rs.buf, rs.pos, len(rs.buf)
     if pos >= n:
         return NEED_DATA
     cmd = buf[pos] | PACKET_MARKER
     if not cmd & CONFIG_BIT:
-        conn._pos = pos + 1
+        rs.pos = pos + 1
         return parsed(StandardRequest, cmd)
     nargs = CONFIG_ARGUMENTS.get(cmd, 0)
     if n - pos - 1 < nargs:
         return NEED_DATA
-    conn._pos = pos + 1 + nargs
+    rs.pos = pos + 1 + nargs
     if cmd == SET_BAUD:
         return parsed(SetBaud, buf[pos + 1])
     if cmd == REPORT_MOTION:
@@ -386,11 +421,11 @@ def _request(conn: Connection) -> Event | _NeedData:
     if cmd > LAST_CONFIG:
         return parsed(UnknownCommand, cmd)
     if cmd in PASSWORD_COMMANDS:
-        conn._password_command = cmd
+        rs.password_command = cmd
     return parsed(ConfigRequest, cmd)
 
 
-Reader = Callable[["Connection"], "Event | _NeedData"]
+Reader = Callable[[ReadState], Event | _NeedData]
 
 #: ``READERS[their_role][state]``: who sent the bytes, and the state we are in.
 READERS: Final[dict[Role, dict[State, Reader]]] = {

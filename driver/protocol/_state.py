@@ -35,6 +35,7 @@ from ._events import (
     ParamBlock,
     PasswordArguments,
     PasswordReply,
+    PasswordRunaway,
     PasswordSubmitted,
     ProductId,
     ReplyError,
@@ -71,50 +72,55 @@ class State(enum.Enum):
 
 
 class ProtocolError(Exception):
-    """Something broke the protocol; see the two subclasses for whose fault it was."""
+    """Something broke the protocol (the base of :class:`LocalProtocolError`).
 
-    def __init__(self, msg: str) -> None:
-        if type(self) is ProtocolError:
-            raise TypeError("ProtocolError is abstract; raise a subclass")
-        super().__init__(msg)
+    Only our own end can: what the peer sends never raises, the readers
+    resynchronise instead (h11's ``RemoteProtocolError`` has no counterpart).
+    """
 
 
 class LocalProtocolError(ProtocolError):
     """We tried to send something the protocol does not allow now."""
 
 
-class RemoteProtocolError(ProtocolError):
-    """The peer did (kept for symmetry: the readers resynchronise rather than raise it)."""
+class FieldKey(enum.Enum):
+    """Table keys of the events whose move depends on a field (see :func:`event_key`)."""
+
+    END_ECHO = "Echo(END_SESSION)"
+    PASSWORD_COMMAND = "ConfigRequest(password command)"
+    ACCEPTED_WITH_ARGUMENTS = "PasswordReply(accepted, arguments follow)"
 
 
-#: Keys of field-dependent events (see :func:`event_key`).
-END_ECHO: Final = "Echo(END_SESSION)"
-PASSWORD_COMMAND: Final = "ConfigRequest(password command)"
-ACCEPTED_WITH_ARGUMENTS: Final = "PasswordReply(accepted, arguments follow)"
+END_ECHO: Final = FieldKey.END_ECHO
+PASSWORD_COMMAND: Final = FieldKey.PASSWORD_COMMAND
+ACCEPTED_WITH_ARGUMENTS: Final = FieldKey.ACCEPTED_WITH_ARGUMENTS
+#: A key of the transition table: an event type, or a field-dependent key.
+Key = type[Event] | FieldKey
 
 
-def event_key(ev: Event) -> object:
+def event_key(ev: Event) -> Key:
     """The key of ``ev`` in the transition table."""
-    t = type(ev)
-    if t is Echo and ev.command == END_SESSION:  # type: ignore[attr-defined]
+    if isinstance(ev, Echo) and ev.command == END_SESSION:
         return END_ECHO
-    if t is ConfigRequest and ev.command in PASSWORD_COMMANDS:  # type: ignore[attr-defined]
+    if isinstance(ev, ConfigRequest) and ev.command in PASSWORD_COMMANDS:
         return PASSWORD_COMMAND
-    if t is PasswordReply and ev.accepted and PASSWORD_ARGUMENTS[ev.command]:  # type: ignore[attr-defined]
+    if isinstance(ev, PasswordReply) and ev.accepted and PASSWORD_ARGUMENTS[ev.command]:
         return ACCEPTED_WITH_ARGUMENTS
-    return t
+    return type(ev)
 
 
 _COMMANDS = (StandardRequest, ConfigRequest, SetBaud, InsertMarker, ReportMotion, UnknownCommand)
-_REPLIES = (StringReply, Maxes, ParamBlock, ExtParams, HomeRef, StandardPacket, MarkerEcho, Echo)
-_REPLIES = (*_REPLIES, ReplyError)
+_REPLIES = (
+    *(StringReply, Maxes, ParamBlock, ExtParams, HomeRef, StandardPacket, MarkerEcho, Echo),
+    ReplyError,
+)
 
 
-def _to(target: State, *keys: object) -> dict[object, State]:
+def _to(target: State, *keys: Key) -> dict[Key, State]:
     return dict.fromkeys(keys, target)
 
 
-EVENT_TRIGGERED_TRANSITIONS: Final[dict[Role, dict[State, dict[object, State]]]] = {
+EVENT_TRIGGERED_TRANSITIONS: Final[dict[Role, dict[State, dict[Key, State]]]] = {
     HOST: {
         State.SIGNON: _to(State.SIGNON, SignOnAttempt, EndSession),
         State.LOCKED: {Begin: State.AWAIT_ID, **_to(State.SIGNON, SignOnAttempt, EndSession)},
@@ -132,7 +138,7 @@ EVENT_TRIGGERED_TRANSITIONS: Final[dict[Role, dict[State, dict[object, State]]]]
             SignOnAttempt: State.SIGNON,
         },
         State.ENDING: _to(State.SIGNON, SignOnAttempt, EndSession),
-        State.PASSWORD: {PasswordSubmitted: State.VERDICT},
+        State.PASSWORD: {PasswordSubmitted: State.VERDICT, PasswordRunaway: State.SESSION},
         State.VERDICT: {},
         State.ARGUMENTS: {PasswordArguments: State.SESSION},
     },
@@ -162,9 +168,9 @@ __all__ = [
     "DEVICE",
     "EVENT_TRIGGERED_TRANSITIONS",
     "HOST",
+    "FieldKey",
     "LocalProtocolError",
     "ProtocolError",
-    "RemoteProtocolError",
     "Role",
     "State",
     "event_key",

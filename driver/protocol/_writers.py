@@ -152,13 +152,6 @@ def begin_request() -> bytes:
     return BEGIN
 
 
-def command_request(command: int) -> bytes:
-    """A one-byte request: a standard command or an argument-less config command."""
-    if not 0 <= command <= 0xFF:
-        raise ValueError(f"a command is one byte, got {command}")
-    return bytes((command,))
-
-
 def report_motion_request(
     *,
     delay: int = 0,

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import pytest
 from driver_helpers import ControlledSource
 
+from idcmm.driver.arm import Arm
 from idcmm.driver.emulator import Emulator, PacketRecord
+from idcmm.driver.transport import Transport
 
 
 @pytest.fixture
@@ -28,3 +30,21 @@ def emulator(source: ControlledSource, journal: list[PacketRecord]) -> Iterator[
     yield emu
     emu.stop()
     assert emu.exception is None
+
+
+@pytest.fixture
+def open_arm() -> Iterator[Callable[..., Arm]]:
+    """``open_arm(url or transport=…, timeout=…)``: an opened Arm, closed after the test."""
+    arms: list[Arm] = []
+
+    def make(
+        url: str | None = None, *, transport: Transport | None = None, timeout: float = 0.5
+    ) -> Arm:
+        arm = Arm(url, transport=transport, timeout=timeout)
+        arm.open()
+        arms.append(arm)
+        return arm
+
+    yield make
+    for arm in arms:
+        arm.close()

@@ -5,7 +5,7 @@ on the shipped example with one value replaced (and the same replacements as
 command-line overrides); the Zenoh part of the settings turned into a
 ``zenoh.Config``. Anything but settings or :class:`ConfigError` is a bug. Found
 cases are kept as ``@example``. (The device parser's fuzzing from every state
-moved to ``tests/driver/test_driver_fuzz_device.py``, beside the codec.)
+moved to ``tests/driver/emulator/test_emulator_fuzz_device.py``.)
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The driver against the emulator over a real pseudo-terminal (and TCP), no mocks."""
+"""The driver against the emulator: on the in-memory line where the test is about the session,
+on a real pseudo-terminal (and TCP, and pyserial URLs) where it is about the line; no mocks."""
 
 from __future__ import annotations
 
@@ -7,10 +8,9 @@ import itertools
 import os
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable
 
 import pytest
-import serial
 from driver_helpers import ControlledSource
 
 from idcmm.driver import protocol as P
@@ -23,11 +23,14 @@ from idcmm.driver.transport import SerialTransport
 
 
 @pytest.fixture
-def arm(emulator: Emulator) -> Iterator[Arm]:
-    a = Arm(emulator.serve_pty(), timeout=0.5)
-    a.open()
-    yield a
-    a.close()
+def arm(emulator: Emulator, open_arm: Callable[..., Arm]) -> Arm:
+    return open_arm(transport=emulator.serve_memory())
+
+
+@pytest.fixture
+def pty_arm(emulator: Emulator, open_arm: Callable[..., Arm]) -> Arm:
+    """An arm on a real pseudo-terminal, for what is about the line (its baud rate)."""
+    return open_arm(emulator.serve_pty())
 
 
 def expected_deg(joint_deg: tuple[float, ...], cpr=(16384, 16384, 8192, 4096, 4096)) -> list[float]:
@@ -64,7 +67,7 @@ def test_info_without_beta_and_other_blocks(source: ControlledSource) -> None:
         counts_per_rev=(4096, 4096, 2048, 1024, 1024),
     )
     try:
-        with Arm(emu.serve_pty(), timeout=0.5) as arm:
+        with Arm(transport=emu.serve_memory(), timeout=0.5) as arm:
             assert arm.info is not None
             assert arm.info.serial == "123"
             assert arm.info.dh05 == DH05Block(block.alpha_raw, block.a_mils, block.d_mils, 0)
@@ -81,7 +84,7 @@ def test_info_without_beta_and_other_blocks(source: ControlledSource) -> None:
 def test_wrong_product_id_is_a_signon_error(source: ControlledSource) -> None:
     emu = Emulator(source, identity={"product_id": "IBOX"})
     try:
-        arm = Arm(emu.serve_pty(), timeout=0.5)
+        arm = Arm(transport=emu.serve_memory(), timeout=0.5)
         with pytest.raises(SignOnError, match=r"expected product id 'MSCR', got 'IBOX'"):
             arm.open()
         arm.close()
@@ -134,10 +137,10 @@ def test_every_autobaud_rate_is_accepted_and_the_emulator_follows(source: Contro
         Arm("/dev/null", baudrate=baud)  # accepted
 
 
-def test_set_baud(arm: Arm, emulator: Emulator) -> None:
-    arm.change_baud(38400)
+def test_set_baud(pty_arm: Arm, emulator: Emulator) -> None:
+    pty_arm.change_baud(38400)
     assert emulator.baudrate == 38400
-    assert arm.read().seq == 1
+    assert pty_arm.read().seq == 1
 
 
 def test_tcp_port(source: ControlledSource, journal: list[PacketRecord]) -> None:
@@ -277,7 +280,7 @@ def test_next_event_without_stream_is_an_error(arm: Arm) -> None:
 
 # ------------------------------------------------------------------ lifetime
 def test_close_is_idempotent_and_ends_the_session(emulator: Emulator) -> None:
-    arm = Arm(emulator.serve_pty(), timeout=0.5)
+    arm = Arm(transport=emulator.serve_memory(), timeout=0.5)
     with arm:
         arm.start_stream()
         arm.next_event(0.5)
@@ -288,7 +291,7 @@ def test_close_is_idempotent_and_ends_the_session(emulator: Emulator) -> None:
 
 
 def test_unclosed_arm_warns(emulator: Emulator) -> None:
-    arm = Arm(emulator.serve_pty(), timeout=0.5)
+    arm = Arm(transport=emulator.serve_memory(), timeout=0.5)
     arm.open()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -320,14 +323,15 @@ def test_emulator_url() -> None:
 
 
 def test_emulator_answers_every_standard_command_byte(emulator: Emulator) -> None:
-    port = serial.Serial(emulator.serve_pty(), 115200, timeout=0.5)
+    port = emulator.serve_memory()
+    port.open()
     host = P.Connection(P.HOST)
 
     def events_until(n: int) -> list[object]:
         out: list[object] = []
         deadline = time.monotonic() + 2.0
         while len(out) < n and time.monotonic() < deadline:
-            host.receive_data(port.read(port.in_waiting or 1))
+            host.receive_data(port.read(0.05))
             while (ev := host.next_event()) is not P.NEED_DATA:
                 out.append(ev)
         return out
@@ -336,7 +340,7 @@ def test_emulator_answers_every_standard_command_byte(emulator: Emulator) -> Non
         for _ in range(5):  # the emulator locks after three attempts
             port.write(host.send(P.SignOnAttempt()))
             time.sleep(0.015)
-            host.receive_data(port.read(port.in_waiting))
+            host.receive_data(port.read(0))
             if isinstance(host.next_event(), SignOnEcho):
                 break
         port.write(host.send(P.Begin()))

@@ -1,6 +1,6 @@
 """Fuzzing the device parser from every state, and every request read back as built.
 
-What ``test_driver_codec_props.py`` leaves out: the device parser started in
+What ``tests/driver/protocol/test_protocol_props.py`` leaves out: the device parser started in
 each of its states on arbitrary bytes, and every request the host can build
 read back by the device as that request, whatever garbage the device saw
 before its power-up. (Moved here from the reliability fuzzing, beside the codec.)

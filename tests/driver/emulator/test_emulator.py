@@ -82,7 +82,7 @@ def test_a_joint_source_handed_in_and_the_serial_from_the_url() -> None:
     emu = emulator_for_url(
         "emulator://?serial=X42", arm=EmulatedArm(source, counts_per_rev=(4096,) * 5)
     )
-    with emu, Arm(emu.serve_pty(), timeout=0.5) as arm:
+    with emu, Arm(transport=emu.serve_memory(), timeout=0.5) as arm:
         assert arm.info is not None and arm.info.serial == "X42"
         assert arm.info.counts_per_rev[:5] == (4096,) * 5
         assert arm.read().counts[:5] == (1024, 2048, 512, 0, 3072)  # θ/360·4096

@@ -1,4 +1,8 @@
-"""Device faults over a real pty: typed errors, and closing and opening again brings it back.
+"""Device faults: typed errors, and closing and opening again brings it back.
+
+A pulled cable is about the line (a pty that hangs up, a TCP port that
+closes), so it runs on both, and on the in-memory line; the device's own
+faults (power cycle, stall, damaged bytes) on the in-memory line.
 
 The driver has no reconnect loop of its own (the daemon's policy is the one);
 :func:`reopen` is what an owner does after a fault: close, open, restart the
@@ -7,14 +11,15 @@ stream it had.
 
 from __future__ import annotations
 
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from idcmm.driver.arm import Arm, JointReading
-from idcmm.driver.emulator import Emulator, PacketRecord
+from idcmm.driver.emulator import Emulator, Fault, PacketRecord
 from idcmm.driver.errors import (
     ArmConnectionError,
     ArmError,
@@ -29,12 +34,14 @@ def link(tmp_path: Path) -> str:
 
 
 @pytest.fixture
-def arm(emulator: Emulator, link: str) -> Iterator[Arm]:
+def pty_arm(emulator: Emulator, link: str, open_arm: Callable[..., Arm]) -> Arm:
     emulator.serve_pty(link)
-    a = Arm(link, timeout=0.3)
-    a.open()
-    yield a
-    a.close()
+    return open_arm(link, timeout=0.3)
+
+
+@pytest.fixture
+def arm(emulator: Emulator, open_arm: Callable[..., Arm]) -> Arm:
+    return open_arm(transport=emulator.serve_memory(), timeout=0.3)
 
 
 def reopen(arm: Arm) -> None:
@@ -57,8 +64,9 @@ def _until_error(arm: Arm, limit: float = 5.0) -> ArmError:
 
 
 def test_unplug_is_a_connection_error_and_open_again_after_replug(
-    arm: Arm, emulator: Emulator, link: str
+    pty_arm: Arm, emulator: Emulator, link: str
 ) -> None:
+    arm = pty_arm
     arm.start_stream()
     assert isinstance(arm.next_event(0.5), JointReading)
     emulator.faults.unplug()
@@ -73,6 +81,25 @@ def test_unplug_is_a_connection_error_and_open_again_after_replug(
     emulator.faults.replug()
     info = arm.open()
     assert info.serial == "40937"
+    assert stream is not None
+    arm.start_stream(stream)
+    assert isinstance(arm.next_event(0.5), JointReading)
+
+
+def test_unplugging_the_memory_line_is_a_connection_error_until_replugged(
+    arm: Arm, emulator: Emulator
+) -> None:
+    arm.start_stream()
+    assert isinstance(arm.next_event(0.5), JointReading)
+    emulator.faults.unplug()
+    err = _until_error(arm)
+    assert isinstance(err, ArmConnectionError) and "disconnected" in str(err)
+    stream = arm.stream_settings
+    arm.close()
+    with pytest.raises(ArmConnectionError, match=r"cannot open 'memory://.*': no such port"):
+        arm.open()
+    emulator.faults.replug()
+    assert arm.open().serial == "40937"
     assert stream is not None
     arm.start_stream(stream)
     assert isinstance(arm.next_event(0.5), JointReading)
@@ -169,3 +196,41 @@ def test_tcp_unplug_and_replug(emulator: Emulator) -> None:
         assert isinstance(arm.next_event(0.5), JointReading)
     finally:
         arm.close()
+
+
+def test_faults_are_callables_run_on_the_emulator_s_thread(emulator: Emulator) -> None:
+    with pytest.raises(RuntimeError, match="not serving"):
+        emulator.submit(lambda: None, "anything")
+    emulator.serve_memory()
+    ran: list[str] = []
+    emulator.submit(lambda: ran.append(threading.current_thread().name), "a test's action")
+    assert ran == ["idcmm-emulator"]  # carried out before submit returned, on the loop's thread
+    f = emulator.faults
+    f.set_rate(Fault.CORRUPT, 0.5)
+    f.set_rate(Fault.DROP, 0.25)
+    assert (f.corrupt_rate, f.drop_rate) == (0.5, 0.25)
+    with pytest.raises(ValueError, match="only DROP and CORRUPT"):
+        f.set_rate(Fault.STALL, 1.0)
+    f.set_rate(Fault.DROP, 0.0)
+    f.set_rate(Fault.CORRUPT, 0.0)
+    assert f.damage(b"\x83abc") == b"\x83abc"  # no rates: the bytes as they were
+    assert [k.value for k in Fault] == [
+        "unplug",
+        "power_cycle",
+        "garbage",
+        "drop",
+        "corrupt",
+        "stall",
+    ]
+
+
+def test_a_corrupting_line_flips_one_bit_per_damaged_byte(emulator: Emulator) -> None:
+    f = emulator.faults
+    f.set_rate(Fault.CORRUPT, 1.0)
+    data = bytes(range(200))
+    damaged = f.damage(data)
+    assert len(damaged) == len(data)
+    assert all(bin(a ^ b).count("1") == 1 for a, b in zip(data, damaged, strict=True))
+    f.set_rate(Fault.CORRUPT, 0.0)
+    f.set_rate(Fault.DROP, 1.0)
+    assert f.damage(data) == b""

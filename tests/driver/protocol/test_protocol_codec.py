@@ -239,6 +239,31 @@ def test_password_flow_round_trip() -> None:
     assert feed(device2, b"\x03", "whole") == [StandardRequest(0x83)]
 
 
+def test_a_runaway_password_ends_the_flow_through_the_table() -> None:
+    """65 bytes and no NUL: the reader drops them, counts one error and says so with an
+    event, which moves the state (the readers move none themselves)."""
+    device = P.Connection(P.DEVICE)
+    device.state = P.State.SESSION
+    assert feed(device, bytes([P.SET_PARAMS]), "whole") == [ConfigRequest(P.SET_PARAMS)]
+    device.send(Echo(P.SET_PARAMS))
+    assert device.state is P.State.PASSWORD
+    assert feed(device, b"x" * 64, "whole") == []  # 64 bytes may still end in a NUL
+    assert device.decode_errors == 0
+    assert feed(device, b"x", "whole") == [P.PasswordRunaway()]
+    assert device.state is P.State.SESSION and device.decode_errors == 1
+    assert P.EVENT_TRIGGERED_TRANSITIONS[P.HOST][P.State.PASSWORD][P.PasswordRunaway] is (
+        P.State.SESSION
+    )
+    assert feed(device, b"\x03", "whole") == [StandardRequest(0x83)]  # a session again
+    host = signed_on_host()
+    host.send(ConfigRequest(P.SET_PARAMS))
+    host.receive_data(bytes([P.SET_PARAMS]))
+    assert host.next_event() == Echo(P.SET_PARAMS) and host.state is P.State.PASSWORD
+    with pytest.raises(P.LocalProtocolError, match="cannot send PasswordRunaway"):
+        host.send(P.PasswordRunaway())  # only ever received
+    assert host.state is P.State.PASSWORD
+
+
 def test_unknown_config_command_is_reported_not_answered() -> None:
     device = P.Connection(P.DEVICE)
     device.state = P.State.SESSION

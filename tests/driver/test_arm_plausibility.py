@@ -1,4 +1,4 @@
-"""The driver's plausibility checks on hand-built byte streams (real pty, pyserial, codec).
+"""The driver's plausibility checks on hand-built byte streams (the in-memory line, the codec).
 
 The emulator signs the arm on and starts a change-triggered stream that never
 fires (the joints stand still); every streamed packet then comes from the
@@ -24,7 +24,7 @@ BASE = (1000, 2000, 3000, 500, 700)
 
 @pytest.fixture
 def quiet(emulator: Emulator) -> Iterator[tuple[Arm, Emulator]]:
-    arm = Arm(emulator.serve_pty(), timeout=0.5)
+    arm = Arm(transport=emulator.serve_memory(), timeout=0.5)
     arm.open()
     arm.start_stream(min_change_counts=10000)  # the source stands still: the emulator is silent
     assert arm.next_event(0.05) is None
