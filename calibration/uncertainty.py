@@ -14,7 +14,8 @@ module carries each to the point's tip (or ball contact) in the base frame:
   scatter of the point's own samples about their mean averages down with
   their number (``s²/n``);
 * **the stylus ball**: where a ball radius moves the point from the ball's
-  centre to its contact, the ball's form error along the stylus.
+  centre to its contact, the uncertainty of that radius along the stylus;
+  one ball takes every point, so this part too is common to them all.
 
 Held parameters carry no variance: ``d1`` and ``e1`` choose the base frame (a
 rotation about and a shift along joint 1's axis that no fixture sees, and
@@ -25,7 +26,7 @@ units of each parameter (:data:`~.model.PARAMETER_UNITS`).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -164,39 +165,49 @@ def reading_variance(
 
 @dataclass(frozen=True)
 class PointUncertainty:
-    """Points with their error budget, in one frame (the base frame unless rotated).
+    """Points with their error budget, in one frame (the base frame unless transformed).
 
-    ``calibration_factor`` (N, 3, K): the calibration's part as a factor,
-    ``G L``; its products ``F_i F_jᵀ`` are the covariance between any two
-    points, so it stays correlated across points. ``joints`` and ``ball``
-    (N, 3, 3) are each point's own, independent of the others'.
+    Two parts are common to many points and kept as factors, whose products
+    ``F_i F_jᵀ`` are the covariance between any two points: the calibration's
+    (``calibration_factor`` (N, 3, K), ``G L``) and the stylus ball's radius
+    (``ball_factor`` (N, 3, 1): one ball takes every point, so an error of its
+    radius moves each point along its own stylus by the same amount). The
+    joints' part (``joints`` (N, 3, 3)) is each point's own.
     """
 
     points_mm: Array
     stylus: Array
     calibration_factor: Array
+    ball_factor: Array
     joints: Array
-    ball: Array
 
     @property
     def n(self) -> int:
         return int(self.points_mm.shape[0])
 
-    @property
-    def calibration(self) -> Array:
-        """Each point's calibration part (N, 3, 3)."""
-        f = self.calibration_factor
+    @staticmethod
+    def _square(f: Array) -> Array:
         return f @ np.transpose(f, (0, 2, 1))
 
     @property
-    def independent(self) -> Array:
-        """Each point's own part (N, 3, 3): joints and ball."""
-        return self.joints + self.ball
+    def calibration(self) -> Array:
+        """Each point's calibration part (N, 3, 3), mm²."""
+        return self._square(self.calibration_factor)
+
+    @property
+    def ball(self) -> Array:
+        """Each point's ball part (N, 3, 3), mm²."""
+        return self._square(self.ball_factor)
+
+    @property
+    def common_factor(self) -> Array:
+        """Every part shared between points, as one factor (N, 3, K + 1)."""
+        return np.concatenate((self.calibration_factor, self.ball_factor), axis=2)
 
     @property
     def covariance(self) -> Array:
         """Each point's whole covariance (N, 3, 3), mm²."""
-        return self.calibration + self.independent
+        return self._square(self.common_factor) + self.joints
 
     @property
     def u_mm(self) -> Array:
@@ -204,11 +215,11 @@ class PointUncertainty:
         return np.sqrt(np.clip(np.diagonal(self.covariance, axis1=1, axis2=2), 0.0, None))
 
     def joint_covariance(self) -> Array:
-        """The covariance of all points together (3N, 3N): correlated calibration, own parts."""
-        f = self.calibration_factor.reshape(3 * self.n, -1)
+        """The covariance of all points together (3N, 3N): the shared parts and each one's own."""
+        f = self.common_factor.reshape(3 * self.n, -1)
         cov = f @ f.T
         for i in range(self.n):
-            cov[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += self.independent[i]
+            cov[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += self.joints[i]
         return cov
 
     def transformed(self, rotation: ArrayLike, translation: ArrayLike) -> PointUncertainty:
@@ -219,8 +230,8 @@ class PointUncertainty:
             self.points_mm @ r.T + t,
             self.stylus @ r.T,
             np.einsum("ij,njk->nik", r, self.calibration_factor),
+            np.einsum("ij,njk->nik", r, self.ball_factor),
             r @ self.joints @ r.T,
-            r @ self.ball @ r.T,
         )
 
     def select(self, rows: ArrayLike) -> PointUncertainty:
@@ -230,9 +241,17 @@ class PointUncertainty:
             self.points_mm[idx],
             self.stylus[idx],
             self.calibration_factor[idx],
+            self.ball_factor[idx],
             self.joints[idx],
-            self.ball[idx],
         )
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[PointUncertainty]) -> PointUncertainty:
+        """Points of one calibration and one ball taken in several sets, as one set."""
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS))
+
+
+_FIELDS = ("points_mm", "stylus", "calibration_factor", "ball_factor", "joints")
 
 
 def point_uncertainty(
@@ -250,8 +269,8 @@ def point_uncertainty(
     ``covariance`` is the calibration's (:class:`CalibrationCovariance`),
     ``joint_std_deg`` (N, 5) and ``samples`` (N,) each reading's window
     scatter and sample count, when known. With ``ball_radius_mm`` the points
-    are the ball's contacts, and its form (``ball_form_mm``, standard
-    uncertainty of the radius) adds along the stylus.
+    are the ball's contacts, and the radius's standard uncertainty
+    (``ball_form_mm``: its form and size) adds along each point's stylus.
     """
     if ball_radius_mm < 0 or ball_form_mm < 0:
         raise ValueError("`ball_radius_mm` and `ball_form_mm` must not be negative")
@@ -262,5 +281,4 @@ def point_uncertainty(
     g = d_joint * np.sqrt(var)[:, None, :]
     joints = g @ np.transpose(g, (0, 2, 1))
     form = ball_form_mm if ball_radius_mm > 0 else 0.0
-    ball = form**2 * np.einsum("ni,nj->nij", stylus, stylus)
-    return PointUncertainty(point, stylus, factor, joints, ball)
+    return PointUncertainty(point, stylus, factor, (form * stylus)[:, :, None], joints)

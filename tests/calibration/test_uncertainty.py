@@ -124,12 +124,13 @@ def test_budget_agrees_with_a_monte_carlo_of_parameters_and_readings() -> None:
     draws[:, cov.index] += rng.multivariate_normal(np.zeros(len(FREE)), cov.covariance, size=n)
     sd = np.sqrt(Noise().joint_variance_deg2())
     pts = np.empty((n, len(POSES), 3))
+    ball = radius + form * rng.normal(size=(n, 1))  # one ball for every point of a draw
     for k, pose in enumerate(POSES):
         # a reading error δ of joint i is an offset f_i·δ of that reading alone (Eq. 11)
         xs = draws.copy()
         xs[:, SLICE_E] += rng.normal(size=(n, 5)) * sd * x[SLICE_F]
         p, z = kinematics_many(xs, pose[None, :], m.beta_deg)
-        pts[:, k] = p[:, 0] + (radius + form * rng.normal(size=(n, 1))) * z[:, 0]
+        pts[:, k] = p[:, 0] + ball * z[:, 0]
     flat = pts.reshape(n, -1)
     empirical = np.cov(flat, rowvar=False)
     predicted = u.joint_covariance()
@@ -147,6 +148,8 @@ def test_the_calibration_part_is_shared_and_the_joint_part_is_not() -> None:
     np.testing.assert_allclose(full[0:3, 0:3], u.covariance[0])
     assert np.all(np.linalg.eigvalsh(u.joints) > 0)
     np.testing.assert_array_equal(u.ball, 0.0)  # no ball radius: the tip itself
+    both = u.concatenate([u.select([0]), u.select([1, 2])])
+    np.testing.assert_allclose(both.joint_covariance(), full)
 
 
 def test_a_part_frame_rotates_every_part() -> None:
