@@ -2,8 +2,8 @@
 
 A session is what a technician spends an hour collecting, so every record is
 appended and fsynced the moment it is made: a crash loses at most the record
-being written. The first line is a header (fixture, arm, creation time); each
-later line is one record:
+being written. The first line is a header (fixture, arm, the arm's encoder
+counts per revolution when known, creation time); each later line is one record:
 
 * ``insertion`` — the stylus in hole 0 or 1 of the fixture at location *j*:
   the mean sensor readings over a still window, their standard deviation and
@@ -42,7 +42,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 
 from idcmm.calibration.fileio import FileFormatError, fsync_directory, problems_from
 
-SESSION_FORMAT = "idcmm-session/1"
+SESSION_FORMAT: Literal["idcmm-session/1"] = "idcmm-session/1"
 
 FiveFloats = Annotated[list[float], Field(min_length=5, max_length=5)]
 
@@ -65,10 +65,17 @@ class SessionFixture(_Strict):
         return self
 
 
+CountsPerRev = Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=5, max_length=5)]
+
+
 class SessionHeader(_Strict):
     format: Literal["idcmm-session/1"]
     fixture: SessionFixture
     arm: dict[str, Any] = Field(default_factory=dict)
+    #: Each joint's encoder counts per revolution (joints 1–5), as the arm reports them:
+    #: the resolution of every reading. Optional, so that older sessions stay valid
+    #: (the solver then assumes a 3DX's and says so); omitted from the file when unknown.
+    counts_per_rev: CountsPerRev | None = Field(default=None, exclude_if=lambda v: v is None)
     created: datetime
     #: Free-form settings of whoever wrote the session (simulator seed, plan, ...).
     meta: dict[str, Any] = Field(default_factory=dict)
@@ -330,11 +337,14 @@ class SessionWriter:
         bounds_mm: tuple[float, float],
         arm: dict[str, Any] | None = None,
         meta: dict[str, Any] | None = None,
+        counts_per_rev: Iterable[int] | None = None,
     ) -> SessionWriter:
+        """A new session file; ``counts_per_rev`` is the arm's encoder resolution (5 joints)."""
         header = SessionHeader(
             format=SESSION_FORMAT,
             fixture=SessionFixture(hole_distance_mm=hole_distance_mm, bounds_mm=bounds_mm),
             arm=arm or {},
+            counts_per_rev=None if counts_per_rev is None else [int(c) for c in counts_per_rev],
             created=now(),
             meta=meta or {},
         )
@@ -390,11 +400,18 @@ class SessionWriter:
         if kind == "insertion":
             fields["validation"] = validation
         record = _RECORD.validate_python(fields, strict=False)
+        assert isinstance(record, InsertionRecord | RepeatRecord)
         self.append(record)
         return record
 
     def undo(self, *, kind: Literal["insertion", "repeat"], location: int, hole: int) -> None:
-        self.append(UndoRecord(kind="undo", undo=kind, location=location, hole=hole, t=now()))
+        if hole not in (0, 1):
+            raise ValueError(f"`hole` must be 0 or 1, got {hole!r}")
+        self.append(
+            UndoRecord(
+                kind="undo", undo=kind, location=location, hole=0 if hole == 0 else 1, t=now()
+            )
+        )
 
     def spat(
         self,
@@ -418,6 +435,7 @@ class SessionWriter:
             },
             strict=False,
         )
+        assert isinstance(record, SpatRecord)
         self.append(record)
         return record
 

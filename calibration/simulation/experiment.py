@@ -53,6 +53,7 @@ from idcmm.calibration.session import SessionWriter
 from idcmm.calibration.simulation.demo_arm import DemoArm
 from idcmm.calibration.simulation.operator import VirtualOperator
 from idcmm.calibration.simulation.virtual_arm import (
+    CONTINUOUS_COUNTS_PER_REV,
     PAPER_NOISE_DEG,
     VirtualArm,
     hole_distance_errors,
@@ -105,6 +106,7 @@ def write_session(
     joint_std_deg: tuple[ArrayLike, ArrayLike] | None = None,
     rng: np.random.Generator | None = None,
     spat: Mapping[int, ArrayLike] | None = None,
+    counts_per_rev: Sequence[int] = CONTINUOUS_COUNTS_PER_REV,
 ) -> None:
     """Write an ``idcmm-session/1`` file: one location per placement, holes 0 and 1.
 
@@ -115,7 +117,8 @@ def write_session(
     (K, 5), adds K repeat pairs (records of kind ``repeat``, location = the
     repetition index); ``spat`` adds the articulation readings (n, 5) of each
     cone-seat place (records of kind ``spat``). The header's ``meta`` gets
-    the placements.
+    the placements, the header the sensor's ``counts_per_rev`` (default: a
+    continuous one, :data:`.virtual_arm.CONTINUOUS_COUNTS_PER_REV`).
     Refuses to overwrite an existing file (``FileExistsError``).
     """
     a0 = np.atleast_2d(np.asarray(q0, dtype=np.float64))
@@ -139,12 +142,20 @@ def write_session(
     head_meta = dict(meta or {})
     head_meta.setdefault("placements", [p.to_json() for p in placements])
     with SessionWriter.create(
-        path, hole_distance_mm=hole_distance_mm, bounds_mm=bounds_mm, arm=arm, meta=head_meta
+        path,
+        hole_distance_mm=hole_distance_mm,
+        bounds_mm=bounds_mm,
+        arm=arm,
+        meta=head_meta,
+        counts_per_rev=counts_per_rev,
     ) as writer:
         _write_pairs(writer, (a0, a1), (s0, s1), samples, validation=validation)
         if repeats is not None:
             k = r0.shape[0]
-            stds = tuple(_sample_stds(gen, k, samples, PAPER_NOISE_DEG) for _ in range(2))
+            stds = (
+                _sample_stds(gen, k, samples, PAPER_NOISE_DEG),
+                _sample_stds(gen, k, samples, PAPER_NOISE_DEG),
+            )
             _write_pairs(writer, (r0, r1), stds, samples, kind="repeat")
         for place, readings in sorted((spat or {}).items()):
             q = np.atleast_2d(np.asarray(readings, dtype=np.float64))
@@ -212,6 +223,7 @@ def simulate_preset(
     held_out_places: int | None = None,
     articulations: int = 8,
     overwrite: bool = False,
+    counts_per_rev: Sequence[int] | None = None,
 ) -> dict[str, Path]:
     """Simulate a calibration experiment into ``out_dir``; returns the paths by role.
 
@@ -229,8 +241,10 @@ def simulate_preset(
     4 cone-seat places planned by :func:`.plan.plan_cone_seats` and 3
     held-out ones at :data:`GUIDED_HELD_OUT_HEIGHTS_MM`. The keyword
     arguments override the design's choices. Noise :data:`PAPER_NOISE_DEG`
-    by default. Everything random comes from ``np.random.default_rng(seed)``,
-    so the same seed writes the same files apart from their timestamps.
+    by default, the sensor continuous unless ``counts_per_rev`` rounds its
+    readings (either is recorded in the header). Everything random comes from
+    ``np.random.default_rng(seed)``, so the same seed writes the same files
+    apart from their timestamps.
     Refuses to replace existing files unless ``overwrite``.
     """
     from idcmm.calibration.planning.articulations import plan_cone_seats
@@ -277,7 +291,7 @@ def simulate_preset(
         train = plan_placements(locations, rng, **kw)
         held_out = plan_placements(validation, rng, **kw)
     fixed = plan_placements(1, rng, **{**kw, "wrist_flip": False})[0]
-    arm = VirtualArm(truth, noise_deg=noise, rng=rng)
+    arm = VirtualArm(truth, noise_deg=noise, counts_per_rev=counts_per_rev, rng=rng)
     q0, q1 = arm.insert(train)
     v0, v1 = arm.insert(held_out)
     r0, r1 = arm.insert([fixed] * REPEATS)
@@ -336,6 +350,7 @@ def simulate_preset(
             meta=meta,
             rng=rng,
             spat=spat[role],
+            counts_per_rev=arm.recorded_counts_per_rev,
             **extra,
         )
     log.info(

@@ -24,6 +24,10 @@ from idcmm.calibration.planning.placements import (
 #: Per-insertion joint-reading noise of the paper preset (degrees, Gaussian, every joint):
 #: the true model's mean validation hole-distance error comes out ≈ 0.03 mm.
 PAPER_NOISE_DEG = 0.004
+#: What a session of a continuous (unquantised) simulated sensor records as its counts
+#: per revolution: 2³², a resolution of 2·10⁻⁸° that no figure can see. A simulated arm
+#: given ``counts_per_rev`` rounds its readings to them and records those instead.
+CONTINUOUS_COUNTS_PER_REV: tuple[int, ...] = (1 << 32,) * N_JOINTS
 
 
 class VirtualArm:
@@ -53,6 +57,13 @@ class VirtualArm:
         self.model = true_model
         self.noise_deg = float(noise_deg)
         self.rng = rng if rng is not None else np.random.default_rng()
+
+    @property
+    def recorded_counts_per_rev(self) -> tuple[int, ...]:
+        """The counts per revolution a session of this arm records (its encoders, if any)."""
+        if self.counts_per_rev is None:
+            return CONTINUOUS_COUNTS_PER_REV
+        return tuple(int(c) for c in self.counts_per_rev)
 
     def solve_ik(
         self,

@@ -190,3 +190,20 @@ def test_digest_identifies_the_content(tmp_path):
     with SessionWriter.resume(b) as w:
         add(w, 0, 1)
     assert read_session(a).digest != read_session(b).digest
+
+
+def test_counts_per_revolution_are_optional_and_checked(tmp_path):
+    with new_session(tmp_path / "a.jsonl", counts_per_rev=(16384, 16384, 8192, 4096, 4096)):
+        pass
+    assert read_session(tmp_path / "a.jsonl").header.counts_per_rev == [
+        16384, 16384, 8192, 4096, 4096
+    ]  # fmt: skip
+    with new_session(tmp_path / "b.jsonl"):
+        pass
+    assert "counts_per_rev" not in (tmp_path / "b.jsonl").read_text()  # an older file's header
+    assert read_session(tmp_path / "b.jsonl").header.counts_per_rev is None
+    header = json.loads((tmp_path / "a.jsonl").read_text())
+    header["counts_per_rev"] = [16384, 0, 8192, 4096, 4096]
+    (tmp_path / "c.jsonl").write_text(json.dumps(header) + "\n")
+    with pytest.raises(FileFormatError, match="counts_per_rev"):
+        read_session(tmp_path / "c.jsonl")
