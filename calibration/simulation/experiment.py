@@ -34,6 +34,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -41,21 +42,18 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from idcmm.calibration.files import write_calibration
-from idcmm.calibration.fixture import PAPER_BOUNDS_MM, PAPER_HOLE_DISTANCE_MM, Placement
-from idcmm.calibration.model import N_JOINTS
+from idcmm.calibration.fixture import PAPER_BOUNDS_MM, PAPER_HOLE_DISTANCE_MM, Placement, SpatPlace
+from idcmm.calibration.model import N_JOINTS, KinematicModel
+from idcmm.calibration.planning.articulations import plan_cone_seats
+from idcmm.calibration.planning.design import make_plan
 from idcmm.calibration.planning.placements import (
-    AZIMUTH_RANGE_DEG,
-    RADIUS_RANGE_MM,
     plan_placements,
 )
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import SessionWriter
-from idcmm.calibration.simulation.demo_arm import DemoArm
-from idcmm.calibration.simulation.operator import VirtualOperator
 from idcmm.calibration.simulation.virtual_arm import (
     PAPER_NOISE_DEG,
     VirtualArm,
-    hole_distance_errors,
 )
 
 log = logging.getLogger(__name__)
@@ -64,19 +62,7 @@ log = logging.getLogger(__name__)
 #: Repeated measurements of one fixed placement in a training session (the paper's 16).
 REPEATS = 16
 
-__all__ = [
-    "AZIMUTH_RANGE_DEG",
-    "PAPER_NOISE_DEG",
-    "RADIUS_RANGE_MM",
-    "DemoArm",
-    "Placement",
-    "VirtualArm",
-    "VirtualOperator",
-    "hole_distance_errors",
-    "plan_placements",
-    "simulate_preset",
-    "write_session",
-]
+__all__ = ["PRESET_FILES", "simulate_preset", "write_session"]
 
 
 def _sample_stds(
@@ -233,26 +219,11 @@ def simulate_preset(
     so the same seed writes the same files apart from their timestamps.
     Refuses to replace existing files unless ``overwrite``.
     """
-    from idcmm.calibration.planning.articulations import plan_cone_seats
-    from idcmm.calibration.planning.design import make_plan
-
     if preset != "paper":
         raise ValueError(f"unknown preset {preset!r}; available: paper")
-    if design not in DESIGNS:
-        raise ValueError(f"unknown design {design!r}; available: {', '.join(DESIGNS)}")
-    if locations < 1 or validation < 0:
-        raise ValueError("`locations` must be at least 1 and `validation` non-negative")
-    guided = design == "guided"
-    noise = PAPER_NOISE_DEG if noise_deg is None else float(noise_deg)
-    default_heights = GUIDED_HEIGHTS_MM if guided else (30.0,)
-    heights = default_heights if heights_mm is None else tuple(float(h) for h in heights_mm)
-    flip: bool | Literal["alternate"] = (
-        ("alternate" if guided else False) if wrist_flip is None else wrist_flip
+    d = _Design.of(
+        design, locations, validation, noise_deg, heights_mm, wrist_flip, places, held_out_places
     )
-    n_places = (4 if guided else 0) if places is None else int(places)
-    n_held = (3 if guided else 0) if held_out_places is None else int(held_out_places)
-    if n_places < 0 or n_held < 0:
-        raise ValueError("`places` and `held_out_places` must be non-negative")
     out = Path(out_dir)
     paths = {role: out / name for role, name in PRESET_FILES.items()}
     existing = [p for p in paths.values() if p.exists()]
@@ -262,14 +233,14 @@ def simulate_preset(
     truth = load_preset("paper-true")
     rng = np.random.default_rng(seed)
     kw: dict[str, Any] = {
-        "heights_mm": heights,
-        "wrist_flip": flip,
+        "heights_mm": d.heights_mm,
+        "wrist_flip": d.wrist_flip,
         "hole_distance_mm": truth.hole_distance_mm,
         "true_model": truth,
     }
-    if guided:  # the guided flow's plan, with the arm whose readings must exist
+    if d.guided:  # the guided flow's plan, with the arm whose readings must exist
         plan = make_plan(
-            truth, locations=locations, validation=validation, seed=seed, heights_mm=heights
+            truth, locations=locations, validation=validation, seed=seed, heights_mm=d.heights_mm
         )
         train = [p.placement for p in plan.training]
         held_out = [p.placement for p in plan.validation]
@@ -277,26 +248,11 @@ def simulate_preset(
         train = plan_placements(locations, rng, **kw)
         held_out = plan_placements(validation, rng, **kw)
     fixed = plan_placements(1, rng, **{**kw, "wrist_flip": False})[0]
-    arm = VirtualArm(truth, noise_deg=noise, rng=rng)
+    arm = VirtualArm(truth, noise_deg=d.noise_deg, rng=rng)
     q0, q1 = arm.insert(train)
     v0, v1 = arm.insert(held_out)
     r0, r1 = arm.insert([fixed] * REPEATS)
-    seats = {
-        role: plan_cone_seats(
-            truth,
-            places=n,
-            articulations=articulations,
-            seed=seed + offset,
-            heights_mm=hs,
-            hole_placements=train,
-        )
-        if n
-        else ()
-        for role, n, offset, hs in (
-            ("train", n_places, 0, heights),
-            ("validate", n_held, 7, GUIDED_HELD_OUT_HEIGHTS_MM),
-        )
-    }
+    seats = _cone_seats(truth, d, train, articulations, seed)
     spat = {
         role: {
             k: arm.readings(np.array([a.gamma_deg for a in p.articulations]))
@@ -314,9 +270,9 @@ def simulate_preset(
         "preset": preset,
         "design": design,
         "seed": seed,
-        "noise_deg": noise,
-        "heights_mm": list(heights),
-        "wrist_flip": flip,
+        "noise_deg": d.noise_deg,
+        "heights_mm": list(d.heights_mm),
+        "wrist_flip": d.wrist_flip,
         "true_model_digest": truth.digest(),
     }
     arm_id = {"product": "simulated", "model": "paper-true"}
@@ -342,8 +298,82 @@ def simulate_preset(
         "simulated %d training and %d validation locations, %d + %d cone-seat places into %s",
         locations,
         validation,
-        n_places,
-        n_held,
+        d.places,
+        d.held_out_places,
         out,
     )
     return paths
+
+
+@dataclass(frozen=True)
+class _Design:
+    """A simulated experiment's choices: the design's defaults, overridden by the caller."""
+
+    guided: bool
+    noise_deg: float
+    heights_mm: tuple[float, ...]
+    wrist_flip: bool | Literal["alternate"]
+    places: int
+    held_out_places: int
+
+    @classmethod
+    def of(
+        cls,
+        design: str,
+        locations: int,
+        validation: int,
+        noise_deg: float | None,
+        heights_mm: Sequence[float] | None,
+        wrist_flip: bool | Literal["alternate"] | None,
+        places: int | None,
+        held_out_places: int | None,
+    ) -> _Design:
+        if design not in DESIGNS:
+            raise ValueError(f"unknown design {design!r}; available: {', '.join(DESIGNS)}")
+        if locations < 1 or validation < 0:
+            raise ValueError("`locations` must be at least 1 and `validation` non-negative")
+        guided = design == "guided"
+        default_heights = GUIDED_HEIGHTS_MM if guided else (30.0,)
+        flip: bool | Literal["alternate"] = "alternate" if guided else False
+        n_places = (4 if guided else 0) if places is None else int(places)
+        n_held = (3 if guided else 0) if held_out_places is None else int(held_out_places)
+        if n_places < 0 or n_held < 0:
+            raise ValueError("`places` and `held_out_places` must be non-negative")
+        return cls(
+            guided=guided,
+            noise_deg=PAPER_NOISE_DEG if noise_deg is None else float(noise_deg),
+            heights_mm=default_heights
+            if heights_mm is None
+            else tuple(float(h) for h in heights_mm),
+            wrist_flip=flip if wrist_flip is None else wrist_flip,
+            places=n_places,
+            held_out_places=n_held,
+        )
+
+
+def _cone_seats(
+    truth: KinematicModel,
+    d: _Design,
+    train: Sequence[Placement],
+    articulations: int,
+    seed: int,
+) -> dict[str, tuple[SpatPlace, ...]]:
+    """The training and held-out cone-seat places, planned with the true arm."""
+    seats: dict[str, tuple[SpatPlace, ...]] = {}
+    for role, n, offset, heights in (
+        ("train", d.places, 0, d.heights_mm),
+        ("validate", d.held_out_places, 7, GUIDED_HELD_OUT_HEIGHTS_MM),
+    ):
+        seats[role] = tuple(
+            plan_cone_seats(
+                truth,
+                places=n,
+                articulations=articulations,
+                seed=seed + offset,
+                heights_mm=heights,
+                hole_placements=list(train),
+            )
+            if n
+            else ()
+        )
+    return seats
