@@ -134,3 +134,59 @@ def test_layering_holds(layer: str) -> None:
             if any(mod == f or mod.startswith(f + ".") for f in FORBIDDEN[layer]):
                 bad.append(f"{path.relative_to(ROOT)} imports {mod}")
     assert bad == []
+
+
+MAX_MODULE_LINES = 600
+MAX_FUNCTION_LINES = 100
+#: Rooms still waiting for their split, by path (module) or path:function. Each entry
+#: must still be over its limit: a split that lands removes its line here.
+WAITING: set[str] = {
+    "calibration/solver/solve.py",
+    "calibration/solver/solve.py:fit",
+    "calibration/solver/solve.py:calibrate_session",
+    "daemon/bench/calibration_flow.py",
+    "daemon/bench/guide.py",
+}
+
+
+def function_lines(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
+    """A function's lines, its docstring aside (the before-stop hook counts the same way)."""
+    n = (node.end_lineno or node.lineno) - node.lineno + 1
+    first = node.body[0] if node.body else None
+    if (
+        isinstance(first, ast.Expr)
+        and isinstance(first.value, ast.Constant)
+        and isinstance(first.value.value, str)
+    ):
+        n -= (first.end_lineno or first.lineno) - first.lineno + 1
+    return n
+
+
+def oversized() -> set[str]:
+    found: set[str] = set()
+    for top in LAYERS:
+        for path in sorted((ROOT / top).rglob("*.py")):
+            rel = str(path.relative_to(ROOT))
+            text = path.read_text()
+            if len(text.splitlines()) > MAX_MODULE_LINES:
+                found.add(rel)
+            for node in ast.walk(ast.parse(text)):
+                is_function = isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef)
+                if is_function and function_lines(node) > MAX_FUNCTION_LINES:
+                    found.add(f"{rel}:{node.name}")
+    return found
+
+
+def test_function_lines_leave_the_docstring_out() -> None:
+    src = 'def f():\n    """One.\n\n    Two.\n    """\n    return 1\n'
+    node = ast.parse(src).body[0]
+    assert isinstance(node, ast.FunctionDef)
+    assert function_lines(node) == 2
+
+
+def test_no_room_is_too_big() -> None:
+    found = oversized()
+    assert found - WAITING == set(), (
+        f"over {MAX_MODULE_LINES} lines a module or {MAX_FUNCTION_LINES} a function"
+    )
+    assert WAITING - found == set(), "split already: remove from WAITING"
