@@ -309,14 +309,8 @@ def simulate_preset(
             counts_per_rev=arm.recorded_counts_per_rev,
             **extra,
         )
-    log.info(
-        "simulated %d training and %d validation locations, %d + %d cone-seat places into %s",
-        locations,
-        validation,
-        d.places,
-        d.held_out_places,
-        out,
-    )
+    counts = (locations, validation, d.places, d.held_out_places)
+    log.info("simulated %d + %d locations, %d + %d cone-seat places into %s", *counts, out)
     return paths
 
 
