@@ -33,9 +33,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from idcmm.calibration.geometry import (
-    FITS,
     Fit,
     Frame,
+    fit_circle,
+    fit_cylinder,
+    fit_line,
+    fit_plane,
+    fit_sphere,
     frame_3point,
     frame_321,
     offset_plane,
@@ -121,7 +125,7 @@ def _fit_function(
     if kind == "sphere":
 
         def sphere(x: Array) -> Array:
-            f = FITS["sphere"](x, ball_radius_mm, inside=inside)
+            f = fit_sphere(x, ball_radius_mm, inside=inside)
             return np.array([*f.params["centre_mm"], f.params["diameter_mm"]])
 
         return sphere, [
@@ -132,7 +136,7 @@ def _fit_function(
         n0 = base.params["normal"]
 
         def circle(x: Array) -> Array:
-            f = FITS["circle"](x, ball_radius_mm, inside=inside)
+            f = fit_circle(x, ball_radius_mm, inside=inside)
             n = _aligned(f.params["normal"], n0)
             return np.array([*f.params["centre_mm"], f.params["diameter_mm"], *n])
 
@@ -145,7 +149,7 @@ def _fit_function(
         d0 = base.params["direction"]
 
         def linear(x: Array) -> Array:
-            f = FITS[kind](x) if kind == "line" else FITS[kind](x, ball_radius_mm, inside=inside)
+            f = fit_line(x) if kind == "line" else fit_cylinder(x, ball_radius_mm, inside=inside)
             d = _aligned(f.params["direction"], d0)
             v = f.params["point_mm"] - c0
             across = v - (v @ d) * d
@@ -160,7 +164,7 @@ def _fit_function(
     n0 = base.params["normal"]
 
     def plane(x: Array) -> Array:
-        f = FITS["plane"](x)
+        f = fit_plane(x)
         if axes is not None:
             f = orient(f, axes)
         if ball_radius_mm:

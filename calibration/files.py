@@ -56,6 +56,15 @@ class ArmDoc(BaseModel):
     serial: str | None = None
 
 
+class CovarianceDoc(_Strict):
+    """What the calibration knows of its own error (optional; a file without it is valid)."""
+
+    parameters: list[str] = Field(description="the free parameters, in the matrix's order")
+    matrix: list[list[float]] = Field(description="their covariance, the file's units squared")
+    held: dict[str, str] = Field(description="every other parameter, with why it was held")
+    noise: dict[str, Any] = Field(description="the joint noise model and seating it solved with")
+
+
 class CalibrationDoc(_Strict):
     format: Literal["idcmm-calibration/1"]
     joints: list[JointDoc] = Field(min_length=5, max_length=5)
@@ -63,6 +72,7 @@ class CalibrationDoc(_Strict):
     fixture: FixtureDoc
     arm: ArmDoc | None = None
     provenance: dict[str, Any] | None = None
+    covariance: CovarianceDoc | None = None
 
     @field_validator("provenance")
     @classmethod
@@ -95,18 +105,26 @@ def calibration_document(model: KinematicModel) -> dict[str, Any]:
         doc["arm"] = dict(model.arm)
     if model.provenance:
         doc["provenance"] = model.provenance
+    if model.covariance is not None:
+        doc["covariance"] = model.covariance.to_json()
     return doc
 
 
 def model_from_document(doc: CalibrationDoc) -> KinematicModel:
+    """The model of a validated document; ``ValueError`` for a covariance that does not hold."""
     from idcmm.calibration.model import Joint, KinematicModel
+    from idcmm.calibration.uncertainty import CalibrationCovariance
 
+    cov = None
+    if doc.covariance is not None:
+        cov = CalibrationCovariance.from_json(doc.covariance.model_dump())
     return KinematicModel(
         joints=tuple(Joint(**j.model_dump()) for j in doc.joints),
         tip_mm=(doc.tip_mm[0], doc.tip_mm[1], doc.tip_mm[2]),
         hole_distance_mm=doc.fixture.hole_distance_mm,
         arm=doc.arm.model_dump(exclude_none=True) if doc.arm else None,
         provenance=doc.provenance,
+        covariance=cov,
     )
 
 
@@ -118,7 +136,10 @@ def parse_calibration(text: str | bytes, source: str | Path = "<calibration>") -
         raise FileFormatError(source, problems_from(exc)) from None
     except ValueError as exc:  # provenance that is not plain JSON
         raise FileFormatError(source, [("provenance", str(exc))]) from None
-    return model_from_document(doc)
+    try:
+        return model_from_document(doc)
+    except ValueError as exc:  # a covariance or noise model that does not hold together
+        raise FileFormatError(source, [("covariance", str(exc))]) from None
 
 
 def read_calibration(path: str | Path) -> KinematicModel:

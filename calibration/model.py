@@ -36,10 +36,13 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+if TYPE_CHECKING:
+    from idcmm.calibration.uncertainty import CalibrationCovariance
 
 N_JOINTS = 5
 
@@ -170,6 +173,8 @@ class KinematicModel:
     hole_distance_mm: float
     arm: dict[str, Any] | None = None
     provenance: dict[str, Any] | None = None
+    #: What the calibration knows of its own error (the solve's covariance), if anything.
+    covariance: CalibrationCovariance | None = field(default=None, repr=False, compare=False)
     _fast: tuple[Any, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -193,6 +198,7 @@ class KinematicModel:
         beta_deg: Sequence[float] | None = None,
         arm: dict[str, Any] | None = None,
         provenance: dict[str, Any] | None = None,
+        covariance: CalibrationCovariance | None = None,
     ) -> KinematicModel:
         """Build a model from the 29 canonical unknowns (:data:`PARAMETER_NAMES`)."""
         v = np.asarray(x, dtype=np.float64)
@@ -213,7 +219,9 @@ class KinematicModel:
             for i in range(N_JOINTS)
         )
         tip = (float(v[25]), float(v[26]), float(v[27]))
-        return cls(joints, tip, float(v[INDEX_D]), arm=arm, provenance=provenance)
+        return cls(
+            joints, tip, float(v[INDEX_D]), arm=arm, provenance=provenance, covariance=covariance
+        )
 
     def to_vector(self) -> NDArray[np.float64]:
         """The 29 canonical unknowns, in :data:`PARAMETER_NAMES` order."""
@@ -236,14 +244,21 @@ class KinematicModel:
         return tuple(j.beta_deg for j in self.joints)
 
     def replace(self, **changes: Any) -> KinematicModel:
-        """A copy with some fields changed (``arm``, ``provenance``, ``hole_distance_mm``…)."""
+        """A copy with some fields changed (``arm``, ``provenance``, ``hole_distance_mm``…).
+
+        New joints or a new tip leave the copy without the covariance, which
+        described the old numbers, unless one is given.
+        """
         fields = {
             "joints": self.joints,
             "tip_mm": self.tip_mm,
             "hole_distance_mm": self.hole_distance_mm,
             "arm": self.arm,
             "provenance": self.provenance,
+            "covariance": self.covariance,
         }
+        if "joints" in changes or "tip_mm" in changes:
+            fields["covariance"] = None
         fields.update(changes)
         return KinematicModel(**fields)
 

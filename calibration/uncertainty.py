@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -41,6 +41,7 @@ from idcmm.calibration.model import (
     KinematicModel,
 )
 from idcmm.calibration.solver.cost import kinematics
+from idcmm.calibration.solver.noise import NoiseModel
 
 Array = NDArray[np.float64]
 
@@ -50,20 +51,6 @@ BALL_FORM_MM = 0.002
 
 #: What a point carries instead of ``u_mm`` when its calibration holds no covariance.
 NO_COVARIANCE = "no uncertainty: calibration has no covariance"
-
-
-class JointNoise(Protocol):
-    """What a point needs of the solver's noise model (:class:`.solver.noise.NoiseModel`)."""
-
-    @property
-    def seating_hole_mm(self) -> float: ...
-
-    @property
-    def seating_cone_mm(self) -> float: ...
-
-    def joint_variance_deg2(self) -> Array: ...
-
-    def to_json(self) -> dict[str, Any]: ...
 
 
 @dataclass(frozen=True)
@@ -79,7 +66,7 @@ class CalibrationCovariance:
     free: tuple[str, ...]
     covariance: Array
     held: Mapping[str, str]
-    noise: JointNoise
+    noise: NoiseModel
 
     def __post_init__(self) -> None:
         unknown = [n for n in (*self.free, *self.held) if n not in PARAMETER_NAMES]
@@ -114,6 +101,37 @@ class CalibrationCovariance:
         """Each free parameter's standard uncertainty (file units)."""
         return {n: float(np.sqrt(self.covariance[i, i])) for i, n in enumerate(self.free)}
 
+    def to_json(self) -> dict[str, Any]:
+        """The calibration file's ``covariance`` section."""
+        return {
+            "parameters": list(self.free),
+            "matrix": self.covariance.tolist(),
+            "held": dict(self.held),
+            "noise": self.noise.to_json(),
+        }
+
+    @classmethod
+    def from_json(cls, doc: Mapping[str, Any]) -> CalibrationCovariance:
+        """The inverse of :meth:`to_json`; ``ValueError`` saying what is wrong."""
+        return cls(
+            tuple(str(n) for n in doc["parameters"]),
+            np.array(doc["matrix"], dtype=np.float64),
+            {str(k): str(v) for k, v in dict(doc["held"]).items()},
+            NoiseModel.from_json(doc["noise"]),
+        )
+
+
+def noise_as_weighted(base: NoiseModel, joint_noise: Mapping[str, Any]) -> NoiseModel:
+    """``base`` (the arm's resolution, the seating) with the joint noise a solve weighted by.
+
+    ``joint_noise`` is the solve's ``{"joint_deg": per-joint sd, "source": ...}``:
+    the repeatability becomes what that sd leaves beyond the resolution, so
+    each joint's combined sd is the solve's (never below one count's q/√12).
+    """
+    sd = np.asarray(joint_noise["joint_deg"], dtype=np.float64)
+    rep = np.sqrt(np.clip(sd**2 - np.square(base.resolution_deg), 0.0, None))
+    return base.with_repeatability(rep, source=str(joint_noise.get("source", "the solve's")))
+
 
 def contact_jacobians(
     model: KinematicModel, joint_deg: ArrayLike, ball_radius_mm: float = 0.0
@@ -139,7 +157,7 @@ def contact_jacobians(
 
 
 def reading_variance(
-    noise: JointNoise,
+    noise: NoiseModel,
     n: int,
     *,
     joint_std_deg: ArrayLike | None = None,

@@ -60,8 +60,10 @@ from idcmm.calibration.solver.identify import (
     perfect_fit_partner,
     scale_observability,
 )
+from idcmm.calibration.solver.noise import noise_from_session
 from idcmm.calibration.solver.spsa import ALPHA, minimize_spsa
 from idcmm.calibration.solver.weighted import Problem, inverse_sqrt, propagate
+from idcmm.calibration.uncertainty import CalibrationCovariance, noise_as_weighted
 from idcmm.calibration.verify import spat_test
 
 log = logging.getLogger(__name__)
@@ -637,6 +639,7 @@ def fit(
         identifiability_at_solution=at_solution,
         scale_relative_singular_value=scale_sv,
         uncertainty=uncertainty,
+        covariance=cov,
         predicted_distance_sd_mm=predicted,
         noise=noise,
         joint_noise=joint_noise,
@@ -1076,8 +1079,18 @@ def calibrate_session(
         },
     }
     arm = nominal.arm or (dict(session.header.arm) if session.header.arm else None)
+    # what the file keeps of its own error (idcmm.calibration.uncertainty)
+    held = {
+        n: HELD_REASONS.get(n, REASONS.get(n, "held at its nominal value")) for n in result.fixed
+    }
+    noise_model = noise_as_weighted(noise_from_session(session)[0], result.joint_noise)
+    covariance = CalibrationCovariance(tuple(result.free), result.covariance, held, noise_model)
     model = KinematicModel.from_vector(
-        result.x, beta_deg=nominal.beta_deg, arm=arm, provenance=_jsonable(provenance)
+        result.x,
+        beta_deg=nominal.beta_deg,
+        arm=arm,
+        provenance=_jsonable(provenance),
+        covariance=covariance,
     )
     cal.model = model
     return cal

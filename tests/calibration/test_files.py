@@ -5,11 +5,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from idcmm.calibration.fileio import FileFormatError
-from idcmm.calibration.files import read_calibration, write_calibration
+from idcmm.calibration.files import calibration_document, read_calibration, write_calibration
+from idcmm.calibration.model import PARAMETER_NAMES
 from idcmm.calibration.presets import load_preset, preset_path
+from idcmm.calibration.solver.noise import NoiseModel
+from idcmm.calibration.uncertainty import CalibrationCovariance
 
 
 def good_doc() -> dict:
@@ -101,3 +105,49 @@ def test_wrong_joint_count_message_names_the_joints_field(tmp_path):
     with pytest.raises(FileFormatError) as err:
         read_calibration(write(tmp_path, doc))
     assert err.value.problems[0][0] == "joints"
+
+
+def covariance_of(model) -> CalibrationCovariance:
+    free = ("a2", "alpha3", "e2", "hx")
+    cov = np.diag([1e-4, 4e-6, 1e-6, 2.5e-5])
+    cov[0, 3] = cov[3, 0] = 3e-5
+    noise = NoiseModel.from_counts((16384, 16384, 8192, 4096, 4096), repeatability_deg=[0.003] * 5)
+    held = {n: "held for the test" for n in PARAMETER_NAMES if n not in free}
+    return CalibrationCovariance(free, cov, held, noise)
+
+
+def test_the_covariance_round_trips_and_an_older_file_has_none(tmp_path):
+    model = load_preset("paper-true")
+    assert model.covariance is None  # the preset predates the field: still valid
+    model = model.replace(covariance=covariance_of(model))
+    path = tmp_path / "cov.json"
+    write_calibration(model, path)
+    doc = json.loads(path.read_text())
+    assert doc["covariance"]["parameters"] == ["a2", "alpha3", "e2", "hx"]
+    assert doc["covariance"]["noise"]["seating_hole_mm"] == model.covariance.noise.seating_hole_mm
+    back = read_calibration(path).covariance
+    np.testing.assert_array_equal(back.covariance, model.covariance.covariance)
+    assert back.held == model.covariance.held
+    assert back.noise == model.covariance.noise
+    # new numbers make the old covariance meaningless: a replaced tip drops it
+    assert model.replace(tip_mm=(1.0, 2.0, 3.0)).covariance is None
+    assert model.replace(provenance={"x": 1}).covariance is model.covariance
+
+
+@pytest.mark.parametrize(
+    ("mutate", "reason"),
+    [
+        (lambda c: c["matrix"][0].__setitem__(1, 1.0), "symmetric"),
+        (lambda c: c["parameters"].__setitem__(0, "zz"), "unknown parameter"),
+        (lambda c: c["matrix"].pop(), "matrix"),
+        (lambda c: c["noise"].pop("counts_per_rev"), "noise model"),
+        (lambda c: c.pop("held"), "held"),
+    ],
+)
+def test_a_bad_covariance_is_refused_naming_it(tmp_path, mutate, reason):
+    model = load_preset("paper-true")
+    doc = calibration_document(model.replace(covariance=covariance_of(model)))
+    mutate(doc["covariance"])
+    with pytest.raises(FileFormatError, match=f"covariance.*{reason}") as err:
+        read_calibration(write(tmp_path, doc))
+    assert str(tmp_path) in str(err.value)

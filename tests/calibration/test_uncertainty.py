@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
-
 import numpy as np
 import pytest
 
 from idcmm.calibration.model import PARAMETER_NAMES, SLICE_E, SLICE_F, KinematicModel
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.solver.cost import kinematics_many
+from idcmm.calibration.solver.noise import NoiseModel
 from idcmm.calibration.uncertainty import (
     CalibrationCovariance,
     contact_jacobians,
@@ -29,19 +27,8 @@ POSES = np.array(
 FREE = ("a2", "alpha2", "d3", "e2", "e4", "f3", "hx", "hy", "hz")
 
 
-@dataclass(frozen=True)
-class Noise:
-    """A noise model by its figures (the shape :class:`JointNoise` asks for)."""
-
-    sd_deg: tuple[float, ...] = (0.004, 0.005, 0.003, 0.006, 0.008)
-    seating_hole_mm: float = 0.003
-    seating_cone_mm: float = 0.004
-
-    def joint_variance_deg2(self) -> np.ndarray:
-        return np.square(self.sd_deg)
-
-    def to_json(self) -> dict[str, Any]:
-        return {"sd_deg": list(self.sd_deg)}
+def noise(repeatability: tuple[float, ...] = (0.004, 0.005, 0.003, 0.006, 0.008)) -> NoiseModel:
+    return NoiseModel.from_counts((16384, 16384, 8192, 4096, 4096), repeatability_deg=repeatability)
 
 
 def model(sign: float = 1.0) -> KinematicModel:
@@ -55,7 +42,7 @@ def covariance(rng: np.random.Generator) -> CalibrationCovariance:
     scale = np.array([0.01 if n[0] in "adh" else 0.002 if n[0] in "ae" else 1e-5 for n in FREE])
     cov = (a @ a.T / len(FREE)) * np.outer(scale, scale)
     held = {n: "held for the test" for n in PARAMETER_NAMES if n not in FREE}
-    return CalibrationCovariance(FREE, cov, held, Noise())
+    return CalibrationCovariance(FREE, cov, held, noise())
 
 
 def contact(m: KinematicModel, q: np.ndarray, radius: float) -> np.ndarray:
@@ -98,18 +85,21 @@ def test_joint_jacobian_matches_finite_differences(radius: float) -> None:
 
 
 def test_reading_variance_by_hand() -> None:
-    noise = Noise(sd_deg=(0.01, 0.02, 0.0, 0.0, 0.001))
-    var = reading_variance(noise, 2, joint_std_deg=[[0.04, 0, 0, 0, 0], [0, 0, 0.3, 0, 0]],
+    n = noise((0.01, 0.02, 0.0, 0.0, 0.001))
+    res2 = np.square(n.resolution_deg)
+    var = reading_variance(n, 2, joint_std_deg=[[0.04, 0, 0, 0, 0], [0, 0, 0.3, 0, 0]],
                            samples=[4, 9])  # fmt: skip
     np.testing.assert_allclose(
-        var,
+        var - res2,
         [
             [1e-4 + 0.04**2 / 4, 4e-4, 0.0, 0.0, 1e-6],
             [1e-4, 4e-4, 0.3**2 / 9, 0.0, 1e-6],
         ],
     )
+    # one count of a 4096-count joint: q = 0.0879°, q²/12 = 6.4e-4 deg²
+    assert res2[4] == pytest.approx((360 / 4096) ** 2 / 12)
     with pytest.raises(ValueError, match="samples"):
-        reading_variance(noise, 1, joint_std_deg=[0.1] * 5, samples=[0])
+        reading_variance(n, 1, joint_std_deg=[0.1] * 5, samples=[0])
 
 
 def test_budget_agrees_with_a_monte_carlo_of_parameters_and_readings() -> None:
@@ -122,7 +112,7 @@ def test_budget_agrees_with_a_monte_carlo_of_parameters_and_readings() -> None:
     x = m.to_vector()
     draws = x + np.zeros((n, x.size))
     draws[:, cov.index] += rng.multivariate_normal(np.zeros(len(FREE)), cov.covariance, size=n)
-    sd = np.sqrt(Noise().joint_variance_deg2())
+    sd = np.sqrt(noise().joint_variance_deg2())
     pts = np.empty((n, len(POSES), 3))
     ball = radius + form * rng.normal(size=(n, 1))  # one ball for every point of a draw
     for k, pose in enumerate(POSES):
@@ -165,14 +155,14 @@ def test_a_part_frame_rotates_every_part() -> None:
 
 
 def test_a_bad_covariance_is_refused() -> None:
-    noise = Noise()
+    nm = noise()
     with pytest.raises(ValueError, match="unknown parameter"):
-        CalibrationCovariance(("a1", "zz"), np.eye(2), {}, noise)
+        CalibrationCovariance(("a1", "zz"), np.eye(2), {}, nm)
     with pytest.raises(ValueError, match="named twice"):
-        CalibrationCovariance(("a1",), np.eye(1), {"a1": "why"}, noise)
+        CalibrationCovariance(("a1",), np.eye(1), {"a1": "why"}, nm)
     with pytest.raises(ValueError, match=r"\(2, 2\)"):
-        CalibrationCovariance(("a1", "a2"), np.eye(3), {}, noise)
+        CalibrationCovariance(("a1", "a2"), np.eye(3), {}, nm)
     with pytest.raises(ValueError, match="symmetric"):
-        CalibrationCovariance(("a1", "a2"), np.array([[1.0, 0.5], [0.0, 1.0]]), {}, noise)
+        CalibrationCovariance(("a1", "a2"), np.array([[1.0, 0.5], [0.0, 1.0]]), {}, nm)
     with pytest.raises(ValueError, match="semi-definite"):
-        CalibrationCovariance(("a1", "a2"), np.array([[1.0, 2.0], [2.0, 1.0]]), {}, noise)
+        CalibrationCovariance(("a1", "a2"), np.array([[1.0, 2.0], [2.0, 1.0]]), {}, nm)
