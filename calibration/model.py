@@ -249,7 +249,7 @@ class KinematicModel:
         New joints or a new tip leave the copy without the covariance, which
         described the old numbers, unless one is given.
         """
-        fields = {
+        fields: dict[str, Any] = {
             "joints": self.joints,
             "tip_mm": self.tip_mm,
             "hole_distance_mm": self.hole_distance_mm,

@@ -130,7 +130,9 @@ def noise_as_weighted(base: NoiseModel, joint_noise: Mapping[str, Any]) -> Noise
     """
     sd = np.asarray(joint_noise["joint_deg"], dtype=np.float64)
     rep = np.sqrt(np.clip(sd**2 - np.square(base.resolution_deg), 0.0, None))
-    return base.with_repeatability(rep, source=str(joint_noise.get("source", "the solve's")))
+    return base.with_repeatability(
+        rep.tolist(), source=str(joint_noise.get("source", "the solve's"))
+    )
 
 
 def contact_jacobians(
