@@ -1080,11 +1080,11 @@ def calibrate_session(
     }
     arm = nominal.arm or (dict(session.header.arm) if session.header.arm else None)
     # what the file keeps of its own error (idcmm.calibration.uncertainty)
-    held = {
+    why = {
         n: HELD_REASONS.get(n, REASONS.get(n, "held at its nominal value")) for n in result.fixed
     }
     noise_model = noise_as_weighted(noise_from_session(session)[0], result.joint_noise)
-    covariance = CalibrationCovariance(tuple(result.free), result.covariance, held, noise_model)
+    covariance = CalibrationCovariance(tuple(result.free), result.covariance, why, noise_model)
     model = KinematicModel.from_vector(
         result.x,
         beta_deg=nominal.beta_deg,
