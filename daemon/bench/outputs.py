@@ -54,7 +54,8 @@ def check_plot(flag: str, path: str | Path) -> Path:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
     except ImportError:
         raise OutputError(
-            f"{flag} needs matplotlib, which is not installed (pip install 'idcmm[plot]')"
+            f"{flag} needs matplotlib, which is not installed: the plot extra, "
+            "pip install '.[plot]' in the idcmm checkout"
         ) from None
     kinds = FigureCanvasAgg.get_supported_filetypes()
     suffix = p.suffix.lower().lstrip(".")

@@ -57,6 +57,15 @@ def run(args: argparse.Namespace) -> int:
     except FileFormatError as exc:
         print(f"{NAME}: {exc}", file=sys.stderr)
         return 2
+    moved = compensated_mm(points.comments)
+    if args.ball_radius and moved:
+        print(
+            f"{NAME}: warning: {args.points}: its points were already moved {moved:g} mm from "
+            f"the ball's centre (capture --ball-radius, its header's ball_radius_mm); "
+            f"--ball-radius {args.ball_radius:g} compensates the ball a second time: leave it "
+            "off, or capture the centres without --ball-radius",
+            file=sys.stderr,
+        )
     try:
         if args.kind in ("plane", "line"):
             fit = FITS[args.kind](points.xyz_mm)
@@ -80,6 +89,16 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(format_fit(doc))
     return 0
+
+
+def compensated_mm(comments: dict[str, str]) -> float:
+    """The ball radius ``capture --ball-radius`` already moved a file's points by (its header
+    comment ``ball_radius_mm: R (…)``); 0 for centres, or a file from anything else."""
+    words = comments.get("ball_radius_mm", "").split()
+    try:
+        return float(words[0]) if words else 0.0
+    except ValueError:
+        return 0.0
 
 
 def _value(v: Any) -> str:

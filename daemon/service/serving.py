@@ -91,14 +91,22 @@ def open_when_reachable(settings: Settings, signals: Signals, notifier: Any) -> 
         delay = min(2 * delay, 5.0)
 
 
+#: Zenoh's own log: errors only, and none from the routing tables' bookkeeping: a peer
+#: whose declarations the access control refused makes them log "Unknown subscriber" at
+#: each undeclare, which no operator can act on. ``RUST_LOG`` replaces this filter.
+ZENOH_LOG_FILTER = "error,zenoh::net::routing::hat=off"
+
+
 def zenoh_logs_to_stderr() -> None:
     """Zenoh's Rust logger writes to stdout; the daemon has no use for stdout, so point
-    it at stderr, where the service's own log (and the journal) is."""
+    it at stderr, where the service's own log (and the journal) is, in plain text like
+    the daemon's own lines (``NO_COLOR``, which Zenoh's logger honours, unless set)."""
     import zenoh
 
     sys.stdout.flush()
     os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
-    zenoh.init_log_from_env_or("error")
+    os.environ.setdefault("NO_COLOR", "1")
+    zenoh.init_log_from_env_or(ZENOH_LOG_FILTER)
 
 
 def serve(

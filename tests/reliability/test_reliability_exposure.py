@@ -293,3 +293,51 @@ def test_a_zenoh_file_without_scouting_keys_does_not_start_announcing(tmp_path: 
     asked.write_text("{scouting: {multicast: {enabled: true}}}")
     conf = zenoh_config_from(ZenohSettings(config=asked))
     assert conf.get_json("scouting/multicast/enabled") == "true"  # written out: the user's choice
+
+
+@pytest.mark.parametrize("log", ["default", "RUST_LOG=error"])
+def test_a_refused_viewer_leaves_the_log_plain_and_quiet(pki: Path, tmp_path: Path, log: str):
+    """A listed viewer whose subscription the ACL refuses (``watch`` without ``--arm``
+    subscribes to ``idcmm/*/*``, which the rule for ``idcmm/<arm>/**`` does not include)
+    leaves no Zenoh error and no terminal colour code in the daemon's log. The control,
+    ``RUST_LOG=error`` with colours allowed, shows that the same run provokes both."""
+    port = _free_port()
+    doc = daemon_config([f"tls/127.0.0.1:{port}"], ca=pki / "lab.pem", cert=pki / "daemon.pem",
+                        key=pki / "daemon.key", readers=["viewer"], arm=ARM)  # fmt: skip
+    conf = write_config(tmp_path / "daemon.json5", doc)
+    viewer = client_config(
+        [f"tls/localhost:{port}"],
+        ca=pki / "lab.pem",
+        cert=pki / "viewer.pem",
+        key=pki / "viewer.key",
+        mode="peer",
+    )
+    viewer_file = write_config(tmp_path / "viewer.json5", viewer)
+    env = {k: v for k, v in os.environ.items() if k not in ("NO_COLOR", "RUST_LOG")}
+    if log != "default":
+        env.update(RUST_LOG="error", NO_COLOR="")
+    err_path = tmp_path / "daemon.err"
+    with err_path.open("w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "idcmm.daemon", "run", "--emulate", "--arm", ARM,
+             "--zenoh-config", str(conf)],
+            stdout=subprocess.DEVNULL, stderr=err, env=env,
+        )  # fmt: skip
+        try:
+            assert _reads(_viewer(pki, port, "viewer"), 30.0, retry=True)[0] > 0
+            r = subprocess.run(
+                [sys.executable, "-m", "idcmm.daemon", "watch", "--seconds", "2",
+                 "--zenoh-config", str(viewer_file), "--connect", f"tls/localhost:{port}"],
+                capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+            assert r.returncode == 0 and f"{ARM} connected" not in r.stdout, r.stdout
+            time.sleep(0.5)
+        finally:
+            proc.terminate()
+            proc.wait(10)
+    text = err_path.read_text()
+    assert "publishing idcmm/" in text  # the log is the daemon's stderr
+    if log == "default":
+        assert "\x1b[" not in text and "Unknown subscriber" not in text, text
+    else:
+        assert "\x1b[" in text and "Unknown subscriber" in text, text
