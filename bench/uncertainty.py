@@ -1,0 +1,305 @@
+"""Honest uncertainty: each stated ``u`` against the true error, on sessions whose true arm is known.
+
+For each design (the default guided one, and one the defaults were not chosen
+on: another true arm, other plate heights, fewer locations, more cone-seat
+places) the locations and cone-seat places are planned once; then each
+replicate draws new reading noise for a whole session (hole pairs, repeats,
+articulations, the arm's encoder counts), solves it with ``calibrate_session``
+(default method) and takes, with the calibration it wrote:
+
+* **held-out points**: readings the calibration never saw (the held-out
+  locations' two holes and the held-out cone-seat places' articulations),
+  each re-processed into a point and its ``u`` (:mod:`idcmm.calibration.uncertainty`);
+  the error is the point minus the true tip. Both are in the calibration's
+  base frame: ``d1`` and ``e1`` are that frame's convention (a rotation about
+  and a shift along joint 1's axis that no fixture sees), so the true tip is
+  the true arm's with those two set to the calibration's;
+* **spheres**: 20-point captures of a reference sphere (diameter 25.4 mm,
+  a 1 mm ball whose true radius is off by a draw of the ball's stated
+  uncertainty) placed at random in front of the arm, fitted with
+  ``fit_sphere``; the diameter's ``u`` with the calibration's part correlated
+  across the points (:mod:`idcmm.calibration.features`).
+
+Figures, per design: the RMS of the normalised errors (error ÷ u, per axis
+for points) and the share with |error| ≤ 2u. One calibration's error is
+common to all its points, so the figures need many replicates: the points of
+one replicate are not independent draws.
+
+    python bench/uncertainty.py [--replicates 20] [--spheres 10] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from _common import figure_table
+from numpy.typing import NDArray
+
+from idcmm.calibration.features import fit_uncertainty
+from idcmm.calibration.fixture import PAPER_HOLE_DISTANCE_MM, Placement
+from idcmm.calibration.geometry import fit_sphere
+from idcmm.calibration.ik import readings_from_gamma, wrap_clearance
+from idcmm.calibration.model import KinematicModel
+from idcmm.calibration.planning.articulations import plan_cone_seats
+from idcmm.calibration.planning.design import make_plan
+from idcmm.calibration.planning.placements import WRAP_MARGIN_DEG, plan_placements
+from idcmm.calibration.presets import load_preset
+from idcmm.calibration.session import read_session
+from idcmm.calibration.simulation.experiment import write_session
+from idcmm.calibration.simulation.virtual_arm import PAPER_NOISE_DEG, VirtualArm
+from idcmm.calibration.solver.noise import THREEDX_COUNTS_PER_REV
+from idcmm.calibration.solver.solve import calibrate_session
+from idcmm.calibration.uncertainty import BALL_FORM_MM, point_uncertainty
+
+Array = NDArray[np.float64]
+SPHERE_DIAMETER_MM = 25.4
+BALL_RADIUS_MM = 1.0
+SPHERE_POINTS = 20
+#: Where spheres are put: radius from the base axis (mm), azimuth (deg), height above the plate.
+SPHERE_RADIUS_MM = (260.0, 380.0)
+SPHERE_AZIMUTH_DEG = (-10.0, 35.0)
+
+
+@dataclass(frozen=True)
+class Design:
+    """One experiment: the true arm and what is measured (planned once, noise drawn anew)."""
+
+    name: str
+    truth: KinematicModel
+    locations: int
+    validation: int
+    heights_mm: tuple[float, ...]
+    places: int
+    articulations: int
+    held_out_heights_mm: tuple[float, ...]
+    repeats: int
+    noise_deg: float
+    seed: int
+
+
+def perturbed_arm(seed: int) -> KinematicModel:
+    """Table 2 moved by a draw of a machining error: 0.2 mm, 0.1°, 2e-4 of scale, per parameter."""
+    base = load_preset("paper-true")
+    rng = np.random.default_rng(seed)
+    x = base.to_vector()
+    sizes = np.array([0.2] * 5 + [0.1] * 5 + [0.2] * 5 + [0.1] * 5 + [2e-4] * 5 + [0.2] * 3 + [0])
+    return KinematicModel.from_vector(x + rng.normal(size=x.size) * sizes, beta_deg=base.beta_deg)
+
+
+def designs(seed: int) -> list[Design]:
+    truth = load_preset("paper-true")
+    return [
+        Design(
+            "default (guided)",
+            truth,
+            45,
+            15,
+            (30.0, 80.0),
+            4,
+            8,
+            (55.0, 110.0, 30.0),
+            16,
+            PAPER_NOISE_DEG,
+            seed,
+        ),  # fmt: skip
+        Design(
+            "other arm and design",
+            perturbed_arm(seed + 100),
+            24,
+            12,
+            (45.0, 95.0),
+            6,
+            6,
+            (70.0, 20.0, 120.0),
+            8,
+            0.003,
+            seed + 1,
+        ),  # fmt: skip
+    ]
+
+
+@dataclass
+class Plan:
+    """The planned true joint angles of every reading a session and its held-out set take."""
+
+    train: list[Placement]
+    train_gamma: tuple[Array, Array]
+    repeat_gamma: tuple[Array, Array]
+    seats_gamma: list[Array]
+    held_gamma: Array  # held-out holes and articulations, (M, 5)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def _gamma(arm: VirtualArm, placements: list[Placement]) -> tuple[Array, Array]:
+    holes = [np.stack([p.holes_mm[h] for p in placements]) for h in (0, 1)]
+    axes = np.stack([p.axis for p in placements])
+    flips = np.array([p.wrist_flipped for p in placements])
+    return tuple(arm.solve_ik(h, axes, wrist_flipped=flips) for h in holes)  # type: ignore[return-value]
+
+
+def plan(d: Design) -> Plan:
+    arm = VirtualArm(d.truth, noise_deg=0.0)
+    p = make_plan(d.truth, locations=d.locations, validation=d.validation, seed=d.seed,
+                  heights_mm=d.heights_mm)  # fmt: skip
+    train = [x.placement for x in p.training]
+    held = [x.placement for x in p.validation]
+    rng = np.random.default_rng(d.seed)
+    fixed = plan_placements(1, rng, heights_mm=d.heights_mm, wrist_flip=False,
+                            hole_distance_mm=PAPER_HOLE_DISTANCE_MM, true_model=d.truth)  # fmt: skip
+    seats = plan_cone_seats(d.truth, places=d.places, articulations=d.articulations, seed=d.seed,
+                            heights_mm=d.heights_mm, hole_placements=train)  # fmt: skip
+    held_seats = plan_cone_seats(d.truth, places=len(d.held_out_heights_mm), articulations=6,
+                                 seed=d.seed + 7, heights_mm=d.held_out_heights_mm)  # fmt: skip
+    r0, r1 = _gamma(arm, fixed * d.repeats)
+    h0, h1 = _gamma(arm, held)
+    held_arts = [np.array([a.gamma_deg for a in s.articulations]) for s in held_seats]
+    return Plan(
+        train,
+        _gamma(arm, train),
+        (r0, r1),
+        [np.array([a.gamma_deg for a in s.articulations]) for s in seats],
+        np.vstack([h0, h1, *held_arts]),
+        {"placements": [x.to_json() for x in train]},
+    )
+
+
+def solve_replicate(d: Design, pl: Plan, rng: np.random.Generator, folder: Path) -> KinematicModel:
+    """A whole session with new noise, solved; the calibration as its file holds it."""
+    arm = VirtualArm(d.truth, noise_deg=d.noise_deg, counts_per_rev=THREEDX_COUNTS_PER_REV, rng=rng)
+    q0, q1 = (arm.readings(g) for g in pl.train_gamma)
+    r0, r1 = (arm.readings(g) for g in pl.repeat_gamma)
+    spat = {k: arm.readings(g) for k, g in enumerate(pl.seats_gamma)}
+    path = folder / f"train-{rng.integers(1 << 30)}.jsonl"
+    write_session(path, pl.train, q0, q1, repeats=(r0, r1), spat=spat, rng=rng, meta=pl.meta,
+                  counts_per_rev=arm.recorded_counts_per_rev)  # fmt: skip
+    cal = calibrate_session(read_session(path), load_preset("paper-nominal"))
+    return cal.model
+
+
+def frame_truth(truth: KinematicModel, cal: KinematicModel) -> KinematicModel:
+    """The true arm in the calibration's base frame: its d1 and e1 set to the calibration's."""
+    x = truth.to_vector()
+    xc = cal.to_vector()
+    for i in (10, 15):  # d1, e1
+        x[i] = xc[i]
+    return KinematicModel.from_vector(x, beta_deg=truth.beta_deg)
+
+
+def held_out_points(d: Design, pl: Plan, cal: KinematicModel, rng: np.random.Generator) -> Array:
+    """Normalised errors (M, 3) of the held-out readings re-processed with ``cal``."""
+    arm = VirtualArm(d.truth, noise_deg=d.noise_deg, counts_per_rev=THREEDX_COUNTS_PER_REV, rng=rng)
+    q = arm.readings(pl.held_gamma)
+    truth = frame_truth(d.truth, cal)
+    true_tip, _ = truth.tip_and_axis(readings_from_gamma(truth, pl.held_gamma))
+    assert cal.covariance is not None
+    u = point_uncertainty(cal, cal.covariance, q)
+    return (u.points_mm - true_tip) / u.u_mm
+
+
+def sphere_gamma(truth: KinematicModel, rng: np.random.Generator) -> tuple[Array, Array, Array]:
+    """A sphere put in front of the arm: (centre, true joint angles (20, 5), stylus axes)."""
+    arm = VirtualArm(truth, noise_deg=0.0)
+    reach = SPHERE_DIAMETER_MM / 2 + BALL_RADIUS_MM
+    while True:
+        r, az = rng.uniform(*SPHERE_RADIUS_MM), math.radians(rng.uniform(*SPHERE_AZIMUTH_DEG))
+        centre = np.array([r * math.cos(az), r * math.sin(az), rng.uniform(30.0, 90.0)])
+        polar = np.radians(np.concatenate(([0.0], rng.uniform(15.0, 65.0, SPHERE_POINTS - 1))))
+        turn = np.radians(rng.uniform(0.0, 360.0, SPHERE_POINTS))
+        normals = np.column_stack(
+            (np.sin(polar) * np.cos(turn), np.sin(polar) * np.sin(turn), np.cos(polar))
+        )
+        try:
+            gamma = arm.solve_ik(centre + reach * normals, -normals)
+            readings_from_gamma(truth, gamma)
+        except ValueError:
+            continue
+        if np.all(wrap_clearance(truth, gamma) > WRAP_MARGIN_DEG):
+            return centre, gamma, -normals
+
+
+def sphere_errors(
+    d: Design, cal: KinematicModel, rng: np.random.Generator, n: int
+) -> list[tuple[float, float]]:
+    """(error, u) of the diameter of ``n`` spheres, each from 20 fresh readings."""
+    out = []
+    ball = BALL_RADIUS_MM + BALL_FORM_MM * rng.normal()  # one true ball for the replicate
+    arm = VirtualArm(d.truth, noise_deg=d.noise_deg, counts_per_rev=THREEDX_COUNTS_PER_REV, rng=rng)
+    assert cal.covariance is not None
+    for _ in range(n):
+        centre, gamma, _axes = sphere_gamma(d.truth, rng)
+        # the planned poses seat a ball of the nominal radius; the true ball is a little off,
+        # so its contact lies (ball − nominal) further along the stylus than the centre says
+        q = arm.readings(gamma)
+        u = point_uncertainty(cal, cal.covariance, q, ball_radius_mm=BALL_RADIUS_MM)
+        fit = fit_sphere(u.points_mm)
+        quantity = {x.name: x for x in fit_uncertainty("sphere", fit, u)}["diameter_mm"]
+        true_diameter = SPHERE_DIAMETER_MM - 2 * (ball - BALL_RADIUS_MM)
+        out.append((float(fit.params["diameter_mm"]) - true_diameter, quantity.u[0]))
+    return out
+
+
+def summary(z: Array) -> dict[str, float]:
+    z = np.asarray(z, dtype=np.float64).ravel()
+    return {
+        "n": int(z.size),
+        "rms": float(np.sqrt(np.mean(z**2))),
+        "coverage_k2": float(np.mean(np.abs(z) <= 2.0)),
+    }
+
+
+def run_design(d: Design, args: argparse.Namespace, folder: Path) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    pl = plan(d)
+    rng = np.random.default_rng(args.seed + d.seed)
+    points: list[Array] = []
+    spheres: list[tuple[float, float]] = []
+    for r in range(args.replicates):
+        cal = solve_replicate(d, pl, rng, folder)
+        points.append(held_out_points(d, pl, cal, rng))
+        spheres += sphere_errors(d, cal, rng, args.spheres)
+        print(f"  {d.name}: replicate {r + 1}/{args.replicates}", file=sys.stderr, flush=True)
+    z = np.vstack(points)
+    sz = np.array([e / u for e, u in spheres])
+    return {
+        "design": d.name,
+        "replicates": args.replicates,
+        "points": {**summary(z), "per_axis_rms": np.sqrt(np.mean(z**2, axis=0)).tolist()},
+        "spheres": {**summary(sz), "mean_u_mm": float(np.mean([u for _, u in spheres]))},
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--replicates", type=int, default=20, help="sessions per design (20)")
+    ap.add_argument("--spheres", type=int, default=10, help="spheres per replicate (10)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="idcmm-unc-") as tmp:
+        results = [run_design(d, args, Path(tmp)) for d in designs(args.seed)]
+    print(json.dumps({"benchmark": "uncertainty", "designs": results}, indent=2))
+    rows = []
+    for r in results:
+        p, s = r["points"], r["spheres"]
+        rows += [
+            (f"{r['design']}: points RMS(e/u), {p['n']} axes", f"{p['rms']:.3f}", "0.8-1.25"),
+            (f"{r['design']}: points |e| <= 2u", f"{100 * p['coverage_k2']:.1f} %", "93-97 %"),
+            (f"{r['design']}: spheres RMS(e/u), {s['n']}", f"{s['rms']:.3f}", "0.8-1.25"),
+            (f"{r['design']}: spheres |e| <= 2u", f"{100 * s['coverage_k2']:.1f} %", "93-97 %"),
+        ]
+    print()
+    print(figure_table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
