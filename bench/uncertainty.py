@@ -1,4 +1,4 @@
-"""Honest uncertainty: each stated ``u`` against the true error, on sessions whose true arm is known.
+"""Honest uncertainty: each stated ``u`` against the true error, where the true arm is known.
 
 For each design (the default guided one, and one the defaults were not chosen
 on: another true arm, other plate heights, fewer locations, more cone-seat
@@ -110,7 +110,7 @@ def designs(seed: int) -> list[Design]:
             16,
             PAPER_NOISE_DEG,
             seed,
-        ),  # fmt: skip
+        ),
         Design(
             "other arm and design",
             perturbed_arm(seed + 100),
@@ -123,7 +123,7 @@ def designs(seed: int) -> list[Design]:
             8,
             0.003,
             seed + 1,
-        ),  # fmt: skip
+        ),
     ]
 
 
@@ -148,17 +148,39 @@ def _gamma(arm: VirtualArm, placements: list[Placement]) -> tuple[Array, Array]:
 
 def plan(d: Design) -> Plan:
     arm = VirtualArm(d.truth, noise_deg=0.0)
-    p = make_plan(d.truth, locations=d.locations, validation=d.validation, seed=d.seed,
-                  heights_mm=d.heights_mm)  # fmt: skip
+    p = make_plan(
+        d.truth,
+        locations=d.locations,
+        validation=d.validation,
+        seed=d.seed,
+        heights_mm=d.heights_mm,
+    )
     train = [x.placement for x in p.training]
     held = [x.placement for x in p.validation]
     rng = np.random.default_rng(d.seed)
-    fixed = plan_placements(1, rng, heights_mm=d.heights_mm, wrist_flip=False,
-                            hole_distance_mm=PAPER_HOLE_DISTANCE_MM, true_model=d.truth)  # fmt: skip
-    seats = plan_cone_seats(d.truth, places=d.places, articulations=d.articulations, seed=d.seed,
-                            heights_mm=d.heights_mm, hole_placements=train)  # fmt: skip
-    held_seats = plan_cone_seats(d.truth, places=len(d.held_out_heights_mm), articulations=6,
-                                 seed=d.seed + 7, heights_mm=d.held_out_heights_mm)  # fmt: skip
+    fixed = plan_placements(
+        1,
+        rng,
+        heights_mm=d.heights_mm,
+        wrist_flip=False,
+        hole_distance_mm=PAPER_HOLE_DISTANCE_MM,
+        true_model=d.truth,
+    )
+    seats = plan_cone_seats(
+        d.truth,
+        places=d.places,
+        articulations=d.articulations,
+        seed=d.seed,
+        heights_mm=d.heights_mm,
+        hole_placements=train,
+    )
+    held_seats = plan_cone_seats(
+        d.truth,
+        places=len(d.held_out_heights_mm),
+        articulations=6,
+        seed=d.seed + 7,
+        heights_mm=d.held_out_heights_mm,
+    )
     r0, r1 = _gamma(arm, fixed * d.repeats)
     h0, h1 = _gamma(arm, held)
     held_arts = [np.array([a.gamma_deg for a in s.articulations]) for s in held_seats]
@@ -179,8 +201,17 @@ def solve_replicate(d: Design, pl: Plan, rng: np.random.Generator, folder: Path)
     r0, r1 = (arm.readings(g) for g in pl.repeat_gamma)
     spat = {k: arm.readings(g) for k, g in enumerate(pl.seats_gamma)}
     path = folder / f"train-{rng.integers(1 << 30)}.jsonl"
-    write_session(path, pl.train, q0, q1, repeats=(r0, r1), spat=spat, rng=rng, meta=pl.meta,
-                  counts_per_rev=arm.recorded_counts_per_rev)  # fmt: skip
+    write_session(
+        path,
+        pl.train,
+        q0,
+        q1,
+        repeats=(r0, r1),
+        spat=spat,
+        rng=rng,
+        meta=pl.meta,
+        counts_per_rev=arm.recorded_counts_per_rev,
+    )
     cal = calibrate_session(read_session(path), load_preset("paper-nominal"))
     return cal.model
 
@@ -205,8 +236,8 @@ def held_out_points(d: Design, pl: Plan, cal: KinematicModel, rng: np.random.Gen
     return (u.points_mm - true_tip) / u.u_mm
 
 
-def sphere_gamma(truth: KinematicModel, rng: np.random.Generator) -> tuple[Array, Array, Array]:
-    """A sphere put in front of the arm: (centre, true joint angles (20, 5), stylus axes)."""
+def sphere_gamma(truth: KinematicModel, rng: np.random.Generator) -> Array:
+    """The true joint angles (20, 5) touching a sphere put at random in front of the arm."""
     arm = VirtualArm(truth, noise_deg=0.0)
     reach = SPHERE_DIAMETER_MM / 2 + BALL_RADIUS_MM
     while True:
@@ -223,7 +254,7 @@ def sphere_gamma(truth: KinematicModel, rng: np.random.Generator) -> tuple[Array
         except ValueError:
             continue
         if np.all(wrap_clearance(truth, gamma) > WRAP_MARGIN_DEG):
-            return centre, gamma, -normals
+            return gamma
 
 
 def sphere_errors(
@@ -235,7 +266,7 @@ def sphere_errors(
     arm = VirtualArm(d.truth, noise_deg=d.noise_deg, counts_per_rev=THREEDX_COUNTS_PER_REV, rng=rng)
     assert cal.covariance is not None
     for _ in range(n):
-        centre, gamma, _axes = sphere_gamma(d.truth, rng)
+        gamma = sphere_gamma(d.truth, rng)
         # the planned poses seat a ball of the nominal radius; the true ball is a little off,
         # so its contact lies (ball − nominal) further along the stylus than the centre says
         q = arm.readings(gamma)
