@@ -142,7 +142,7 @@ class ZenohSettings(_Section):
     connect: list[str] = Field(default_factory=list)
     multicast_scouting: bool = False
     gossip: bool = False
-    config: Path | None = Field(None, description="a Zenoh JSON5 configuration file")
+    config: Path | None = Field(default=None, description="a Zenoh JSON5 configuration file")
 
     @field_validator("listen", "connect")
     @classmethod
@@ -273,11 +273,13 @@ def zenoh_settings_from(args: argparse.Namespace, defaults: ZenohSettings) -> Ze
         raise ConfigError(str(FileFormatError("command line", problems_from(exc)))) from None
 
 
-def viewer_settings(args: argparse.Namespace) -> ZenohSettings:
+def viewer_settings(
+    args: argparse.Namespace, default_connect: str = DEFAULT_ENDPOINT
+) -> ZenohSettings:
     """A viewer's (``watch``, ``capture``, the bridges): a peer that connects to the daemon
     (``--connect``, default the local one) and listens nowhere, unless the flags say otherwise."""
     return zenoh_settings_from(
-        args, ZenohSettings(mode=ZenohMode.PEER, listen=[], connect=[DEFAULT_ENDPOINT])
+        args, ZenohSettings(mode=ZenohMode.PEER, listen=[], connect=[default_connect])
     )
 
 
@@ -381,14 +383,14 @@ _JSON5_MESSAGE = re.compile(r'Json5Err\(Message \{ msg: "(?P<msg>.*?)", location
 LOOPBACK_HOSTS = ("localhost", "::1", "[::1]")
 
 
-def zenoh_message(exc: BaseException) -> str:
-    """Zenoh's error text without Rust source paths, with a hint where one is known."""
+def zenoh_message(exc: BaseException, hint: str | None = None) -> str:
+    """Zenoh's error text without Rust source paths, with ``hint`` or one known for it."""
     raw = str(exc)
     wrapped = _JSON5_MESSAGE.search(raw)
     text = wrapped["msg"] if wrapped else raw
     text = _RUST_SOURCE.sub("", text).strip().rstrip(".! ")
     text = re.sub(r"\s+", " ", text).replace("[", "").replace("]", "")
-    hint = _HINTS.get(classify(exc))
+    hint = hint or _HINTS.get(classify(exc))
     return f"{text} — {hint}" if hint else text
 
 
@@ -454,14 +456,20 @@ def open_zenoh(settings: ZenohSettings) -> zenoh.Session:
     """
     import zenoh
 
+    from idcmm.daemon.zenoh_probe import who_holds
+
     conf = zenoh_config_from(settings)
-    where = endpoints_of(settings).describe()
+    endpoints = endpoints_of(settings)
+    where = endpoints.describe()
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
         unreachable = settings.mode is ZenohMode.CLIENT and classify(exc) is ZenohFault.UNREACHABLE
         cls = ZenohUnreachable if unreachable else ConfigError
-        raise cls(f"zenoh: cannot open the session ({where}): {zenoh_message(exc)}") from exc
+        held = None
+        if classify(exc) is ZenohFault.ADDRESS_IN_USE:
+            held = who_holds(endpoints.listen)
+        raise cls(f"zenoh: cannot open the session ({where}): {zenoh_message(exc, held)}") from exc
     warning = exposure_warning(settings)
     if warning:
         log.warning("%s", warning)
