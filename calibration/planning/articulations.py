@@ -98,7 +98,8 @@ def plan_articulations(
     keep = [int(order[i]) for i in _wrap_safe_subset(theta[order], n, flipped_all)]
     if len(keep) < n:
         raise ValueError(
-            f"only {len(keep)} of {n} articulations about {np.round(point_mm, 1).tolist()} mm "
+            f"only {len(keep)} of {n} articulations about "
+            f"{np.round(np.asarray(point_mm, dtype=np.float64), 1).tolist()} mm "
             "keep every joint clear of its reading's wrap; choose another place"
         )
     gamma = gamma_from_readings(model, theta[keep])

@@ -12,10 +12,14 @@ import argparse
 import logging
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from idcmm.calibration.files import read_calibration, write_calibration
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
+
+if TYPE_CHECKING:
+    from idcmm.daemon.bench.arms import OperatorWrap
+    from idcmm.daemon.bench.calibration_flow import CalibrationFlow
 
 log = logging.getLogger(__name__)
 
@@ -160,18 +164,40 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--yes", action="store_true", help="answer every question with its default")
 
 
-def run(args: argparse.Namespace) -> int:
-    """The guided flow; without an arm (and no verb) the command's help."""
+def run(args: argparse.Namespace, *, wrap: OperatorWrap | None = None) -> int:
+    """The guided flow; without an arm (and no verb) the command's help.
+
+    ``wrap`` goes around the emulated operator (tests make it err on purpose).
+    """
     if getattr(args, "calibrate_command", None) is None and not (
         args.port or args.emulate or args.resume
     ):
         args.calibrate_parser.print_help()
         return 2
-    from idcmm.daemon.bench.calibration_flow import CalibrationFlow
-    from idcmm.daemon.bench.guide import Display
+    from idcmm.daemon.bench.display import Display
 
     display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
-    return CalibrationFlow(args, display).execute()
+    return guided_flow(args, display, wrap=wrap).execute()
+
+
+def guided_flow(
+    args: argparse.Namespace, display: Any, *, wrap: OperatorWrap | None = None
+) -> CalibrationFlow:
+    """The guided calibration of these arguments: options typed once, the arm chosen once."""
+    from idcmm.daemon.bench.arms import arm_source
+    from idcmm.daemon.bench.calibration_flow import CalibrationFlow
+    from idcmm.daemon.bench.options import (
+        CalibrateOptions,
+        bench_options,
+        from_namespace,
+        install_options,
+    )
+
+    opts = from_namespace(
+        CalibrateOptions, args, bench=bench_options(args), install=install_options(args)
+    )
+    source = arm_source(opts.bench.arm, opts.bench.still, interactive=not args.yes, wrap=wrap)
+    return CalibrationFlow(opts, source, display)
 
 
 # ------------------------------------------------------------------- simulate
@@ -210,7 +236,7 @@ def _noise(text: str) -> float:
     return value
 
 
-def _wrist_flip(choice: str) -> str | bool:
+def _wrist_flip(choice: str) -> Literal["alternate"] | bool:
     return "alternate" if choice == "alternate" else False
 
 

@@ -16,8 +16,9 @@ import pytest
 from idcmm.calibration.files import read_calibration, write_calibration
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import read_session
-from idcmm.daemon.bench.guide import EmulatedOperator, Step
-from idcmm.daemon.bench.workflow import emulated_install_path
+from idcmm.daemon.bench.install import emulated_install_path
+from idcmm.daemon.bench.operators import EmulatedOperator
+from idcmm.daemon.bench.steps import Step
 from idcmm.daemon.cli import main
 
 HOLES = ["--repeats", "2", "--locations", "8", "--validation", "2", "--no-articulation"]
@@ -124,8 +125,7 @@ def test_a_failure_after_collection_names_the_session_and_the_command_that_finis
     real_run = calibrate.run
 
     def with_hook(args):
-        args.operator_hook = RemoveOutFolder
-        return real_run(args)
+        return real_run(args, wrap=RemoveOutFolder)
 
     monkeypatch.setattr(calibrate, "run", with_hook)
     out = out_folder / "cal.json"
