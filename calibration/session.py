@@ -2,8 +2,8 @@
 
 A session is what a technician spends an hour collecting, so every record is
 appended and fsynced the moment it is made: a crash loses at most the record
-being written. The first line is a header (fixture, arm, creation time); each
-later line is one record:
+being written. The first line is a header (fixture, arm, the arm's encoder
+counts per revolution when known, creation time); each later line is one record:
 
 * ``insertion`` — the stylus in hole 0 or 1 of the fixture at location *j*:
   the mean sensor readings over a still window, their standard deviation and
@@ -38,7 +38,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Annotated, Any, Final, Literal, cast
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,7 +46,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 
 from idcmm.calibration.fileio import FileFormatError, fsync_directory, problems_from
 
-SESSION_FORMAT: Final = "idcmm-session/1"
+SESSION_FORMAT: Literal["idcmm-session/1"] = "idcmm-session/1"
 
 FiveFloats = Annotated[list[float], Field(min_length=5, max_length=5)]
 
@@ -69,10 +69,17 @@ class SessionFixture(_Strict):
         return self
 
 
+CountsPerRev = Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=5, max_length=5)]
+
+
 class SessionHeader(_Strict):
     format: Literal["idcmm-session/1"]
     fixture: SessionFixture
     arm: dict[str, Any] = Field(default_factory=dict)
+    #: Each joint's encoder counts per revolution (joints 1–5), as the arm reports them:
+    #: the resolution of every reading. Optional, so that older sessions stay valid
+    #: (the solver then assumes a 3DX's and says so); omitted from the file when unknown.
+    counts_per_rev: CountsPerRev | None = Field(default=None, exclude_if=lambda v: v is None)
     created: datetime
     #: Free-form settings of whoever wrote the session (simulator seed, plan, ...).
     meta: dict[str, Any] = Field(default_factory=dict)
@@ -374,11 +381,14 @@ class SessionWriter:
         bounds_mm: tuple[float, float],
         arm: dict[str, Any] | None = None,
         meta: dict[str, Any] | None = None,
+        counts_per_rev: Iterable[int] | None = None,
     ) -> SessionWriter:
+        """A new session file; ``counts_per_rev`` is the arm's encoder resolution (5 joints)."""
         header = SessionHeader(
             format=SESSION_FORMAT,
             fixture=SessionFixture(hole_distance_mm=hole_distance_mm, bounds_mm=bounds_mm),
             arm=arm or {},
+            counts_per_rev=None if counts_per_rev is None else [int(c) for c in counts_per_rev],
             created=now(),
             meta=meta or {},
         )
@@ -439,8 +449,13 @@ class SessionWriter:
         return record
 
     def undo(self, *, kind: Literal["insertion", "repeat"], location: int, hole: int) -> None:
-        side = cast(Literal[0, 1], hole)  # validated by the record
-        self.append(UndoRecord(kind="undo", undo=kind, location=location, hole=side, t=now()))
+        if hole not in (0, 1):
+            raise ValueError(f"`hole` must be 0 or 1, got {hole!r}")
+        self.append(
+            UndoRecord(
+                kind="undo", undo=kind, location=location, hole=0 if hole == 0 else 1, t=now()
+            )
+        )
 
     def spat(
         self,
@@ -487,11 +502,13 @@ class SessionWriter:
     ) -> RefusalRecord:
         """Append a refusal of one step's reading (``index``: the hole, or the articulation)."""
         spat = refused == "spat"
+        if not spat and index not in (0, 1):
+            raise ValueError(f"`index` (the hole) must be 0 or 1, got {index!r}")
         record = RefusalRecord(
             kind="refusal",
             refused=refused,
             location=location,
-            hole=cast(Literal[0, 1], 0 if spat else index),  # validated by the record
+            hole=0 if spat or index == 0 else 1,
             articulation=index if spat else None,
             reason=reason,
             joint_deg=[float(v) for v in joint_deg],
