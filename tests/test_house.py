@@ -144,8 +144,6 @@ WAITING: set[str] = {
     "calibration/solver/solve.py",
     "calibration/solver/solve.py:fit",
     "calibration/solver/solve.py:calibrate_session",
-    "daemon/bench/calibration_flow.py",
-    "daemon/bench/guide.py",
 }
 
 
