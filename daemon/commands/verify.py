@@ -140,5 +140,7 @@ def verification_flow(
     opts = from_namespace(VerifyOptions, args, bench=bench_options(args))
     bench = opts.bench
     live = bench.live
-    source = arm_source(bench.arm, bench.still, interactive=not args.yes, wrap=wrap) if live else None
+    source = (
+        arm_source(bench.arm, bench.still, interactive=not args.yes, wrap=wrap) if live else None
+    )
     return VerificationFlow(opts, source, display, sys.stdout)
