@@ -178,6 +178,7 @@ class Service:
             window_s=p.window_s,
             still_mm=p.still_mm,
             min_samples=p.min_samples,
+            model=lambda: self._cal.model if self._cal is not None else None,
         )
         self._counters = StreamCounters(self._t0)
         #: fed in this order: the tip goes out before anything else looks at it
