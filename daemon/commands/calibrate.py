@@ -12,7 +12,7 @@ import argparse
 import logging
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from idcmm.calibration.fileio import FileFormatError
 from idcmm.calibration.files import read_calibration, write_calibration
@@ -23,6 +23,10 @@ from idcmm.daemon.outputs import check_output, check_output_folder, check_plot, 
 
 if TYPE_CHECKING:
     from idcmm.calibration.session import Session
+
+if TYPE_CHECKING:
+    from idcmm.daemon.bench.arms import OperatorWrap
+    from idcmm.daemon.bench.calibration_flow import CalibrationFlow
 
 log = logging.getLogger(__name__)
 
@@ -210,8 +214,11 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--yes", action="store_true", help="answer every question with its default")
 
 
-def run(args: argparse.Namespace) -> int:
-    """The guided flow; without an arm (and no step) say what is missing."""
+def run(args: argparse.Namespace, *, wrap: OperatorWrap | None = None) -> int:
+    """The guided flow; without an arm (and no step) say what is missing.
+
+    ``wrap`` goes around the emulated operator (tests make it err on purpose).
+    """
     if getattr(args, "calibrate_command", None) is None and not (
         args.port or args.emulate or args.resume
     ):
@@ -220,11 +227,30 @@ def run(args: argparse.Namespace) -> int:
             "calibration, --resume SESSION to continue one, or a step: simulate, solve "
             "(idcmmd calibrate --help shows every option)"
         )
-    from idcmm.daemon.bench.calibration_flow import CalibrationFlow
-    from idcmm.daemon.bench.guide import Display
+    from idcmm.daemon.bench.display import Display
 
     display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
-    return CalibrationFlow(args, display).execute()
+    return guided_flow(args, display, wrap=wrap).execute()
+
+
+def guided_flow(
+    args: argparse.Namespace, display: Any, *, wrap: OperatorWrap | None = None
+) -> CalibrationFlow:
+    """The guided calibration of these arguments: options typed once, the arm chosen once."""
+    from idcmm.daemon.bench.arms import arm_source
+    from idcmm.daemon.bench.calibration_flow import CalibrationFlow
+    from idcmm.daemon.bench.options import (
+        CalibrateOptions,
+        bench_options,
+        from_namespace,
+        install_options,
+    )
+
+    opts = from_namespace(
+        CalibrateOptions, args, bench=bench_options(args), install=install_options(args)
+    )
+    source = arm_source(opts.bench.arm, opts.bench.still, interactive=not args.yes, wrap=wrap)
+    return CalibrationFlow(opts, source, display)
 
 
 # ------------------------------------------------------------------- simulate
@@ -238,7 +264,7 @@ def _noise(text: str) -> float:
     return value
 
 
-def _wrist_flip(choice: str) -> str | bool:
+def _wrist_flip(choice: str) -> Literal["alternate"] | bool:
     return "alternate" if choice == "alternate" else False
 
 
