@@ -385,6 +385,8 @@ FITS = {
     "sphere": fit_sphere,
     "cylinder": fit_cylinder,
 }
+#: The fits whose size a ball changes: ``fit(points, ball_radius_mm, inside=...)``.
+SIZED_FITS = {"circle": fit_circle, "sphere": fit_sphere, "cylinder": fit_cylinder}
 
 
 def offset_plane(fit: Fit, distance_mm: float) -> Fit:

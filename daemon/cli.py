@@ -68,14 +68,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _name_commands(parser: argparse.ArgumentParser) -> None:
-    """Each (sub)command's ``prog`` as ``args.command_prog``, the name its errors start with
-    (a verb's defaults override its command's, so the innermost name wins)."""
+def _name_commands(parser: argparse.ArgumentParser, prefix: str = "idcmmd") -> None:
+    """Each (sub)command's name as ``args.command_prog``, the name its errors start with
+    (a verb's defaults override its command's, so the innermost name wins). Built from the
+    names, not ``prog``, which holds the parent's usage when it has its own."""
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
-            for sub in action.choices.values():
-                sub.set_defaults(command_prog=sub.prog)
-                _name_commands(sub)
+            for name, sub in action.choices.items():
+                sub.set_defaults(command_prog=f"{prefix} {name}")
+                _name_commands(sub, f"{prefix} {name}")
 
 
 def setup_logging(verbosity: int) -> None:

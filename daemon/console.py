@@ -64,8 +64,8 @@ class GuardedStream:
 def guarded() -> Iterator[None]:
     """``sys.stdout`` and ``sys.stderr`` guarded for the body; the originals back afterwards."""
     out, err = sys.stdout, sys.stderr
-    sys.stdout = GuardedStream(out)  # type: ignore[assignment]
-    sys.stderr = GuardedStream(err)  # type: ignore[assignment]
+    sys.stdout = GuardedStream(out)
+    sys.stderr = GuardedStream(err)
     try:
         yield
     finally:

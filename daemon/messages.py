@@ -127,7 +127,7 @@ def state_of(status: dict[str, object]) -> State | None:
     """The state a status message (as parsed JSON) reports; None when it is missing or one
     this program does not know (a newer daemon's)."""
     try:
-        return State(status.get("state"))
+        return State(str(status.get("state")))
     except ValueError:
         return None
 

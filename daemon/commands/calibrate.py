@@ -73,7 +73,7 @@ idcmmd calibrate (--port URL | --emulate | --resume SESSION) [options]
        idcmmd calibrate solve SESSION --nominal CAL --out CAL [options]"""
 
 
-class _Steps(argparse._SubParsersAction):  # type: ignore[type-arg]
+class _Steps(argparse._SubParsersAction):
     """The offline steps; an option of the guided calibration given before one is refused
     (it would be ignored: ``calibrate --install solve …`` installs nothing).
 

@@ -50,6 +50,7 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from idcmm.calibration.geometry import (
         FITS,
+        SIZED_FITS,
         BallRadiusError,
         GeometryError,
         offset_plane,
@@ -71,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         if args.kind in ("plane", "line"):
             fit = FITS[args.kind](points.xyz_mm)
         else:
-            fit = FITS[args.kind](points.xyz_mm, args.ball_radius, inside=args.inside)
+            fit = SIZED_FITS[args.kind](points.xyz_mm, args.ball_radius, inside=args.inside)
         if args.kind == "plane" and points.axes is not None:
             fit = orient(fit, points.axes)  # the normal out of the material
         if args.kind == "plane" and args.ball_radius:

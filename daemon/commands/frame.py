@@ -111,7 +111,7 @@ def run_define(args: argparse.Namespace) -> int:
         digest, taken = take_live(args, live)
         digests.add(digest)
         sets.update(taken)
-    known = digests - {None}
+    known = {d for d in digests if d is not None}
     if len(known) > 1:
         raise Failure(f"the points come from different calibrations: {', '.join(sorted(known))}")
     try:
