@@ -129,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
                 else "0 (points are the tip as calibrated)"
             ),
             "axis": "unit stylus direction, handle towards tip",
+            "u_mm": "standard uncertainty per axis (calibration, joints, averaging, ball); "
+            "joint_deg: the mean readings, for idcmmd reprocess",
         }
         if frame_doc is not None and frame_doc.calibration not in (None, digest):
             print(
@@ -188,7 +190,10 @@ def _collect(
                 kind, pedal, tip, axis = "press", msg["pedal"], msg["tip_mm"], msg["axis"]
                 std, samples = scatter_mm(msg["std_mm"]), msg["n"]
             p, a = transform.apply(tip, axis)
-            point = CapturedPoint(writer.count + 1, msg["t_ns"], kind, pedal, p, a, std, samples)
+            point = CapturedPoint(
+                writer.count + 1, msg["t_ns"], kind, pedal, p, a, std, samples,
+                **transform.uncertainty(msg),
+            )  # fmt: skip
             writer.add(point)  # on disk before it is shown
             live.show(point, writer.count)
     except OSError as exc:

@@ -10,7 +10,11 @@ Zenoh's callbacks only enqueue.
 :class:`PartTransform` turns a base-frame point into what is written: moved
 by the ball radius along the stylus direction (handle → tip, so from the
 ball's centre to its contact point when the stylus is normal to the
-surface), then into part coordinates.
+surface), then into part coordinates; and the daemon's covariance of the
+tip with it: the ball's radius uncertainty added along the stylus (the
+stylus direction's own is ``radius × tilt``, well below a micrometre), then
+rotated into the part's axes. The part frame itself is taken as defined:
+its own uncertainty (``frame define`` reports it) is not in the points'.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from idcmm.calibration.geometry import Frame
+from idcmm.calibration.uncertainty import BALL_FORM_MM
 from idcmm.daemon.config import DEFAULT_ENDPOINT, ZenohSettings, open_session, zenoh_settings_from
 from idcmm.daemon.messages import key
 
@@ -108,6 +113,23 @@ class PartTransform:
             p = self.frame.apply(p)[0]
             a = self.frame.apply_direction(a)[0]
         return _t3(p), _t3(a)
+
+    def uncertainty(self, msg: dict[str, Any]) -> dict[str, Any]:
+        """A point or tip message's ``joint_deg``, ``u_mm``, ``cov_mm2``, ``u_note``, as written."""
+        joints = msg.get("joint_deg")
+        out: dict[str, Any] = {"joint_deg": tuple(joints) if joints else None}
+        cov_msg = msg.get("cov_mm2")
+        if cov_msg is None:
+            return {**out, "u_note": msg.get("u_note")}
+        cov = np.asarray(cov_msg, dtype=np.float64)
+        a = np.asarray(msg["axis"], dtype=np.float64)
+        if self.ball_radius_mm:
+            cov = cov + BALL_FORM_MM**2 * np.outer(a, a)
+        if self.frame is not None:
+            r = self.frame.matrix[:3, :3]
+            cov = r @ cov @ r.T
+        u = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        return {**out, "u_mm": _t3(u), "cov_mm2": tuple(_t3(row) for row in cov)}
 
 
 def _t3(v: np.ndarray) -> tuple[float, float, float]:

@@ -3,15 +3,23 @@
 The format follows the file's extension:
 
 * ``.csv``: ``#`` comment lines (what was captured, how), then a header row
-  ``n,t_ns,kind,pedal,x_mm,y_mm,z_mm,ax,ay,az,std_mm,samples`` and one row a
-  point; any CSV with ``x_mm,y_mm,z_mm`` (and ``ax,ay,az`` where a direction
-  is needed) is read back;
-* ``.xyz``: ``#`` comments, then ``x y z ax ay az`` per line;
-* ``.ply``: ASCII PLY with the stylus direction as the normal (``nx ny nz``);
-  the vertex count in the header is padded to a fixed width and rewritten in
-  place after every point, so the file is a complete PLY at every moment;
+  ``n,t_ns,kind,pedal,x_mm,y_mm,z_mm,ax,ay,az,std_mm,samples,ux_mm,uy_mm,uz_mm,
+  j1_deg,...,j5_deg`` and one row a point (``ux_mm...`` empty when the point
+  has no uncertainty); any CSV with ``x_mm,y_mm,z_mm`` (and ``ax,ay,az``
+  where a direction is needed) is read back;
+* ``.xyz``: ``#`` comments, then ``x y z ax ay az`` per line, each followed
+  by a comment ``# joint_deg j1 ... j5 [u_mm ux uy uz]``;
+* ``.ply``: ASCII PLY with the stylus direction as the normal (``nx ny nz``)
+  and the joint readings as the vertex properties ``j1_deg ... j5_deg`` (a
+  PLY body has no comments); the vertex count in the header is padded to a
+  fixed width and rewritten in place after every point, so the file is a
+  complete PLY at every moment;
 * ``.jsonl``: a first line ``{"idcmm_points": 1, ...}`` (the comments), then
-  one JSON object a point.
+  one JSON object a point, with ``joint_deg``, ``u_mm`` and the 3×3
+  ``cov_mm2`` (or ``u_note``: why there is no uncertainty).
+
+The joint readings make a capture re-processable with another calibration
+(``idcmmd reprocess``, :mod:`.readings`).
 
 Every point is flushed and fsynced before :meth:`PointWriter.add` returns:
 whatever happens next (Ctrl-C, a crash, the power), the file holds every
@@ -35,6 +43,9 @@ from numpy.typing import NDArray
 from idcmm.calibration.fileio import FileFormatError
 
 FORMATS = (".csv", ".xyz", ".ply", ".jsonl")
+#: The joint readings' and the uncertainties' columns of a CSV capture.
+JOINT_COLUMNS = ("j1_deg", "j2_deg", "j3_deg", "j4_deg", "j5_deg")
+U_COLUMNS = ("ux_mm", "uy_mm", "uz_mm")
 CSV_COLUMNS = (
     "n",
     "t_ns",
@@ -48,6 +59,8 @@ CSV_COLUMNS = (
     "az",
     "std_mm",
     "samples",
+    *U_COLUMNS,
+    *JOINT_COLUMNS,
 )
 #: Width of the PLY vertex count, rewritten in place as points arrive.
 PLY_COUNT_WIDTH = 10
@@ -65,6 +78,10 @@ class CapturedPoint:
     axis: tuple[float, float, float]
     std_mm: float  # the 3-D scatter of the still samples (0 for a scan point)
     samples: int
+    joint_deg: tuple[float, ...] | None = None  # the readings the point was made of
+    u_mm: tuple[float, float, float] | None = None  # standard uncertainty per axis
+    cov_mm2: tuple[tuple[float, float, float], ...] | None = None  # its 3×3 covariance
+    u_note: str | None = None  # why there is no u_mm, when there is none
 
 
 @dataclass
@@ -100,6 +117,14 @@ def _dir(v: float) -> str:
     return f"{v:.7f}"
 
 
+def _deg(v: float) -> str:
+    return f"{v:.5f}"
+
+
+def _u(v: float) -> str:
+    return f"{v:.6f}"
+
+
 class PointWriter:
     """Appends points to a new file, each one on disk before :meth:`add` returns."""
 
@@ -123,6 +148,7 @@ class PointWriter:
             self._count_at = len(head.encode())
             head += "0" * PLY_COUNT_WIDTH + "\n"
             head += "".join(f"property float {p}\n" for p in ("x", "y", "z", "nx", "ny", "nz"))
+            head += "".join(f"property double {p}\n" for p in JOINT_COLUMNS)
             return head + "end_header\n"
         text = "".join(f"# {c}\n" for c in lines)
         if self.ext == ".csv":
@@ -134,22 +160,20 @@ class PointWriter:
     def _line(self, p: CapturedPoint) -> str:
         xyz = [_num(v) for v in p.tip_mm]
         axis = [_dir(v) for v in p.axis]
+        joints = [_deg(v) for v in p.joint_deg] if p.joint_deg else []
+        u = [_u(v) for v in p.u_mm] if p.u_mm else []
         if self.ext == ".csv":
             row = [str(p.n), str(p.t_ns), p.kind, p.pedal, *xyz, *axis, _num(p.std_mm)]
-            return ",".join([*row, str(p.samples)]) + "\n"
+            row += [str(p.samples), *(u or [""] * 3), *(joints or [""] * len(JOINT_COLUMNS))]
+            return ",".join(row) + "\n"
         if self.ext == ".jsonl":
-            doc = {
-                "n": p.n,
-                "t_ns": p.t_ns,
-                "kind": p.kind,
-                "pedal": p.pedal,
-                "tip_mm": [round(v, 4) for v in p.tip_mm],
-                "axis": [round(v, 7) for v in p.axis],
-                "std_mm": round(p.std_mm, 4),
-                "samples": p.samples,
-            }
-            return json.dumps(doc) + "\n"
-        return " ".join([*xyz, *axis]) + "\n"
+            return json.dumps(_json_point(p)) + "\n"
+        if self.ext == ".ply":
+            return " ".join([*xyz, *axis, *(joints or ["nan"] * len(JOINT_COLUMNS))]) + "\n"
+        line = " ".join([*xyz, *axis]) + "\n"
+        if joints:
+            line += "# joint_deg " + " ".join(joints) + (" u_mm " + " ".join(u) if u else "") + "\n"
+        return line
 
     def add(self, point: CapturedPoint) -> None:
         self._f.seek(0, io.SEEK_END)
@@ -174,6 +198,28 @@ class PointWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _json_point(p: CapturedPoint) -> dict[str, object]:
+    doc: dict[str, object] = {
+        "n": p.n,
+        "t_ns": p.t_ns,
+        "kind": p.kind,
+        "pedal": p.pedal,
+        "tip_mm": [round(v, 4) for v in p.tip_mm],
+        "axis": [round(v, 7) for v in p.axis],
+        "std_mm": round(p.std_mm, 4),
+        "samples": p.samples,
+    }
+    if p.joint_deg:
+        doc["joint_deg"] = [round(v, 5) for v in p.joint_deg]
+    if p.u_mm is not None:
+        doc["u_mm"] = [round(v, 6) for v in p.u_mm]
+    if p.cov_mm2 is not None:
+        doc["cov_mm2"] = [[float(f"{v:.6g}") for v in row] for row in p.cov_mm2]
+    if p.u_note:
+        doc["u_note"] = p.u_note
+    return doc
 
 
 # ------------------------------------------------------------------------ reading

@@ -83,6 +83,68 @@ def test_capture_round_trip_against_the_point_messages(daemon, tmp_path, ext):
         assert "element vertex 0000000003\n" in text and "property float nx" in text
 
 
+JOINTS = [35.0, 50.0, 330.0, 30.0, 160.0]
+COV = [[1e-4, 2e-5, 0.0], [2e-5, 4e-4, -1e-5], [0.0, -1e-5, 9e-4]]
+
+
+@pytest.mark.parametrize("ext", [".csv", ".ply", ".xyz", ".jsonl"])
+def test_every_format_keeps_the_joint_readings_and_the_uncertainty(daemon, tmp_path, ext):
+    out = tmp_path / f"u{ext}"
+    child = capture(daemon, out, "--count", "2")
+    daemon.wait_subscriber(daemon.point)
+    with_u = {**point_msg(1, TIPS[0], AXES[0]), "joint_deg": JOINTS, "cov_mm2": COV,
+              "u_mm": [0.01, 0.02, 0.03]}  # fmt: skip
+    bare = {**point_msg(2, TIPS[1], AXES[1]), "joint_deg": JOINTS, "u_note": "no uncertainty: x"}
+    for m in (with_u, bare):
+        daemon.point.put(json.dumps(m))
+    assert child.wait(20) == 0, child.stderr
+    text = out.read_text()
+    if ext == ".csv":
+        rows = [r for r in text.splitlines() if not r.startswith("#")]
+        head = rows[0].split(",")
+        assert head[-8:] == ["ux_mm", "uy_mm", "uz_mm", *(f"j{i}_deg" for i in range(1, 6))]
+        first, second = (dict(zip(head, r.split(","), strict=True)) for r in rows[1:])
+        assert [float(first[c]) for c in ("ux_mm", "uy_mm", "uz_mm")] == [0.01, 0.02, 0.03]
+        assert [float(first[f"j{i}_deg"]) for i in range(1, 6)] == JOINTS
+        assert second["ux_mm"] == "" and float(second["j3_deg"]) == 330.0
+    elif ext == ".jsonl":
+        first, second = (json.loads(r) for r in text.splitlines()[1:])
+        assert first["joint_deg"] == JOINTS and first["cov_mm2"] == COV
+        assert first["u_mm"] == [0.01, 0.02, 0.03] and "u_note" not in first
+        assert second["u_note"] == "no uncertainty: x" and "u_mm" not in second
+    elif ext == ".ply":
+        assert "property double j1_deg\n" in text
+        assert text.splitlines()[-1].split()[6:] == [f"{v:.5f}" for v in JOINTS]
+    else:
+        notes = [r for r in text.splitlines() if r.startswith("# joint_deg")]
+        assert notes[0].split()[2:] == [*(f"{v:.5f}" for v in JOINTS), "u_mm", "0.010000",
+                                         "0.020000", "0.030000"]  # fmt: skip
+        assert "u_mm" not in notes[1]
+    assert len(read_points(out).xyz_mm) == 2
+
+
+def test_the_covariance_takes_the_ball_and_turns_with_the_frame(daemon, tmp_path):
+    from idcmm.calibration.geometry import frame_3point
+    from idcmm.calibration.uncertainty import BALL_FORM_MM
+    from idcmm.daemon.digitising.framefile import frame_document, write_frame
+
+    frame = frame_3point([[10, 20, 30.0]], [[50, 20, 30.0]], [[10, 60, 31.0]])
+    frame_path = tmp_path / "part.json"
+    write_frame(frame_path, frame_document(frame, "3-point", calibration=DIGEST, points={}))
+    out = tmp_path / "ball.jsonl"
+    child = capture(daemon, out, "--count", "1", "--ball-radius", "2", "--frame", str(frame_path))
+    daemon.wait_subscriber(daemon.point)
+    msg = {**point_msg(1, TIPS[0], AXES[0]), "joint_deg": JOINTS, "cov_mm2": COV,
+           "u_mm": [0.01, 0.02, 0.03]}  # fmt: skip
+    daemon.point.put(json.dumps(msg))
+    assert child.wait(20) == 0, child.stderr
+    doc = json.loads(out.read_text().splitlines()[1])
+    r = frame.matrix[:3, :3]
+    want = r @ (np.array(COV) + BALL_FORM_MM**2 * np.outer(AXES[0], AXES[0])) @ r.T
+    np.testing.assert_allclose(doc["cov_mm2"], want, rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(doc["u_mm"], np.sqrt(np.diag(want)), atol=1e-6)
+
+
 def test_ball_radius_and_frame_move_points_and_say_so(daemon, tmp_path):
     from idcmm.calibration.geometry import frame_3point
     from idcmm.daemon.digitising.framefile import frame_document, write_frame
