@@ -194,7 +194,7 @@ def plan_cone_seats(
     turned over every other time): a place is worth what it adds to what the
     hole pairs already tell, chiefly ``hz`` and how the tip offset trades
     against the wrist's offsets.
-    Returns :class:`idcmm.calibration.verify.SpatPlace` objects: ``point_mm``,
+    Returns :class:`idcmm.calibration.fixture.SpatPlace` objects: ``point_mm``,
     ``articulations`` (each with ``describe()``), ``describe(plate_mm=...)``.
     Same arguments ⇒ same plan. Raises ``ValueError`` when a height has no
     reachable site.
