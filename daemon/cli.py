@@ -25,6 +25,7 @@ COMMANDS: tuple[str, ...] = (
     "capture",
     "frame",
     "fit",
+    "reprocess",
     "probe",
     "router",
     "calibrate",

@@ -125,6 +125,56 @@ def _u(v: float) -> str:
     return f"{v:.6f}"
 
 
+def _header(ext: str, comments: dict[str, str]) -> tuple[str, int]:
+    """A file's header, and where a PLY's vertex count starts in it (bytes; -1: none)."""
+    if ext == ".jsonl":
+        return json.dumps({"idcmm_points": 1, **comments}) + "\n", -1
+    lines = [f"{k}: {v}" for k, v in comments.items()]
+    if ext == ".ply":
+        head = "ply\nformat ascii 1.0\n" + "".join(f"comment {c}\n" for c in lines)
+        head += "element vertex "
+        count_at = len(head.encode())
+        head += "0" * PLY_COUNT_WIDTH + "\n"
+        head += "".join(f"property float {p}\n" for p in ("x", "y", "z", "nx", "ny", "nz"))
+        head += "".join(f"property double {p}\n" for p in JOINT_COLUMNS)
+        return head + "end_header\n", count_at
+    text = "".join(f"# {c}\n" for c in lines)
+    if ext == ".csv":
+        text += ",".join(CSV_COLUMNS) + "\n"
+    else:
+        text += "# x_mm y_mm z_mm ax ay az\n"
+    return text, -1
+
+
+def _line(ext: str, p: CapturedPoint) -> str:
+    xyz = [_num(v) for v in p.tip_mm]
+    axis = [_dir(v) for v in p.axis]
+    joints = [_deg(v) for v in p.joint_deg] if p.joint_deg else []
+    u = [_u(v) for v in p.u_mm] if p.u_mm else []
+    if ext == ".csv":
+        row = [str(p.n), str(p.t_ns), p.kind, p.pedal, *xyz, *axis, _num(p.std_mm)]
+        row += [str(p.samples), *(u or [""] * 3), *(joints or [""] * len(JOINT_COLUMNS))]
+        return ",".join(row) + "\n"
+    if ext == ".jsonl":
+        return json.dumps(_json_point(p)) + "\n"
+    if ext == ".ply":
+        return " ".join([*xyz, *axis, *(joints or ["nan"] * len(JOINT_COLUMNS))]) + "\n"
+    line = " ".join([*xyz, *axis]) + "\n"
+    if joints:
+        line += "# joint_deg " + " ".join(joints) + (" u_mm " + " ".join(u) if u else "") + "\n"
+    return line
+
+
+def points_text(ext: str, comments: dict[str, str], points: Iterable[CapturedPoint]) -> str:
+    """A whole point file of ``ext`` at once (``idcmmd reprocess``; capture appends)."""
+    head, count_at = _header(ext, comments)
+    body = [_line(ext, p) for p in points]
+    if count_at >= 0:
+        zero = "element vertex " + "0" * PLY_COUNT_WIDTH
+        head = head.replace(zero, f"element vertex {len(body):0{PLY_COUNT_WIDTH}d}", 1)
+    return head + "".join(body)
+
+
 class PointWriter:
     """Appends points to a new file, each one on disk before :meth:`add` returns."""
 
@@ -134,50 +184,13 @@ class PointWriter:
         self.count = 0
         mode = "w" if overwrite else "x"
         self._f = open(self.path, mode, encoding="utf-8", newline="")  # noqa: SIM115
-        self._count_at = -1
-        self._f.write(self._header(comments))
+        head, self._count_at = _header(self.ext, comments)
+        self._f.write(head)
         self._sync()
-
-    def _header(self, comments: dict[str, str]) -> str:
-        if self.ext == ".jsonl":
-            return json.dumps({"idcmm_points": 1, **comments}) + "\n"
-        lines = [f"{k}: {v}" for k, v in comments.items()]
-        if self.ext == ".ply":
-            head = "ply\nformat ascii 1.0\n" + "".join(f"comment {c}\n" for c in lines)
-            head += "element vertex "
-            self._count_at = len(head.encode())
-            head += "0" * PLY_COUNT_WIDTH + "\n"
-            head += "".join(f"property float {p}\n" for p in ("x", "y", "z", "nx", "ny", "nz"))
-            head += "".join(f"property double {p}\n" for p in JOINT_COLUMNS)
-            return head + "end_header\n"
-        text = "".join(f"# {c}\n" for c in lines)
-        if self.ext == ".csv":
-            text += ",".join(CSV_COLUMNS) + "\n"
-        else:
-            text += "# x_mm y_mm z_mm ax ay az\n"
-        return text
-
-    def _line(self, p: CapturedPoint) -> str:
-        xyz = [_num(v) for v in p.tip_mm]
-        axis = [_dir(v) for v in p.axis]
-        joints = [_deg(v) for v in p.joint_deg] if p.joint_deg else []
-        u = [_u(v) for v in p.u_mm] if p.u_mm else []
-        if self.ext == ".csv":
-            row = [str(p.n), str(p.t_ns), p.kind, p.pedal, *xyz, *axis, _num(p.std_mm)]
-            row += [str(p.samples), *(u or [""] * 3), *(joints or [""] * len(JOINT_COLUMNS))]
-            return ",".join(row) + "\n"
-        if self.ext == ".jsonl":
-            return json.dumps(_json_point(p)) + "\n"
-        if self.ext == ".ply":
-            return " ".join([*xyz, *axis, *(joints or ["nan"] * len(JOINT_COLUMNS))]) + "\n"
-        line = " ".join([*xyz, *axis]) + "\n"
-        if joints:
-            line += "# joint_deg " + " ".join(joints) + (" u_mm " + " ".join(u) if u else "") + "\n"
-        return line
 
     def add(self, point: CapturedPoint) -> None:
         self._f.seek(0, io.SEEK_END)
-        self._f.write(self._line(point))
+        self._f.write(_line(self.ext, point))
         self._sync()
         self.count += 1
         if self._count_at >= 0:
