@@ -33,6 +33,7 @@ COMMANDS: tuple[str, ...] = (
     "capture",
     "frame",
     "fit",
+    "reprocess",
     "probe",
     "router",
     "calibrate",

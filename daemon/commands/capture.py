@@ -106,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
                 else "0 (points are the tip as calibrated)"
             ),
             "axis": "unit stylus direction, handle towards tip",
+            "u_mm": "standard uncertainty per axis (calibration, joints, averaging, ball); "
+            "joint_deg: the mean readings, for idcmmd reprocess",
         }
         if frame_doc is not None and frame_doc.calibration not in (None, digest):
             print(
@@ -192,7 +194,9 @@ def _point(
         kind, pedal, tip, axis = PointKind.PRESS, msg["pedal"], msg["tip_mm"], msg["axis"]
         std, samples = scatter_mm(msg["std_mm"]), msg["n"]
     p, a = transform.apply(tip, axis)
-    return CapturedPoint(n, msg["t_ns"], kind, pedal, p, a, std, samples)
+    return CapturedPoint(
+        n, msg["t_ns"], kind, pedal, p, a, std, samples, **transform.uncertainty(msg)
+    )
 
 
 class Scanner:
