@@ -568,7 +568,7 @@ def pivot(
     n = len(r)
     a = np.concatenate((r, np.broadcast_to(-np.eye(3), (n, 3, 3))), axis=2).reshape(3 * n, 6)
     sol, *_ = np.linalg.lstsq(a, -p.reshape(-1), rcond=None)
-    h, c = sol[:3], sol[3:]
+    h, c = np.asarray(sol[:3], dtype=np.float64), np.asarray(sol[3:], dtype=np.float64)
     diff = np.einsum("nij,j->ni", r, h) + p - c
     cov = _sigma2(diff.reshape(-1), 6) * np.linalg.pinv(a.T @ a)
     return Pivot(h, c, np.linalg.norm(diff, axis=1), spread, np.sqrt(np.diag(cov)[:3]))

@@ -58,10 +58,10 @@ def _fail(message: str, code: int) -> int:
 def run(args: argparse.Namespace) -> int:
     from idcmm.calibration.fileio import FileFormatError, atomic_write_text
     from idcmm.calibration.files import read_calibration
-    from idcmm.daemon.commands.capture import check_output
     from idcmm.daemon.digitising.framefile import read_frame
     from idcmm.daemon.digitising.pointfiles import format_of, points_text
     from idcmm.daemon.digitising.readings import read_readings, reprocess
+    from idcmm.daemon.outputs import check_output
 
     out = Path(args.out)
     try:
@@ -72,9 +72,7 @@ def run(args: argparse.Namespace) -> int:
         return _fail("--ball-radius must be a finite distance of 0 mm or more", 2)
     if Path(args.input).resolve() == out.resolve():
         return _fail(f"--out {out}: is the input; write the re-processed points elsewhere", 2)
-    problem = check_output(out, overwrite=args.overwrite)
-    if problem:
-        return _fail(problem, 2)
+    check_output("--out", out, overwrite=args.overwrite)  # OutputError: exit 2
     try:
         model = read_calibration(args.calibration)
         frame, frame_doc = read_frame(args.frame) if args.frame else (None, None)

@@ -80,7 +80,7 @@ class CapturedPoint:
 
     n: int
     t_ns: int
-    kind: PointKind
+    kind: str  # a PointKind when captured live; a re-processed file's own kind
     pedal: str
     tip_mm: tuple[float, float, float]
     axis: tuple[float, float, float]
