@@ -303,7 +303,11 @@ def run_design(d: Design, args: argparse.Namespace, folder: Path) -> dict[str, A
     return {
         "design": d.name,
         "replicates": args.replicates,
-        "points": {**summary(z), "per_axis_rms": np.sqrt(np.mean(z**2, axis=0)).tolist()},
+        "points": {
+            **summary(z),
+            "per_axis_rms": np.sqrt(np.mean(z**2, axis=0)).tolist(),
+            "per_axis_coverage_k2": np.mean(np.abs(z) <= 2.0, axis=0).tolist(),
+        },
         "spheres": {**summary(sz), "mean_u_mm": float(np.mean([u for _, u in spheres]))},
         "wall_s": time.perf_counter() - t0,
     }
@@ -324,6 +328,14 @@ def main() -> int:
         rows += [
             (f"{r['design']}: points RMS(e/u), {p['n']} axes", f"{p['rms']:.3f}", "0.8-1.25"),
             (f"{r['design']}: points |e| <= 2u", f"{100 * p['coverage_k2']:.1f} %", "93-97 %"),
+            *(
+                (
+                    f"{r['design']}: {ax} RMS(e/u), |e| <= 2u",
+                    f"{p['per_axis_rms'][i]:.3f}, {100 * p['per_axis_coverage_k2'][i]:.1f} %",
+                    "0.8-1.25, 93-97 %",
+                )
+                for i, ax in enumerate("xyz")
+            ),
             (f"{r['design']}: spheres RMS(e/u), {s['n']}", f"{s['rms']:.3f}", "0.8-1.25"),
             (f"{r['design']}: spheres |e| <= 2u", f"{100 * s['coverage_k2']:.1f} %", "93-97 %"),
         ]

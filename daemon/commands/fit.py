@@ -40,6 +40,12 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="the feature was probed from inside (a bore, a socket): the ball adds to its size",
     )
+    p.add_argument(
+        "--calibration",
+        metavar="CAL",
+        help="the calibration the points were captured with: each quantity's standard "
+        "uncertainty u and expanded U (k = 2), its part correlated across the points",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON document instead of text")
     p.set_defaults(run=run)
 
@@ -47,6 +53,8 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from idcmm.calibration.fileio import FileFormatError
     from idcmm.calibration.geometry import FITS, GeometryError, offset_plane, orient
+    from idcmm.daemon.digitising.budget import fit_report
+    from idcmm.daemon.digitising.budget import moved_mm as compensated_mm
     from idcmm.daemon.digitising.pointfiles import read_points
 
     if args.ball_radius < 0:
@@ -84,21 +92,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"{NAME}: {args.points}: {exc}", file=sys.stderr)
         return 1
     doc = {"points": str(points.path), **fit.to_json()}
+    if args.calibration:
+        try:
+            doc["budget"] = fit_report(
+                args.kind, fit, points, args.calibration, ball_radius_mm=args.ball_radius,
+                inside=args.inside,
+            )  # fmt: skip
+        except FileFormatError as exc:
+            print(f"{NAME}: {exc}", file=sys.stderr)
+            return 2
     if args.json:
         print(json.dumps(doc, indent=2))
     else:
         print(format_fit(doc))
     return 0
-
-
-def compensated_mm(comments: dict[str, str]) -> float:
-    """The ball radius ``capture --ball-radius`` already moved a file's points by (its header
-    comment ``ball_radius_mm: R (…)``); 0 for centres, or a file from anything else."""
-    words = comments.get("ball_radius_mm", "").split()
-    try:
-        return float(words[0]) if words else 0.0
-    except ValueError:
-        return 0.0
 
 
 def _value(v: Any) -> str:
@@ -113,7 +120,7 @@ def format_fit(doc: dict[str, Any]) -> str:
     """The fit as aligned lines: parameters with their uncertainty, then the quality."""
     unc = doc["uncertainty"]
     lines = [f"{doc['kind']} through {doc['n']} points of {doc['points']}"]
-    skip = {"kind", "points", "n", "uncertainty", "rms_mm", "form_mm"}
+    skip = {"kind", "points", "n", "uncertainty", "rms_mm", "form_mm", "budget"}
     skip |= {"residual_min_mm", "residual_max_mm"}
     for name, value in doc.items():
         if name in skip:
@@ -127,4 +134,7 @@ def format_fit(doc: dict[str, Any]) -> str:
             lines.append(f"  {'± ' + name:18s} {_value(unc[name])}")
     lines.append(f"  {'form_mm':18s} {doc['form_mm']:.4f}  (max − min residual)")
     lines.append(f"  {'rms_mm':18s} {doc['rms_mm']:.4f}")
+    from idcmm.daemon.digitising.budget import NO_CALIBRATION, budget_lines
+
+    lines += budget_lines(doc["budget"]) if "budget" in doc else [f"  {NO_CALIBRATION}"]
     return "\n".join(lines)

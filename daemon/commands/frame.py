@@ -57,6 +57,12 @@ def register(subparsers: Any) -> None:
     d.add_argument("--x", metavar="X", help="3-point: a point on +X (file or -)")
     d.add_argument("--xy", metavar="XY", help="3-point: a point in the XY plane, +Y side")
     d.add_argument("--out", required=True, metavar="FRAME.json", help="the frame file to write")
+    d.add_argument(
+        "--calibration",
+        metavar="CAL",
+        help="the calibration the point files were captured with: the origin's and the axes' "
+        "standard uncertainty u and expanded U (k = 2)",
+    )
     d.add_argument("--arm", default="arm0", metavar="NAME", help="the arm, for live points")
     d.add_argument(
         "--ball-radius",
@@ -105,11 +111,12 @@ def run_define(args: argparse.Namespace) -> int:
     if problem:
         return _fail(problem, 2)
     sets: dict[str, Any] = {}
+    files: dict[str, Any] = {}  # the point files, for --calibration
     digests: set[str | None] = set()
     try:
         for name in names:
             if getattr(args, name) != "-":
-                ps = read_points(getattr(args, name))
+                ps = files[name] = read_points(getattr(args, name))
                 sets[name] = (ps.xyz_mm, ps.axes)
                 digests.add(_calibration_of(ps.comments))
         live = [n for n in names if getattr(args, n) == "-"]
@@ -137,6 +144,10 @@ def run_define(args: argparse.Namespace) -> int:
             frame = frame_3point(sets["origin"][0], sets["x"][0], sets["xy"][0])
     except GeometryError as exc:
         return _fail(str(exc), 1)
+    try:
+        budget = frame_budget_lines(args, names, files)
+    except ValueError as exc:  # FileFormatError too
+        return _fail(str(exc), 2)
     doc = frame_document(
         frame,
         args.method,
@@ -148,7 +159,21 @@ def run_define(args: argparse.Namespace) -> int:
     except OSError as exc:
         return _fail(f"--out {args.out}: cannot write: {exc.strerror or exc}", 1)
     print(describe_frame(doc, args.out))
+    print("\n".join(budget))
     return 0
+
+
+def frame_budget_lines(args: argparse.Namespace, names: tuple[str, ...], files: Any) -> list[str]:
+    """With ``--calibration``, the origin's and the axes' u and U as lines; else how to get them.
+
+    A ``FileFormatError`` (or ``ValueError``) says why there is no budget."""
+    from idcmm.daemon.digitising.budget import NO_CALIBRATION, budget_lines, frame_report
+
+    if not args.calibration:
+        return [f"  {NO_CALIBRATION}"]
+    if len(files) < len(names):
+        raise ValueError("--calibration needs every feature from a point file (capture live ones)")
+    return budget_lines(frame_report(args.method, [(n, files[n]) for n in names], args.calibration))
 
 
 def describe_frame(doc: dict[str, Any], path: str) -> str:

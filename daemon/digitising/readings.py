@@ -12,6 +12,13 @@ gives the points, each with the note why it has no uncertainty.
 
 A reading that cannot be one (not a number, not finite, far outside a turn)
 is refused with the file, the line and the column.
+
+``fit`` and ``frame define`` take the same readings with the calibration the
+points were captured with (:func:`file_uncertainty`): the points' budget
+with the calibration's part kept as a factor, so that it stays correlated
+across the points of a fit (:mod:`idcmm.calibration.features`). The file's
+own points must then be that calibration's, at their readings; a file made
+with another is refused rather than given an uncertainty that is not its own.
 """
 
 from __future__ import annotations
@@ -20,7 +27,7 @@ import csv
 import json
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,13 +37,20 @@ from numpy.typing import NDArray
 from idcmm.calibration.fileio import FileFormatError
 from idcmm.calibration.geometry import Frame
 from idcmm.calibration.model import KinematicModel
-from idcmm.calibration.uncertainty import NO_COVARIANCE, point_uncertainty
-from idcmm.daemon.digitising.pointfiles import JOINT_COLUMNS, CapturedPoint
+from idcmm.calibration.uncertainty import (
+    BALL_FORM_MM,
+    NO_COVARIANCE,
+    PointUncertainty,
+    point_uncertainty,
+)
+from idcmm.daemon.digitising.pointfiles import JOINT_COLUMNS, CapturedPoint, PointSet
 
 Array = NDArray[np.float64]
 
 #: The formats whose points carry their joint readings in a form read back.
 READ_FORMATS = (".csv", ".jsonl")
+#: How far a file's point may lie from its re-made one (mm): the files' 4 decimals, and more.
+SAME_POINT_MM = 0.005
 #: A joint reading outside this range (degrees) is not one (a reading lies in [0, 360)).
 READING_RANGE_DEG = (-360.0, 720.0)
 
@@ -262,6 +276,58 @@ def reprocess(
             )
         )
     return out
+
+
+def file_uncertainty(
+    points: PointSet,
+    model: KinematicModel,
+    *,
+    moved_mm: float = 0.0,
+    centres_ball_mm: float = 0.0,
+    frame: Frame | None = None,
+) -> PointUncertainty:
+    """The budget of a point file's points, as they stand in it, under ``model``'s covariance.
+
+    ``moved_mm`` is the ball radius capture already moved the points by (its
+    header's ``ball_radius_mm``), ``frame`` the part frame it wrote them in;
+    ``centres_ball_mm`` the ball the fit takes off centres (its radius's
+    uncertainty then adds along the stylus, as a contact's does). A
+    FileFormatError says why there is none: no covariance, no readings, or
+    points that are not ``model``'s at their readings.
+    """
+    if model.covariance is None:
+        raise FileFormatError(points.path, [("", NO_COVARIANCE)])
+    readings = read_readings(points.path)
+    if readings.n != len(points.xyz_mm):
+        raise FileFormatError(points.path, [("", "its readings and its points do not pair up")])
+    pu = point_uncertainty(
+        model,
+        model.covariance,
+        readings.joint_deg,
+        samples=readings.samples,
+        scatter_mm=readings.scatter_mm,
+        ball_radius_mm=moved_mm,
+    )
+    if centres_ball_mm > 0 and moved_mm == 0:
+        pu = replace(pu, ball_factor=(BALL_FORM_MM * pu.stylus)[:, :, None])
+    if frame is not None:
+        pu = pu.transformed(frame.rotation, frame.matrix[:3, 3])
+    gap = np.linalg.norm(pu.points_mm - points.xyz_mm, axis=1)
+    worst = int(np.argmax(gap))
+    if gap[worst] > SAME_POINT_MM:
+        raise FileFormatError(
+            points.path,
+            [
+                (
+                    "",
+                    f"point {readings.meta[worst][0]} lies {gap[worst]:.4f} mm from where the "
+                    f"calibration {model.digest()} puts its joint readings: the points were "
+                    "captured with another calibration (or frame); give that one, or re-make "
+                    "them with idcmmd reprocess first",
+                )
+            ],
+        )
+    return replace(pu, points_mm=np.asarray(points.xyz_mm, dtype=np.float64))
 
 
 def _t3(v: Array) -> tuple[float, float, float]:
