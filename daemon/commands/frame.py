@@ -145,7 +145,7 @@ def run_define(args: argparse.Namespace) -> int:
     except GeometryError as exc:
         return _fail(str(exc), 1)
     try:
-        budget = frame_budget_lines(args, names, files)
+        budget = frame_budget(args, names, files)
     except ValueError as exc:  # FileFormatError too
         return _fail(str(exc), 2)
     doc = frame_document(
@@ -153,27 +153,29 @@ def run_define(args: argparse.Namespace) -> int:
         args.method,
         calibration=next(iter(known), None),
         points={name: xyz for name, (xyz, _) in sets.items()},
+        uncertainty=budget,
     )
     try:
         write_frame(args.out, doc)
     except OSError as exc:
         return _fail(f"--out {args.out}: cannot write: {exc.strerror or exc}", 1)
     print(describe_frame(doc, args.out))
-    print("\n".join(budget))
     return 0
 
 
-def frame_budget_lines(args: argparse.Namespace, names: tuple[str, ...], files: Any) -> list[str]:
-    """With ``--calibration``, the origin's and the axes' u and U as lines; else how to get them.
+def frame_budget(
+    args: argparse.Namespace, names: tuple[str, ...], files: Any
+) -> dict[str, Any] | None:
+    """With ``--calibration``, the origin's and the axes' u and U (the frame file keeps them).
 
-    A ``FileFormatError`` (or ``ValueError``) says why there is no budget."""
-    from idcmm.daemon.digitising.budget import NO_CALIBRATION, budget_lines, frame_report
+    A ``FileFormatError`` (or ``ValueError``) says why there is none."""
+    from idcmm.daemon.digitising.budget import frame_report
 
     if not args.calibration:
-        return [f"  {NO_CALIBRATION}"]
+        return None
     if len(files) < len(names):
         raise ValueError("--calibration needs every feature from a point file (capture live ones)")
-    return budget_lines(frame_report(args.method, [(n, files[n]) for n in names], args.calibration))
+    return frame_report(args.method, [(n, files[n]) for n in names], args.calibration)
 
 
 def describe_frame(doc: dict[str, Any], path: str) -> str:
@@ -189,6 +191,10 @@ def describe_frame(doc: dict[str, Any], path: str) -> str:
         lines.append(
             f"  {name:6s} n={r['n']:<3d} rms {r['rms_mm']:.4f} mm, form {r['form_mm']:.4f} mm"
         )
+    from idcmm.daemon.digitising.budget import NO_CALIBRATION, budget_lines
+
+    budget = doc.get("uncertainty")
+    lines += budget_lines(budget) if budget else [f"  {NO_CALIBRATION}"]
     return "\n".join(lines)
 
 

@@ -5,7 +5,9 @@
 right-handed and its last row ``0 0 0 1``, so a hand-edited or damaged file
 is refused rather than silently distorting every coordinate. The file also
 keeps how the frame was made: the method, the fits' residuals, the digest
-of the calibration the points were taken with, and the points themselves.
+of the calibration the points were taken with, the points themselves and,
+when made with the calibration's covariance, the origin's and axes'
+uncertainties (``uncertainty``: each one's ``u``, ``U`` and parts).
 """
 
 from __future__ import annotations
@@ -45,6 +47,9 @@ class FrameDoc(BaseModel):
     created_t_ns: int
     residuals: dict[str, FeatureDoc] = Field(default_factory=dict)
     points: dict[str, list[Vec3]] = Field(default_factory=dict)
+    uncertainty: dict[str, Any] | None = Field(
+        None, description="the origin's and axes' u and U (k = 2), from frame define --calibration"
+    )
 
     @field_validator("matrix")
     @classmethod
@@ -66,8 +71,9 @@ def frame_document(
     *,
     calibration: str | None,
     points: dict[str, Any],
+    uncertainty: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    doc = {
+    doc: dict[str, Any] = {
         "format": FRAME_FORMAT,
         "method": method,
         "matrix": frame.matrix.tolist(),
@@ -80,6 +86,8 @@ def frame_document(
         },
         "points": {name: np.asarray(p).tolist() for name, p in points.items()},
     }
+    if uncertainty is not None:
+        doc["uncertainty"] = uncertainty
     FrameDoc.model_validate(doc)  # never write a file we would refuse to read
     return doc
 
