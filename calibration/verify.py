@@ -44,6 +44,19 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from idcmm.calibration.decision import (
+    DEFAULT_DECISION_RULE,
+    DecisionRule,
+    conforms,
+    margin_mm,
+)
+from idcmm.calibration.features import K_COVERAGE
+from idcmm.calibration.figure_uncertainty import (
+    Readings,
+    SpatExpanded,
+    length_expanded,
+    spat_expanded,
+)
 from idcmm.calibration.fixture import Articulation, SpatPlace
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.planning.articulations import (
@@ -55,13 +68,18 @@ from idcmm.calibration.planning.verification import (
     plan_length,
     plan_verification,
 )
-from idcmm.calibration.session import Session
+from idcmm.calibration.session import InsertionRecord, Session, SpatRecord
+from idcmm.calibration.uncertainty import NO_COVARIANCE
 
 
 # ------------------------------------------------------------------- the statistics
-def _within(value_mm: float, mpe_mm: float) -> bool:
-    """``value ≤ MPE``, forgiving the last bits of floating point (1 nm)."""
-    return value_mm <= mpe_mm + 1e-6
+def _at_max(values: NDArray[np.float64], expanded: NDArray[np.float64] | None) -> float | None:
+    """The expanded uncertainty of the largest value (the figure a summary reports)."""
+    return None if expanded is None else float(expanded[int(np.argmax(values))])
+
+
+def _u(values: NDArray[np.float64] | None, k: int) -> float | None:
+    return None if values is None else float(values[k])
 
 
 @dataclass(frozen=True)
@@ -72,6 +90,9 @@ class LengthResult:
     locations: tuple[int, ...]
     measured_mm: NDArray[np.float64]
     mpe_mm: float | None = None
+    #: Each location's expanded uncertainty U (k = 2) of E, mm; ``None``: the model states none.
+    expanded_mm: NDArray[np.float64] | None = None
+    rule: DecisionRule = DEFAULT_DECISION_RULE
 
     @property
     def errors_mm(self) -> NDArray[np.float64]:
@@ -96,22 +117,45 @@ class LengthResult:
         return float(np.std(self.errors_mm, ddof=1)) if self.n > 1 else 0.0
 
     @property
+    def max_abs_expanded_mm(self) -> float | None:
+        """U of the largest |E| (that location's); ``None`` when the model states none."""
+        return _at_max(np.abs(self.errors_mm), self.expanded_mm)
+
+    @property
     def passed(self) -> bool | None:
-        """Every |E| within the MPE; ``None`` when no MPE was given."""
-        return None if self.mpe_mm is None else _within(self.max_abs_mm, self.mpe_mm)
+        """Every |E| (plus its U, guarded) within the MPE.
+
+        ``None`` when no MPE was given, or under the guarded rule without U.
+        """
+        if self.mpe_mm is None:
+            return None
+        return conforms(np.abs(self.errors_mm), self.expanded_mm, self.mpe_mm, self.rule)
 
     def to_json(self) -> dict[str, Any]:
+        mpe = self.mpe_mm
         return {
             "certified_mm": self.certified_mm,
             "n": self.n,
             "max_abs_mm": self.max_abs_mm,
+            "max_abs_U_mm": self.max_abs_expanded_mm,
             "mean_mm": self.mean_mm,
             "std_mm": self.std_mm,
-            "mpe_mm": self.mpe_mm,
+            "mpe_mm": mpe,
+            "decision_rule": str(self.rule),
+            "margin_mm": None
+            if mpe is None
+            else margin_mm(np.abs(self.errors_mm), self.expanded_mm, mpe, self.rule),
             "passed": self.passed,
             "locations": [
-                {"location": loc, "measured_mm": float(m), "error_mm": float(e)}
-                for loc, m, e in zip(self.locations, self.measured_mm, self.errors_mm, strict=True)
+                {
+                    "location": loc,
+                    "measured_mm": float(m),
+                    "error_mm": float(e),
+                    "U_mm": _u(self.expanded_mm, k),
+                }
+                for k, (loc, m, e) in enumerate(
+                    zip(self.locations, self.measured_mm, self.errors_mm, strict=True)
+                )
             ],
         }
 
@@ -122,8 +166,10 @@ def length_statistics(
     *,
     locations: Sequence[int] | None = None,
     mpe_mm: float | None = None,
+    expanded_mm: ArrayLike | None = None,
+    rule: DecisionRule = DEFAULT_DECISION_RULE,
 ) -> LengthResult:
-    """A :class:`LengthResult` from measured lengths (M,) and the certified length."""
+    """A :class:`LengthResult` from measured lengths (M,), the certified length, their U (M,)."""
     m = np.asarray(measured_mm, dtype=np.float64).reshape(-1)
     if m.size == 0:
         raise ValueError("the length test needs at least one location")
@@ -134,26 +180,44 @@ def length_statistics(
         raise ValueError(f"`locations` has {len(locs)} entries for {m.size} lengths")
     if mpe_mm is not None and not mpe_mm > 0:
         raise ValueError(f"the length MPE must be positive, got {mpe_mm}")
+    u = None if expanded_mm is None else np.asarray(expanded_mm, dtype=np.float64).reshape(-1)
+    if u is not None and u.shape != m.shape:
+        raise ValueError(f"`expanded_mm` has {u.size} entries for {m.size} lengths")
     m.setflags(write=False)
-    return LengthResult(float(certified_mm), locs, m, mpe_mm)
+    return LengthResult(float(certified_mm), locs, m, mpe_mm, u, DecisionRule(rule))
+
+
+def _readings(q: ArrayLike | Readings) -> Readings:
+    return q if isinstance(q, Readings) else Readings(np.asarray(q, dtype=np.float64))
 
 
 def length_test(
     model: KinematicModel,
-    q0: ArrayLike,
-    q1: ArrayLike,
+    q0: ArrayLike | Readings,
+    q1: ArrayLike | Readings,
     certified_mm: float,
     *,
     locations: Sequence[int] | None = None,
     mpe_mm: float | None = None,
+    rule: DecisionRule = DEFAULT_DECISION_RULE,
 ) -> LengthResult:
-    """The length test of ``model`` on readings of hole 0 and hole 1, each (M, 5)."""
-    p0, _ = model.tip_and_axis(q0)
-    p1, _ = model.tip_and_axis(q1)
+    """The length test of ``model`` on readings of hole 0 and hole 1, each (M, 5).
+
+    Readings given as :class:`Readings` bring their window scatter into each
+    location's U; a model with a covariance states U, one without does not.
+    """
+    r0, r1 = _readings(q0), _readings(q1)
+    p0, _ = model.tip_and_axis(r0.joint_deg)
+    p1, _ = model.tip_and_axis(r1.joint_deg)
     if p0.shape != p1.shape:
         raise ValueError(f"`q0` and `q1` differ in shape: {p0.shape} and {p1.shape}")
     return length_statistics(
-        np.linalg.norm(p0 - p1, axis=1), certified_mm, locations=locations, mpe_mm=mpe_mm
+        np.linalg.norm(p0 - p1, axis=1),
+        certified_mm,
+        locations=locations,
+        mpe_mm=mpe_mm,
+        expanded_mm=length_expanded(model, r0, r1) if p0.shape[0] else None,
+        rule=rule,
     )
 
 
@@ -164,6 +228,9 @@ class SpatPlaceResult:
     place: int
     articulations: tuple[int, ...]
     points_mm: NDArray[np.float64]
+    #: Each δ's expanded uncertainty U (k = 2), mm; ``None``: the model states none.
+    expanded_mm: NDArray[np.float64] | None = None
+    span_expanded_mm: float | None = None
 
     @property
     def centre_mm(self) -> NDArray[np.float64]:
@@ -193,18 +260,30 @@ class SpatPlaceResult:
         diff = self.points_mm[:, np.newaxis, :] - self.points_mm[np.newaxis, :, :]
         return float(np.sqrt(np.max(np.sum(diff**2, axis=2))))
 
+    @property
+    def max_expanded_mm(self) -> float | None:
+        """U of the largest δ of this place."""
+        return _at_max(self.deviations_mm, self.expanded_mm)
+
     def to_json(self) -> dict[str, Any]:
         return {
             "place": self.place,
             "n": self.n,
             "centre_mm": self.centre_mm.tolist(),
             "max_mm": self.max_mm,
+            "max_U_mm": self.max_expanded_mm,
             "two_sigma_mm": self.two_sigma_mm,
             "span_mm": self.span_mm,
+            "span_U_mm": self.span_expanded_mm,
             "articulations": [
-                {"articulation": a, "point_mm": p.tolist(), "deviation_mm": float(d)}
-                for a, p, d in zip(
-                    self.articulations, self.points_mm, self.deviations_mm, strict=True
+                {
+                    "articulation": a,
+                    "point_mm": p.tolist(),
+                    "deviation_mm": float(d),
+                    "U_mm": _u(self.expanded_mm, k),
+                }
+                for k, (a, p, d) in enumerate(
+                    zip(self.articulations, self.points_mm, self.deviations_mm, strict=True)
                 )
             ],
         }
@@ -216,10 +295,36 @@ class SpatResult:
 
     places: tuple[SpatPlaceResult, ...]
     mpe_mm: float | None = None
+    #: The pooled 2σ's expanded uncertainty U (k = 2), mm; ``None``: the model states none.
+    two_sigma_expanded_mm: float | None = None
+    rule: DecisionRule = DEFAULT_DECISION_RULE
 
     @property
     def n(self) -> int:
         return sum(p.n for p in self.places)
+
+    @property
+    def deviations_mm(self) -> NDArray[np.float64]:
+        """Every articulation's δ, place after place."""
+        return np.concatenate([p.deviations_mm for p in self.places])
+
+    @property
+    def expanded_mm(self) -> NDArray[np.float64] | None:
+        """Every δ's U, place after place; ``None`` when the model states none."""
+        parts = [p.expanded_mm for p in self.places]
+        return None if any(u is None for u in parts) else np.concatenate(parts)  # type: ignore[arg-type]
+
+    @property
+    def max_expanded_mm(self) -> float | None:
+        """U of the largest δ."""
+        return _at_max(self.deviations_mm, self.expanded_mm)
+
+    @property
+    def span_expanded_mm(self) -> float | None:
+        """U of the largest span."""
+        spans = np.array([p.span_mm for p in self.places])
+        us = [p.span_expanded_mm for p in self.places]
+        return None if any(u is None for u in us) else us[int(np.argmax(spans))]
 
     @property
     def max_mm(self) -> float:
@@ -240,16 +345,26 @@ class SpatResult:
 
     @property
     def passed(self) -> bool | None:
-        """The largest deviation within the MPE; ``None`` when no MPE was given."""
-        return None if self.mpe_mm is None else _within(self.max_mm, self.mpe_mm)
+        """Every δ (plus its U, guarded) within the MPE (``None``: as for the length test)."""
+        if self.mpe_mm is None:
+            return None
+        return conforms(self.deviations_mm, self.expanded_mm, self.mpe_mm, self.rule)
 
     def to_json(self) -> dict[str, Any]:
+        mpe = self.mpe_mm
         return {
             "n": self.n,
             "max_mm": self.max_mm,
+            "max_U_mm": self.max_expanded_mm,
             "two_sigma_mm": self.two_sigma_mm,
+            "two_sigma_U_mm": self.two_sigma_expanded_mm,
             "span_mm": self.span_mm,
-            "mpe_mm": self.mpe_mm,
+            "span_U_mm": self.span_expanded_mm,
+            "mpe_mm": mpe,
+            "decision_rule": str(self.rule),
+            "margin_mm": None
+            if mpe is None
+            else margin_mm(self.deviations_mm, self.expanded_mm, mpe, self.rule),
             "passed": self.passed,
             "places": [p.to_json() for p in self.places],
         }
@@ -260,13 +375,18 @@ def spat_statistics(
     *,
     articulations: Mapping[int, Sequence[int]] | None = None,
     mpe_mm: float | None = None,
+    expanded: SpatExpanded | None = None,
+    rule: DecisionRule = DEFAULT_DECISION_RULE,
 ) -> SpatResult:
-    """A :class:`SpatResult` from tip positions (n, 3) per place (n ≥ 2 each)."""
+    """A :class:`SpatResult` from tip positions (n, 3) per place (n ≥ 2 each).
+
+    ``expanded`` holds the figures' U for the places in sorted order.
+    """
     if not points_by_place:
         raise ValueError("the articulation test needs at least one place")
     if mpe_mm is not None and not mpe_mm > 0:
         raise ValueError(f"the SPAT MPE must be positive, got {mpe_mm}")
-    out = []
+    out: list[SpatPlaceResult] = []
     for place in sorted(points_by_place):
         pts = np.asarray(points_by_place[place], dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
@@ -281,20 +401,35 @@ def spat_statistics(
         if len(arts) != pts.shape[0]:
             raise ValueError(f"place {place}: {len(arts)} articulation ids for {pts.shape[0]} tips")
         pts.setflags(write=False)
-        out.append(SpatPlaceResult(int(place), arts, pts))
-    return SpatResult(tuple(out), mpe_mm)
+        k = len(out)
+        if expanded is None:
+            out.append(SpatPlaceResult(int(place), arts, pts))
+            continue
+        u = expanded.deviations_mm[k]
+        if u.shape != (pts.shape[0],):
+            raise ValueError(f"place {place}: {u.size} uncertainties for {pts.shape[0]} tips")
+        out.append(SpatPlaceResult(int(place), arts, pts, u, float(expanded.spans_mm[k])))
+    two_sigma_u = None if expanded is None else expanded.two_sigma_mm
+    return SpatResult(tuple(out), mpe_mm, two_sigma_u, DecisionRule(rule))
 
 
 def spat_test(
     model: KinematicModel,
-    readings_by_place: Mapping[int, ArrayLike],
+    readings_by_place: Mapping[int, ArrayLike | Readings],
     *,
     articulations: Mapping[int, Sequence[int]] | None = None,
     mpe_mm: float | None = None,
+    rule: DecisionRule = DEFAULT_DECISION_RULE,
 ) -> SpatResult:
-    """The articulation test of ``model`` on readings (n, 5) per place."""
-    points = {p: model.tip_and_axis(q)[0] for p, q in readings_by_place.items()}
-    return spat_statistics(points, articulations=articulations, mpe_mm=mpe_mm)
+    """The articulation test of ``model`` on readings (n, 5) per place (U as in the length test)."""
+    places = sorted(readings_by_place)
+    readings = [_readings(readings_by_place[p]) for p in places]
+    points = {p: model.tip_and_axis(r.joint_deg)[0] for p, r in zip(places, readings, strict=True)}
+    usable = all(r.n >= 2 for r in readings)
+    expanded = spat_expanded(model, readings) if usable and readings else None
+    return spat_statistics(
+        points, articulations=articulations, mpe_mm=mpe_mm, expanded=expanded, rule=rule
+    )
 
 
 # ------------------------------------------------------------------ the comparison
@@ -306,6 +441,7 @@ class Verification:
     length: dict[str, LengthResult] = field(default_factory=dict)
     spat: dict[str, SpatResult] = field(default_factory=dict)
     session: dict[str, Any] = field(default_factory=dict)
+    rule: DecisionRule = DEFAULT_DECISION_RULE
 
     def improvement(
         self, baseline: str = "nominal", against: str = "calibrated"
@@ -346,6 +482,8 @@ class Verification:
             "length": {n: r.to_json() for n, r in self.length.items()},
             "spat": {n: r.to_json() for n, r in self.spat.items()},
             "improvement": {k: _finite(v) for k, v in self.improvement().items()},
+            "decision_rule": {"name": str(self.rule), "text": self.rule.text},
+            "coverage_factor": K_COVERAGE,
             "passed": self.passed,
         }
 
@@ -363,12 +501,15 @@ def verify_session(
     mpe_spat_mm: float | None = None,
     certified_mm: float | None = None,
     sources: Mapping[str, str] | None = None,
+    rule: DecisionRule = DEFAULT_DECISION_RULE,
 ) -> Verification:
     """Evaluate the recorded readings with every model; the last model is the one verified.
 
     The length test uses every complete location (certified length: the
     session's fixture D unless ``certified_mm``); the articulation test every
-    place with at least two articulations recorded.
+    place with at least two articulations recorded. Each model with a
+    covariance states every figure's U (with each reading's window scatter);
+    ``rule`` decides each test against its MPE.
     """
     if not models:
         raise ValueError("`models` must name at least one model")
@@ -379,23 +520,30 @@ def verify_session(
     length: dict[str, LengthResult] = {}
     spat: dict[str, SpatResult] = {}
     if "length" in tests:
-        q0, q1, locs = session.pairs()
-        if locs.size == 0:
+        locs = session.complete_locations()
+        if not locs:
             raise ValueError(f"{session.path}: no complete length-test location recorded")
+        r0, r1 = (_recorded([session.insertions[(j, h)] for j in locs]) for h in (0, 1))
         for name, model in models.items():
             length[name] = length_test(
-                model, q0, q1, d, locations=locs.tolist(), mpe_mm=mpe_length_mm
+                model, r0, r1, d, locations=locs, mpe_mm=mpe_length_mm, rule=rule
             )
     if "spat" in tests:
         by_place = {p: v for p, v in session.spat_readings().items() if len(v[0]) >= 2}
         if not by_place:
             raise ValueError(f"{session.path}: no articulation-test place with 2 articulations")
-        readings = {p: q for p, (_, q) in by_place.items()}
         arts = {p: a for p, (a, _) in by_place.items()}
+        readings = {p: _recorded([session.spat[(p, a)] for a in arts[p]]) for p in arts}
         for name, model in models.items():
-            spat[name] = spat_test(model, readings, articulations=arts, mpe_mm=mpe_spat_mm)
+            spat[name] = spat_test(
+                model, readings, articulations=arts, mpe_mm=mpe_spat_mm, rule=rule
+            )
     info = {
-        name: {"digest": m.digest(), "source": (sources or {}).get(name, "")}
+        name: {
+            "digest": m.digest(),
+            "source": (sources or {}).get(name, ""),
+            "uncertainty": "from its covariance" if m.covariance is not None else NO_COVARIANCE,
+        }
         for name, m in models.items()
     }
     return Verification(
@@ -403,82 +551,17 @@ def verify_session(
         length,
         spat,
         {"path": session.path, "digest": session.digest, "certified_mm": d},
+        DecisionRule(rule),
     )
 
 
-# ----------------------------------------------------------------------- the report
-def _verdict(passed: bool | None) -> str:
-    return "" if passed is None else "PASS" if passed else "FAIL"
-
-
-def format_report(v: Verification) -> str:
-    """The verification report as a metrology lab prints it: tables, summary, verdicts."""
-    names = list(v.models)
-    width = max(14, *(len(n) + 8 for n in names))
-
-    def row(label: str, cells: Sequence[str]) -> str:
-        return f"  {label:<10s}" + "".join(f"{c:>{width}s}" for c in cells)
-
-    def verdicts(results: Sequence[LengthResult | SpatResult]) -> str | None:
-        mpe = results[0].mpe_mm
-        if mpe is None:
-            return None
-        return row(f"MPE {mpe:g}", [_verdict(r.passed) for r in results])
-
-    lines: list[str] = ["Performance verification (after ISO 10360-12 / ASME B89.4.22)"]
-    for n in names:
-        src = v.models[n]["source"]
-        lines.append(f"  {n}: {src + ', ' if src else ''}digest {v.models[n]['digest']}")
-    if v.session:
-        lines.append(f"  readings: {v.session['path']} (digest {v.session['digest']})")
-    if v.length:
-        res = [v.length[n] for n in names]
-        lines += [
-            "",
-            f"Length test (E_Uni-like): certified length {res[0].certified_mm:.4f} mm, "
-            f"{res[0].n} locations; E = measured − certified",
-            row("location", [f"{n} E/mm" for n in names]),
-        ]
-        for k, loc in enumerate(res[0].locations):
-            lines.append(row(str(loc), [f"{r.errors_mm[k]:+.4f}" for r in res]))
-        lines.append(row("max |E|", [f"{r.max_abs_mm:.4f}" for r in res]))
-        lines.append(row("mean E", [f"{r.mean_mm:+.4f}" for r in res]))
-        lines.append(row("std E", [f"{r.std_mm:.4f}" for r in res]))
-        line = verdicts(res)
-        lines += [line] if line else []
-    if v.spat:
-        sp = [v.spat[n] for n in names]
-        lines += [
-            "",
-            f"Single-point articulation test (SPAT, L_Dia-like): {len(sp[0].places)} places, "
-            f"{sp[0].n} articulations; δ = distance from the mean of its place",
-            row("place.art", [f"{n} δ/mm" for n in names]),
-        ]
-        for i, place in enumerate(sp[0].places):
-            for k, art in enumerate(place.articulations):
-                lines.append(
-                    row(f"{place.place}.{art}", [f"{r.places[i].deviations_mm[k]:.4f}" for r in sp])
-                )
-            lines.append(row(f"{place.place} max", [f"{r.places[i].max_mm:.4f}" for r in sp]))
-        lines.append(row("max δ", [f"{r.max_mm:.4f}" for r in sp]))
-        lines.append(row("2σ", [f"{r.two_sigma_mm:.4f}" for r in sp]))
-        lines.append(row("max span", [f"{r.span_mm:.4f}" for r in sp]))
-        line = verdicts(sp)
-        lines += [line] if line else []
-    gains = v.improvement(names[0], names[-1]) if len(names) >= 2 else {}
-    if gains:
-        labels = {
-            "length_max_abs": "length max |E|",
-            "length_rms": "length RMS E",
-            "spat_max": "SPAT max δ",
-            "spat_two_sigma": "SPAT 2σ",
-        }
-        lines += ["", f"What the calibration bought ({names[0]} ÷ {names[-1]}):"]
-        lines += [f"  {labels[k]:<15s} {val:7.1f}×" for k, val in gains.items()]
-    verdict = v.passed
-    if verdict is not None:
-        lines += ["", f"Verdict for {names[-1]}: {'PASS' if verdict else 'FAIL'}"]
-    return "\n".join(lines)
+def _recorded(records: Sequence[InsertionRecord | SpatRecord]) -> Readings:
+    """Recorded still readings with each one's window scatter and samples."""
+    return Readings(
+        np.array([r.joint_deg for r in records], dtype=np.float64).reshape(-1, 5),
+        np.array([r.joint_std_deg for r in records], dtype=np.float64).reshape(-1, 5),
+        np.array([r.samples for r in records], dtype=np.float64),
+    )
 
 
 __all__ = [
@@ -490,7 +573,6 @@ __all__ = [
     "Verification",
     "VerificationPlan",
     "describe_length_location",
-    "format_report",
     "length_statistics",
     "length_test",
     "plan_articulations",

@@ -33,6 +33,7 @@ from typing import TextIO
 
 import numpy as np
 
+from idcmm.calibration.decision import DEFAULT_DECISION_RULE, DecisionRule
 from idcmm.calibration.files import (
     calibration_document,
     parse_calibration,
@@ -48,7 +49,9 @@ from idcmm.calibration.planning.verification import (
 )
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import Session, SessionWriter, read_session
-from idcmm.calibration.verify import Verification, format_report, verify_session
+from idcmm.calibration.uncertainty import NO_COVARIANCE
+from idcmm.calibration.verify import Verification, verify_session
+from idcmm.calibration.verify_report import format_report
 from idcmm.daemon.bench.guide import (
     Display,
     GuideError,
@@ -122,8 +125,26 @@ class VerificationFlow(Workflow):
         """An arm to collect from (else ``--resume`` evaluates a complete session)."""
         return bool(self.args.port or self.args.emulate)
 
+    @property
+    def rule(self) -> DecisionRule:
+        """The decision rule of the verdicts (``--decision-rule``, else the default)."""
+        return DecisionRule(self.args.decision_rule or DEFAULT_DECISION_RULE)
+
     def prepare(self) -> None:
         self.calibrated = self.choose_calibration(emulated=bool(self.args.emulate))
+        self.check_decidable()
+
+    def check_decidable(self) -> None:
+        """Refuse MPEs under the guarded rule for a calibration that states no uncertainty."""
+        assert self.calibrated is not None
+        model, source = self.calibrated
+        mpes = self.args.mpe_length is not None or self.args.mpe_spat is not None
+        if mpes and self.rule is DecisionRule.GUARDED and model.covariance is None:
+            raise GuideError(
+                f"{source}: {NO_COVARIANCE}, so the guarded decision rule cannot pass it; "
+                "recalibrate (idcmmd calibrate writes the covariance) or decide by "
+                "--decision-rule simple"
+            )
 
     def run(self) -> int:
         if self.live:
@@ -133,6 +154,7 @@ class VerificationFlow(Workflow):
         session, self.nominal, self.tests, self.nominal_source = recorded(self.args)
         emulated = bool(session.header.meta.get("emulated"))
         self.calibrated = self.choose_calibration(emulated=emulated)
+        self.check_decidable()
         return self.report(session, emulated=emulated)
 
     def choose_calibration(self, *, emulated: bool) -> tuple[KinematicModel, str]:
@@ -232,6 +254,7 @@ class VerificationFlow(Workflow):
             mpe_length_mm=self.args.mpe_length,
             mpe_spat_mm=self.args.mpe_spat,
             sources=sources,
+            rule=self.rule,
         )
         if self.args.json:
             self.out.write(json.dumps(verification.to_json(), indent=2) + "\n")
@@ -250,6 +273,7 @@ class VerificationFlow(Workflow):
             "idcmmd", "verify", "--resume", self.session_path,
             *(("--calibration", spec) if spec else ()),
             *(("--plot", self.args.plot) if self.args.plot else ()),
+            *(("--decision-rule", self.args.decision_rule) if self.args.decision_rule else ()),
             "--json" if self.args.json else None,
         )  # fmt: skip
 

@@ -10,6 +10,7 @@ import argparse
 import sys
 from typing import Any
 
+from idcmm.calibration.decision import DecisionRule
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
 
 DESCRIPTION = """\
@@ -23,7 +24,11 @@ the same readings, side by side:
   articulation test  the stylus tip in a conical seat, the arm swung through
                      several articulations at several places (SPAT).
 
-Give maximum permissible errors (--mpe-length, --mpe-spat) for a pass/fail.
+Every figure of a calibration that states its uncertainty comes with its
+expanded uncertainty U (k = 2). Give maximum permissible errors (--mpe-length,
+--mpe-spat) for a pass/fail, decided by --decision-rule (after ISO 14253-1):
+guarded (the default) passes only when every figure plus its U is within the
+MPE; simple compares the figure alone. The report names the rule.
 Every still pedal press is checked and saved before the next prompt, so an
 interrupted run continues with --resume SESSION; --resume without an arm
 evaluates a complete session again.
@@ -93,6 +98,12 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--mpe-length", type=_positive, metavar="MM", help="MPE of the length error")
     p.add_argument("--mpe-spat", type=_positive, metavar="MM", help="MPE of the SPAT deviation")
+    p.add_argument(
+        "--decision-rule",
+        choices=[str(r) for r in DecisionRule],
+        help="how a figure and its U decide PASS/FAIL against the MPE: guarded (|E| + U ≤ MPE, "
+        "the default) or simple (|E| ≤ MPE)",
+    )
     p.add_argument("--seed", type=int, help="plan (and emulation) seed (0; resumed: the session's)")
     add_still_options(p)
     p.add_argument(

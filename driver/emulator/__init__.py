@@ -6,7 +6,8 @@
   thread, with the clock, the pacing and the journal;
 * :mod:`._lines`: the pseudo-terminal and TCP ends of the line;
 * :mod:`._faults`: :class:`FaultInjector`, what a bad cable or a power cut does (:class:`Fault`);
-* :mod:`._sources`: the joint sources the driver ships (static, wandering).
+* :mod:`._sources`: the joint sources the driver ships (static, wandering), and
+  :class:`OffsetSource`, any source with its joints' zeros moved.
 
 Build emulated arms by URL (``emulator://?preset=NAME``, see
 :mod:`idcmm.driver.urlhandler.protocol_emulator`): that is the one place that
@@ -15,7 +16,7 @@ picks a preset's joint source, identity and parameter block.
 
 from ._emulator import DEFAULT_COUNTS_PER_REV, DEFAULT_IDENTITY, Emulator, PacketRecord
 from ._faults import Fault, FaultInjector
-from ._sources import JointSource, StaticSource, WanderingSource
+from ._sources import JointSource, OffsetSource, StaticSource, WanderingSource
 
 __all__ = [
     "DEFAULT_COUNTS_PER_REV",
@@ -24,6 +25,7 @@ __all__ = [
     "Fault",
     "FaultInjector",
     "JointSource",
+    "OffsetSource",
     "PacketRecord",
     "StaticSource",
     "WanderingSource",

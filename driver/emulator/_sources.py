@@ -75,3 +75,23 @@ class WanderingSource:
         ]
         buttons = 1 if self.press_every > 0 and (s % self.press_every) < self.press_for else 0
         return joints, buttons
+
+
+class OffsetSource:
+    """Another source whose joint readings are each ``offset_deg`` more: zeros that moved.
+
+    An encoder knocked or a joint's index slipped reads the same arm a fixed
+    angle off; the emulator shows such a drift this way (``offset_deg=`` in an
+    ``emulator://`` URL), so that a check can be seen to notice it.
+    """
+
+    def __init__(self, source: JointSource, offset_deg: Sequence[float]) -> None:
+        if len(offset_deg) != 5 or not all(math.isfinite(v) for v in offset_deg):
+            raise ValueError(f"`offset_deg` must be 5 finite angles, got {list(offset_deg)}")
+        self.inner = source
+        self.offset_deg = tuple(float(v) for v in offset_deg)
+
+    def sample(self, t: float) -> tuple[Sequence[float], int]:
+        joints, buttons = self.inner.sample(t)
+        shifted = [(j + d) % 360.0 for j, d in zip(joints, self.offset_deg, strict=True)]
+        return shifted, buttons

@@ -9,8 +9,10 @@ URL and gets it unstarted.
 
 Options: ``seed=N`` (motion and faults), ``preset=NAME`` (default ``wander``),
 ``baud=B`` (the line rate the emulator paces at until the host's port says
-otherwise), ``serial=S`` (the serial number it reports). Unknown options are
-refused with the URL form in the message.
+otherwise), ``serial=S`` (the serial number it reports), ``offset_deg=A,B,C,D,E``
+(every reading of joints 1–5 that many degrees more: encoder zeros that moved,
+the drift an interim check must notice). Unknown options are refused with the
+URL form in the message.
 
 A *preset* is a factory ``(seed) -> EmulatedArm``: the joint source and what
 the arm's EEPROM holds. The driver ships ``wander`` and ``static``; presets
@@ -24,6 +26,7 @@ operator that follows prompts) hands it in as ``arm=``.
 from __future__ import annotations
 
 import logging
+import math
 import urllib.parse
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -36,6 +39,7 @@ from ..emulator import (
     DEFAULT_COUNTS_PER_REV,
     Emulator,
     JointSource,
+    OffsetSource,
     PacketRecord,
     StaticSource,
     WanderingSource,
@@ -44,7 +48,7 @@ from ..params import DH05Block
 
 log = logging.getLogger(__name__)
 
-URL_FORM = "emulator://[?seed=N][&preset=NAME][&baud=B][&serial=S]"
+URL_FORM = "emulator://[?seed=N][&preset=NAME][&baud=B][&serial=S][&offset_deg=A,B,C,D,E]"
 #: The entry-point group where other packages declare presets.
 PRESET_GROUP = "idcmm.emulator_presets"
 
@@ -108,6 +112,22 @@ class EmulatorOptions:
     seed: int | None = None
     baud: int = 115200
     serial: str | None = None
+    offset_deg: tuple[float, ...] = (0.0,) * 5
+
+    @property
+    def offset(self) -> bool:
+        """Whether any joint's zero is moved."""
+        return any(v != 0.0 for v in self.offset_deg)
+
+
+def _angles(value: str, url: str) -> tuple[float, ...]:
+    try:
+        angles = tuple(float(v) for v in value.split(","))
+    except ValueError:
+        angles = ()
+    if len(angles) != 5 or not all(math.isfinite(a) for a in angles):
+        raise ValueError(f"offset_deg must be 5 angles in degrees, A,B,C,D,E, in {url!r}")
+    return angles
 
 
 def parse_url(url: str) -> EmulatorOptions:
@@ -126,6 +146,8 @@ def parse_url(url: str) -> EmulatorOptions:
             if not value:
                 raise ValueError(f"{key} must not be empty in {url!r} ({URL_FORM})")
             opts[key] = value
+        elif key == "offset_deg":
+            opts[key] = _angles(value, url)
         else:
             raise ValueError(f"unknown option {key!r} in {url!r}; expected {URL_FORM}")
     return EmulatorOptions(**opts)
@@ -137,6 +159,7 @@ def emulator_url(
     seed: int | None = None,
     baud: int = 115200,
     serial: str | None = None,
+    offset_deg: tuple[float, ...] | None = None,
 ) -> str:
     """The URL of these options (the inverse of :func:`parse_url`)."""
     query: dict[str, Any] = {"preset": preset, "baud": baud}
@@ -144,6 +167,8 @@ def emulator_url(
         query["seed"] = seed
     if serial is not None:
         query["serial"] = serial
+    if offset_deg is not None and any(v != 0.0 for v in offset_deg):
+        query["offset_deg"] = ",".join(f"{float(v):g}" for v in offset_deg)
     return "emulator://?" + urllib.parse.urlencode(query)
 
 
@@ -166,8 +191,9 @@ def emulator_for_url(
     identity = dict(arm.identity or {})
     if opts.serial is not None:
         identity["serial"] = opts.serial
+    source = OffsetSource(arm.source, opts.offset_deg) if opts.offset else arm.source
     return Emulator(
-        arm.source,
+        source,
         identity=identity or None,
         dh05=arm.dh05,
         counts_per_rev=arm.counts_per_rev,

@@ -8,19 +8,22 @@ import math
 import numpy as np
 import pytest
 
+from idcmm.calibration.decision import DecisionRule
 from idcmm.calibration.model import SLICE_A, SLICE_D, SLICE_TIP, KinematicModel
 from idcmm.calibration.planning.placements import plan_placements
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import SessionWriter, read_session
 from idcmm.calibration.simulation.virtual_arm import VirtualArm
 from idcmm.calibration.verify import (
-    format_report,
     length_statistics,
     length_test,
     spat_statistics,
     spat_test,
     verify_session,
 )
+from idcmm.calibration.verify_report import format_report
+
+SIMPLE = DecisionRule.SIMPLE
 
 D = 40.05
 
@@ -60,14 +63,16 @@ def longer_stylus(model: KinematicModel, dz: float) -> KinematicModel:
 
 # ------------------------------------------------------------------------ length
 def test_length_statistics_hand_worked():
-    r = length_statistics([40.10, 40.00, 40.05, 40.25], D, locations=[3, 5, 7, 9], mpe_mm=0.2)
+    r = length_statistics(
+        [40.10, 40.00, 40.05, 40.25], D, locations=[3, 5, 7, 9], mpe_mm=0.2, rule=SIMPLE
+    )
     np.testing.assert_allclose(r.errors_mm, [0.05, -0.05, 0.0, 0.20], atol=1e-12)
     assert r.max_abs_mm == pytest.approx(0.20)
     assert r.mean_mm == pytest.approx(0.05)
     # deviations from the mean 0, -0.1, -0.05, 0.15: squares sum 0.035 over 3 degrees of freedom
     assert r.std_mm == pytest.approx(math.sqrt(0.035 / 3))
     assert r.passed is True  # 0.20 is within an MPE of 0.2
-    assert length_statistics([40.10, 40.26], D, mpe_mm=0.2).passed is False
+    assert length_statistics([40.10, 40.26], D, mpe_mm=0.2, rule=SIMPLE).passed is False
     assert length_statistics([40.10], D).passed is None
     assert length_statistics([40.10], D).std_mm == 0.0
     doc = r.to_json()
@@ -106,7 +111,7 @@ def test_spat_statistics_hand_worked():
     c = np.array([100.0, 50.0, 30.0])
     square = c + np.array([[1, 1, 0], [1, -1, 0], [-1, 1, 0], [-1, -1, 0]], dtype=float)
     pair = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
-    r = spat_statistics({0: square, 4: pair}, mpe_mm=1.5)
+    r = spat_statistics({0: square, 4: pair}, mpe_mm=1.5, rule=SIMPLE)
     p0, p4 = r.places
     np.testing.assert_allclose(p0.centre_mm, c)
     np.testing.assert_allclose(p0.deviations_mm, [math.sqrt(2)] * 4)
@@ -121,7 +126,7 @@ def test_spat_statistics_hand_worked():
     assert p4.span_mm == pytest.approx(3.0)
     assert r.span_mm == pytest.approx(3.0)
     assert r.passed is True
-    assert spat_statistics({0: pair}, mpe_mm=1.49).passed is False
+    assert spat_statistics({0: pair}, mpe_mm=1.49, rule=SIMPLE).passed is False
 
 
 def test_spat_statistics_refuses_bad_input():
@@ -160,7 +165,11 @@ def test_verify_session_compares_models_from_one_set_of_readings(tmp_path, truth
     session = read_session(path)
     worse = longer_stylus(scaled(truth, 1.002), 0.3)
     v = verify_session(
-        session, {"nominal": worse, "calibrated": truth}, mpe_length_mm=0.05, mpe_spat_mm=0.05
+        session,
+        {"nominal": worse, "calibrated": truth},
+        mpe_length_mm=0.05,
+        mpe_spat_mm=0.05,
+        rule=SIMPLE,
     )
     assert v.length["nominal"].max_abs_mm == pytest.approx(0.002 * D, rel=1e-6)
     assert v.length["calibrated"].max_abs_mm < 1e-8

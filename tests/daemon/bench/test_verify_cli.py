@@ -151,6 +151,33 @@ def test_mpe_verdicts_and_exit_status_offline(emulated, tmp_path):
     assert doc["length"]["calibrated"]["max_abs_mm"] < 0.2
 
 
+def test_decision_rules_offline(emulated):
+    """Every figure with its U; guarded (the default) needs |E| + U ≤ MPE, simple |E| ≤ MPE."""
+    session = emulated["session"]
+    cal = str(session.parent / "simulated-calibration" / "calibration.json")
+    rc, out, _ = run("--resume", str(session), "--calibration", cal, "--json")
+    doc = json.loads(out)
+    length = doc["length"]["calibrated"]
+    assert doc["decision_rule"]["name"] == "guarded" and length["decision_rule"] == "guarded"
+    assert all(row["U_mm"] > 0 for row in length["locations"])
+    assert doc["length"]["nominal"]["max_abs_U_mm"] is None  # the EEPROM states no U
+    e, u = length["max_abs_mm"], length["max_abs_U_mm"]
+    worst = max(abs(r["error_mm"]) + r["U_mm"] for r in length["locations"])
+    between = f"{(e + worst) / 2:.6f}"  # above every |E|, below the worst |E| + U
+    argv = ("--resume", str(session), "--calibration", cal, "--mpe-length", between)
+    rc, out, _ = run(*argv)
+    assert rc == 1 and "Decision rule: guarded" in out and f"{e:.4f} ±{u:.4f}" in out
+    rc, out, _ = run(*argv, "--decision-rule", "simple", "--json")
+    doc = json.loads(out)
+    assert rc == 0 and doc["passed"] is True and doc["decision_rule"]["name"] == "simple"
+    assert doc["length"]["calibrated"]["margin_mm"] == pytest.approx(float(between) - e)
+    # a calibration without a covariance cannot pass the guarded rule: refused up front
+    rc, _, err = run(
+        "--resume", str(session), "--calibration", "preset:paper-true", "--mpe-spat", "1"
+    )
+    assert rc == 2 and "no covariance" in err and "--decision-rule simple" in err
+
+
 def test_resume_continues_exactly_where_it_stopped(emulated, tmp_path):
     full = emulated["session"]
     lines = full.read_text().splitlines(keepends=True)

@@ -86,3 +86,17 @@ def test_a_joint_source_handed_in_and_the_serial_from_the_url() -> None:
         assert arm.info is not None and arm.info.serial == "X42"
         assert arm.info.counts_per_rev[:5] == (4096,) * 5
         assert arm.read().counts[:5] == (1024, 2048, 512, 0, 3072)  # θ/360·4096
+
+
+def test_offset_deg_moves_a_joints_zero() -> None:
+    """``offset_deg`` reads every joint that much more (an encoder's zero that moved)."""
+    url = emulator_url("static", offset_deg=(0.0, 22.5, 0.0, 0.0, 0.0))
+    assert parse_url(url).offset_deg == (0.0, 22.5, 0.0, 0.0, 0.0)
+    assert "offset_deg" not in emulator_url("static", offset_deg=(0.0,) * 5)
+    source = StaticSource(joint_deg=(90.0, 180.0, 45.0, 0.0, 270.0))
+    emu = emulator_for_url(url, arm=EmulatedArm(source, counts_per_rev=(4096,) * 5))
+    with emu, Arm(transport=emu.serve_memory(), timeout=0.5) as arm:
+        assert arm.read().counts[:5] == (1024, 2304, 512, 0, 3072)  # joint 2: 202.5°
+    for bad in ("1,2", "a,b,c,d,e", "0,0,0,0,nan"):
+        with pytest.raises(ValueError, match="offset_deg must be 5 angles"):
+            parse_url(f"emulator://?offset_deg={bad}")

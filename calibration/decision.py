@@ -1,0 +1,84 @@
+"""Deciding PASS or FAIL from a figure, its expanded uncertainty and an MPE (after ISO 14253-1).
+
+A measured figure (a length error, an articulation's deviation) is compared
+with its maximum permissible error by a *decision rule*, which the report
+names, because the same figure can pass under one and fail under another:
+
+* ``simple`` (simple acceptance, ISO 14253-5 / ASME B89.7.3.1's "simple"):
+  the figure itself within the MPE, ``|E| ≤ MPE``; its uncertainty is not
+  counted, so a figure just inside the MPE passes even when the arm may well
+  be just outside;
+* ``guarded`` (guarded acceptance, ISO 14253-1's rule for proving
+  conformance): the figure plus its expanded uncertainty within the MPE,
+  ``|E| + U ≤ MPE`` with ``U = k·u``, ``k = 2``; a PASS then holds at about
+  97.7 % one-sided confidence for a normal error, and a figure whose ``U``
+  is not known cannot pass (its verdict is ``None``, "no U").
+
+Comparisons forgive the last bits of floating point (1 nm).
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+#: What a comparison forgives of floating point (mm).
+TOLERANCE_MM = 1e-6
+
+
+class DecisionRule(StrEnum):
+    """How a figure and its uncertainty decide conformance (see the module docstring)."""
+
+    SIMPLE = "simple"
+    GUARDED = "guarded"
+
+    @property
+    def text(self) -> str:
+        """One line for a report: the rule and what it compares."""
+        return RULE_TEXT[self]
+
+
+RULE_TEXT = {
+    DecisionRule.SIMPLE: (
+        "simple acceptance: the figure within the MPE, its uncertainty not counted"
+    ),
+    DecisionRule.GUARDED: (
+        "guarded acceptance (ISO 14253-1): the figure plus its expanded uncertainty "
+        "U (k = 2) within the MPE"
+    ),
+}
+
+#: The rule ``idcmmd verify`` decides by unless told: ISO 14253-1's for proving
+#: conformance, so that a PASS says the arm is within its MPE, not only its readings.
+DEFAULT_DECISION_RULE = DecisionRule.GUARDED
+
+
+def conforms(
+    figures_mm: ArrayLike, expanded_mm: ArrayLike | None, mpe_mm: float, rule: DecisionRule
+) -> bool | None:
+    """Whether every figure conforms under ``rule``; ``None`` when guarded and no U is known.
+
+    ``figures_mm`` are magnitudes (``|E|``, ``δ``), ``expanded_mm`` their
+    expanded uncertainties (same shape), ``None`` when the model states none.
+    """
+    value = np.asarray(figures_mm, dtype=np.float64)
+    if rule is DecisionRule.SIMPLE:
+        return bool(np.all(value <= mpe_mm + TOLERANCE_MM))
+    if expanded_mm is None:
+        return None
+    u = np.broadcast_to(np.asarray(expanded_mm, dtype=np.float64), value.shape)
+    return bool(np.all(value + u <= mpe_mm + TOLERANCE_MM))
+
+
+def margin_mm(
+    figures_mm: ArrayLike, expanded_mm: ArrayLike | None, mpe_mm: float, rule: DecisionRule
+) -> float | None:
+    """How far the worst figure (plus its U, when guarded) stays inside the MPE (negative: out)."""
+    value = np.asarray(figures_mm, dtype=np.float64)
+    if rule is DecisionRule.GUARDED:
+        if expanded_mm is None:
+            return None
+        value = value + np.asarray(expanded_mm, dtype=np.float64)
+    return float(mpe_mm - np.max(value))
