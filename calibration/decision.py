@@ -9,16 +9,20 @@ names, because the same figure can pass under one and fail under another:
   counted, so a figure just inside the MPE passes even when the arm may well
   be just outside;
 * ``guarded`` (guarded acceptance, ISO 14253-1's rule for proving
-  conformance): the figure plus its expanded uncertainty within the MPE,
-  ``|E| + U ≤ MPE`` with ``U = k·u``, ``k = 2``; a PASS then holds at about
-  97.7 % one-sided confidence for a normal error, and a figure whose ``U``
-  is not known cannot pass (its verdict is ``None``, "no U").
+  conformance): PASS when the figure plus its expanded uncertainty is within
+  the MPE, ``|E| + U ≤ MPE`` with ``U = k·u``, ``k = 2`` (it then holds at
+  about 97.7 % one-sided confidence for a normal error); FAIL when some
+  figure is out even less its U, ``|E| − U > MPE`` (non-conformance proven);
+  else INDETERMINATE: the figures lie in the uncertainty zone about the MPE
+  and prove neither. A figure whose ``U`` is not known cannot be decided
+  (``None``, "no U").
 
 Comparisons forgive the last bits of floating point (1 nm).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from enum import StrEnum
 
 import numpy as np
@@ -26,6 +30,23 @@ from numpy.typing import ArrayLike
 
 #: What a comparison forgives of floating point (mm).
 TOLERANCE_MM = 1e-6
+
+
+class Conformance(StrEnum):
+    """A decision's outcome: proven in, proven (or, simple, found) out, or neither."""
+
+    PASS = "pass"
+    FAIL = "fail"
+    INDETERMINATE = "indeterminate"
+
+
+def worst(outcomes: Sequence[Conformance | None]) -> Conformance | None:
+    """The combined outcome of several tests: any FAIL, else any INDETERMINATE, else PASS."""
+    given = [o for o in outcomes if o is not None]
+    for o in (Conformance.FAIL, Conformance.INDETERMINATE):
+        if o in given:
+            return o
+    return Conformance.PASS if given else None
 
 
 class DecisionRule(StrEnum):
@@ -55,21 +76,26 @@ RULE_TEXT = {
 DEFAULT_DECISION_RULE = DecisionRule.GUARDED
 
 
-def conforms(
+def decide(
     figures_mm: ArrayLike, expanded_mm: ArrayLike | None, mpe_mm: float, rule: DecisionRule
-) -> bool | None:
-    """Whether every figure conforms under ``rule``; ``None`` when guarded and no U is known.
+) -> Conformance | None:
+    """The figures' outcome under ``rule``; ``None`` when guarded and no U is known.
 
     ``figures_mm`` are magnitudes (``|E|``, ``δ``), ``expanded_mm`` their
     expanded uncertainties (same shape), ``None`` when the model states none.
     """
     value = np.asarray(figures_mm, dtype=np.float64)
+    limit = mpe_mm + TOLERANCE_MM
     if rule is DecisionRule.SIMPLE:
-        return bool(np.all(value <= mpe_mm + TOLERANCE_MM))
+        return Conformance.PASS if bool(np.all(value <= limit)) else Conformance.FAIL
     if expanded_mm is None:
         return None
     u = np.broadcast_to(np.asarray(expanded_mm, dtype=np.float64), value.shape)
-    return bool(np.all(value + u <= mpe_mm + TOLERANCE_MM))
+    if bool(np.all(value + u <= limit)):
+        return Conformance.PASS
+    if bool(np.any(value - u > limit)):
+        return Conformance.FAIL
+    return Conformance.INDETERMINATE
 
 
 def margin_mm(

@@ -46,9 +46,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from idcmm.calibration.decision import (
     DEFAULT_DECISION_RULE,
+    Conformance,
     DecisionRule,
-    conforms,
+    decide,
     margin_mm,
+    worst,
 )
 from idcmm.calibration.features import K_COVERAGE
 from idcmm.calibration.figure_uncertainty import (
@@ -127,9 +129,14 @@ class LengthResult:
 
         ``None`` when no MPE was given, or under the guarded rule without U.
         """
+        return None if self.decision is None else self.decision is Conformance.PASS
+
+    @property
+    def decision(self) -> Conformance | None:
+        """PASS, FAIL or INDETERMINATE under the rule; ``None`` as for :attr:`passed`."""
         if self.mpe_mm is None:
             return None
-        return conforms(np.abs(self.errors_mm), self.expanded_mm, self.mpe_mm, self.rule)
+        return decide(np.abs(self.errors_mm), self.expanded_mm, self.mpe_mm, self.rule)
 
     def to_json(self) -> dict[str, Any]:
         mpe = self.mpe_mm
@@ -146,6 +153,7 @@ class LengthResult:
             if mpe is None
             else margin_mm(np.abs(self.errors_mm), self.expanded_mm, mpe, self.rule),
             "passed": self.passed,
+            "decision": None if self.decision is None else str(self.decision),
             "locations": [
                 {
                     "location": loc,
@@ -346,9 +354,14 @@ class SpatResult:
     @property
     def passed(self) -> bool | None:
         """Every δ (plus its U, guarded) within the MPE (``None``: as for the length test)."""
+        return None if self.decision is None else self.decision is Conformance.PASS
+
+    @property
+    def decision(self) -> Conformance | None:
+        """PASS, FAIL or INDETERMINATE under the rule; ``None`` as for :attr:`passed`."""
         if self.mpe_mm is None:
             return None
-        return conforms(self.deviations_mm, self.expanded_mm, self.mpe_mm, self.rule)
+        return decide(self.deviations_mm, self.expanded_mm, self.mpe_mm, self.rule)
 
     def to_json(self) -> dict[str, Any]:
         mpe = self.mpe_mm
@@ -366,6 +379,7 @@ class SpatResult:
             if mpe is None
             else margin_mm(self.deviations_mm, self.expanded_mm, mpe, self.rule),
             "passed": self.passed,
+            "decision": None if self.decision is None else str(self.decision),
             "places": [p.to_json() for p in self.places],
         }
 
@@ -467,10 +481,15 @@ class Verification:
     @property
     def passed(self) -> bool | None:
         """Every test of the last model (the one under verification) within its MPE."""
+        return None if self.decision is None else self.decision is Conformance.PASS
+
+    @property
+    def decision(self) -> Conformance | None:
+        """The last model's tests combined: any FAIL, else any INDETERMINATE, else PASS."""
         name = list(self.models)[-1]
-        verdicts = [r.passed for r in (self.length.get(name), self.spat.get(name)) if r is not None]
-        given = [v for v in verdicts if v is not None]
-        return None if not given else all(given)
+        return worst(
+            [r.decision for r in (self.length.get(name), self.spat.get(name)) if r is not None]
+        )
 
     def to_json(self) -> dict[str, Any]:
         names = list(self.models)
@@ -485,6 +504,7 @@ class Verification:
             "decision_rule": {"name": str(self.rule), "text": self.rule.text},
             "coverage_factor": K_COVERAGE,
             "passed": self.passed,
+            "decision": None if self.decision is None else str(self.decision),
         }
 
 

@@ -10,15 +10,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from idcmm.calibration.decision import DecisionRule
+from idcmm.calibration.decision import Conformance, DecisionRule
 from idcmm.calibration.features import K_COVERAGE
 from idcmm.calibration.verify import LengthResult, SpatResult, Verification
 
 
-def _verdict(passed: bool | None, rule: DecisionRule, has_u: bool) -> str:
-    if passed is None:
+def _verdict(decision: Conformance | None, rule: DecisionRule, has_u: bool) -> str:
+    if decision is None:
         return "no U" if rule is DecisionRule.GUARDED and not has_u else ""
-    return "PASS" if passed else "FAIL"
+    return decision.upper()
 
 
 def _with_u(value: str, u: float | None) -> str:
@@ -38,7 +38,7 @@ class _Table:
         mpe = results[0].mpe_mm
         if mpe is None:
             return []
-        cells = [_verdict(r.passed, r.rule, r.expanded_mm is not None) for r in results]
+        cells = [_verdict(r.decision, r.rule, r.expanded_mm is not None) for r in results]
         return [self.row(f"MPE {mpe:g}", cells)]
 
 
@@ -96,6 +96,14 @@ _GAINS = {
 }
 
 
+_WHY = {
+    Conformance.INDETERMINATE: (
+        " (a figure lies within its U of the MPE: neither conformance nor "
+        "non-conformance is proven)"
+    ),
+}
+
+
 def format_report(v: Verification) -> str:
     """The verification report: every model side by side, figures ±U, the rule, the verdict."""
     names = list(v.models)
@@ -125,9 +133,9 @@ def format_report(v: Verification) -> str:
     mpes = [r.mpe_mm for r in results]
     if any(m is not None for m in mpes):
         lines += ["", f"Decision rule: {v.rule} — {v.rule.text}"]
-    verdict = v.passed
+    verdict = v.decision
     if verdict is not None:
-        lines += [f"Verdict for {names[-1]}: {'PASS' if verdict else 'FAIL'}"]
+        lines += [f"Verdict for {names[-1]}: {verdict.upper()}{_WHY.get(verdict, '')}"]
     elif any(m is not None for m in mpes):
         lines += [
             f"Verdict for {names[-1]}: none (it states no uncertainty; the guarded rule needs U)"

@@ -8,10 +8,14 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from idcmm.calibration.decision import DecisionRule
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
+
+if TYPE_CHECKING:
+    from idcmm.daemon.bench.arms import OperatorWrap
+    from idcmm.daemon.bench.verification_flow import VerificationFlow
 
 DESCRIPTION = """\
 Verify the arm after ISO 10360-12 / ASME B89.4.22, guided step by step.
@@ -28,7 +32,8 @@ Every figure of a calibration that states its uncertainty comes with its
 expanded uncertainty U (k = 2). Give maximum permissible errors (--mpe-length,
 --mpe-spat) for a pass/fail, decided by --decision-rule (after ISO 14253-1):
 guarded (the default) passes only when every figure plus its U is within the
-MPE; simple compares the figure alone. The report names the rule.
+MPE, fails when a figure less its U is out, and is otherwise indeterminate;
+simple compares the figure alone. The report names the rule.
 Every still pedal press is checked and saved before the next prompt, so an
 interrupted run continues with --resume SESSION; --resume without an arm
 evaluates a complete session again.
@@ -41,7 +46,7 @@ shows the true arm's figures on the same readings: what a perfect calibration
 would reach.
 
 Exit status: 0 done (and passed, when MPEs are given), 1 a test failed its
-MPE, 2 bad input or no arm, 130 interrupted.
+MPE (or was indeterminate, guarded), 2 bad input or no arm, 130 interrupted.
 """
 
 
@@ -101,8 +106,8 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--decision-rule",
         choices=[str(r) for r in DecisionRule],
-        help="how a figure and its U decide PASS/FAIL against the MPE: guarded (|E| + U ≤ MPE, "
-        "the default) or simple (|E| ≤ MPE)",
+        help="how a figure and its U decide against the MPE: guarded (PASS when |E| + U ≤ MPE, "
+        "FAIL when |E| − U > MPE, else INDETERMINATE; the default) or simple (|E| ≤ MPE)",
     )
     p.add_argument("--seed", type=int, help="plan (and emulation) seed (0; resumed: the session's)")
     add_still_options(p)
@@ -127,8 +132,27 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    from idcmm.daemon.bench.guide import Display
-    from idcmm.daemon.bench.verification_flow import VerificationFlow
+    from idcmm.daemon.bench.display import Display
 
     display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
-    return VerificationFlow(args, display, sys.stdout).execute()
+    return verification_flow(args, display).execute()
+
+
+def verification_flow(
+    args: argparse.Namespace, display: Any, *, wrap: OperatorWrap | None = None
+) -> VerificationFlow:
+    """The verification of these arguments: options typed once, the arm (if any) chosen once.
+
+    ``wrap`` goes around the emulated operator (tests make it err on purpose).
+    """
+    from idcmm.daemon.bench.arms import arm_source
+    from idcmm.daemon.bench.options import VerifyOptions, bench_options, from_namespace
+    from idcmm.daemon.bench.verification_flow import VerificationFlow
+
+    opts = from_namespace(VerifyOptions, args, bench=bench_options(args))
+    bench = opts.bench
+    live = bench.live
+    source = (
+        arm_source(bench.arm, bench.still, interactive=not args.yes, wrap=wrap) if live else None
+    )
+    return VerificationFlow(opts, source, display, sys.stdout)

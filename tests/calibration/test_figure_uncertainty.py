@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from idcmm.calibration.decision import DecisionRule, conforms, margin_mm
+from idcmm.calibration.decision import Conformance, DecisionRule, decide, margin_mm, worst
 from idcmm.calibration.figure_uncertainty import Readings, length_expanded, spat_expanded
 from idcmm.calibration.model import PARAMETER_NAMES, SLICE_E, SLICE_F, KinematicModel
 from idcmm.calibration.planning.placements import plan_placements
@@ -98,16 +98,30 @@ def test_a_model_without_covariance_states_no_u():
     assert spat_test(m, {0: q}).expanded_mm is None
 
 
+PASS, FAIL, INDET = Conformance.PASS, Conformance.FAIL, Conformance.INDETERMINATE
+
+
 @pytest.mark.parametrize(
     ("rule", "figures", "u", "expected", "margin"),
     [
-        (DecisionRule.SIMPLE, [0.1, 0.19], [0.05, 0.05], True, 0.01),
-        (DecisionRule.GUARDED, [0.1, 0.19], [0.05, 0.05], False, -0.04),
-        (DecisionRule.GUARDED, [0.1, 0.14], [0.05, 0.06], True, 0.0),
+        (DecisionRule.SIMPLE, [0.1, 0.19], [0.05, 0.05], PASS, 0.01),
+        (DecisionRule.SIMPLE, [0.1, 0.21], [0.05, 0.05], FAIL, -0.01),
+        # 0.19 + 0.05 > 0.2 but 0.19 - 0.05 < 0.2: in the uncertainty zone
+        (DecisionRule.GUARDED, [0.1, 0.19], [0.05, 0.05], INDET, -0.04),
+        (DecisionRule.GUARDED, [0.1, 0.14], [0.05, 0.06], PASS, 0.0),
+        # 0.26 - 0.05 > 0.2: out even less its U
+        (DecisionRule.GUARDED, [0.1, 0.26], [0.05, 0.05], FAIL, -0.11),
         (DecisionRule.GUARDED, [0.1], None, None, None),
     ],
 )
 def test_decision_rules_by_hand(rule, figures, u, expected, margin):
-    assert conforms(figures, u, 0.2, rule) is expected
+    assert decide(figures, u, 0.2, rule) is expected
     got = margin_mm(figures, u, 0.2, rule)
     assert got == (None if margin is None else pytest.approx(margin, abs=1e-12))
+
+
+def test_tests_combine_to_their_worst_outcome():
+    assert worst([PASS, INDET, None]) is INDET
+    assert worst([INDET, FAIL]) is FAIL
+    assert worst([PASS, None]) is PASS
+    assert worst([None]) is None

@@ -19,9 +19,13 @@ from idcmm.calibration.files import read_calibration
 from idcmm.calibration.planning.verification import VerificationPlan
 from idcmm.calibration.session import SessionWriter, read_session
 from idcmm.calibration.verify import length_test, spat_test
-from idcmm.daemon.bench.guide import Display, Guide, HumanOperator, SpatStep
-from idcmm.daemon.bench.verification_flow import VerificationFlow, make_steps
+from idcmm.daemon.bench.display import Display
+from idcmm.daemon.bench.engine import Guide
+from idcmm.daemon.bench.operators import HumanOperator
+from idcmm.daemon.bench.steps import SpatStep
+from idcmm.daemon.bench.verification_flow import make_steps
 from idcmm.daemon.cli import build_parser, main
+from idcmm.daemon.commands.verify import verification_flow
 
 
 def run(*argv: str) -> tuple[int, str, str]:
@@ -134,7 +138,10 @@ def test_the_report_is_the_models_on_the_recorded_readings(emulated):
 def test_mpe_verdicts_and_exit_status_offline(emulated, tmp_path):
     session = emulated["session"]
     cal = session.parent / "simulated-calibration" / "calibration.json"
-    rc, out, _ = run("--resume", str(session), "--calibration", str(cal), "--mpe-length", "1e-4")
+    simple = ("--decision-rule", "simple")
+    rc, out, _ = run(
+        "--resume", str(session), "--calibration", str(cal), "--mpe-length", "1e-4", *simple
+    )
     assert rc == 1  # a failed MPE is "failed" (issue 14: exit codes 0/1/2)
     assert "Verdict for calibrated: FAIL" in out and "MPE 0.0001" in out
     rc, out, _ = run(
@@ -167,10 +174,20 @@ def test_decision_rules_offline(emulated):
     argv = ("--resume", str(session), "--calibration", cal, "--mpe-length", between)
     rc, out, _ = run(*argv)
     assert rc == 1 and "Decision rule: guarded" in out and f"{e:.4f} ±{u:.4f}" in out
+    # no |E| − U is out either: the readings prove neither, and the report says so
+    assert "Verdict for calibrated: INDETERMINATE" in out
     rc, out, _ = run(*argv, "--decision-rule", "simple", "--json")
     doc = json.loads(out)
     assert rc == 0 and doc["passed"] is True and doc["decision_rule"]["name"] == "simple"
     assert doc["length"]["calibrated"]["margin_mm"] == pytest.approx(float(between) - e)
+    assert doc["length"]["calibrated"]["decision"] == "pass"
+    # guarded FAIL: some |E| − U beyond the MPE (an MPE below the largest |E| − U, if any)
+    out_by = max(abs(r["error_mm"]) - r["U_mm"] for r in length["locations"])
+    if out_by > 0:
+        rc, out, _ = run(
+            "--resume", str(session), "--calibration", cal, "--mpe-length", f"{out_by / 2:.6f}"
+        )
+        assert rc == 1 and "Verdict for calibrated: FAIL" in out
     # a calibration without a covariance cannot pass the guarded rule: refused up front
     rc, _, err = run(
         "--resume", str(session), "--calibration", "preset:paper-true", "--mpe-spat", "1"
@@ -267,7 +284,7 @@ def test_implausible_readings_are_rejected_and_spat_undo_is_recorded(emulated, t
         emulated["session"].parent / "simulated-calibration" / "calibration.json"
     )
     args = build_parser().parse_args(["verify", "--emulate", "--max-distance-error", "3"])
-    flow = VerificationFlow(args, Display(io.StringIO()), io.StringIO())
+    flow = verification_flow(args, Display(io.StringIO()))
     flow.writer, flow.nominal, flow.plan, flow.steps = writer, nominal, plan, steps
     spat_steps = [s for s in steps if isinstance(s, SpatStep)]
     first, second = spat_steps[0], spat_steps[1]
