@@ -163,6 +163,7 @@ class Remembered:
     mpe_length: float | None = None
     mpe_spat: float | None = None
     plot: str | None = None
+    decision_rule: str | None = None
 
     def to_json(self) -> dict[str, Any]:
         doc = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -236,6 +237,7 @@ class VerifyOptions:
     mpe_length: float | None = None
     mpe_spat: float | None = None
     plot: str | None = None
+    decision_rule: str | None = None
 
 
 @dataclass(frozen=True)
