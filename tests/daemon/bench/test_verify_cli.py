@@ -138,7 +138,10 @@ def test_the_report_is_the_models_on_the_recorded_readings(emulated):
 def test_mpe_verdicts_and_exit_status_offline(emulated, tmp_path):
     session = emulated["session"]
     cal = session.parent / "simulated-calibration" / "calibration.json"
-    rc, out, _ = run("--resume", str(session), "--calibration", str(cal), "--mpe-length", "1e-4")
+    simple = ("--decision-rule", "simple")
+    rc, out, _ = run(
+        "--resume", str(session), "--calibration", str(cal), "--mpe-length", "1e-4", *simple
+    )
     assert rc == 1  # a failed MPE is "failed" (issue 14: exit codes 0/1/2)
     assert "Verdict for calibrated: FAIL" in out and "MPE 0.0001" in out
     rc, out, _ = run(
@@ -153,6 +156,43 @@ def test_mpe_verdicts_and_exit_status_offline(emulated, tmp_path):
     # the true arm's model is the floor: seating noise and one-count quantisation only
     assert doc["spat"]["calibrated"]["max_mm"] < 0.3
     assert doc["length"]["calibrated"]["max_abs_mm"] < 0.2
+
+
+def test_decision_rules_offline(emulated):
+    """Every figure with its U; guarded (the default) needs |E| + U ≤ MPE, simple |E| ≤ MPE."""
+    session = emulated["session"]
+    cal = str(session.parent / "simulated-calibration" / "calibration.json")
+    rc, out, _ = run("--resume", str(session), "--calibration", cal, "--json")
+    doc = json.loads(out)
+    length = doc["length"]["calibrated"]
+    assert doc["decision_rule"]["name"] == "guarded" and length["decision_rule"] == "guarded"
+    assert all(row["U_mm"] > 0 for row in length["locations"])
+    assert doc["length"]["nominal"]["max_abs_U_mm"] is None  # the EEPROM states no U
+    e, u = length["max_abs_mm"], length["max_abs_U_mm"]
+    worst = max(abs(r["error_mm"]) + r["U_mm"] for r in length["locations"])
+    between = f"{(e + worst) / 2:.6f}"  # above every |E|, below the worst |E| + U
+    argv = ("--resume", str(session), "--calibration", cal, "--mpe-length", between)
+    rc, out, _ = run(*argv)
+    assert rc == 1 and "Decision rule: guarded" in out and f"{e:.4f} ±{u:.4f}" in out
+    # no |E| − U is out either: the readings prove neither, and the report says so
+    assert "Verdict for calibrated: INDETERMINATE" in out
+    rc, out, _ = run(*argv, "--decision-rule", "simple", "--json")
+    doc = json.loads(out)
+    assert rc == 0 and doc["passed"] is True and doc["decision_rule"]["name"] == "simple"
+    assert doc["length"]["calibrated"]["margin_mm"] == pytest.approx(float(between) - e)
+    assert doc["length"]["calibrated"]["decision"] == "pass"
+    # guarded FAIL: some |E| − U beyond the MPE (an MPE below the largest |E| − U, if any)
+    out_by = max(abs(r["error_mm"]) - r["U_mm"] for r in length["locations"])
+    if out_by > 0:
+        rc, out, _ = run(
+            "--resume", str(session), "--calibration", cal, "--mpe-length", f"{out_by / 2:.6f}"
+        )
+        assert rc == 1 and "Verdict for calibrated: FAIL" in out
+    # a calibration without a covariance cannot pass the guarded rule: refused up front
+    rc, _, err = run(
+        "--resume", str(session), "--calibration", "preset:paper-true", "--mpe-spat", "1"
+    )
+    assert rc == 2 and "no covariance" in err and "--decision-rule simple" in err
 
 
 def test_resume_continues_exactly_where_it_stopped(emulated, tmp_path):
