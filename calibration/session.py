@@ -49,6 +49,13 @@ from idcmm.calibration.fileio import FileFormatError, fsync_directory, problems_
 SESSION_FORMAT: Literal["idcmm-session/1"] = "idcmm-session/1"
 
 FiveFloats = Annotated[list[float], Field(min_length=5, max_length=5)]
+#: A joint reading is an angle within a turn (the arm reports 0 … 360°); a record
+#: may hold one turn either side of that, never more (1e308 is no angle).
+JOINT_LIMIT_DEG = 720.0
+FiveAngles = Annotated[
+    list[Annotated[float, Field(ge=-JOINT_LIMIT_DEG, le=JOINT_LIMIT_DEG)]],
+    Field(min_length=5, max_length=5),
+]
 
 
 class _Strict(BaseModel):
@@ -88,7 +95,7 @@ class SessionHeader(_Strict):
 class _Measurement(_Strict):
     location: int = Field(ge=0)
     hole: Literal[0, 1]
-    joint_deg: FiveFloats
+    joint_deg: FiveAngles
     joint_std_deg: FiveFloats
     samples: int = Field(ge=1)
     t: datetime
@@ -115,7 +122,7 @@ class SpatRecord(_Strict):
     kind: Literal["spat"]
     place: int = Field(ge=0)
     articulation: int = Field(ge=0)
-    joint_deg: FiveFloats
+    joint_deg: FiveAngles
     joint_std_deg: FiveFloats
     samples: int = Field(ge=1)
     t: datetime
@@ -151,7 +158,7 @@ class RefusalRecord(_Strict):
     #: Only for ``refused: "spat"`` (``location`` is then the place); absent otherwise.
     articulation: int | None = Field(default=None, ge=0, exclude_if=lambda v: v is None)
     reason: str
-    joint_deg: FiveFloats
+    joint_deg: FiveAngles
     t: datetime
 
     @model_validator(mode="after")

@@ -116,6 +116,7 @@ def register(subparsers: Any) -> None:
     verbs = parser.add_subparsers(
         dest="calibrate_command",
         metavar="STEP",
+        prog="idcmmd calibrate",  # not the custom usage: each step's own starts with its name
         action=_Steps,
         guided=guided,
         title="offline steps",

@@ -207,3 +207,30 @@ def test_counts_per_revolution_are_optional_and_checked(tmp_path):
     (tmp_path / "c.jsonl").write_text(json.dumps(header) + "\n")
     with pytest.raises(FileFormatError, match="counts_per_rev"):
         read_session(tmp_path / "c.jsonl")
+
+
+@pytest.mark.parametrize("kind", ["insertion", "spat"])
+def test_a_joint_reading_beyond_a_turn_either_side_is_refused_naming_the_line(tmp_path, kind):
+    """1e308 is finite but no angle: refused on load with the file and line, not a numpy
+    overflow in the solve."""
+    path = tmp_path / "s.jsonl"
+    with new_session(path) as w:
+        add(w, 0, 0)
+        add(w, 0, 1)
+        if kind == "spat":
+            w.spat(place=0, articulation=0, joint_deg=[1, 2, 3, 4, 5],
+                   joint_std_deg=[0.001] * 5, samples=40)  # fmt: skip
+    lines = path.read_text().splitlines()
+    n = 3 if kind == "insertion" else 4
+    doc = json.loads(lines[n - 1])
+    doc["joint_deg"][1] = 1e308
+    lines[n - 1] = json.dumps(doc)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(FileFormatError) as err:
+        read_session(path)
+    text = str(err.value)
+    assert f"s.jsonl:{n}" in text and "joint_deg[1]" in text and "720" in text, text
+    doc["joint_deg"][1] = 719.0  # within the bound: read
+    lines[n - 1] = json.dumps(doc)
+    path.write_text("\n".join(lines) + "\n")
+    read_session(path)

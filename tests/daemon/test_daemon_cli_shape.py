@@ -116,6 +116,9 @@ def test_calibrate_help_shows_the_steps_as_alternatives_not_a_required_argument(
     calibrate = next(p for name, p in _parsers(parser) if name == "idcmmd calibrate")
     usage = calibrate.format_usage()
     assert "STEP ..." not in usage and "calibrate solve SESSION" in usage, usage
+    for step in ("simulate", "solve"):  # a step's usage is its own, not the parent's text
+        sub = next(p for name, p in _parsers(parser) if name == f"idcmmd calibrate {step}")
+        assert sub.format_usage().startswith(f"usage: idcmmd calibrate {step} [-h]"), step
 
 
 def test_a_guided_option_before_a_step_is_refused_not_ignored(capsys):
