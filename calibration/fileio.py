@@ -1,4 +1,4 @@
-"""File errors and atomic writes, shared by every file the project reads or writes.
+"""File errors, atomic writes and JSON-safe values, shared by every file the project writes.
 
 A bad file is refused with its name, the field path and what was expected
 (:class:`FileFormatError`); a file that matters is written to a temporary
@@ -8,8 +8,10 @@ file, fsynced and renamed, so a crash leaves the old file or the new one.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from pathlib import Path
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -88,3 +90,21 @@ def fsync_directory(folder: Path) -> None:
         pass
     finally:
         os.close(dfd)
+
+
+def jsonable(obj: Any) -> Any:
+    """Plain JSON types only: numpy scalars and arrays converted, tuples listed, NaN to None.
+
+    Duck-typed (``tolist``, ``item``), so that this module needs no numpy.
+    """
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [jsonable(v) for v in obj]
+    if hasattr(obj, "tolist") and hasattr(obj, "shape"):  # an array (or a numpy scalar)
+        return jsonable(obj.tolist())
+    if hasattr(obj, "item") and not isinstance(obj, str | bytes):
+        return jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

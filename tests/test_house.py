@@ -141,9 +141,6 @@ MAX_FUNCTION_LINES = 100
 #: Rooms still waiting for their split, by path (module) or path:function. Each entry
 #: must still be over its limit: a split that lands removes its line here.
 WAITING: set[str] = {
-    "calibration/solver/solve.py",
-    "calibration/solver/solve.py:fit",
-    "calibration/solver/solve.py:calibrate_session",
     "daemon/bench/calibration_flow.py",
     "daemon/bench/guide.py",
 }

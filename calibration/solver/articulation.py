@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from idcmm.calibration.model import N_JOINTS, N_PARAMETERS, SLICE_E, SLICE_F
-from idcmm.calibration.solver.cost import _check_readings, kinematics, kinematics_many
+from idcmm.calibration.solver.cost import check_readings, kinematics, kinematics_many
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class ArticulationCost:
         blocks = []
         index = []
         for k, pid in enumerate(ids):
-            q = _check_readings(f"place {pid}", readings_by_place[pid])
+            q = check_readings(f"place {pid}", readings_by_place[pid])
             if q.shape[0] < 2:
                 raise ValueError(
                     f"place {pid}: an articulation constraint needs at least 2 articulations, "

@@ -66,7 +66,8 @@ def _check_weights(weights: ArrayLike) -> NDArray[np.float64]:
     return w
 
 
-def _check_readings(name: str, q: ArrayLike) -> NDArray[np.float64]:
+def check_readings(name: str, q: ArrayLike) -> NDArray[np.float64]:
+    """Joint readings as an (M, 5) float array; ``ValueError`` naming ``name`` otherwise."""
     a = np.asarray(q, dtype=np.float64)
     if a.ndim != 2 or a.shape[1] != N_JOINTS:
         raise ValueError(f"`{name}` must have shape (M, {N_JOINTS}), got {a.shape}")
@@ -238,8 +239,8 @@ class FixtureCost:
         weights: ArrayLike = DEFAULT_WEIGHTS,
         beta_deg: Sequence[float] | None = None,
     ) -> FixtureCost:
-        a0 = _check_readings("q0", q0)
-        a1 = _check_readings("q1", q1)
+        a0 = check_readings("q0", q0)
+        a1 = check_readings("q1", q1)
         if a0.shape != a1.shape:
             raise ValueError(f"`q0` {a0.shape} and `q1` {a1.shape} must have the same shape")
         beta = tuple(float(b) for b in beta_deg) if beta_deg is not None else (0.0,) * N_JOINTS
@@ -404,7 +405,7 @@ def hole_distance_errors(
     certified distance, not the model's).
     """
     v = np.asarray(x, dtype=np.float64)
-    a0, a1 = _check_readings("q0", q0), _check_readings("q1", q1)
+    a0, a1 = check_readings("q0", q0), check_readings("q1", q1)
     m = a0.shape[0]
     p, z, _, _ = kinematics(v, np.vstack((a0, a1)), beta_deg, derivatives=False)
     dist = np.abs(hole_distance_mm - np.linalg.norm(p[:m] - p[m:], axis=1))

@@ -9,8 +9,9 @@ import json
 from pathlib import Path
 from typing import Any
 
+from idcmm.calibration.fileio import jsonable
 from idcmm.calibration.model import PARAMETER_NAMES, PARAMETER_UNITS
-from idcmm.calibration.solver.solve import Calibration, _jsonable
+from idcmm.calibration.solver.calibrate import Calibration
 
 
 def report_json(cal: Calibration) -> str:
@@ -26,7 +27,7 @@ def report_json(cal: Calibration) -> str:
         }
         for i, name in enumerate(PARAMETER_NAMES)
     }
-    return json.dumps(_jsonable(doc), indent=2, allow_nan=False)
+    return json.dumps(jsonable(doc), indent=2, allow_nan=False)
 
 
 def _fmt(v: float | None, digits: int = 4) -> str:
@@ -38,7 +39,7 @@ def format_table(cal: Calibration) -> str:
     s = cal.summary()
     lines = [
         f"calibration of session {s['session_digest']} by {s['method']}"
-        + (" (paper mode)" if s["paper"] else ""),
+        + (" (the paper's SPSA)" if s["paper"] else ""),
         f"training locations: {s['training_locations']}, validation locations: "
         f"{s['validation_locations']}",
         "",
@@ -85,13 +86,7 @@ def format_table(cal: Calibration) -> str:
     lines.append(
         f"predicted hole-distance standard uncertainty: {_fmt(s['predicted_distance_sd_mm'])} mm"
     )
-    noise = s["joint_noise"]
-    lines.append(
-        "joint noise (deg): "
-        + ", ".join(f"{v:.4f}" for v in noise["joint_deg"])
-        + f" ({noise['source']}); chi-squared {s['chi2']['holes'] + s['chi2']['articulations']:.1f}"
-        f" on {s['chi2']['degrees_of_freedom']} degrees of freedom"
-    )
+    lines += _noise_lines(s)
     lines.append(s["tip_offset_along_stylus"]["message"])
     lines += ["", f"{'parameter':<10}{'value':>14}{'± std':>11}  unit"]
     for i, name in enumerate(PARAMETER_NAMES):
@@ -118,9 +113,74 @@ def format_table(cal: Calibration) -> str:
             f"  {w['direction']:<24} relative singular value {w['relative_singular_value']:.2g}"
             for w in s["weak"]
         ]
+    lines += _outlier_lines(s["outliers"])
+    lines += _verdict_lines(s["verdict"])
     if s["warnings"]:
         lines += ["", *(f"warning: {w}" for w in s["warnings"])]
     return "\n".join(lines)
+
+
+def _noise_lines(s: dict[str, Any]) -> list[str]:
+    """The noise model, and the budget: each part's share per joint and per term."""
+    noise, chi2 = s["noise"], s["chi2"]
+    src = noise["sources"]
+    lines = [
+        "joint noise (deg): "
+        + ", ".join(f"{v:.4f}" for v in noise["joint_sd_deg"])
+        + f"; chi-squared {chi2['holes'] + chi2['articulations']:.1f}"
+        f" on {chi2['degrees_of_freedom']} degrees of freedom",
+        f"  resolution (q/√12 from {'/'.join(map(str, noise['counts_per_rev']))} counts/rev, "
+        f"{src['resolution']}): " + ", ".join(f"{v:.4f}" for v in noise["resolution_deg"]),
+        f"  repeatability ({src['repeatability']}): "
+        + ", ".join(f"{v:.4f}" for v in noise["repeatability_deg"]),
+        f"  seating: {noise['seating_hole_mm']:.4f} mm in a hole, "
+        f"{noise['seating_cone_mm']:.4f} mm in the cone ({src['seating']})",
+    ]
+    if s["budget"]:
+        lines += ["", f"{'noise budget (RMS sd)':<30}{'joint 1…5':>45}{'seating':>10}{'total':>10}"]
+        for term, b in s["budget"].items():
+            unit = next(k for k in b if k.startswith("total_")).removeprefix("total_")
+            for part in ("resolution", "repeatability"):
+                values = " ".join(f"{v:8.5f}" for v in b[f"{part}_{unit}"])
+                lines.append(f"  {term.replace('_', ' ')} ({unit}), {part:<14}{values:>45}")
+            lines.append(
+                f"  {term.replace('_', ' ')} ({unit}){'':<16}{'':>45}"
+                f"{b[f'seating_{unit}']:>10.5f}{b[f'total_{unit}']:>10.5f}"
+            )
+    return lines
+
+
+def _outlier_lines(outliers: list[dict[str, Any]]) -> list[str]:
+    if not outliers:
+        return []
+    lines = ["", f"gross errors excluded from the fit ({len(outliers)}):"]
+    for o in outliers:
+        if o["kind"] == "hole pair":
+            what = f"location {o['location']}" + (f", hole {o['hole']}" if "hole" in o else "")
+            off = f"distance off by {o['distance_residual_mm']:+.3f} mm"
+        else:
+            what = f"cone-seat place {o['place']}, articulation {o['articulation']}"
+            off = f"tip {o['tip_deviation_mm']:.3f} mm from the place's point"
+        lines.append(f"  {what}: {o['score']:.1f} sigma, {off}")
+        lines.append(f"    {o['command']}")
+    return lines
+
+
+def _verdict_lines(verdict: dict[str, Any] | None) -> list[str]:
+    if verdict is None:
+        return []
+    c = verdict["consistency"]
+    lo, hi = c["band"]
+    lines = [
+        "",
+        f"consistency: chi-squared {c['chi2']:.1f} on {c['degrees_of_freedom']} degrees of "
+        f"freedom (band {lo:.1f}–{hi:.1f}), {c['excluded']} of {c['records']} records excluded",
+    ]
+    if verdict["accepted"]:
+        lines.append("verdict: accepted (consistent, and better than the nominal where held out)")
+    else:
+        lines += ["verdict: REFUSED, nothing to write:", *(f"  {r}" for r in verdict["reasons"])]
+    return lines
 
 
 def _contributions(stages: list[dict[str, Any]]) -> str:

@@ -4,8 +4,10 @@ Errors in variables: what is measured are joint readings, and their noise
 reaches each residual through that reading's own Jacobian. A hole pair's five
 terms (:mod:`.cost`) have the covariance ``G Σ Gᵀ`` with ``G`` their
 derivatives by the pair's ten readings and ``Σ = diag(σ_j²)`` the joint
-noise; an articulation's tip (:mod:`.articulation`) has ``P Σ Pᵀ``, ``P`` its
-derivatives by its five readings. Each residual is multiplied by the inverse
+noise, plus the balls' seating on the distance; an articulation's tip
+(:mod:`.articulation`) has ``P Σ Pᵀ``, ``P`` its derivatives by its five
+readings, plus the cone's seating. Both come from one physical model
+(:class:`.noise.NoiseModel`). Each residual is multiplied by the inverse
 square root ``W`` of its covariance, so that the whole vector is white noise
 at the true arm: a location where the arm amplifies noise (stretched out, the
 wrist near a singularity) counts less, a well-conditioned one more, and hole
@@ -34,10 +36,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from idcmm.calibration.model import INDEX_D, N_JOINTS
+from idcmm.calibration.model import INDEX_D
 from idcmm.calibration.solver.articulation import ArticulationCost
 from idcmm.calibration.solver.cost import N_TERMS, FixtureCost, kinematics_many, terms_many
 from idcmm.calibration.solver.identify import PARAMETER_SCALES
+from idcmm.calibration.solver.noise import NoiseModel
 
 #: Relative eigenvalue of a residual covariance below which the noise does not reach.
 _REACH = 1e-8
@@ -51,13 +54,6 @@ def inverse_sqrt(cov: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.transpose(v, (0, 2, 1)) * inv[:, :, None]
 
 
-def propagate(jac: NDArray[np.float64], sigma_deg: Sequence[float]) -> NDArray[np.float64]:
-    """Covariances (N, k, k) of residuals with reading Jacobians ``jac`` (N, k, r·5)."""
-    s = np.tile(np.asarray(sigma_deg, dtype=np.float64), jac.shape[2] // N_JOINTS)
-    g = jac * s
-    return g @ np.transpose(g, (0, 2, 1))
-
-
 @dataclass
 class Problem:
     """One weighted least-squares problem over the free unknowns and the place points."""
@@ -68,7 +64,7 @@ class Problem:
     #: The 29-vector that held unknowns keep (free ones are overwritten).
     x_base: NDArray[np.float64]
     free: NDArray[np.int64]
-    sigma_deg: NDArray[np.float64]
+    noise: NoiseModel
     prior_weight: float
     w_holes: NDArray[np.float64]
     w_arts: NDArray[np.float64]
@@ -81,20 +77,19 @@ class Problem:
         x_nominal: NDArray[np.float64],
         x_base: NDArray[np.float64],
         free: Sequence[int],
-        sigma_deg: Sequence[float],
+        noise: NoiseModel,
         *,
         prior_weight: float = 1.0,
         weights_at: NDArray[np.float64] | None = None,
     ) -> Problem:
-        """Weights from ``sigma_deg`` (per joint) propagated at ``weights_at`` (default nominal)."""
-        sig = np.asarray(sigma_deg, dtype=np.float64)
-        if sig.shape != (N_JOINTS,) or not np.all(sig > 0):
-            raise ValueError(f"`sigma_deg` must be {N_JOINTS} positive numbers, got {sig}")
+        """Weights from ``noise`` propagated at ``weights_at`` (default: the nominal)."""
+        if not np.all(noise.joint_sd_deg() > 0):
+            raise ValueError(f"`noise`: every joint needs a positive noise, got {noise}")
         at = x_nominal if weights_at is None else weights_at
         unit = holes.with_weights(np.ones(N_TERMS))
-        w_holes = inverse_sqrt(propagate(unit.reading_jacobian(at), sig))
+        w_holes = inverse_sqrt(noise.hole_covariance(unit.reading_jacobian(at)))
         if arts is not None and arts.n_readings:
-            w_arts = inverse_sqrt(propagate(arts.reading_jacobian(at), sig))
+            w_arts = inverse_sqrt(noise.tip_covariance(arts.reading_jacobian(at)))
         else:
             arts, w_arts = None, np.zeros((0, 3, 3))
         return cls(
@@ -103,24 +98,23 @@ class Problem:
             np.asarray(x_nominal, dtype=np.float64),
             np.asarray(x_base, dtype=np.float64),
             np.asarray(free, dtype=np.int64),
-            sig,
+            noise,
             float(prior_weight),
             w_holes,
             w_arts,
         )
 
-    def rescaled(self, factor: float) -> Problem:
-        """The same problem with every joint noise multiplied by ``factor``."""
-        return Problem(
+    def with_noise(self, noise: NoiseModel, *, weights_at: NDArray[np.float64]) -> Problem:
+        """The same data and unknowns weighted by another noise model."""
+        return Problem.build(
             self.holes,
             self.arts,
             self.x_nominal,
             self.x_base,
             self.free,
-            self.sigma_deg * factor,
-            self.prior_weight,
-            self.w_holes / factor,
-            self.w_arts / factor,
+            noise,
+            prior_weight=self.prior_weight,
+            weights_at=weights_at,
         )
 
     # ------------------------------------------------------------------ unknowns

@@ -544,10 +544,10 @@ def solve_and_report(
     """
     from idcmm.calibration.session import read_session
     from idcmm.calibration.solver.report import format_table, report_json
-    from idcmm.calibration.solver.solve import calibrate_session
+    from idcmm.calibration.solver.calibrate import calibrate_session
 
     session = read_session(session_path)
-    cal = calibrate_session(session, nominal, method="spsa+lm", seed=0)
+    cal = calibrate_session(session, nominal, seed=0)
     if as_json:
         print(report_json(cal), flush=True)
     else:

@@ -294,7 +294,7 @@ def simulated_calibration(seed: int, workdir: Path) -> KinematicModel:
     the wrist turned over at every other one; written to ``workdir``.
     """
     from idcmm.calibration.simulation.experiment import simulate_preset
-    from idcmm.calibration.solver.solve import calibrate_session
+    from idcmm.calibration.solver.calibrate import calibrate_session
 
     folder = workdir / "simulated-calibration"
     paths = simulate_preset(
@@ -303,7 +303,6 @@ def simulated_calibration(seed: int, workdir: Path) -> KinematicModel:
     cal = calibrate_session(
         read_session(paths["train"]),
         read_calibration(paths["nominal"]),
-        method="spsa+lm",
         seed=0,
         validate=read_session(paths["validate"]),
     )

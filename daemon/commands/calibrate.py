@@ -49,10 +49,16 @@ figures a calibration must reach.
 
 SOLVE_DESCRIPTION = """\
 Solve a recorded session into a calibration file. The hole pairs and the
-cone-seat articulations of the session are weighted by the joint noise (from
-its repeat records, or estimated from the residuals); the default runs SPSA,
-then least squares. Exit 0: converged, the calibration written to --out.
-Exit 1: not converged, nothing written. Exit 2: a bad file or option.
+cone-seat articulations are weighted by one physical noise model: each joint's
+resolution (from the arm's counts per revolution in the session header), its
+repeatability (from the repeat records; without them, estimated after the
+mistakes are out) and the seating of the ball. Gross errors (a wrong hole, a
+ball not seated) are found with a robust scale, left out and named with the
+command that re-measures them. The default runs SPSA, then least squares.
+Exit 0: converged and accepted (consistent with the noise model, better than
+the nominal on the held-out data), the calibration written to --out. Exit 1:
+not converged, a design that cannot identify its parameters, or a calibration
+refused (the report says why); nothing written. Exit 2: a bad file or option.
 """
 
 
@@ -358,18 +364,19 @@ def _register_solve(verbs: Any) -> None:
         "--method",
         choices=("spsa", "lm", "spsa+lm"),
         default=None,
-        help="solver: SPSA, Levenberg-Marquardt least squares, or SPSA then least squares "
-        "(default spsa+lm; spsa with --paper)",
+        help="solver: SPSA (in whitened coordinates), Levenberg-Marquardt least squares, or "
+        "SPSA then least squares (default spsa+lm)",
     )
     p.add_argument(
         "--paper",
         action="store_true",
-        help="SPSA exactly as the paper: all 29 free, 700 iterations",
+        help="SPSA exactly as the paper: the paper's gains, all 29 free, 700 iterations (alone)",
     )
     p.add_argument(
         "--tuned-spsa",
         action="store_true",
-        help="SPSA with scaling, gain calibration, averaging and blocking",
+        help="SPSA on Eq. 13 over each term's noise, with per-unknown scaling, gain "
+        "calibration and blocking (alone)",
     )
     p.add_argument("--iterations", type=int, default=700, help="SPSA iterations K (700)")
     p.add_argument("--seed", type=int, default=0, help="seed of SPSA's perturbations (0)")
@@ -402,11 +409,28 @@ def _register_solve(verbs: Any) -> None:
     p.set_defaults(run=run_solve)
 
 
+def solve_method(args: argparse.Namespace) -> Any:
+    """The one strategy the flags name (``--paper`` and ``--tuned-spsa`` run SPSA alone)."""
+    from idcmm.calibration.solver.fit import Method
+
+    if args.paper and args.tuned_spsa:
+        raise ValueError("--paper and --tuned-spsa are two different SPSA runs; choose one")
+    if args.paper or args.tuned_spsa:
+        flag = "--paper" if args.paper else "--tuned-spsa"
+        if args.method not in (None, "spsa"):
+            raise ValueError(
+                f"{flag} runs SPSA alone; it does not combine with --method {args.method}"
+            )
+        return Method.PAPER if args.paper else Method.TUNED
+    return Method.parse(args.method or "spsa+lm")
+
+
 def run_solve(args: argparse.Namespace) -> int:
     from idcmm.calibration.fileio import FileFormatError
     from idcmm.calibration.session import read_session
+    from idcmm.calibration.solver.calibrate import DesignRefused, calibrate_session
+    from idcmm.calibration.solver.fit import FitOptions
     from idcmm.calibration.solver.report import format_table, plot, report_json
-    from idcmm.calibration.solver.solve import calibrate_session
     from idcmm.daemon.bench.outputs import OutputError, check_output, check_plot
 
     try:  # before solving: a report that cannot be written is refused now, not after
@@ -423,34 +447,35 @@ def run_solve(args: argparse.Namespace) -> int:
     except FileFormatError as exc:
         print(f"idcmmd calibrate solve: {exc}", file=sys.stderr)
         return 2
-    method = args.method or ("spsa" if args.paper else "spsa+lm")
-    fix = [f.strip() for f in args.fix.split(",") if f.strip()]
+    fix = tuple(f.strip() for f in args.fix.split(",") if f.strip())
     try:
+        options = FitOptions(
+            method=solve_method(args),
+            iterations=args.iterations,
+            fix=fix,
+            free_hole_distance=args.free_d,
+        )
         cal = calibrate_session(
             session,
             nominal,
-            method=method,
-            paper=args.paper,
-            tuned=args.tuned_spsa,
-            iterations=args.iterations,
+            options,
             seed=args.seed,
             holdout=args.holdout,
             validate=validate,
-            fix=fix,
-            free_hole_distance=args.free_d,
             hole_distance_mm=args.hole_distance,
         )
+    except DesignRefused as exc:
+        print(f"idcmmd calibrate solve: {exc}; {args.out} not written", file=sys.stderr)
+        return 1
     except ValueError as exc:
         print(f"idcmmd calibrate solve: {exc}", file=sys.stderr)
         return 2
     print(report_json(cal) if args.json else format_table(cal))
-    if not cal.result.success:
-        # a calibration that did not converge is no calibration: nothing new at --out
-        print(
-            f"idcmmd calibrate solve: the solve did not converge ({cal.result.message}); "
-            f"{args.out} not written",
-            file=sys.stderr,
-        )
+    for w in cal.warnings:
+        log.warning("%s", w)
+    refused = _why_not_written(cal)
+    if refused:  # no calibration at --out that a script could take for one
+        print(f"idcmmd calibrate solve: {refused}; {args.out} not written", file=sys.stderr)
         return 1
     try:
         if args.plot:
@@ -459,6 +484,13 @@ def run_solve(args: argparse.Namespace) -> int:
     except OSError as exc:  # checked before solving; the disk can still fill meanwhile
         print(f"idcmmd calibrate solve: cannot write: {exc.strerror or exc}", file=sys.stderr)
         return 1
-    for w in cal.warnings:
-        log.warning("%s", w)
     return 0
+
+
+def _why_not_written(cal: Any) -> str | None:
+    """Why a solved calibration must not be written (``None``: it may)."""
+    if not cal.result.success:
+        return f"the solve did not converge ({cal.result.message})"
+    if cal.verdict is not None and not cal.verdict.accepted:
+        return "the calibration is refused: " + "; ".join(cal.verdict.reasons)
+    return None

@@ -13,7 +13,8 @@ from idcmm.calibration.presets import load_preset
 from idcmm.calibration.simulation.virtual_arm import VirtualArm
 from idcmm.calibration.solver.articulation import ArticulationCost
 from idcmm.calibration.solver.cost import FixtureCost
-from idcmm.calibration.solver.solve import gauss_newton_coordinates
+from idcmm.calibration.solver.noise import NoiseModel
+from idcmm.calibration.solver.stages import gauss_newton_coordinates
 from idcmm.calibration.solver.weighted import Problem
 
 SIGMA = np.array([0.003, 0.004, 0.005, 0.004, 0.006])
@@ -44,7 +45,11 @@ def build(truth: KinematicModel, data: dict, *, at: np.ndarray | None = None) ->
     nominal = load_preset("paper-nominal").to_vector()
     holes = FixtureCost.build(data["q0"], data["q1"])
     arts = ArticulationCost.build(data["seats"])
-    return Problem.build(holes, arts, nominal, nominal, FREE, SIGMA, weights_at=at)
+    # joint noise SIGMA alone: encoders far finer, no seating scatter
+    noise = NoiseModel.from_counts(
+        (1 << 32,) * 5, repeatability_deg=SIGMA, seating_hole_mm=0.0, seating_cone_mm=0.0
+    )
+    return Problem.build(holes, arts, nominal, nominal, FREE, noise, weights_at=at)
 
 
 def test_whitened_articulations_are_white_at_the_true_arm(truth: KinematicModel, data) -> None:
