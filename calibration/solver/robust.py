@@ -32,13 +32,12 @@ from scipy.stats import chi2 as chi2_dist
 
 from idcmm.calibration.solver.articulation import ArticulationCost
 from idcmm.calibration.solver.cost import FixtureCost, kinematics
-from idcmm.calibration.solver.fit import (
-    Chi2,
-    FitData,
+from idcmm.calibration.solver.estimate import (
     first_guess,
     needs_estimate,
     repeatability_from_residuals,
 )
+from idcmm.calibration.solver.fit import Chi2, FitData
 from idcmm.calibration.solver.noise import NoiseModel
 from idcmm.calibration.solver.stages import run_lm
 from idcmm.calibration.solver.weighted import Problem, inverse_sqrt

@@ -260,7 +260,6 @@ def run_spsa_whitened(
 
     opts = {**WHITENED_SPSA_GAINS, **(gains or {})}
     first = opts.pop("first_gain")
-    opts["R"] = first * (opts["B"] + 1.0) ** ALPHA
     res = minimize_spsa(
         many,
         np.zeros(problem.n_free),
@@ -269,7 +268,9 @@ def run_spsa_whitened(
         vectorized=True,
         bounds=[(-WHITENED_SPSA_BOX * v_, WHITENED_SPSA_BOX * v_) for v_ in s],
         evaluate_iterates=False,
-        **opts,
+        R=first * (opts["B"] + 1.0) ** ALPHA,
+        C=opts["C"],
+        B=opts["B"],
     )
     x = problem.x_of(y0 + (res.x_best / s) @ v.T)
     res.x = x

@@ -76,7 +76,7 @@ class Problem:
         arts: ArticulationCost | None,
         x_nominal: NDArray[np.float64],
         x_base: NDArray[np.float64],
-        free: Sequence[int],
+        free: Sequence[int] | NDArray[np.int64],
         noise: NoiseModel,
         *,
         prior_weight: float = 1.0,

@@ -543,8 +543,8 @@ def solve_and_report(
     display is then on standard error).
     """
     from idcmm.calibration.session import read_session
-    from idcmm.calibration.solver.report import format_table, report_json
     from idcmm.calibration.solver.calibrate import calibrate_session
+    from idcmm.calibration.solver.report import format_table, report_json
 
     session = read_session(session_path)
     cal = calibrate_session(session, nominal, seed=0)

@@ -12,7 +12,7 @@ import argparse
 import logging
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from idcmm.calibration.files import read_calibration, write_calibration
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
@@ -216,7 +216,7 @@ def _noise(text: str) -> float:
     return value
 
 
-def _wrist_flip(choice: str) -> str | bool:
+def _wrist_flip(choice: str) -> Literal["alternate"] | bool:
     return "alternate" if choice == "alternate" else False
 
 

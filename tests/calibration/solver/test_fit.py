@@ -15,14 +15,8 @@ from idcmm.calibration.simulation.virtual_arm import VirtualArm
 from idcmm.calibration.solver.articulation import ArticulationCost
 from idcmm.calibration.solver.calibrate import calibrate_session
 from idcmm.calibration.solver.cost import FixtureCost
-from idcmm.calibration.solver.fit import (
-    FitData,
-    FitOptions,
-    Method,
-    choose_free,
-    fit,
-    weighted_problem,
-)
+from idcmm.calibration.solver.estimate import weighted_problem
+from idcmm.calibration.solver.fit import FitOptions, Method, choose_free, fit
 from idcmm.calibration.solver.heldout import validation_errors
 from idcmm.calibration.solver.identify import PARAMETER_SCALES, analyse
 from idcmm.calibration.solver.noise import noise_from_session
@@ -158,4 +152,4 @@ def _problem_of(session: Session):
     arts = ArticulationCost.build({p: q for p, (_, q) in session.spat_readings().items()})
     free, _, _ = choose_free(cost, x, arts=arts)
     noise, _ = noise_from_session(session)
-    return weighted_problem(FitData(cost, arts), x, free, noise, 1.0)[0]
+    return weighted_problem(cost, arts, x, free, noise, 1.0)[0]

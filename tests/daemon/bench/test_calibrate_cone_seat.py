@@ -183,13 +183,16 @@ def test_held_out_places_are_never_trained_on_and_give_the_held_out_spread(tmp_p
     ]  # fmt: skip
     alone = tmp_path / "without-held-out.jsonl"
     alone.write_text("\n".join(kept) + "\n")
-    from idcmm.calibration.solver.solve import calibrate_session
+    from idcmm.calibration.solver.calibrate import calibrate_session
+    from idcmm.calibration.solver.fit import FitOptions, Method
 
     nominal = read_calibration(tmp_path / "s-nominal.json")
-    without = calibrate_session(read_session(alone), nominal, method="spsa+lm", seed=0)
+    without = calibrate_session(
+        read_session(alone), nominal, FitOptions(method=Method.SPSA_LM), seed=0
+    )
     guided = read_calibration(out)
     assert np.allclose(guided.to_vector(), without.model.to_vector(), atol=1e-9, rtol=0)
     # and the held-out place is what the report's before/after articulation figures are on
-    again = calibrate_session(s, nominal, method="spsa+lm", seed=0)
+    again = calibrate_session(s, nominal, FitOptions(method=Method.SPSA_LM), seed=0)
     assert again.articulation_after is not None and again.articulation_after["places"] == 1
     assert again.articulation_after["max_mm"] < again.articulation_before["max_mm"]

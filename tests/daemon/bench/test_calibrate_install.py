@@ -18,7 +18,7 @@ from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import read_session
 from idcmm.calibration.simulation.experiment import write_session
 from idcmm.calibration.simulation.virtual_arm import VirtualArm
-from idcmm.calibration.solver.solve import calibrate_session
+from idcmm.calibration.solver.calibrate import calibrate_session
 from idcmm.daemon.bench.calibration_flow import install, install_target
 from idcmm.daemon.bench.guide import Display, GuideError
 from idcmm.daemon.bench.workflow import emulated_install_path
