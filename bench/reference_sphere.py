@@ -33,7 +33,8 @@ from _common import figure_table
 
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.simulation.virtual_arm import PAPER_NOISE_DEG
-from idcmm.daemon.bench.guide import MAIN_PEDAL, emulated_arm
+from idcmm.daemon.bench.arms import emulated_arm
+from idcmm.daemon.bench.operators import MAIN_PEDAL
 
 #: Where the sphere sits: on the plate (30 mm), in front of the arm, left of straight ahead.
 CENTRE_XY_MM = (320.0, 80.0)

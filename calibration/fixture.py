@@ -100,7 +100,7 @@ class Articulation:
         gamma = tuple(float(v) for v in doc["gamma_deg"])
         if len(axis) != 3 or len(gamma) != N_JOINTS or not isinstance(doc["wrist_flipped"], bool):
             raise ValueError("articulation: axis 3 numbers, gamma_deg 5, wrist_flipped a bool")
-        return cls(axis, doc["wrist_flipped"], gamma)  # type: ignore[arg-type]
+        return cls(axis, doc["wrist_flipped"], gamma)
 
 
 @dataclass(frozen=True)
@@ -133,7 +133,7 @@ class SpatPlace:
         point = tuple(float(v) for v in doc["point_mm"])
         if len(point) != 3:
             raise ValueError("spat place: point_mm must be 3 numbers")
-        return cls(point, tuple(Articulation.from_json(a) for a in doc["articulations"]))  # type: ignore[arg-type]
+        return cls(point, tuple(Articulation.from_json(a) for a in doc["articulations"]))
 
 
 def placement_from_json(doc: dict[str, Any]) -> Placement:

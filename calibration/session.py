@@ -18,6 +18,10 @@ counts per revolution when known, creation time); each later line is one record:
 * ``undo`` — cancels the latest earlier record of the named kind, location
   and hole (the operator pressed "undo"); for ``spat`` the location is the
   place, ``articulation`` names the articulation and the hole is 0.
+* ``refusal`` — a reading the guided flow refused at the prompt (a wrong
+  hole, a ball out of its seat): which step (named as an ``undo`` names it),
+  the reason and what was read. It changes no measurement; it is kept so
+  that a resumed session still counts it and the report names it.
 
 A later ``insertion`` for the same (location, hole) replaces the earlier one,
 so re-measuring a location is an append, never an edit. Reading validates
@@ -139,7 +143,25 @@ class UndoRecord(_Strict):
         return self
 
 
-AnyRecord = InsertionRecord | RepeatRecord | SpatRecord | UndoRecord
+class RefusalRecord(_Strict):
+    kind: Literal["refusal"]
+    refused: Literal["insertion", "repeat", "spat"]
+    location: int = Field(ge=0)
+    hole: Literal[0, 1]
+    #: Only for ``refused: "spat"`` (``location`` is then the place); absent otherwise.
+    articulation: int | None = Field(default=None, ge=0, exclude_if=lambda v: v is None)
+    reason: str
+    joint_deg: FiveFloats
+    t: datetime
+
+    @model_validator(mode="after")
+    def _articulation_for_spat(self) -> RefusalRecord:
+        if (self.refused == "spat") != (self.articulation is not None):
+            raise ValueError("`articulation` is required for refused 'spat' and only there")
+        return self
+
+
+AnyRecord = InsertionRecord | RepeatRecord | SpatRecord | UndoRecord | RefusalRecord
 Record = Annotated[AnyRecord, Field(discriminator="kind")]
 _RECORD = TypeAdapter(Record)
 
@@ -158,12 +180,17 @@ class Session:
     repeats: list[RepeatRecord] = field(default_factory=list)
     #: Single-point articulation records by (place, articulation).
     spat: dict[tuple[int, int], SpatRecord] = field(default_factory=dict)
-    #: Everything read, in file order (including undone and replaced records).
+    #: Readings refused at the prompt, in file order (they change no measurement).
+    refusals: list[RefusalRecord] = field(default_factory=list)
+    #: Every measurement and undo read, in file order (including undone and replaced ones).
     log: list[AnyRecord] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     digest: str = ""
 
     def apply(self, record: AnyRecord) -> None:
+        if isinstance(record, RefusalRecord):
+            self.refusals.append(record)
+            return
         self.log.append(record)
         if isinstance(record, InsertionRecord):
             self.insertions[(record.location, record.hole)] = record
@@ -181,6 +208,23 @@ class Session:
                 if (r.location, r.hole) == (record.location, record.hole):
                     del self.repeats[i]
                     break
+
+    def history(self, kind: str, location: int, index: int) -> int:
+        """How many records and refusals the log holds of one step, undone ones included.
+
+        ``kind`` is ``insertion``, ``repeat`` or ``spat``; ``index`` the hole,
+        or for ``spat`` (``location`` the place) the articulation.
+        """
+        n = 0
+        for f in self.refusals:
+            at = f.articulation if f.refused == "spat" else f.hole
+            n += (f.refused, f.location, at) == (kind, location, index)
+        for r in self.log:
+            if isinstance(r, SpatRecord):
+                n += kind == "spat" and (r.place, r.articulation) == (location, index)
+            elif isinstance(r, InsertionRecord | RepeatRecord):
+                n += (r.kind, r.location, r.hole) == (kind, location, index)
+        return n
 
     @property
     def hole_distance_mm(self) -> float:
@@ -446,6 +490,32 @@ class SessionWriter:
                 kind="undo", undo="spat", location=place, hole=0, articulation=articulation, t=now()
             )
         )
+
+    def refusal(
+        self,
+        *,
+        refused: Literal["insertion", "repeat", "spat"],
+        location: int,
+        index: int,
+        reason: str,
+        joint_deg: Iterable[float],
+    ) -> RefusalRecord:
+        """Append a refusal of one step's reading (``index``: the hole, or the articulation)."""
+        spat = refused == "spat"
+        if not spat and index not in (0, 1):
+            raise ValueError(f"`index` (the hole) must be 0 or 1, got {index!r}")
+        record = RefusalRecord(
+            kind="refusal",
+            refused=refused,
+            location=location,
+            hole=0 if spat or index == 0 else 1,
+            articulation=index if spat else None,
+            reason=reason,
+            joint_deg=[float(v) for v in joint_deg],
+            t=now(),
+        )
+        self.append(record)
+        return record
 
     def close(self) -> None:
         if self._fd >= 0:

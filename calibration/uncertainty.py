@@ -281,6 +281,7 @@ def point_uncertainty(
     *,
     joint_std_deg: ArrayLike | None = None,
     samples: ArrayLike | None = None,
+    scatter_mm: ArrayLike | None = None,
     ball_radius_mm: float = 0.0,
     ball_form_mm: float = BALL_FORM_MM,
 ) -> PointUncertainty:
@@ -288,7 +289,10 @@ def point_uncertainty(
 
     ``covariance`` is the calibration's (:class:`CalibrationCovariance`),
     ``joint_std_deg`` (N, 5) and ``samples`` (N,) each reading's window
-    scatter and sample count, when known. With ``ball_radius_mm`` the points
+    scatter and sample count, when known; a point file keeps the tip's 3-D
+    scatter instead (``scatter_mm`` (N,), the root sum of squares of the
+    per-axis standard deviations), which averages down the same way:
+    ``scatter² / 3 / samples`` on each axis. With ``ball_radius_mm`` the points
     are the ball's contacts, and the radius's standard uncertainty
     (``ball_form_mm``: its form and size) adds along each point's stylus.
     """
@@ -300,5 +304,9 @@ def point_uncertainty(
     var = reading_variance(covariance.noise, n, joint_std_deg=joint_std_deg, samples=samples)
     g = d_joint * np.sqrt(var)[:, None, :]
     joints = g @ np.transpose(g, (0, 2, 1))
+    if scatter_mm is not None:
+        k = np.broadcast_to(np.asarray(1 if samples is None else samples, dtype=np.float64), (n,))
+        s2 = np.broadcast_to(np.asarray(scatter_mm, dtype=np.float64), (n,)) ** 2
+        joints = joints + (s2 / (3.0 * k))[:, None, None] * np.eye(3)
     form = ball_form_mm if ball_radius_mm > 0 else 0.0
     return PointUncertainty(point, stylus, factor, (form * stylus)[:, :, None], joints)

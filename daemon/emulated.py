@@ -23,6 +23,10 @@ if TYPE_CHECKING:
 
 #: The paper arm's identity: a MicroScribe protocol, the preset's serial.
 PAPER_IDENTITY = {"model_name": "paper", "serial": "paper", "comment": "Standard"}
+#: The serial of the emulated paper arm in every idcmmd command (``run --emulate``, the
+#: guided ``calibrate``/``verify``/``probe pivot --emulate``): a calibration one of them
+#: writes is the arm's that the others serve. ``emulator://?preset=paper`` keeps ``paper``.
+EMULATED_SERIAL = "EMU-PAPER"
 
 
 def paper(seed: int | None) -> EmulatedArm:
@@ -56,10 +60,13 @@ def dx3(seed: int | None) -> EmulatedArm:
 PRESETS = {"paper": paper, "3dx": dx3}
 
 
-def build_emulator(preset: str, *, seed: int | None, baudrate: int) -> Emulator:
-    """The emulator of a preset, not yet serving (the daemon knows both layers' sides)."""
+def build_emulator(
+    preset: str, *, seed: int | None, baudrate: int, serial: str | None = None
+) -> Emulator:
+    """The emulator of a preset, not yet serving (the daemon knows both layers' sides);
+    ``serial`` replaces the preset's."""
     from idcmm.driver.urlhandler.protocol_emulator import emulator_for_url, emulator_url
 
-    url = emulator_url(preset, seed=seed, baud=baudrate)
+    url = emulator_url(preset, seed=seed, baud=baudrate, serial=serial)
     factory = PRESETS.get(preset)
     return emulator_for_url(url, arm=None if factory is None else factory(seed))

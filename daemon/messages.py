@@ -74,6 +74,24 @@ class PointMessage(_Message):
     n: int = Field(ge=1, description="number of still samples averaged")
     window_s: float = Field(description="half-width of the window around the press, s")
     calibration: str = Field(description="digest of the calibration in force")
+    joint_deg: list[float] | None = Field(
+        None,
+        min_length=5,
+        max_length=5,
+        description="mean joint readings θ of the still samples, degrees: the point re-made "
+        "with another calibration (idcmmd reprocess)",
+    )
+    u_mm: Vec3 | None = Field(
+        None,
+        min_length=3,
+        max_length=3,
+        description="standard uncertainty of tip_mm per axis (calibration, joints, averaging); "
+        "null when the calibration holds no covariance (see u_note)",
+    )
+    cov_mm2: list[Vec3] | None = Field(
+        None, min_length=3, max_length=3, description="the 3×3 covariance of tip_mm, mm²"
+    )
+    u_note: str | None = Field(None, description="why there is no u_mm, when there is none")
 
 
 class DeviceInfo(_Message):

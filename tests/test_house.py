@@ -140,10 +140,7 @@ MAX_MODULE_LINES = 600
 MAX_FUNCTION_LINES = 100
 #: Rooms still waiting for their split, by path (module) or path:function. Each entry
 #: must still be over its limit: a split that lands removes its line here.
-WAITING: set[str] = {
-    "daemon/bench/calibration_flow.py",
-    "daemon/bench/guide.py",
-}
+WAITING: set[str] = set()
 
 
 def function_lines(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:

@@ -98,7 +98,8 @@ def plan_articulations(
     keep = [int(order[i]) for i in _wrap_safe_subset(theta[order], n, flipped_all)]
     if len(keep) < n:
         raise ValueError(
-            f"only {len(keep)} of {n} articulations about {np.round(point_mm, 1).tolist()} mm "
+            f"only {len(keep)} of {n} articulations about "
+            f"{np.round(np.asarray(point_mm, dtype=np.float64), 1).tolist()} mm "
             "keep every joint clear of its reading's wrap; choose another place"
         )
     gamma = gamma_from_readings(model, theta[keep])
@@ -193,7 +194,7 @@ def plan_cone_seats(
     turned over every other time): a place is worth what it adds to what the
     hole pairs already tell, chiefly ``hz`` and how the tip offset trades
     against the wrist's offsets.
-    Returns :class:`idcmm.calibration.verify.SpatPlace` objects: ``point_mm``,
+    Returns :class:`idcmm.calibration.fixture.SpatPlace` objects: ``point_mm``,
     ``articulations`` (each with ``describe()``), ``describe(plate_mm=...)``.
     Same arguments ⇒ same plan. Raises ``ValueError`` when a height has no
     reachable site.

@@ -257,7 +257,9 @@ def make_plan(
     order = greedy_order(blocks, ident, locations)
     predicted = tuple(condition_number(blocks[order[: k + 1]], ident) for k in range(len(order)))
     rest = np.setdiff1d(np.arange(len(candidates)), order)
-    held = rng.choice(rest, size=validation, replace=False) if validation else []
+    held: NDArray[np.int64] | list[int] = (
+        rng.choice(rest, size=validation, replace=False) if validation else []
+    )
     planned = [PlannedLocation(k, candidates[i], False) for k, i in enumerate(order)]
     planned += [
         PlannedLocation(locations + k, candidates[int(i)], True) for k, i in enumerate(held)

@@ -103,6 +103,14 @@ class Calibration:
     verdict: Verdict | None = None
     budget: list[TermBudget] = field(default_factory=list)
 
+    def refusal(self) -> str | None:
+        """Why this calibration must not be written (``None``: it may be)."""
+        if not self.result.success:
+            return f"the solve did not converge ({self.result.message})"
+        if self.verdict is not None and not self.verdict.accepted:
+            return "the calibration is refused: " + "; ".join(self.verdict.reasons)
+        return None
+
     def summary(self) -> dict[str, Any]:
         """Everything a report or the file's provenance needs, JSON-ready."""
         r = self.result
@@ -268,16 +276,21 @@ def check_design(
     rows = 3 * data.holes.n_locations + 3 * n_art
     if not unseen and rows - unknowns >= MIN_DOF:
         return
-    need = math.ceil((unknowns + MIN_DOF - 3 * n_art) / 3)
-    what = (
-        f"cannot identify {', '.join(unseen)} (condition number ∞)"
-        if unseen
-        else f"leaves {rows - unknowns} degrees of freedom"
+    given = (
+        f"{data.holes.n_locations} hole pairs and {n_art} articulations give {rows} equations "
+        f"for {unknowns} unknowns"
     )
-    raise DesignRefused(
-        f"{session.path}: the design {what}: {data.holes.n_locations} hole pairs and {n_art} "
-        f"articulations give {rows} equations for {unknowns} unknowns; measure at least "
-        f"{need} locations (the guided default plans enough), nothing was solved"
+    if rows - unknowns < MIN_DOF:
+        need = math.ceil((unknowns + MIN_DOF - 3 * n_art) / 3)
+        raise DesignRefused(
+            f"{session.path}: the design leaves {rows - unknowns} degrees of freedom ({given}); "
+            f"measure at least {need} locations (necessary, not sufficient: the guided default "
+            "plans enough), nothing was solved"
+        )
+    raise DesignRefused(  # enough equations, but they do not see every direction
+        f"{session.path}: the design cannot identify {', '.join(unseen)} (condition number ∞; "
+        f"{given}); measure more locations, spread over plate heights and wrist postures "
+        "(the guided default plans enough), nothing was solved"
     )
 
 

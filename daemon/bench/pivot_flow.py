@@ -18,7 +18,6 @@ true one, so the pivot's answer can be checked against it.
 
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
 from typing import Any
@@ -28,12 +27,24 @@ import numpy as np
 from idcmm.calibration.files import calibration_document, write_calibration
 from idcmm.calibration.fixture import SpatPlace
 from idcmm.calibration.geometry import GeometryError, pivot
-from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.planning.articulations import plan_articulations
 from idcmm.calibration.session import SessionWriter, read_session
-from idcmm.daemon.bench.guide import Display, GuideError, Outcome, SpatStep, Step, spat_steps
+from idcmm.daemon.bench.arms import EMULATED_TRUE, ArmSource
+from idcmm.daemon.bench.display import Display
+from idcmm.daemon.bench.engine import Outcome, OutcomeKind
+from idcmm.daemon.bench.errors import GuideError
+from idcmm.daemon.bench.install import (
+    check_installable,
+    emulated_install_path,
+    install_target,
+    put_in_place,
+)
+from idcmm.daemon.bench.options import InstallOptions, PivotOptions, Remembered
 from idcmm.daemon.bench.outputs import check_output
+from idcmm.daemon.bench.steps import SpatStep, Step, spat_steps
+from idcmm.daemon.bench.verification_flow import installed_calibration, load_model
 from idcmm.daemon.bench.workflow import Workflow, command_line
+from idcmm.driver.arm import ArmInfo
 
 TOOL = "idcmmd probe pivot"
 #: Where the seat goes: in front of the arm, on the plate (mm, base frame).
@@ -50,28 +61,55 @@ class PivotFlow(Workflow):
     folder_prefix = "idcmm-pivot-"
     file_prefix = "pivot-"
 
-    def __init__(self, args: argparse.Namespace, display: Display) -> None:
-        super().__init__(args, display)
+    def __init__(self, opts: PivotOptions, source: ArmSource | None, display: Display) -> None:
+        self.opts = opts
+        super().__init__(opts.bench, source, display)
         self.place: SpatPlace | None = None
         self.result: dict[str, Any] | None = None
+        #: The calibration whose kinematics are used, as named (file or preset:NAME).
+        self.calibration_spec: str | None = None
+
+    def given(self) -> Remembered:
+        i = self.opts.install
+        return Remembered(
+            out=self.opts.out or None,
+            install=i.install,
+            install_to=i.install_to,
+            config=i.config,
+            calibration=self.opts.calibration,
+        )
+
+    @property
+    def out(self) -> str:
+        return self.remembered.out or self.opts.out
+
+    def install_path(self) -> Path:
+        r = self.remembered
+        own = self.source.own_calibration if self.source is not None else None
+        opts = InstallOptions(r.install, r.install_to, r.config, self.opts.install.reload_pid)
+        return install_target(opts, own=own)
 
     def check_args(self) -> None:
-        if self.args.readings < 20:
+        if self.opts.readings < 20:
             raise GuideError("--readings: a pivot needs at least 20 readings")
-        if not (math.isfinite(self.args.max_residual) and self.args.max_residual > 0):
+        if not (math.isfinite(self.opts.max_residual) and self.opts.max_residual > 0):
             raise GuideError("--max-residual must be a positive distance in mm")
         super().check_args()
-        check_output("--out", self.args.out)
-        if self.args.install:
-            from idcmm.daemon.bench.calibration_flow import _check_installable, install_target
 
-            _check_installable(install_target(self.args, self.workdir))
+    def check_outputs(self) -> None:
+        if not self.out:
+            raise GuideError("--out: name the calibration to write, e.g. --out new-stylus.json")
+        check_output("--out", self.out)
+        if self.remembered.install:
+            check_installable(self.install_path())
 
     def run(self) -> int:
         """Collect and solve; ``--resume`` without an arm solves the complete session again."""
-        if self.args.port or self.args.emulate:
+        if self.source is not None:
             return super().run()
         self.check_args()
+        self.resume_options()
+        self.check_outputs()
         self.session_path, self.workdir = self.paths()
         self.load_nominal(None)
         session = read_session(self.session_path)
@@ -90,7 +128,7 @@ class PivotFlow(Workflow):
     # ---------------------------------------------------------------- session
     def open_session(self, path: Path, identity: dict[str, str]) -> SessionWriter:
         assert self.nominal is not None
-        if self.args.resume:
+        if self.options.resume:
             writer = SessionWriter.resume(path)
             try:
                 meta = writer.session.header.meta
@@ -102,11 +140,11 @@ class PivotFlow(Workflow):
                 raise GuideError(f"{path}: not a session of {TOOL} ({exc})") from None
             self.refuse_other_arm(writer, identity)
             return writer
-        rng = np.random.default_rng(self.args.seed or 0)
+        rng = np.random.default_rng(self.seed)
         model = self.planning_model()
         try:
             arts = plan_articulations(
-                SEAT_MM, self.args.readings, rng, model, max_tilt_deg=PIVOT_TILT_DEG
+                SEAT_MM, self.opts.readings, rng, model, max_tilt_deg=PIVOT_TILT_DEG
             )
         except ValueError as exc:
             raise GuideError(str(exc)) from None
@@ -114,10 +152,11 @@ class PivotFlow(Workflow):
         d = self.nominal.hole_distance_mm
         meta = {
             "tool": TOOL,
-            "emulated": bool(self.args.emulate),
+            "emulated": self.true_model is not None,
             "calibration": calibration_document(self.nominal),
             "calibration_source": self.nominal_source,
-            "plan": {"seed": self.args.seed or 0, "place": self.place.to_json()},
+            "plan": {"seed": self.seed, "place": self.place.to_json()},
+            "options": self.remembered.to_json(),
         }
         try:
             return SessionWriter.create(
@@ -126,35 +165,30 @@ class PivotFlow(Workflow):
         except FileExistsError:
             raise GuideError(f"{path} exists: continue it with --resume {path}") from None
 
-    def planning_model(self) -> KinematicModel:
-        """The emulated arm's true model moves the virtual operator (its stylus included)."""
-        if self.args.emulate:
-            from idcmm.calibration.presets import load_preset
-
-            return load_preset("paper-true")
-        assert self.nominal is not None
-        return self.nominal
-
-    def load_nominal(self, info: Any) -> None:
+    def load_nominal(self, info: ArmInfo | None) -> None:
         """The calibration whose kinematics are used (only its tip is estimated)."""
-        from idcmm.daemon.bench.verification_flow import installed_calibration, load_model
-
-        spec = self.args.calibration
+        spec = self.remembered.calibration
         if spec is None:
-            installed = installed_calibration(self.args, emulated=bool(self.args.emulate))
+            emulated = self.true_model is not None
+            if self.source is None and self.session_path is not None:  # solving again
+                emulated = bool(read_session(self.session_path).header.meta.get("emulated"))
+            own = emulated_install_path() if emulated else None
+            installed = installed_calibration(self.opts.install.config, own=own)
             if installed is not None:
                 spec = str(installed)
-            elif self.args.emulate:
-                spec = "preset:paper-true"  # the emulated arm's own kinematics
+            elif emulated:
+                spec = f"preset:{EMULATED_TRUE}"  # the emulated arm's own kinematics
             else:
                 raise GuideError(
                     "no calibration: none is installed (the daemon's settings name no "
                     "calibration file); name the arm's with --calibration CAL"
                 )
-            self.args.calibration = spec
+        self.calibration_spec = spec
         self.nominal = load_model(spec)
         self.nominal_source = spec
-        self.args.nominal = spec  # so the workflow names it, not the arm's EEPROM
+
+    def nominal_label(self) -> str:
+        return self.nominal_source
 
     def make_steps(self) -> list[Step]:
         assert self.place is not None
@@ -171,7 +205,7 @@ class PivotFlow(Workflow):
         return self.spat_prompt(step, attempt, places=1, plate_mm=SEAT_MM[2])
 
     def progress(self, outcome: Outcome) -> str | None:
-        if outcome.kind not in ("recorded", "undone"):
+        if outcome.kind not in (OutcomeKind.RECORDED, OutcomeKind.UNDONE):
             return None
         return f"pivot {len(self.session.spat)}/{len(self.steps)} readings"
 
@@ -182,7 +216,7 @@ class PivotFlow(Workflow):
         readings = np.concatenate([q for _, q in session.spat_readings().values()])
         rotation, origin = self.nominal.stylus_frames(readings)
         try:
-            fit = pivot(rotation, origin, min_spread_deg=self.args.min_spread)
+            fit = pivot(rotation, origin, min_spread_deg=self.opts.min_spread)
         except GeometryError as exc:
             raise GuideError(f"{exc} (session {self.session_path})") from None
         old = np.array(self.nominal.tip_mm)
@@ -198,10 +232,10 @@ class PivotFlow(Workflow):
             "spread_deg": fit.spread_deg,
         }
         self.display.line(format_pivot(self.result))
-        if fit.max_mm > self.args.max_residual:
+        if fit.max_mm > self.opts.max_residual:
             raise GuideError(
                 f"the largest residual is {fit.max_mm:.3f} mm (over --max-residual "
-                f"{self.args.max_residual:g}): did the seat or the stylus move? Not written"
+                f"{self.opts.max_residual:g}): did the seat or the stylus move? Not written"
             )
         tip = (float(fit.tip_mm[0]), float(fit.tip_mm[1]), float(fit.tip_mm[2]))
         provenance = {
@@ -212,21 +246,27 @@ class PivotFlow(Workflow):
             **{k: v for k, v in self.result.items() if k != "previous_tip_mm"},
         }
         model = self.nominal.replace(tip_mm=tip, provenance=provenance)
-        write_calibration(model, self.args.out)
-        self.display.line(f"calibration with the new tip written to {self.args.out}")
-        if self.args.install:
-            from idcmm.daemon.bench.calibration_flow import install_target, put_in_place
-
-            target = install_target(self.args, self.workdir)
+        write_calibration(model, self.out)
+        self.display.line(f"calibration with the new tip written to {self.out}")
+        if self.remembered.install:
             why = f"new tip, {self.result['change_mm']:.3f} mm from the old"
-            put_in_place(model, target, self.display, reload_pid=self.args.reload_pid, why=why)
+            put_in_place(
+                model,
+                self.install_path(),
+                self.display,
+                reload_pid=self.opts.install.reload_pid,
+                why=why,
+            )
         return 0
 
     def finish_command(self) -> str:
+        r = self.remembered
         return command_line(
             "idcmmd", "probe", "pivot", "--resume", self.session_path,
-            "--calibration", self.args.calibration, "--out", self.args.out,
-            "--install" if self.args.install else None,
+            "--calibration", self.calibration_spec, "--out", self.out,
+            "--install" if r.install else None,
+            *(("--install-to", r.install_to) if r.install_to else ()),
+            *(("--config", r.config) if r.config else ()),
         )  # fmt: skip
 
 
@@ -243,7 +283,3 @@ def format_pivot(r: dict[str, Any]) -> str:
             f"  residuals             rms {r['rms_mm']:.4f} mm, max {r['max_mm']:.4f} mm",
         ]
     )
-
-
-def run_pivot(args: argparse.Namespace, display: Display) -> int:
-    return PivotFlow(args, display).execute()

@@ -24,12 +24,11 @@ passed, when MPEs are given), 1 a test failed its MPE.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -49,18 +48,15 @@ from idcmm.calibration.planning.verification import (
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import Session, SessionWriter, read_session
 from idcmm.calibration.verify import Verification, format_report, verify_session
-from idcmm.daemon.bench.guide import (
-    Display,
-    GuideError,
-    Outcome,
-    SpatStep,
-    Step,
-    describe_step,
-    next_step,
-    spat_steps,
-)
+from idcmm.daemon.bench.arms import EMULATED_TRUE, ArmSource
+from idcmm.daemon.bench.display import Display
+from idcmm.daemon.bench.engine import Outcome, OutcomeKind
+from idcmm.daemon.bench.errors import GuideError
+from idcmm.daemon.bench.install import daemon_calibration, emulated_install_path
+from idcmm.daemon.bench.options import Remembered, VerifyOptions
 from idcmm.daemon.bench.outputs import check_plot
-from idcmm.daemon.bench.workflow import Workflow, command_line, emulated_install_path
+from idcmm.daemon.bench.steps import SpatStep, Step, StepKind, next_step, spat_steps
+from idcmm.daemon.bench.workflow import Workflow, command_line
 
 log = logging.getLogger(__name__)
 
@@ -69,14 +65,14 @@ TESTS = {"length": ("length",), "spat": ("spat",), "all": ("length", "spat")}
 #: The demonstration calibration's source, as the report names it.
 DEMONSTRATION = "a demonstration calibration solved from a simulated paper session"
 
-__all__ = ["SpatStep", "VerificationFlow", "make_steps", "run_verify", "simulated_calibration"]
+__all__ = ["VerificationFlow", "make_steps", "simulated_calibration"]
 
 
-def _check_counts(args: argparse.Namespace) -> None:
+def _check_counts(opts: VerifyOptions) -> None:
     for flag, value, least in (
-        ("--locations", args.locations, 1),
-        ("--places", args.places, 1),
-        ("--articulations", args.articulations, 2),
+        ("--locations", opts.locations, 1),
+        ("--places", opts.places, 1),
+        ("--articulations", opts.articulations, 2),
     ):
         if value < least:
             raise GuideError(f"{flag}: at least {least}, got {value}")
@@ -89,7 +85,7 @@ def make_steps(plan: VerificationPlan, tests: Sequence[str]) -> list[Step]:
     if "length" in tests:
         for j, placement in enumerate(plan.length):
             for hole in (0, 1):
-                steps.append(Step(len(steps), "insertion", j, hole, placement))
+                steps.append(Step(len(steps), StepKind.INSERTION, j, hole, placement))
     if "spat" in tests:
         steps.extend(spat_steps(plan.spat, start=len(steps), validation=True))
     return steps
@@ -103,45 +99,61 @@ class VerificationFlow(Workflow):
     folder_prefix = "idcmm-verify-"
     file_prefix = "verify-"
 
-    def __init__(self, args: argparse.Namespace, display: Display, out: TextIO) -> None:
-        super().__init__(args, display)
+    def __init__(
+        self, opts: VerifyOptions, source: ArmSource | None, display: Display, out: TextIO
+    ) -> None:
+        self.opts = opts
+        super().__init__(opts.bench, source, display)
         self.out = out
         self.plan: VerificationPlan | None = None
-        self.tests: tuple[str, ...] = TESTS[args.test]
+        self.tests: tuple[str, ...] = TESTS[opts.test]
         self.calibrated: tuple[KinematicModel, str] | None = None
+
+    def given(self) -> Remembered:
+        o = self.opts
+        return Remembered(
+            calibration=o.calibration, mpe_length=o.mpe_length, mpe_spat=o.mpe_spat, plot=o.plot
+        )
 
     # ----------------------------------------------------------------- checks
     def check_args(self) -> None:
-        _check_counts(self.args)
+        _check_counts(self.opts)
         super().check_args()
-        if self.args.plot:
-            check_plot("--plot", self.args.plot)
-
-    @property
-    def live(self) -> bool:
-        """An arm to collect from (else ``--resume`` evaluates a complete session)."""
-        return bool(self.args.port or self.args.emulate)
+        if self.opts.plot:
+            check_plot("--plot", self.opts.plot)
 
     def prepare(self) -> None:
-        self.calibrated = self.choose_calibration(emulated=bool(self.args.emulate))
+        if self.remembered.plot and self.remembered.plot != self.opts.plot:
+            check_plot("--plot", self.remembered.plot)
+        own = self.source.own_calibration if self.source is not None else None
+        self.calibrated = self.choose_calibration(own=own, emulated=self.true_model is not None)
+
+    def check_model(self) -> KinematicModel:
+        """The calibration under verification: the model the readings are checked against."""
+        return self.calibrated[0] if self.calibrated is not None else super().check_model()
 
     def run(self) -> int:
-        if self.live:
+        if self.source is not None:
             return super().run()
         self.check_args()
+        self.resume_options()
         self.session_path, self.workdir = self.paths()
-        session, self.nominal, self.tests, self.nominal_source = recorded(self.args)
+        session, self.nominal, self.tests, self.nominal_source = recorded(self.opts)
         emulated = bool(session.header.meta.get("emulated"))
-        self.calibrated = self.choose_calibration(emulated=emulated)
+        own = emulated_install_path() if emulated else None
+        self.calibrated = self.choose_calibration(own=own, emulated=emulated)
         return self.report(session, emulated=emulated)
 
-    def choose_calibration(self, *, emulated: bool) -> tuple[KinematicModel, str]:
-        """The model under verification and where it came from (before anything starts)."""
-        spec = self.args.calibration
+    def choose_calibration(self, *, own: Path | None, emulated: bool) -> tuple[KinematicModel, str]:
+        """The model under verification and where it came from (before anything starts).
+
+        ``own``: where an emulated arm's installed calibration is.
+        """
+        spec = self.remembered.calibration
         if spec is not None and spec != "simulated":
             return load_model(spec), spec
         if spec is None:
-            installed = installed_calibration(self.args, emulated=emulated)
+            installed = installed_calibration(self.opts.config, own=own)
             if installed is not None:
                 self.display.line(f"calibration: the installed one, {installed}")
                 return read_calibration(installed), str(installed)
@@ -156,20 +168,26 @@ class VerificationFlow(Workflow):
             f"calibration: none given or installed for the emulated arm; verifying {DEMONSTRATION} "
             "(run idcmmd calibrate --emulate --install to verify your own)"
         )
-        model = simulated_calibration(self.args.seed or 0, self.workdir)
+        model = simulated_calibration(self.seed, self.workdir)
         return model, DEMONSTRATION
 
     # ---------------------------------------------------------------- session
     def open_session(self, path: Path, identity: dict[str, str]) -> SessionWriter:
         assert self.nominal is not None
-        writer, self.plan, self.tests = open_session(
-            self.args,
-            path,
-            identity,
-            self.planning_model(),
-            self.tests,
-            (self.nominal, self.nominal_source),
-            self,
+        if self.options.resume:
+            writer, self.plan, self.tests = resume_session(path)
+            self.refuse_other_arm(writer, identity)
+            return writer
+        meta = {
+            "tool": TOOL,
+            "tests": list(self.tests),
+            "emulated": self.true_model is not None,
+            "nominal": calibration_document(self.nominal),
+            "nominal_source": self.nominal_source,
+            "options": self.remembered.to_json(),
+        }
+        writer, self.plan = new_session(
+            self.opts, path, identity, self.planning_model(), self.tests, seed=self.seed, meta=meta
         )
         return writer
 
@@ -202,11 +220,11 @@ class VerificationFlow(Workflow):
         )
 
     def progress(self, outcome: Outcome) -> str | None:
-        if outcome.kind not in ("recorded", "undone"):
+        if outcome.kind not in (OutcomeKind.RECORDED, OutcomeKind.UNDONE):
             return None
         session = self.session
-        n_length = sum(1 for s in self.steps if s.kind == "insertion") // 2
-        n_spat = sum(1 for s in self.steps if s.kind == "spat")
+        n_length = sum(1 for s in self.steps if s.kind is StepKind.INSERTION) // 2
+        n_spat = sum(1 for s in self.steps if s.kind is StepKind.SPAT)
         return (
             f"length {len(session.complete_locations())}/{n_length} locations · "
             f"articulations {len(session.spat)}/{n_spat}"
@@ -215,60 +233,58 @@ class VerificationFlow(Workflow):
     # ----------------------------------------------------------------- finish
     def finish(self) -> int:
         assert self.session_path is not None
-        return self.report(read_session(self.session_path), emulated=bool(self.args.emulate))
+        return self.report(read_session(self.session_path), emulated=self.true_model is not None)
 
     def report(self, session: Session, *, emulated: bool) -> int:
         assert self.nominal is not None and self.calibrated is not None
         models = {"nominal": self.nominal}
         sources = {"nominal": self.nominal_source}
         if emulated:  # what a perfect calibration would give on the same readings
-            models["true arm"] = load_preset("paper-true")
+            models["true arm"] = self.true_model or load_preset(EMULATED_TRUE)
             sources["true arm"] = "the emulated arm's true model (paper Table 2)"
         models["calibrated"], sources["calibrated"] = self.calibrated  # last: the one verified
         verification = verify_session(
             session,
             models,
             tests=self.tests,
-            mpe_length_mm=self.args.mpe_length,
-            mpe_spat_mm=self.args.mpe_spat,
+            mpe_length_mm=self.remembered.mpe_length,
+            mpe_spat_mm=self.remembered.mpe_spat,
             sources=sources,
         )
-        if self.args.json:
+        if self.options.json:
             self.out.write(json.dumps(verification.to_json(), indent=2) + "\n")
         else:
             self.out.write(format_report(verification) + "\n")
         self.out.flush()
-        if self.args.plot:
-            plot_verification(verification, self.args.plot)
-            self.display.line(f"plot written to {self.args.plot}")
+        plot = self.remembered.plot
+        if plot:
+            plot_verification(verification, plot)
+            self.display.line(f"plot written to {plot}")
         return 1 if verification.passed is False else 0
 
     def finish_command(self) -> str:
         cal = self.calibrated[1] if self.calibrated else "CAL.json"
-        spec = self.args.calibration or (cal if Path(cal).exists() else None)
+        spec = self.remembered.calibration or (cal if Path(cal).exists() else None)
+        r = self.remembered
         return command_line(
             "idcmmd", "verify", "--resume", self.session_path,
             *(("--calibration", spec) if spec else ()),
-            *(("--plot", self.args.plot) if self.args.plot else ()),
-            "--json" if self.args.json else None,
+            *(("--plot", r.plot) if r.plot else ()),
+            *(("--mpe-length", r.mpe_length) if r.mpe_length else ()),
+            *(("--mpe-spat", r.mpe_spat) if r.mpe_spat else ()),
+            "--json" if self.options.json else None,
         )  # fmt: skip
 
 
-def installed_calibration(args: argparse.Namespace, *, emulated: bool) -> Path | None:
+def installed_calibration(config: str | None, *, own: Path | None) -> Path | None:
     """The calibration file the daemon would use (``--config``'s), if there is one.
 
-    An emulated arm's is where ``idcmmd calibrate --emulate --install`` puts it.
+    ``own`` is an emulated arm's (where ``idcmmd calibrate --emulate --install``
+    puts it), used when no ``--config`` is given.
     """
-    if emulated and not getattr(args, "config", None):
-        path = emulated_install_path()
-        return path if path.is_file() else None
-    from idcmm.daemon.config import ConfigError, load_settings
-
-    try:
-        settings, _ = load_settings(getattr(args, "config", None))
-    except ConfigError as exc:
-        raise GuideError(str(exc)) from None
-    spec = settings.calibration
+    if own is not None and not config:
+        return own if own.is_file() else None
+    spec, _ = daemon_calibration(config)
     if spec is None or spec == "arm" or spec.startswith("preset:"):
         return None
     path = Path(spec)
@@ -313,88 +329,81 @@ def simulated_calibration(seed: int, workdir: Path) -> KinematicModel:
 
 
 # --------------------------------------------------------------------- sessions
-def open_session(
-    args: argparse.Namespace,
+def _read_plan(meta: dict[str, Any]) -> tuple[VerificationPlan, tuple[str, ...]]:
+    if meta.get("tool") != TOOL:
+        raise ValueError("no verification plan in its header")
+    return VerificationPlan.from_json(meta["plan"]), tuple(str(t) for t in meta["tests"])
+
+
+def resume_session(path: Path) -> tuple[SessionWriter, VerificationPlan, tuple[str, ...]]:
+    """Reopen ``--resume`` with its plan and tests (the caller checks it is this arm's)."""
+    writer = SessionWriter.resume(path)
+    try:
+        plan, tests = _read_plan(writer.session.header.meta)
+    except (KeyError, TypeError, ValueError) as exc:
+        writer.close()
+        raise GuideError(f"{path}: not a session of {TOOL} ({exc})") from None
+    return writer, plan, tests
+
+
+def new_session(
+    opts: VerifyOptions,
     path: Path,
     identity: dict[str, str],
     planning_model: KinematicModel,
     tests: Sequence[str],
-    nominal: tuple[KinematicModel, str],
-    flow: Workflow,
-) -> tuple[SessionWriter, VerificationPlan, tuple[str, ...]]:
-    """Create the session with its plan, or reopen ``--resume`` after checking it."""
-    if args.resume:
-        writer = SessionWriter.resume(path)
-        try:
-            meta = writer.session.header.meta
-            if meta.get("tool") != TOOL:
-                raise ValueError("no verification plan in its header")
-            plan = VerificationPlan.from_json(meta["plan"])
-            recorded_tests = tuple(str(t) for t in meta["tests"])
-        except (KeyError, TypeError, ValueError) as exc:
-            writer.close()
-            raise GuideError(f"{path}: not a session of {TOOL} ({exc})") from None
-        flow.refuse_other_arm(writer, identity)
-        return writer, plan, recorded_tests
-    d = args.hole_distance or PAPER_HOLE_DISTANCE_MM
+    *,
+    seed: int,
+    meta: dict[str, Any],
+) -> tuple[SessionWriter, VerificationPlan]:
+    """Plan the tests and create the session; ``meta`` goes into its header, with the plan."""
+    d = opts.hole_distance or PAPER_HOLE_DISTANCE_MM
     plan = plan_verification(
         planning_model,
-        seed=args.seed or 0,
-        locations=args.locations if "length" in tests else 0,
-        places=args.places if "spat" in tests else 0,
-        articulations=args.articulations,
+        seed=seed,
+        locations=opts.locations if "length" in tests else 0,
+        places=opts.places if "spat" in tests else 0,
+        articulations=opts.articulations,
         hole_distance_mm=d,
     )
     bounds = (
         PAPER_BOUNDS_MM if PAPER_BOUNDS_MM[0] <= d <= PAPER_BOUNDS_MM[1] else (d - 0.25, d + 0.25)
     )
-    meta = {
-        "tool": TOOL,
-        "tests": list(tests),
-        "emulated": bool(args.emulate),
-        "nominal": calibration_document(nominal[0]),
-        "nominal_source": nominal[1],
-        "plan": plan.to_json(),
-    }
     try:
         writer = SessionWriter.create(
-            path, hole_distance_mm=d, bounds_mm=bounds, arm=identity, meta=meta
+            path,
+            hole_distance_mm=d,
+            bounds_mm=bounds,
+            arm=identity,
+            meta={**meta, "plan": plan.to_json()},
         )
     except FileExistsError:
         raise GuideError(f"{path} exists: continue it with --resume {path}") from None
-    return writer, plan, tuple(tests)
+    return writer, plan
 
 
-def recorded(args: argparse.Namespace) -> tuple[Session, KinematicModel, tuple[str, ...], str]:
+def recorded(opts: VerifyOptions) -> tuple[Session, KinematicModel, tuple[str, ...], str]:
     """A complete session evaluated without an arm: (session, nominal, tests, nominal source)."""
-    session = read_session(args.resume)
+    path = opts.bench.resume
+    assert path is not None
+    session = read_session(path)
     meta = session.header.meta
     try:
-        if meta.get("tool") != TOOL:
-            raise ValueError("no verification plan in its header")
-        plan = VerificationPlan.from_json(meta["plan"])
-        tests = tuple(str(t) for t in meta["tests"])
+        plan, tests = _read_plan(meta)
     except (KeyError, TypeError, ValueError) as exc:
-        raise GuideError(f"{args.resume}: not a session of {TOOL} ({exc})") from None
+        raise GuideError(f"{path}: not a session of {TOOL} ({exc})") from None
     todo = next_step(make_steps(plan, tests), session)
     if todo is not None:
         raise GuideError(
-            f"{args.resume} is not complete ({describe_step(todo)} is next): "
+            f"{path} is not complete ({todo.describe()} is next): "
             "continue it with --port URL or --emulate"
         )
-    if args.nominal:
-        return session, read_calibration(args.nominal), tests, args.nominal
+    if opts.bench.nominal:
+        return session, read_calibration(opts.bench.nominal), tests, opts.bench.nominal
     if "nominal" not in meta:
-        raise GuideError(f"{args.resume}: no nominal model in its header; pass --nominal CAL")
-    nominal = parse_calibration(
-        json.dumps(meta["nominal"]), source=f"{args.resume}: header meta.nominal"
-    )
+        raise GuideError(f"{path}: no nominal model in its header; pass --nominal CAL")
+    nominal = parse_calibration(json.dumps(meta["nominal"]), source=f"{path}: header meta.nominal")
     return session, nominal, tests, str(meta.get("nominal_source", "the session header"))
-
-
-def run_verify(args: argparse.Namespace, display: Display, out: TextIO) -> int:
-    """The verification (raises :class:`GuideError` where the command exits 2)."""
-    return VerificationFlow(args, display, out).run()
 
 
 def plot_verification(v: Verification, path: str | Path) -> None:

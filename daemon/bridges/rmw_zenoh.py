@@ -125,8 +125,17 @@ def data_keyexpr(domain: int, topic: str, msgtype: str) -> str:
 
 def node_token(domain: int, zid: str, node_id: int, enclave: str, ns: str, node: str) -> str:
     nid = str(node_id)
-    parts = (ADMIN_SPACE, str(domain), zid, nid, nid, "NN", mangle(enclave), mangle(ns))
-    parts += (mangle(node),)
+    parts = (
+        ADMIN_SPACE,
+        str(domain),
+        zid,
+        nid,
+        nid,
+        "NN",
+        mangle(enclave),
+        mangle(ns),
+        mangle(node),
+    )
     return "/".join(parts)
 
 

@@ -12,10 +12,14 @@ import argparse
 import logging
 import sys
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from idcmm.calibration.files import read_calibration, write_calibration
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
+
+if TYPE_CHECKING:
+    from idcmm.daemon.bench.arms import OperatorWrap
+    from idcmm.daemon.bench.calibration_flow import CalibrationFlow
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +106,12 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
         help="with --resume: measure these locations again (e.g. an outlier of the report)",
     )
     flow.add_argument(
+        "--remeasure-articulation",
+        metavar="PLACE:ART,...",
+        help="with --resume: take these cone-seat articulations again (e.g. 2:5, an outlier "
+        "of the report)",
+    )
+    flow.add_argument(
         "--seed", type=int, help="placement plan (and emulation) seed (0; resumed: the session's)"
     )
     flow.add_argument(
@@ -166,18 +176,40 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--yes", action="store_true", help="answer every question with its default")
 
 
-def run(args: argparse.Namespace) -> int:
-    """The guided flow; without an arm (and no verb) the command's help."""
+def run(args: argparse.Namespace, *, wrap: OperatorWrap | None = None) -> int:
+    """The guided flow; without an arm (and no verb) the command's help.
+
+    ``wrap`` goes around the emulated operator (tests make it err on purpose).
+    """
     if getattr(args, "calibrate_command", None) is None and not (
         args.port or args.emulate or args.resume
     ):
         args.calibrate_parser.print_help()
         return 2
-    from idcmm.daemon.bench.calibration_flow import CalibrationFlow
-    from idcmm.daemon.bench.guide import Display
+    from idcmm.daemon.bench.display import Display
 
     display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
-    return CalibrationFlow(args, display).execute()
+    return guided_flow(args, display, wrap=wrap).execute()
+
+
+def guided_flow(
+    args: argparse.Namespace, display: Any, *, wrap: OperatorWrap | None = None
+) -> CalibrationFlow:
+    """The guided calibration of these arguments: options typed once, the arm chosen once."""
+    from idcmm.daemon.bench.arms import arm_source
+    from idcmm.daemon.bench.calibration_flow import CalibrationFlow
+    from idcmm.daemon.bench.options import (
+        CalibrateOptions,
+        bench_options,
+        from_namespace,
+        install_options,
+    )
+
+    opts = from_namespace(
+        CalibrateOptions, args, bench=bench_options(args), install=install_options(args)
+    )
+    source = arm_source(opts.bench.arm, opts.bench.still, interactive=not args.yes, wrap=wrap)
+    return CalibrationFlow(opts, source, display)
 
 
 # ------------------------------------------------------------------- simulate
@@ -473,7 +505,7 @@ def run_solve(args: argparse.Namespace) -> int:
     print(report_json(cal) if args.json else format_table(cal))
     for w in cal.warnings:
         log.warning("%s", w)
-    refused = _why_not_written(cal)
+    refused = cal.refusal()
     if refused:  # no calibration at --out that a script could take for one
         print(f"idcmmd calibrate solve: {refused}; {args.out} not written", file=sys.stderr)
         return 1
@@ -485,12 +517,3 @@ def run_solve(args: argparse.Namespace) -> int:
         print(f"idcmmd calibrate solve: cannot write: {exc.strerror or exc}", file=sys.stderr)
         return 1
     return 0
-
-
-def _why_not_written(cal: Any) -> str | None:
-    """Why a solved calibration must not be written (``None``: it may)."""
-    if not cal.result.success:
-        return f"the solve did not converge ({cal.result.message})"
-    if cal.verdict is not None and not cal.verdict.accepted:
-        return "the calibration is refused: " + "; ".join(cal.verdict.reasons)
-    return None

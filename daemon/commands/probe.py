@@ -54,7 +54,11 @@ def register(subparsers: Any) -> None:
         help="the arm's calibration (file or preset:NAME) whose kinematics are used; default: "
         "the installed one (emulated: the emulated arm's own)",
     )
-    v.add_argument("--out", required=True, metavar="NEW.json", help="the calibration to write")
+    v.add_argument(
+        "--out",
+        metavar="NEW.json",
+        help="the calibration to write (required; a resumed session remembers it)",
+    )
     v.add_argument("--install", action="store_true", help="also put it where the daemon reads it")
     v.add_argument("--install-to", metavar="FILE", help="install here instead")
     v.add_argument("--config", metavar="FILE", help="idcmmd.toml naming the daemon's calibration")
@@ -80,7 +84,7 @@ def register(subparsers: Any) -> None:
     v.add_argument("--seed", type=int, help="plan (and emulation) seed (0; resumed: the session's)")
     add_still_options(v)
     v.add_argument("--yes", action="store_true", help="answer every question with its default")
-    v.set_defaults(run=run_pivot, max_distance_error=3.0, nominal=None)
+    v.set_defaults(run=run_pivot, max_distance_error=3.0, nominal=None, json=False)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -97,7 +101,23 @@ def run_pivot(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    from idcmm.daemon.bench.guide import Display
-    from idcmm.daemon.bench.pivot_flow import run_pivot as flow
+    from idcmm.daemon.bench.arms import arm_source
+    from idcmm.daemon.bench.display import Display
+    from idcmm.daemon.bench.options import (
+        PivotOptions,
+        bench_options,
+        from_namespace,
+        install_options,
+    )
+    from idcmm.daemon.bench.pivot_flow import PivotFlow
 
-    return flow(args, Display(sys.stdout, assume_yes=args.yes))
+    opts = from_namespace(
+        PivotOptions,
+        args,
+        bench=bench_options(args),
+        install=install_options(args),
+        out=args.out or "",
+    )
+    bench = opts.bench
+    source = arm_source(bench.arm, bench.still, interactive=not args.yes) if bench.live else None
+    return PivotFlow(opts, source, Display(sys.stdout, assume_yes=args.yes)).execute()

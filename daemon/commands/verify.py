@@ -8,9 +8,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
+
+if TYPE_CHECKING:
+    from idcmm.daemon.bench.arms import OperatorWrap
+    from idcmm.daemon.bench.verification_flow import VerificationFlow
 
 DESCRIPTION = """\
 Verify the arm after ISO 10360-12 / ASME B89.4.22, guided step by step.
@@ -116,8 +120,27 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    from idcmm.daemon.bench.guide import Display
-    from idcmm.daemon.bench.verification_flow import VerificationFlow
+    from idcmm.daemon.bench.display import Display
 
     display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
-    return VerificationFlow(args, display, sys.stdout).execute()
+    return verification_flow(args, display).execute()
+
+
+def verification_flow(
+    args: argparse.Namespace, display: Any, *, wrap: OperatorWrap | None = None
+) -> VerificationFlow:
+    """The verification of these arguments: options typed once, the arm (if any) chosen once.
+
+    ``wrap`` goes around the emulated operator (tests make it err on purpose).
+    """
+    from idcmm.daemon.bench.arms import arm_source
+    from idcmm.daemon.bench.options import VerifyOptions, bench_options, from_namespace
+    from idcmm.daemon.bench.verification_flow import VerificationFlow
+
+    opts = from_namespace(VerifyOptions, args, bench=bench_options(args))
+    bench = opts.bench
+    live = bench.live
+    source = (
+        arm_source(bench.arm, bench.still, interactive=not args.yes, wrap=wrap) if live else None
+    )
+    return VerificationFlow(opts, source, display, sys.stdout)

@@ -20,8 +20,9 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from idcmm.calibration.model import KinematicModel
 from idcmm.daemon.messages import PointMessage, TipEncoder
-from idcmm.daemon.service.points import PEDALS, Point, PointDetector
+from idcmm.daemon.service.points import PEDALS, Point, PointDetector, uncertainty_fields
 from idcmm.driver.arm import ButtonEvent, JointReading
 
 log = logging.getLogger(__name__)
@@ -124,7 +125,12 @@ class TipPublisher(Listener):
 
 
 class PointPublisher(Listener):
-    """``idcmm/<arm>/point``: pedal presses, through :class:`~.points.PointDetector`."""
+    """``idcmm/<arm>/point``: pedal presses, through :class:`~.points.PointDetector`.
+
+    ``model`` returns the model in force (the loop's), whose covariance gives
+    each point its ``u_mm``; a press costs the kinematics and Jacobians of one
+    reading, once, after its window has closed.
+    """
 
     def __init__(
         self,
@@ -134,9 +140,11 @@ class PointPublisher(Listener):
         window_s: float,
         still_mm: float,
         min_samples: int,
+        model: Callable[[], KinematicModel | None] = lambda: None,
     ) -> None:
         self._put = put
         self._clock = clock
+        self._model = model
         self._window_s = window_s
         self._still_mm = still_mm
         self._detector = PointDetector(window_s, still_mm, min_samples)
@@ -153,7 +161,7 @@ class PointPublisher(Listener):
             self._detector.press(event.t, event.button)
 
     def on_tip(self, reading: JointReading, tip: Vec3, axis: Vec3) -> None:
-        point = self._detector.add(reading.t, tip, axis)
+        point = self._detector.add(reading.t, tip, axis, reading.joint_deg)
         if point is not None:
             self._emit(point)
 
@@ -180,8 +188,9 @@ class PointPublisher(Listener):
             n=p.n,
             window_s=self._window_s,
             calibration=self._digest,
+            **uncertainty_fields(self._model(), p),
         )
-        self._put(msg.model_dump_json().encode())
+        self._put(msg.model_dump_json(exclude_none=True).encode())
 
 
 class StreamCounters(Listener):

@@ -25,7 +25,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -57,13 +57,17 @@ EVENT_TIMEOUT_S = 0.2
 class ArmStatsLike(Protocol):
     """The driver's counters the status reports (:class:`~idcmm.driver.arm.ArmStats`)."""
 
-    decode_errors: int
-    implausible_by: dict[str, int]
+    @property
+    def decode_errors(self) -> int: ...
+    @property
+    def implausible_by(self) -> Mapping[str, int]: ...
 
 
 class ArmLike(Protocol):
-    info: Any
-    stats: ArmStatsLike
+    @property
+    def info(self) -> Any: ...
+    @property
+    def stats(self) -> ArmStatsLike: ...
 
     def next_event(self, timeout: float | None) -> Any: ...
 
@@ -178,6 +182,7 @@ class Service:
             window_s=p.window_s,
             still_mm=p.still_mm,
             min_samples=p.min_samples,
+            model=lambda: self._cal.model if self._cal is not None else None,
         )
         self._counters = StreamCounters(self._t0)
         #: fed in this order: the tip goes out before anything else looks at it

@@ -28,10 +28,11 @@ log = logging.getLogger(__name__)
 
 @contextlib.contextmanager
 def emulated_arm(settings: Settings, seed: int | None) -> Iterator[str]:
-    """The paper's arm on a pseudo-terminal: nominal Table 1 in EEPROM, true Table 2 joints."""
-    from idcmm.daemon.emulated import build_emulator
+    """The paper's arm on a pseudo-terminal: nominal Table 1 in EEPROM, true Table 2 joints,
+    the serial the guided flows' emulated arm has (so their calibrations fit it)."""
+    from idcmm.daemon.emulated import EMULATED_SERIAL, build_emulator
 
-    emu = build_emulator("paper", seed=seed, baudrate=settings.baudrate)
+    emu = build_emulator("paper", seed=seed, baudrate=settings.baudrate, serial=EMULATED_SERIAL)
     try:
         path = emu.serve_pty()
         log.info("emulated arm on %s", path)

@@ -18,9 +18,12 @@ from idcmm.calibration.files import read_calibration
 from idcmm.calibration.fixture import SpatPlace
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import read_session
-from idcmm.daemon.bench.calibration_flow import UNSEEN_WITHOUT_ARTICULATION, run_flow
-from idcmm.daemon.bench.guide import Display, EmulatedOperator, SpatStep, Step
+from idcmm.daemon.bench.calibration_flow import UNSEEN_WITHOUT_ARTICULATION
+from idcmm.daemon.bench.display import Display
+from idcmm.daemon.bench.operators import EmulatedOperator
+from idcmm.daemon.bench.steps import SpatStep, Step
 from idcmm.daemon.cli import build_parser
+from idcmm.daemon.commands.calibrate import guided_flow
 
 #: Two hole locations, then 2 places × 4 articulations (none held out).
 HOLES = ["--repeats", "0", "--locations", "2", "--validation", "0"]
@@ -32,9 +35,8 @@ def parse(*argv: str):
 
 
 def run(args, hook=None) -> tuple[int, str]:
-    args.operator_hook = hook
     out = io.StringIO()
-    code = run_flow(args, Display(out, assume_yes=True))
+    code = guided_flow(args, Display(out, assume_yes=True), wrap=hook).run()
     return code, out.getvalue()
 
 
@@ -153,7 +155,8 @@ def test_interrupted_in_the_cone_seat_resumes_to_the_same_session(tmp_path):
 
 def test_no_articulation_keeps_holes_only_and_the_report_says_what_is_unseen(tmp_path):
     path = tmp_path / "s.jsonl"
-    argv = ["--repeats", "2", "--locations", "8", "--validation", "2", "--session", str(path)]
+    # 10 locations: with holes only, 8 leave d2 unseen and the design is refused (issue 18)
+    argv = ["--repeats", "2", "--locations", "10", "--validation", "2", "--session", str(path)]
     code, text = run(parse(*argv, "--no-articulation"))
     s = read_session(path)
     assert s.spat == {} and s.header.meta["articulation"] is False

@@ -9,7 +9,10 @@ import time
 
 import pytest
 
-from idcmm.daemon.bench.guide import DeviceClock, Display, GuideError, KeyInput, check_homed
+from idcmm.daemon.bench.arms import check_homed
+from idcmm.daemon.bench.display import Display, KeyInput
+from idcmm.daemon.bench.engine import DeviceClock
+from idcmm.daemon.bench.errors import GuideError
 from idcmm.driver.arm import JointReading
 
 

@@ -24,9 +24,12 @@ from idcmm.calibration.files import read_calibration, write_calibration
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import SessionWriter, read_session
-from idcmm.daemon.bench.calibration_flow import run_flow
-from idcmm.daemon.bench.guide import Display, EmulatedOperator, GuideError, Step
+from idcmm.daemon.bench.display import Display
+from idcmm.daemon.bench.errors import GuideError
+from idcmm.daemon.bench.operators import EmulatedOperator
+from idcmm.daemon.bench.steps import Step
 from idcmm.daemon.cli import build_parser, main
+from idcmm.daemon.commands.calibrate import guided_flow
 
 SMALL = ["--repeats", "1", "--locations", "3", "--validation", "1", "--no-solve"]
 SMALL += ["--no-articulation"]  # the hole pairs' tests; the cone seat has its own below
@@ -38,9 +41,8 @@ def parse(*argv: str, cone_seat: bool = False):
 
 
 def run(args, hook=None) -> tuple[int, str]:
-    args.operator_hook = hook
     out = io.StringIO()
-    code = run_flow(args, Display(out, assume_yes=True))
+    code = guided_flow(args, Display(out, assume_yes=True), wrap=hook).run()
     return code, out.getvalue()
 
 

@@ -19,10 +19,20 @@ from idcmm.calibration.session import read_session
 from idcmm.calibration.simulation.experiment import write_session
 from idcmm.calibration.simulation.virtual_arm import VirtualArm
 from idcmm.calibration.solver.calibrate import calibrate_session
-from idcmm.daemon.bench.calibration_flow import install, install_target
-from idcmm.daemon.bench.guide import Display, GuideError
-from idcmm.daemon.bench.workflow import emulated_install_path
+from idcmm.daemon.bench.arms import arm_source
+from idcmm.daemon.bench.display import Display
+from idcmm.daemon.bench.errors import GuideError
+from idcmm.daemon.bench.install import emulated_install_path, install, install_target
+from idcmm.daemon.bench.options import bench_options, install_options
 from idcmm.daemon.cli import build_parser
+
+
+def target_of(*argv: str) -> Path:
+    """Where ``idcmmd calibrate ARGV --install`` would install, as the command decides it."""
+    args = build_parser().parse_args(["calibrate", *argv])
+    bench = bench_options(args)
+    source = arm_source(bench.arm, bench.still, interactive=False)
+    return install_target(install_options(args), own=source.own_calibration)
 
 
 def solved(tmp_path: Path, nominal: KinematicModel, *, corrupt_deg: float = 0.0):
@@ -96,16 +106,12 @@ def test_install_target_comes_from_the_daemon_settings(tmp_path):
     cal_path = tmp_path / "var" / "calibration.json"
     good = tmp_path / "idcmmd.toml"
     good.write_text(f'calibration = "{cal_path}"\n')
-    args = build_parser().parse_args(["calibrate", "--port", "loop://", "--config", str(good)])
-    assert install_target(args, tmp_path) == cal_path
+    assert target_of("--port", "loop://", "--config", str(good)) == cal_path
     bad = tmp_path / "arm.toml"
     bad.write_text('calibration = "arm"\n')
-    args = build_parser().parse_args(["calibrate", "--port", "loop://", "--config", str(bad)])
     with pytest.raises(GuideError, match="not a file"):
-        install_target(args, tmp_path)
-    args = build_parser().parse_args(["calibrate", "--emulate", "--install-to", "x/c.json"])
-    assert install_target(args, tmp_path) == Path("x/c.json")
-    args = build_parser().parse_args(["calibrate", "--emulate"])
+        target_of("--port", "loop://", "--config", str(bad))
+    assert target_of("--emulate", "--install-to", "x/c.json") == Path("x/c.json")
     # where `idcmmd verify --emulate` finds it (the state folder, isolated in tests/conftest.py)
-    assert install_target(args, tmp_path) == emulated_install_path()
+    assert target_of("--emulate") == emulated_install_path()
     assert emulated_install_path().is_relative_to(os.environ["XDG_STATE_HOME"])

@@ -16,11 +16,13 @@ import pytest
 from idcmm.calibration.files import read_calibration, write_calibration
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import read_session
-from idcmm.daemon.bench.guide import EmulatedOperator, Step
-from idcmm.daemon.bench.workflow import emulated_install_path
+from idcmm.daemon.bench.install import emulated_install_path
+from idcmm.daemon.bench.operators import EmulatedOperator
+from idcmm.daemon.bench.steps import Step
 from idcmm.daemon.cli import main
 
-HOLES = ["--repeats", "2", "--locations", "8", "--validation", "2", "--no-articulation"]
+# 10 training locations: holes only, 8 leave d2 unseen and the solve refuses the design
+HOLES = ["--repeats", "2", "--locations", "10", "--validation", "2", "--no-articulation"]
 
 
 def cli(*argv: str) -> tuple[int, str, str]:
@@ -120,12 +122,11 @@ def test_a_failure_after_collection_names_the_session_and_the_command_that_finis
     session = tmp_path / "s.jsonl"
     out_folder = tmp_path / "results"
     out_folder.mkdir()
-    RemoveOutFolder.folder, RemoveOutFolder.last = out_folder, 2 * (2 + 10) - 1
+    RemoveOutFolder.folder, RemoveOutFolder.last = out_folder, 2 * (2 + 12) - 1
     real_run = calibrate.run
 
     def with_hook(args):
-        args.operator_hook = RemoveOutFolder
-        return real_run(args)
+        return real_run(args, wrap=RemoveOutFolder)
 
     monkeypatch.setattr(calibrate, "run", with_hook)
     out = out_folder / "cal.json"
@@ -137,7 +138,7 @@ def test_a_failure_after_collection_names_the_session_and_the_command_that_finis
     assert f"the session {session} is complete" in err
     assert not out_folder.exists()
     s = read_session(session)
-    assert len(s.complete_locations()) == 10 and len(s.repeats) == 4  # nothing lost
+    assert len(s.complete_locations()) == 12 and len(s.repeats) == 4  # nothing lost
     command = err.strip().splitlines()[-1].split("finish with: ", 1)[1]
     argv = shlex.split(command)
     assert argv[:4] == ["idcmmd", "calibrate", "solve", str(session)]

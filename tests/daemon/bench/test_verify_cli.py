@@ -19,9 +19,13 @@ from idcmm.calibration.files import read_calibration
 from idcmm.calibration.planning.verification import VerificationPlan
 from idcmm.calibration.session import SessionWriter, read_session
 from idcmm.calibration.verify import length_test, spat_test
-from idcmm.daemon.bench.guide import Display, Guide, HumanOperator, SpatStep
-from idcmm.daemon.bench.verification_flow import VerificationFlow, make_steps
+from idcmm.daemon.bench.display import Display
+from idcmm.daemon.bench.engine import Guide
+from idcmm.daemon.bench.operators import HumanOperator
+from idcmm.daemon.bench.steps import SpatStep
+from idcmm.daemon.bench.verification_flow import make_steps
 from idcmm.daemon.cli import build_parser, main
+from idcmm.daemon.commands.verify import verification_flow
 
 
 def run(*argv: str) -> tuple[int, str, str]:
@@ -240,7 +244,7 @@ def test_implausible_readings_are_rejected_and_spat_undo_is_recorded(emulated, t
         emulated["session"].parent / "simulated-calibration" / "calibration.json"
     )
     args = build_parser().parse_args(["verify", "--emulate", "--max-distance-error", "3"])
-    flow = VerificationFlow(args, Display(io.StringIO()), io.StringIO())
+    flow = verification_flow(args, Display(io.StringIO()))
     flow.writer, flow.nominal, flow.plan, flow.steps = writer, nominal, plan, steps
     spat_steps = [s for s in steps if isinstance(s, SpatStep)]
     first, second = spat_steps[0], spat_steps[1]

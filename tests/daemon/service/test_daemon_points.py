@@ -74,3 +74,58 @@ def test_two_presses_give_two_points_in_order():
     p1, p2 = _feed(det, samples)
     assert (p1.button, p1.tip_mm[0]) == (0, 0.0)
     assert (p2.button, p2.tip_mm[0]) == (1, 5.0)
+
+
+def test_a_point_keeps_the_mean_joint_readings_of_its_still_samples_across_the_wrap():
+    det = PointDetector(window_s=0.1, still_mm=0.5, min_samples=3)
+    det.press(0.5, 0)
+    out = []
+    for i in range(100):
+        q = (359.9 if i % 2 else 0.1, 10.0, 20.0, 30.0, 40.0 + (9.0 if i == 45 else 0.0))
+        tip = (4.0, 0.0, 0.0) if i == 45 else (0.0, 0.0, 0.0)  # a twitch: left out
+        p = det.add(i / 100, tip, AXIS, q)
+        if p is not None:
+            out.append(p)
+    (p,) = out
+    assert p.n == 20
+    # samples 40..60 less 45: eleven at 0.1 and nine at 359.9 = -0.1, mean 0.01 (not 163.6)
+    assert p.joint_deg[0] == pytest.approx(0.01, abs=1e-9)
+    assert p.joint_deg[1:] == pytest.approx((10.0, 20.0, 30.0, 40.0), abs=1e-9)
+
+
+def test_the_point_message_says_why_it_has_no_uncertainty_or_carries_it():
+    import numpy as np
+
+    from idcmm.calibration.model import PARAMETER_NAMES
+    from idcmm.calibration.presets import load_preset
+    from idcmm.calibration.solver.noise import NoiseModel
+    from idcmm.calibration.uncertainty import (
+        NO_COVARIANCE,
+        CalibrationCovariance,
+        point_uncertainty,
+    )
+    from idcmm.daemon.messages import PointMessage
+    from idcmm.daemon.service.points import Point, uncertainty_fields
+
+    q = (35.0, 50.0, 330.0, 30.0, 160.0)
+    m = load_preset("paper-true")
+    p = Point(1.0, 0, m.tip_and_stylus([q])[0][0], (0.003, 0.004, 0.0), AXIS, 25, 25, q)
+    assert uncertainty_fields(m, Point(1.0, 0, (0, 0, 0), (0, 0, 0), AXIS, 1, 1)) == {}
+    bare = uncertainty_fields(m, p)
+    assert bare == {"joint_deg": list(q), "u_note": NO_COVARIANCE}
+
+    free = ("a2", "d3", "hx", "hy", "hz")
+    cov = np.diag([1e-4, 4e-4, 1e-4, 1e-4, 2e-4])
+    held = {n: "held" for n in PARAMETER_NAMES if n not in free}
+    noise = NoiseModel.from_counts((16384, 16384, 8192, 4096, 4096), repeatability_deg=(0.005,) * 5)
+    m = m.replace(covariance=CalibrationCovariance(free, cov, held, noise))
+    fields = uncertainty_fields(m, p)
+    want = point_uncertainty(m, m.covariance, [q], samples=[25], scatter_mm=[0.005])
+    assert fields["u_mm"] == pytest.approx(want.u_mm[0], abs=2e-6)
+    assert np.array(fields["cov_mm2"]) == pytest.approx(want.covariance[0], rel=1e-5)
+    msg = PointMessage(
+        seq=1, t_ns=1, button=0, pedal="right", tip_mm=list(p.tip_mm),
+        std_mm=list(p.std_mm), axis=list(AXIS), n=25, window_s=0.25, calibration="abc",
+        **fields,
+    )  # fmt: skip
+    assert "u_note" not in msg.model_dump_json(exclude_none=True)
