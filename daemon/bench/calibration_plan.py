@@ -77,22 +77,6 @@ def parse_locations(text: str | None) -> list[int]:
         ) from None
 
 
-def parse_articulations(text: str | None) -> list[tuple[int, int]]:
-    """``--remeasure-articulation``'s ``PLACE:ART,...`` as (place, articulation) pairs."""
-    if not text:
-        return []
-    try:
-        pairs = [tuple(int(v) for v in item.split(":")) for item in text.split(",") if item.strip()]
-    except ValueError:
-        pairs = [()]
-    if any(len(p) != 2 for p in pairs):
-        raise GuideError(
-            f"--remeasure-articulation: expected PLACE:ARTICULATION pairs like 2:5,3:0, "
-            f"got {text!r}"
-        )
-    return [(p[0], p[1]) for p in pairs]
-
-
 def check_counts(opts: CalibrateOptions) -> None:
     """Refuse counts and combinations that cannot make a calibration (before anything starts)."""
     if opts.locations < 2:
@@ -101,8 +85,6 @@ def check_counts(opts: CalibrateOptions) -> None:
         raise GuideError("--validation and --repeats must not be negative")
     if opts.remeasure and not opts.bench.resume:
         raise GuideError("--remeasure needs --resume SESSION")
-    if opts.remeasure_articulation and not opts.bench.resume:
-        raise GuideError("--remeasure-articulation needs --resume SESSION")
     if opts.install.install and opts.no_solve:
         raise GuideError("--install needs a solved calibration; drop --no-solve")
     if opts.cone_places < 1 or opts.articulations < 2:
@@ -145,8 +127,7 @@ def resumed_plan(
     opts: CalibrateOptions, writer: SessionWriter, nominal: KinematicModel
 ) -> CalibrationPlan:
     """A reopened session's plan from its header, after checking it is this fixture's
-    (the caller has checked it is this arm's); ``--remeasure`` locations and
-    ``--remeasure-articulation`` articulations are undone.
+    (the caller has checked it is this arm's); ``--remeasure`` locations are undone.
     Closes ``writer`` when it refuses."""
     path = writer.path
     try:
@@ -177,14 +158,6 @@ def resumed_plan(
         for hole in (0, 1):
             if (loc, hole) in writer.session.insertions:
                 writer.undo(kind="insertion", location=loc, hole=hole)
-    for place, art in parse_articulations(opts.remeasure_articulation):
-        if (place, art) not in writer.session.spat:
-            writer.close()
-            raise GuideError(
-                f"--remeasure-articulation: the session holds no articulation {art} "
-                f"at cone-seat place {place}"
-            )
-        writer.undo_spat(place=place, articulation=art)
     return cal
 
 

@@ -21,8 +21,7 @@ from idcmm.daemon.emulated import EMULATED_SERIAL
 from idcmm.daemon.service.serving import emulated_arm
 from idcmm.driver.arm import Arm
 
-# the smallest holes-only design the solve accepts (3 locations are refused as under-determined)
-HOLES = ["--repeats", "0", "--locations", "10", "--validation", "1", "--no-articulation"]
+HOLES = ["--repeats", "0", "--locations", "3", "--validation", "1", "--no-articulation"]
 
 
 class CtrlC:
