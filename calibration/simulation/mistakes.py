@@ -167,7 +167,9 @@ def choose_mistakes(
         if k < wrong_holes:
             q = np.array([session.insertions[(loc, h)].joint_deg for h in (0, 1)])
             p, _ = truth.tip_and_axis(q)
-            out.append(Mistake(MistakeKind.WRONG_HOLE, loc, hole, float(np.linalg.norm(p[0] - p[1]))))
+            out.append(
+                Mistake(MistakeKind.WRONG_HOLE, loc, hole, float(np.linalg.norm(p[0] - p[1])))
+            )
         else:
             out.append(Mistake(MistakeKind.MIS_SEAT, loc, hole, mis_seat_mm))
     held = {int(p) for p in session.header.meta.get("held_out_places", ())}

@@ -100,8 +100,7 @@ class ArticulationCost:
         b = np.zeros((k, 3))
         np.add.at(a, self.place, info)
         np.add.at(b, self.place, np.einsum("nij,nj->ni", info, points))
-        out: NDArray[np.float64] = np.linalg.solve(a, b[:, :, None])[:, :, 0]
-        return out
+        return np.asarray(np.linalg.solve(a, b[:, :, None])[:, :, 0], dtype=np.float64)
 
     def centres_many(
         self, points: NDArray[np.float64], info: NDArray[np.float64]

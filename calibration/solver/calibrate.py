@@ -358,7 +358,8 @@ def calibrate_session(
     warnings += [
         f"{o['message']} ({o['score']:.0f} sigma): excluded from the fit" for o in outliers
     ]
-    verdict = judge(consistency(found), before, after, warnings)
+    agreed = consistency(found, counts_recorded=session.header.counts_per_rev is not None)
+    verdict = judge(agreed, before, after, warnings)
     cal = Calibration(
         result=result,
         model=result.model,
@@ -401,6 +402,7 @@ def judge(
 ) -> Verdict:
     """Accept a calibration only when consistent and better than the nominal where held out."""
     reasons = list(agreed.reasons)
+    warnings.extend(agreed.notes)
     better_holes = better_arts = None
     if before[0] is not None and after[0] is not None:
         b, a = before[0]["mean_mm"], after[0]["mean_mm"]

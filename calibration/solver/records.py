@@ -107,12 +107,14 @@ def name_outliers(
         hole = _wrong_hole(p, planned.get(loc), d_mm)
         if hole is not None:
             item["hole"] = hole
+        what = f"location {loc}" + (f" (hole {hole})" if hole is not None else "")
         item.update(
+            record=what,
             score=found.sigma(float(found.hole_scores[k])),
             distance_residual_mm=float(terms[k, 0]),
             distance_residual_sigma=found.sigma(float(found.hole_scores[k])),
             excluded=True,
-            message=f"re-measure location {loc}" + (f" (hole {hole})" if hole is not None else ""),
+            message=f"re-measure {what}",
             command=remeasure_command(session, location=loc),
         )
         out.append(item)
@@ -127,6 +129,7 @@ def name_outliers(
                     "kind": "articulation",
                     "place": place,
                     "articulation": art,
+                    "record": f"cone-seat place {place}, articulation {art}",
                     "score": found.sigma(float(found.art_scores[k])),
                     "tip_deviation_mm": off,
                     "excluded": True,

@@ -239,6 +239,8 @@ class Consistency:
     excluded: int
     records: int
     reasons: tuple[str, ...]
+    #: What is worth saying but refuses nothing (a low χ² under an assumed resolution).
+    notes: tuple[str, ...] = ()
 
     @property
     def consistent(self) -> bool:
@@ -256,8 +258,12 @@ class Consistency:
         }
 
 
-def consistency(found: Screen) -> Consistency:
-    """Judge the screened fit: its χ² within its band, few records excluded, a stable set."""
+def consistency(found: Screen, *, counts_recorded: bool = True) -> Consistency:
+    """Judge the screened fit: its χ² within its band, few records excluded, a stable set.
+
+    A χ² below the band refuses only when the session recorded its arm's
+    counts per revolution; with assumed counts it is a note (``notes``).
+    """
     noise, chi2 = found.noise, found.chi2
     if noise.repeatability_measured:
         band = chi2_band(
@@ -272,12 +278,17 @@ def consistency(found: Screen) -> Consistency:
             f"{band[1]:.1f} the noise model allows: the readings scatter more than the "
             f"repeats and the encoders explain (unmodelled errors, or mistakes too small to name)"
         )
-    elif chi2.data < band[0]:
-        reasons.append(
+    notes = []
+    if chi2.data < band[0]:
+        low = (
             f"chi-squared {chi2.data:.1f} on {chi2.dof} degrees of freedom is below the "
             f"{band[0]:.1f} the noise model allows: the readings scatter less than the "
-            f"encoders' resolution and the repeats say (wrong counts per revolution?)"
+            "encoders' resolution and the repeats say"
         )
+        if counts_recorded:  # the arm's own figures contradict its readings
+            reasons.append(low + " (wrong counts per revolution in the session header?)")
+        else:  # an assumed resolution only overstates the noise: say so, do not refuse
+            notes.append(low + " (the counts per revolution were assumed, not recorded)")
     if found.n_excluded > MAX_EXCLUDED_SHARE * found.n_records:
         reasons.append(
             f"{found.n_excluded} of {found.n_records} records stand out: more than mistakes "
@@ -285,4 +296,6 @@ def consistency(found: Screen) -> Consistency:
         )
     if not found.stable:
         reasons.append(f"the excluded records did not settle in {found.rounds} rounds")
-    return Consistency(chi2.data, chi2.dof, band, found.n_excluded, found.n_records, tuple(reasons))
+    return Consistency(
+        chi2.data, chi2.dof, band, found.n_excluded, found.n_records, tuple(reasons), tuple(notes)
+    )

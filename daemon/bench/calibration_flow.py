@@ -32,6 +32,7 @@ import numpy as np
 
 from idcmm.calibration.files import write_calibration
 from idcmm.calibration.fixture import describe_placement
+from idcmm.calibration.model import N_JOINTS
 from idcmm.calibration.planning.design import condition_number, location_jacobians
 from idcmm.calibration.session import SessionWriter
 from idcmm.daemon.bench.arms import ArmSource
@@ -85,6 +86,9 @@ class CalibrationFlow(Workflow):
         self.cal: CalibrationPlan | None = None
         self.out: Path | None = None
         self.nominal_path: Path | None = None
+        #: The connected arm's encoder counts per revolution (the session header keeps them:
+        #: the solve's noise model takes each joint's resolution from them).
+        self.counts_per_rev: tuple[int, ...] | None = None
 
     def given(self) -> Remembered:
         i = self.opts.install
@@ -143,6 +147,12 @@ class CalibrationFlow(Workflow):
         return self.workdir / (self.session_path.stem + "-calibration.json")
 
     # ---------------------------------------------------------------- session
+    def load_nominal(self, info: ArmInfo | None) -> None:
+        super().load_nominal(info)
+        if info is not None:
+            # the protocol reports a sixth encoder (none on a 5-joint arm): the model's joints
+            self.counts_per_rev = tuple(int(c) for c in info.counts_per_rev[:N_JOINTS])
+
     def open_session(self, path: Path, identity: dict[str, str]) -> SessionWriter:
         assert self.nominal is not None
         if self.options.resume:
@@ -159,6 +169,7 @@ class CalibrationFlow(Workflow):
                 seed=self.seed,
                 remembered=self.remembered,
                 emulated=self.true_model is not None,
+                counts_per_rev=self.counts_per_rev,
             )
         self._keep_nominal(path)
         return writer
@@ -367,7 +378,10 @@ def solve_and_report(
         display.line(format_table(cal))
     for item in cal.outliers:
         command = item["command"].replace("--port URL", arm_flag).replace("--emulate", arm_flag)
-        display.line(f"{item['message']} ({item['score']:.1f} σ, left out): {command}")
+        display.line(
+            f"{item['record']} stands out ({item['score']:.1f} σ, left out of the fit): "
+            f"re-measure it? {command}"
+        )
     refused = cal.refusal()
     if refused:  # no calibration at --out that a script could take for one
         raise GuideError(f"{refused}; {out} not written")

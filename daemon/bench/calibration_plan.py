@@ -77,6 +77,19 @@ def parse_locations(text: str | None) -> list[int]:
         ) from None
 
 
+def parse_articulations(text: str | None) -> list[tuple[int, int]]:
+    """``--remeasure-articulation PLACE:ART,...`` as (place, articulation) pairs."""
+    if not text:
+        return []
+    try:
+        pairs = [v.split(":") for v in text.split(",") if v.strip()]
+        return [(int(p), int(a)) for p, a in pairs]
+    except ValueError:
+        raise GuideError(
+            f"--remeasure-articulation: expected place:articulation like 2:5,3:0, got {text!r}"
+        ) from None
+
+
 def check_counts(opts: CalibrateOptions) -> None:
     """Refuse counts and combinations that cannot make a calibration (before anything starts)."""
     if opts.locations < 2:
@@ -85,6 +98,8 @@ def check_counts(opts: CalibrateOptions) -> None:
         raise GuideError("--validation and --repeats must not be negative")
     if opts.remeasure and not opts.bench.resume:
         raise GuideError("--remeasure needs --resume SESSION")
+    if opts.remeasure_articulation and not opts.bench.resume:
+        raise GuideError("--remeasure-articulation needs --resume SESSION")
     if opts.install.install and opts.no_solve:
         raise GuideError("--install needs a solved calibration; drop --no-solve")
     if opts.cone_places < 1 or opts.articulations < 2:
@@ -127,8 +142,9 @@ def resumed_plan(
     opts: CalibrateOptions, writer: SessionWriter, nominal: KinematicModel
 ) -> CalibrationPlan:
     """A reopened session's plan from its header, after checking it is this fixture's
-    (the caller has checked it is this arm's); ``--remeasure`` locations are undone.
-    Closes ``writer`` when it refuses."""
+    (the caller has checked it is this arm's); ``--remeasure`` locations and
+    ``--remeasure-articulation`` cone-seat records are undone. Closes ``writer``
+    when it refuses."""
     path = writer.path
     try:
         check_fixture(writer.session, opts.hole_distance, parse_bounds(opts.bounds), opts.fixture)
@@ -158,6 +174,14 @@ def resumed_plan(
         for hole in (0, 1):
             if (loc, hole) in writer.session.insertions:
                 writer.undo(kind="insertion", location=loc, hole=hole)
+    for place, art in parse_articulations(opts.remeasure_articulation):
+        if (place, art) not in writer.session.spat:
+            writer.close()
+            raise GuideError(
+                f"--remeasure-articulation: place {place} has no articulation {art} in this "
+                "session"
+            )
+        writer.undo_spat(place=place, articulation=art)
     return cal
 
 
@@ -171,8 +195,12 @@ def new_session(
     seed: int,
     remembered: Remembered,
     emulated: bool,
+    counts_per_rev: tuple[int, ...] | None = None,
 ) -> tuple[SessionWriter, CalibrationPlan]:
-    """Plan the session (holes for conditioning, cone-seat places) and create its file."""
+    """Plan the session (holes for conditioning, cone-seat places) and create its file.
+
+    ``counts_per_rev`` (the arm's encoders) goes into the header for the solve's noise model.
+    """
     d = opts.hole_distance
     bounds = parse_bounds(opts.bounds)
     hole_distance = d if d is not None else DEFAULT_HOLE_DISTANCE_MM
@@ -210,6 +238,7 @@ def new_session(
             bounds_mm=bounds or DEFAULT_BOUNDS_MM,
             arm=identity,
             meta=meta,
+            counts_per_rev=counts_per_rev,
         )
     except FileExistsError:
         raise GuideError(f"{path} exists: continue it with --resume {path}") from None
