@@ -178,8 +178,7 @@ def resumed_plan(
         if (place, art) not in writer.session.spat:
             writer.close()
             raise GuideError(
-                f"--remeasure-articulation: place {place} has no articulation {art} in this "
-                "session"
+                f"--remeasure-articulation: place {place} has no articulation {art} in this session"
             )
         writer.undo_spat(place=place, articulation=art)
     return cal
