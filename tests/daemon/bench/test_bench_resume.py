@@ -21,7 +21,9 @@ from idcmm.daemon.emulated import EMULATED_SERIAL
 from idcmm.daemon.service.serving import emulated_arm
 from idcmm.driver.arm import Arm
 
-HOLES = ["--repeats", "0", "--locations", "3", "--validation", "1", "--no-articulation"]
+# 10 locations: 3 without repeats cannot identify the arm, and the solve refuses such a
+# design rather than install it (issue 18)
+HOLES = ["--repeats", "0", "--locations", "10", "--validation", "2", "--no-articulation"]
 
 
 class CtrlC:
