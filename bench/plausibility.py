@@ -8,7 +8,9 @@ the same packets, so the figures compare exactly. Delays: the *device* side
 running on; the *reader* (the daemon) stalls for 10-100 ms now and then, the
 packets that arrived meanwhile read in one go, stamped at its end. Figures
 (JSON, then a table), each for ``before`` (the filter of git revision
-``--before``) and ``after`` (this tree's):
+``--before``) and ``after`` (this tree's). A filter with the one-packet
+look-ahead (its ``check`` takes ``next_timer``) is told the next packet's timer
+when both were read in one go, as the driver tells it:
 
 * ``genuine_refused``: undamaged packets refused (target 0);
 * ``flips_caught_bit5plus``: flips of timer bit 5 or above refused (target all);
@@ -24,6 +26,7 @@ Run from the repository root: ``python bench/plausibility.py [--seconds 60] [--s
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import math
 import random
@@ -85,21 +88,46 @@ def flipped(packets: list[Packet], rng: random.Random) -> tuple[list[Packet], di
     return out, flips
 
 
+def looks_ahead(filter_class: Any) -> bool:
+    """Does this filter's ``check`` take the next packet's timer (the look-ahead)?"""
+    return "next_timer" in inspect.signature(filter_class.check).parameters
+
+
 def verdicts(filter_class: Any, packets: list[Packet]) -> list[str | None]:
-    """One fresh filter's verdict on each packet, in order."""
+    """One fresh filter's verdict on each packet, in order.
+
+    A filter with the look-ahead is told the timer of the next packet when that
+    one was read in the same read (the same host time), as the driver tells it.
+    """
     f = filter_class(CPR, supported_buttons=0x03, baudrate=115200)
-    return [f.check(HEADER, 0, timer, counts, t) for timer, counts, t in packets]
+    if not looks_ahead(filter_class):
+        return [f.check(HEADER, 0, timer, counts, t) for timer, counts, t in packets]
+    out = []
+    last = len(packets) - 1
+    for k, (timer, counts, t) in enumerate(packets):
+        after = packets[k + 1][0] if k < last and packets[k + 1][2] == t else None
+        out.append(f.check(HEADER, 0, timer, counts, t, True, after))
+    return out
 
 
 def cost_us(filter_class: Any, packets: list[Packet], repeat: int) -> float:
-    """Microseconds a ``check`` call, the least of ``repeat`` passes over ``packets``."""
+    """Microseconds a ``check`` call, the least of ``repeat`` passes over ``packets``.
+
+    The look-ahead's argument is passed as the driver passes it, None for a
+    packet read alone (nearly all of them), so both filters do a packet's work.
+    """
     best = float("inf")
+    ahead = looks_ahead(filter_class)
     for _ in range(repeat):
         f = filter_class(CPR, supported_buttons=0x03, baudrate=115200)
         check = f.check
         t0 = time.perf_counter()
-        for timer, counts, t in packets:
-            check(HEADER, 0, timer, counts, t, True)
+        if ahead:
+            for timer, counts, t in packets:
+                check(HEADER, 0, timer, counts, t, True, None)
+        else:
+            for timer, counts, t in packets:
+                check(HEADER, 0, timer, counts, t, True)
         best = min(best, time.perf_counter() - t0)
     return best / len(packets) * 1e6
 

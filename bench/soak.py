@@ -349,18 +349,25 @@ class Checker:
     ) -> tuple[str | None, str]:
         """Which plausibility check must have refused this tip, and the context it saw.
 
-        The daemon compares a packet with the one it received just before. The
-        soak knows that packet only when it was published right: the tip before
-        this one came from the packet sent just before this one's. Then this
-        tip is *detectable* when, against that packet, it shows a button the arm
-        lacks, a timer ahead of the clock by clearly more than the slack (the
-        clock: the longer of the gap between the two packets' writes and the one
-        between the two tips' arrivals, which a late read stretches), or a joint
-        moved beyond the fastest hand in the time the packets' timers say
-        passed (the driver's limit, worked out here from its constants).
-        Otherwise the daemon's reference was a packet it refused or lost
-        (damaged too, perhaps the same way), which no check without a checksum
-        can see past.
+        The daemon's spike check compares a packet with the one it received just
+        before; its timer check refuses a timer later than the earliest arrival
+        the recent accepted packets allow, by more than the slack, or later than
+        the next packet of the same read (the look-ahead). The soak sees write
+        and arrival times, not the daemon's reads, so it judges against the
+        packet before, which it knows only when that was published right (the
+        tip before this one came from the packet sent just before this one's).
+        Then this tip is *detectable* when, against that packet, it shows a
+        button the arm lacks, a timer ahead by clearly more than the slack of
+        the clock (the longer of the gap between the two packets' writes and the
+        one between the two tips' arrivals, which a late read stretches), or a
+        joint moved beyond the fastest hand in the time the packets' timers say
+        passed (the driver's limit, worked out here from its constants). The
+        one timer flip that criterion calls detectable and the daemon cannot
+        see: on the last packet of a read that was itself late (its successor
+        in a later read, the earliest arrival raised by the lateness); the
+        look-ahead refuses the others, which passed before it. Otherwise the
+        daemon's reference was a packet it refused or lost (damaged too,
+        perhaps the same way), which no check without a checksum can see past.
         """
         from idcmm.driver.plausibility import (
             MAX_JOINT_SPEED_DPS,

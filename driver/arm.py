@@ -18,16 +18,14 @@ become readings (HCI packets carry no checksum); refused ones are counted in
 ends the bytes read so far, completed by a later read, waits a few byte times
 for the byte after it, so the filter can be told whether it was framed.
 
-Faults come out typed (:mod:`.errors`). When a request goes unanswered the
-driver probes once: a device that answers ``IMMC`` again has been power-cycled
-(:class:`ArmResetError`), one that stays silent has stopped answering
-(:class:`ArmTimeoutError`). Recovering is the owner's business (the daemon has
-one reconnect policy): :meth:`Arm.close`, then :meth:`Arm.open` again, and
-:meth:`Arm.start_stream` with the settings it had (``arm.stream_settings``).
+Faults come out typed (:mod:`.errors`). An unanswered request is probed once:
+a device that answers ``IMMC`` again was power-cycled (:class:`ArmResetError`),
+one that stays silent stopped answering (:class:`ArmTimeoutError`). Recovery
+is the owner's (the daemon has one policy): :meth:`Arm.close`, :meth:`Arm.open`,
+:meth:`Arm.start_stream` with ``arm.stream_settings``.
 
 Lifetime after python-can: a context manager, :meth:`Arm.close` idempotent,
-``__del__`` warns about an arm that was opened and never closed. One thread
-owns an ``Arm``; it is not thread-safe.
+``__del__`` warns about an arm opened and never closed. One thread owns an Arm.
 """
 
 from __future__ import annotations
@@ -65,10 +63,17 @@ from .protocol import (
     ReportMotion,
     StandardPacket,
     StandardRequest,
-    StringReply,
 )
 from .readings import ArmInfo, ArmStats, ButtonEvent, JointReading
-from .signon import PRODUCT_ID, SIGNON_PAUSE, SIGNON_TIMEOUT, lock_on, read_info
+from .signon import (
+    PROBE_REPLY_TIMEOUT,
+    PRODUCT_ID,
+    SIGNON_PAUSE,
+    SIGNON_TIMEOUT,
+    lock_on,
+    probe_reset,
+    read_info,
+)
 from .stream import StreamSettings
 from .transport import SerialTransport, Transport
 
@@ -78,11 +83,6 @@ E = TypeVar("E", bound=Event)
 
 #: After END_SESSION and after SET_BAUD, before the line is touched again (the SDK's END_PAUSE).
 END_PAUSE = 0.015
-#: How long a reset probe keeps trying to sign on before calling the device dead.
-PROBE_TIMEOUT = 0.4
-#: How long the probe waits for the GET_PROD_ID reply (six bytes, under 1 ms at 115 200
-#: baud) before trying a sign-on: the SDK's fast timeout for a short reply (HCI.md).
-PROBE_REPLY_TIMEOUT = 0.1
 #: The sample command: timer and six encoder fields (a 5-DOF arm reports six).
 SAMPLE_COMMAND = 0x23
 #: A packet that ends the bytes read so far, and was completed by a later read,
@@ -341,7 +341,7 @@ class Arm:
                     f"{self.url}: {what} is malformed: {ev.reason} (bytes {ev.data.hex(' ')})"
                 )
             if isinstance(ev, StandardPacket):
-                self._note_buttons(ev.buttons)
+                self._buttons = ev.buttons
 
     def _request(self, request: Event, kind: type[E], what: str) -> E:
         self._require().write(self._conn.send(request))
@@ -354,27 +354,14 @@ class Arm:
         msg = f"{self.url}: no {what} within {self.timeout} s"
         if probe:
             try:
-                if self._in_signon_state():
+                reply_wait = min(self.timeout, PROBE_REPLY_TIMEOUT)
+                if probe_reset(self._require(), self._conn, self.stats, reply_wait):
                     return ArmResetError(
                         f"{msg}; the device answers IMMC again: it was reset (power-cycled)"
                     )
             except ArmConnectionError as exc:
                 return exc
         return ArmTimeoutError(f"{msg}; the device stopped answering")
-
-    def _in_signon_state(self) -> bool:
-        """Probe after a silence: does the device answer GET_PROD_ID, or a sign-on?"""
-        tr, conn = self._require(), self._conn
-        tr.write(conn.send(ConfigRequest(P.GET_PROD_ID)))
-        end = time.monotonic() + min(self.timeout, PROBE_REPLY_TIMEOUT)
-        while time.monotonic() < end:
-            ev = conn.next_event()
-            if isinstance(ev, StringReply):
-                return False
-            if ev is P.NEED_DATA:
-                self._feed(end - time.monotonic())
-        locked, _ = lock_on(tr, conn, time.monotonic() + PROBE_TIMEOUT, self.stats)
-        return locked
 
     # ------------------------------------------------------------------ commands
     def home(self) -> None:
@@ -383,11 +370,19 @@ class Arm:
         self._request(ConfigRequest(P.HOME_POS), Echo, "the HOME_POS echo")
 
     def change_baud(self, baudrate: int) -> None:
-        """SET_BAUD: the device echoes at the old rate, then both ends switch."""
+        """SET_BAUD: the device echoes at the old rate, then both ends switch.
+
+        The echo alone is what the manual says the arm sends; the SDK's tables
+        count one byte after it. Whatever follows the echo at the old rate is
+        dropped with the switch (the SDK reopens its port), so both are accepted.
+        """
         self._not_streaming("change_baud()")
         self._request(P.set_baud_event(baudrate), Echo, "the SET_BAUD echo")
         time.sleep(END_PAUSE)
-        self._require().set_baudrate(baudrate)
+        tr = self._require()
+        tr.set_baudrate(baudrate)
+        tr.flush_input()
+        self._conn.clear()
         self.baudrate = baudrate
         self._make_filter()  # a packet's wire time changed
 
@@ -413,7 +408,7 @@ class Arm:
         )
         assert isinstance(ev, StandardPacket)
         reading = self._reading(ev)
-        self._note_buttons(ev.buttons)
+        self._buttons = ev.buttons
         return reading
 
     # ----------------------------------------------------------------- streaming
@@ -499,7 +494,9 @@ class Arm:
             if type(ev) is StandardPacket and ev.command == header:
                 self._last_packet = t = self._rx_time
                 if check is not None:
-                    reason = check(header, ev.buttons, ev.timer, ev.encoders, t, self._framed())
+                    framed = self._framed()
+                    after = conn.peek_timer(header)  # the next packet's timer, if here already
+                    reason = check(header, ev.buttons, ev.timer, ev.encoders, t, framed, after)
                     if reason is not None:
                         self._refuse(ev, reason)
                         continue
@@ -585,9 +582,6 @@ class Arm:
             for bit in range(7)
             if changed >> bit & 1
         ]
-
-    def _note_buttons(self, buttons: int) -> None:
-        self._buttons = buttons
 
 
 #: The value types live in :mod:`.readings`; their old home still names them.

@@ -10,8 +10,9 @@ no port and no clock, so it is tested with hand-worked numbers.
   lost bytes, padded with the next one's payload);
 * *buttons*: a button the arm does not have is pressed;
 * *timer*: the device timer says the packet was sent more than
-  :data:`TIMER_SLACK_S` earlier than it could have been, given when the
-  recent accepted packets arrived (see below);
+  :data:`TIMER_SLACK_S` later than it can have been, given when the recent
+  accepted packets arrived, or than the packet after it in the same read
+  (see below);
 * *spike*: a joint moved farther than ``max_joint_speed_dps`` allows in the
   time since the previous packet (at least the packet's wire time), plus
   :data:`SPIKE_MARGIN_COUNTS`.
@@ -32,8 +33,16 @@ two blocks of :data:`TIMER_BLOCK_S` (O(1) a packet) so that it follows the
 device clock's drift. Two consecutive refusals that agree with each other mean
 the reference was wrong (a first packet read late): it starts afresh at them.
 A stream quiet for half the timer's wrap starts afresh too; its spike check
-then takes host time. The price: a packet read late by L hides a forward flip
-of up to L plus the slack.
+then takes host time. A packet read late by L would hide a forward flip of up
+to L plus the slack, so there is a one-packet look-ahead inside a read: when
+the next packet came in the same read, a timer more than the slack later than
+that successor's is refused, the successor being one the reference vouches for
+(not behind the last accepted packet, nor further past it than two steps of
+the stream, host time and the slack allow). A flip goes back at the successor,
+a device pause does not, so the look-ahead costs no genuine packet (unless the
+successor itself is damaged, right after a pause) and no latency: it waits for
+nothing. What it cannot see: a flipped packet that is the last of its read,
+which is the one read least late.
 
 A flip in the low bits of a count that stays within one packet's plausible
 motion cannot be told from motion, nor a flip of timer bits 0–4 from jitter.
@@ -78,6 +87,7 @@ class Reason(enum.StrEnum):
 #: The reasons :meth:`PlausibilityFilter.check` gives.
 REASONS = tuple(Reason)
 _FRAMING, _BUTTONS, _TIMER, _SPIKE = REASONS
+_SLACK_TICKS = TIMER_SLACK_S / TIMER_TICK_S
 
 _INF = float("inf")
 
@@ -101,6 +111,7 @@ class PlausibilityFilter:
         "_counts0",
         "_dev0",
         "_l_dev",
+        "_l_step",
         "_l_t",
         "_rates",
         "_t0",
@@ -141,6 +152,7 @@ class PlausibilityFilter:
         # ticks (always the packet's timer modulo the wrap).
         self._l_t = 0.0
         self._l_dev = 0
+        self._l_step = 0  # its device time since the accepted packet before it (ticks)
         self._b_t: float | None = None
         self._b_dev = 0
         # the offsets: the last accepted one, this block's minimum, the floor below which
@@ -159,12 +171,15 @@ class PlausibilityFilter:
         counts: tuple[int, ...],
         t: float,
         framed: bool = True,
+        next_timer: int | None = None,
     ) -> Reason | None:
         """Why the packet (header ``command``, arrived at host time ``t``) is implausible, or None.
 
-        Every packet that is framed becomes the spike check's reference for the
-        next one, refused or not: after a damaged packet the arm is where the
-        next genuine one says. Only accepted packets move the timer reference.
+        ``next_timer`` is the timer of the packet after it when that one came
+        in the same read (the look-ahead; None when it did not). Every packet
+        that is framed becomes the spike check's reference for the next one,
+        refused or not: after a damaged packet the arm is where the next
+        genuine one says. Only accepted packets move the timer reference.
         """
         if not framed:
             return _FRAMING  # bytes of two packets: not a reference for the next one
@@ -202,6 +217,9 @@ class PlausibilityFilter:
                 self._dev0 = self._l_dev
                 return _TIMER
             judged = False  # the reference starts afresh at this packet
+        elif judged and next_timer is not None and self._ahead_of_next(t, dev, next_timer):
+            self._dev0 = self._l_dev
+            return _TIMER
         self._dev0 = dev if timed else None
         if t0 is not None:
             dt = LAYOUTS[command & 0x3F][0] * self._byte_s  # the wire time: a minimum
@@ -234,6 +252,7 @@ class PlausibilityFilter:
                 self._b_t = self._l_t
                 self._b_dev = self._l_dev
             self._l_t = t
+            self._l_step = dev - self._l_dev
             self._l_dev = dev
             pair = v if v > self._v_last else self._v_last
             self._v_last = v
@@ -247,6 +266,23 @@ class PlausibilityFilter:
                 if pair - TIMER_SLACK_S < self._v_floor:
                     self._v_floor = pair - TIMER_SLACK_S
         return None
+
+    def _ahead_of_next(self, t: float, dev: int, next_timer: int) -> bool:
+        """Is this packet's timer later than its successor's, which the reference vouches for?
+
+        A genuine packet is sent before the next one; a forward flip puts it
+        after. The successor is believed when it lies after the last accepted
+        packet by no more than two of the stream's steps (the last accepted
+        one's), host time since then and the slack: where this packet should
+        have been but for the flip. A successor flipped back behind the last
+        accepted packet unwraps ~18 s ahead, and one after a device pause
+        before this packet lies far past it, so neither costs this packet.
+        """
+        nxt = self._b_dev + ((next_timer - self._b_dev) & 0x3FFF)
+        if dev - nxt <= _SLACK_TICKS:
+            return False
+        lead = nxt - self._l_dev
+        return 0 <= lead <= 2 * self._l_step + (t - self._l_t) / TIMER_TICK_S + _SLACK_TICKS
 
     def _timer_refused(self, t: float, dev: int, v: float, c_v: float | None) -> bool:
         """A packet below the floor: refused (True), or the reference was wrong (False).
@@ -268,6 +304,7 @@ class PlausibilityFilter:
         """Start the timer reference afresh at this packet, with minimum offset ``v_min``."""
         self._l_t = self._b_t = t
         self._l_dev = self._b_dev = dev
+        self._l_step = 0
         self._v_last = v
         self._v_min = v_min
         self._v_floor = v_min - TIMER_SLACK_S

@@ -3,8 +3,8 @@
 * :func:`lock_on`: ``C5 IMMC`` every 15 ms until the device echoes ``IMMC``.
   The device needs a few attempts to lock onto the baud after power-up or
   END_SESSION (3 to 6), and echoes nothing at a rate it cannot lock to; the
-  ``C5`` first ends a session still open. The :class:`~.arm.Arm` uses it to
-  sign on and, after a silence, to probe whether the device was reset.
+  ``C5`` first ends a session still open. The :class:`~.arm.Arm` signs on with it;
+* :func:`probe_reset`: after a silence, was the device reset (power-cycled)?
 * :func:`read_info`: the identity strings, GET_MAXES (counts per revolution),
   GET_PARAMS (DH0.5) and, when the comment says "Beta", GET_EXT_PARAMS, into
   an :class:`~.readings.ArmInfo`.
@@ -55,6 +55,11 @@ IDENTITY_COMMANDS = (
     ("param_format", P.GET_PRM_FORMAT),
     ("version", P.GET_VERSION),
 )
+#: How long a reset probe keeps trying to sign on before calling the device dead.
+PROBE_TIMEOUT = 0.4
+#: How long the probe waits for the GET_PROD_ID reply (six bytes, under 1 ms at 115 200
+#: baud) before trying a sign-on: the SDK's fast timeout for a short reply (HCI.md).
+PROBE_REPLY_TIMEOUT = 0.1
 #: How much of what the line said during sign-on an error message quotes.
 HEARD_BYTES = 64
 
@@ -94,6 +99,29 @@ def lock_on(
                 break
         if time.monotonic() >= until:
             return False, attempts
+
+
+def probe_reset(
+    transport: Transport, conn: P.Connection, stats: ArmStats, reply_wait: float
+) -> bool:
+    """After a silence: is the device in its sign-on state, i.e. was it power-cycled?
+
+    GET_PROD_ID first (a device still in its session answers it within
+    ``reply_wait``: not reset); then sign-on attempts for :data:`PROBE_TIMEOUT`,
+    which a reset device echoes. Either way the session is over for ``conn``.
+    """
+    transport.write(conn.send(ConfigRequest(P.GET_PROD_ID)))
+    end = time.monotonic() + reply_wait
+    while (left := end - time.monotonic()) > 0:
+        ev = conn.next_event()
+        if isinstance(ev, StringReply):
+            return False
+        if not isinstance(ev, Event):  # NEED_DATA
+            data = transport.read(left)
+            stats.bytes_in += len(data)
+            conn.receive_data(data)
+    locked, _ = lock_on(transport, conn, time.monotonic() + PROBE_TIMEOUT, stats)
+    return locked
 
 
 class Requester(Protocol):
@@ -150,9 +178,12 @@ def read_info(request: Requester, url: str) -> ArmInfo:
 __all__ = [
     "DH05_FORMAT",
     "IDENTITY_COMMANDS",
+    "PROBE_REPLY_TIMEOUT",
+    "PROBE_TIMEOUT",
     "PRODUCT_ID",
     "SIGNON_PAUSE",
     "SIGNON_TIMEOUT",
     "lock_on",
+    "probe_reset",
     "read_info",
 ]

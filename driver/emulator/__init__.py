@@ -13,6 +13,7 @@ Build emulated arms by URL (``emulator://?preset=NAME``, see
 picks a preset's joint source, identity and parameter block.
 """
 
+from ._device import IDENTITY_MAX_BYTES, check_identity
 from ._emulator import DEFAULT_COUNTS_PER_REV, DEFAULT_IDENTITY, Emulator, PacketRecord
 from ._faults import Fault, FaultInjector
 from ._sources import JointSource, StaticSource, WanderingSource
@@ -20,6 +21,7 @@ from ._sources import JointSource, StaticSource, WanderingSource
 __all__ = [
     "DEFAULT_COUNTS_PER_REV",
     "DEFAULT_IDENTITY",
+    "IDENTITY_MAX_BYTES",
     "Emulator",
     "Fault",
     "FaultInjector",
@@ -27,4 +29,5 @@ __all__ = [
     "PacketRecord",
     "StaticSource",
     "WanderingSource",
+    "check_identity",
 ]

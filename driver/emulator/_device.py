@@ -3,16 +3,33 @@
 It sits on ``Connection(DEVICE)`` and the same events as the driver, and knows
 neither threads nor lines nor pacing (the emulator around it owns those): it
 is told the time and the host's line rate and answers with the bytes to send.
-It behaves as the facts sheet says (``shared/protocol/HCI.md``): it locks onto
-the baud after a few ``IMMC`` attempts after power-up, never below 9600 baud;
-answers ``BEGIN`` with its product id, every config command, standard packets
-for every command byte, REPORT_MOTION with delay and thresholds; 14-bit
-counts with winding and pedal bits. A config code past 0xD3 gets no answer (it
-still ends a stream, as any command does). EEPROM writes are acknowledged but
-not applied: the SDK no longer allows them either.
+It behaves as the facts sheet says (``shared/protocol/HCI.md``):
+
+* baud detection: after power-up, and again after a session's END_SESSION,
+  it locks onto the host's rate after a few ``IMMC`` attempts
+  (``autobaud_attempts``; the SDK's notes say 3 to 6), and only at a rate its
+  autobaud knows (9600 … 115 200); locked, it hears bytes at any other rate as
+  noise (:meth:`hears`), until END_SESSION or power-off. Locked and not yet in
+  a session, it echoes every further attempt at once;
+* it answers ``BEGIN`` with its product id, every config command, standard
+  packets for every command byte, REPORT_MOTION with delay and thresholds;
+  14-bit counts with winding and pedal bits. A config code past 0xD3 gets no
+  answer (it still ends a stream, as any command does);
+* SET_BAUD is echoed at the old rate, the echo alone (the manual's word; the
+  SDK's ``packet_size`` counts a byte after it but never reads one, and no
+  capture shows one); then the device switches;
+* HOME_POS reloads the angle registers with the home counts: from then on the
+  registers read ``home_counts`` where the arm stands now. The emulated arm is
+  powered up at home: its registers start as the joint source says, and its
+  home counts, unless given, are the counts of its first sample after
+  power-up;
+* EEPROM writes are acknowledged but not applied: the SDK no longer allows
+  them either. Identity strings fit the SDK's 32-byte buffers (31 bytes and
+  the NUL).
 
 It knows no kinematics: a *joint source* gives five sensor angles θ in
-degrees and the buttons; counts are ``round(θ/360·cpr)`` wrapped to 14 bits.
+degrees and the buttons; counts are ``round(θ/360·cpr)`` (plus the offset a
+HOME_POS set) wrapped to 14 bits.
 """
 
 from __future__ import annotations
@@ -68,8 +85,10 @@ DEFAULT_COUNTS_PER_REV = (16384, 16384, 8192, 4096, 4096)
 ANGLE5_CONSTANT = 8416
 TIMER_HZ = 900.0  # one tick is about 1.111 ms
 SUPPORTED_BUTTONS = 0x03
-#: IMMC attempts needed after power-up or a baud change ("3 to 6" in the SDK's notes).
+#: IMMC attempts needed after power-up or END_SESSION ("3 to 6" in the SDK's notes).
 AUTOBAUD_ATTEMPTS = 3
+#: The longest identity string: the SDK reads each into a 32-byte buffer, NUL included.
+IDENTITY_MAX_BYTES = 31
 
 _STRING_FIELDS = {
     P.GET_PROD_NAME: "product_name",
@@ -122,12 +141,15 @@ class Device:
         counts_per_rev: Sequence[int] = DEFAULT_COUNTS_PER_REV,
         baudrate: int = 115200,
         autobaud_attempts: int = AUTOBAUD_ATTEMPTS,
+        home_counts: Sequence[int] | None = None,
         now: float = 0.0,
     ) -> None:
         if len(counts_per_rev) != 5 or any(c <= 0 or c > 16384 for c in counts_per_rev):
             raise ValueError(f"counts_per_rev must be 5 values in 1…16384, got {counts_per_rev}")
         if baudrate not in P.AUTOBAUD_RATES:
             raise ValueError(f"baudrate must be one of {P.AUTOBAUD_RATES}, got {baudrate}")
+        if not 1 <= autobaud_attempts <= 6:
+            raise ValueError(f"autobaud_attempts must be 1…6, got {autobaud_attempts}")
         ident = dict(DEFAULT_IDENTITY)
         if identity:
             unknown = set(identity) - set(ident)
@@ -136,6 +158,12 @@ class Device:
                     f"unknown identity fields {sorted(unknown)}; known: {sorted(ident)}"
                 )
             ident.update(identity)
+        for name, text in ident.items():
+            check_identity(name, text)
+        if home_counts is not None and (
+            len(home_counts) != 5 or any(not 0 <= c <= 0x3FFF for c in home_counts)
+        ):
+            raise ValueError(f"home_counts must be 5 values in 0…16383, got {home_counts}")
         self.source = source
         self.identity = ident
         self.dh05 = dh05 if dh05 is not None else DAN_3DX_BLOCK
@@ -143,23 +171,48 @@ class Device:
         self.default_baudrate = baudrate
         self.baudrate = baudrate
         self.autobaud_attempts = autobaud_attempts
+        #: what HOME_POS loads into the registers (None: the counts of the first sample)
+        self.home_counts = None if home_counts is None else tuple(int(c) for c in home_counts)
         self.conn = P.Connection(P.DEVICE)
         #: the REPORT_MOTION running, or None
         self.stream: ReportMotion | None = None
         self.last_counts: tuple[int, ...] = ()
         self.last_buttons = 0
+        #: the baud detection is over: bytes at another rate than ``baudrate`` are noise
+        self.locked = False
         self._attempts = 0
-        self._attempts_needed = autobaud_attempts
+        self._offset: tuple[int, ...] = (
+            0,
+        ) * 5  # registers less the source's counts, set by HOME_POS
+        self._first: tuple[int, ...] | None = None  # the first sample's counts since power-up
         self._t0 = now
 
     def power_cycle(self, now: float) -> None:
-        """Power lost and back: session, stream, baud lock and timer start again."""
+        """Power lost and back: session, stream, baud lock, registers and timer start again."""
         self.conn.start_signon()
         self.stream = None
-        self._attempts = 0
-        self._attempts_needed = self.autobaud_attempts
+        self._detect_baud()
         self.baudrate = self.default_baudrate
+        self._offset = (0,) * 5
+        self._first = None
         self._t0 = now
+
+    def hears(self, host_baud: int | None) -> bool:
+        """Do bytes at the host's rate reach the device as bytes (else noise, both ways)?
+
+        Detecting the baud, any rate the autobaud knows; locked, only its own.
+        ``None`` (a TCP line has no rate) always.
+        """
+        if host_baud is None:
+            return True
+        if self.locked:
+            return host_baud == self.baudrate
+        return host_baud in P.AUTOBAUD_RATES
+
+    def _detect_baud(self) -> None:
+        """Back to the power-up baud detection (after power-up or END_SESSION)."""
+        self.locked = False
+        self._attempts = 0
 
     # ---------------------------------------------------------------- requests
     def answer(self, ev: Event, now: float, host_baud: int | None) -> list[Output]:
@@ -174,6 +227,8 @@ class Device:
         if isinstance(ev, StandardRequest):
             return [self.packet(ev.command, now)]
         if isinstance(ev, ConfigRequest):
+            if ev.command == P.HOME_POS:
+                self._home(now)
             reply = self._config(ev.command)
             return [] if reply is None else [send(reply)]
         if isinstance(ev, ReportMotion):
@@ -193,9 +248,13 @@ class Device:
             log.info("emulator: SET_BAUD 0x%02X, %d baud after the echo", ev.code, new)
             return [send(Echo(P.SET_BAUD)), BaudChange(new)]  # the echo at the old rate
         if isinstance(ev, EndSession):
-            if self.conn.state is P.State.ENDING:  # a session's end is echoed; a sign-on's not
-                return [send(Echo(P.END_SESSION))]
-            return []
+            if self.conn.state is not P.State.ENDING:
+                # the C5 of an IMMC attempt sent before the host saw the echo: no session to
+                # end, the rate still right; the device stays locked and echoes the next IMMC
+                return []
+            echo = send(Echo(P.END_SESSION))  # the session's end is echoed ...
+            self._detect_baud()  # ... and the power-up baud detection starts again
+            return [echo]
         if isinstance(ev, PasswordSubmitted):
             ok = ev.password.decode("latin-1") == self.identity["serial"]
             return [send(PasswordReply(ev.command, ok))]
@@ -206,15 +265,16 @@ class Device:
         return []
 
     def _signon(self, host_baud: int | None) -> list[Output]:
-        if host_baud is not None and host_baud < P.AUTOBAUD_RATES[0]:
-            # the arm's autobaud knows nothing below 9600: it hears noise, says nothing
-            log.debug("emulator: IMMC at %d baud ignored (9600 at least)", host_baud)
+        if not self.hears(host_baud):
+            # the autobaud knows 9600 … 115 200 only: at another rate it hears noise
+            log.debug("emulator: IMMC at %s baud is noise to the device", host_baud)
             return []
-        self._attempts += 1
-        if self._attempts < self._attempts_needed:
-            return []
-        self._attempts = 0
-        self._attempts_needed = 1  # locked at this rate until power-off
+        if not self.locked:
+            self._attempts += 1
+            if self._attempts < self.autobaud_attempts:
+                return []
+            self._attempts = 0
+            self.locked = True  # at this rate until END_SESSION or power-off
         echo = self.conn.send(SignOnEcho())
         return [echo] if host_baud is None else [BaudChange(host_baud), echo]
 
@@ -235,12 +295,28 @@ class Device:
             return HomeRef((0,) * 6)
         return Echo(cmd)  # HOME_POS and the start of a password flow: echo only
 
+    def _home(self, now: float) -> None:
+        """HOME_POS: the registers read the home counts where the arm stands now."""
+        if self._first is None and self.home_counts is None:
+            return  # nothing counted since power-up: the registers hold the preload still
+        joint_deg, _ = self.source.sample(now)
+        raw = self._raw(joint_deg)
+        home = self.home_counts if self.home_counts is not None else self._first
+        assert home is not None
+        self._offset = tuple((h - r) & 0x3FFF for h, r in zip(home, raw, strict=True))
+        log.info("emulator: HOME_POS, registers reloaded with %s", list(home))
+
     # ----------------------------------------------------------------- packets
+    def _raw(self, joint_deg: Sequence[float]) -> list[int]:
+        """The five joints' counts as the source's angles give them (no HOME_POS offset)."""
+        return [round(joint_deg[i] / 360.0 * c) & 0x3FFF for i, c in enumerate(self.counts_per_rev)]
+
     def counts(self, joint_deg: Sequence[float], n_enc: int) -> list[int]:
         """The encoder fields a packet with ``n_enc`` of them carries for these angles."""
-        counts = [
-            round(joint_deg[i] / 360.0 * cpr) & 0x3FFF for i, cpr in enumerate(self.counts_per_rev)
-        ]
+        off = self._offset
+        counts = [(c + o) & 0x3FFF for c, o in zip(self._raw(joint_deg), off, strict=True)]
+        if self._first is None:
+            self._first = tuple(counts)
         if n_enc >= 6:
             counts.append(ANGLE5_CONSTANT)
         if n_enc >= 7:
@@ -278,15 +354,30 @@ class Device:
         return self.packet(rm.command, now, sample) if changed else None
 
 
+def check_identity(name: str, text: str) -> None:
+    """An identity string the arm can hold: Latin-1, no NUL, at most 31 bytes (ValueError)."""
+    try:
+        data = text.encode("latin-1")
+    except UnicodeEncodeError:
+        raise ValueError(f"identity {name} must be Latin-1 text, got {text!r}") from None
+    if b"\0" in data or not 0 < len(data) <= IDENTITY_MAX_BYTES:
+        raise ValueError(
+            f"identity {name} must be 1…{IDENTITY_MAX_BYTES} bytes without NUL (the SDK's "
+            f"32-byte buffer), got {len(data)}: {text!r}"
+        )
+
+
 __all__ = [
     "ANGLE5_CONSTANT",
     "AUTOBAUD_ATTEMPTS",
     "DEFAULT_COUNTS_PER_REV",
     "DEFAULT_IDENTITY",
+    "IDENTITY_MAX_BYTES",
     "SUPPORTED_BUTTONS",
     "TIMER_HZ",
     "BaudChange",
     "Device",
     "Output",
     "Packet",
+    "check_identity",
 ]

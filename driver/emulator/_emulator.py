@@ -74,6 +74,7 @@ class Emulator:
         seed: int | None = None,
         journal: Callable[[PacketRecord], None] | None = None,
         autobaud_attempts: int = AUTOBAUD_ATTEMPTS,
+        home_counts: Sequence[int] | None = None,
         tap: Callable[[str, bytes], None] | None = None,
     ) -> None:
         now = time.monotonic()
@@ -85,6 +86,7 @@ class Emulator:
             counts_per_rev=counts_per_rev,
             baudrate=baudrate,
             autobaud_attempts=autobaud_attempts,
+            home_counts=home_counts,
             now=now,
         )
         self.journal = journal
@@ -93,6 +95,8 @@ class Emulator:
         self._rng = random.Random(seed)
         self.faults = FaultInjector(self, self._rng)
         self.packets_sent = 0
+        #: bytes the host sent at a rate the device does not hear (noise to its UART)
+        self.noise_bytes_in = 0
         self.exception: BaseException | None = None
         self._next_due = 0.0
         self._last_sent = 0.0
@@ -293,6 +297,10 @@ class Emulator:
             time.sleep(done - now)
         self._line_free = done
         data = self.faults.damage(data)
+        line = self._line
+        if line is not None and not self.device.hears(line.host_baud()):
+            # the host's UART at another rate: what arrives there is noise
+            data = bytes(self._rng.randrange(256) for _ in data)
         t_written = time.monotonic()
         if before_write is not None:
             before_write(t_written)
@@ -348,19 +356,23 @@ class Emulator:
             self.tap(">", data)
         if self._stalled():
             return
+        line = self._line
+        device = self.device
+        host_baud = line.host_baud() if line is not None else None
+        if not device.hears(host_baud):
+            self.noise_bytes_in += len(data)  # locked at another rate, or one it cannot lock to
+            return
         # The host's bytes take line time too: they were written about now, so
         # the last one is in when the line has carried them all (10 bits each).
         self._heard = max(time.monotonic(), self._heard) + len(data) * 10.0 / self.baudrate
-        device = self.device
         conn = device.conn
         conn.receive_data(data)
         while True:
             ev = conn.next_event()
             if not isinstance(ev, P.Event):  # NEED_DATA
                 return
-            line = self._line
             now = time.monotonic()
-            self._emit(device.answer(ev, now, line.host_baud() if line is not None else None))
+            self._emit(device.answer(ev, now, host_baud))
             if isinstance(ev, P.ReportMotion) and device.stream is ev:
                 self._next_due = now  # the stream's first packet is due at once
 

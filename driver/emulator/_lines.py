@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import os
 import socket
+import struct
 import termios
 import tty
 from typing import Any, Protocol
@@ -21,9 +23,32 @@ from typing import Any, Protocol
 #: termios speed constants -> baud, for every rate the platform names.
 _TERMIOS_BAUD = {
     getattr(termios, f"B{r}"): r
-    for r in (300, 600, 1200, 1800, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 57600, 115200)
+    for r in (
+        *(300, 600, 1200, 1800, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 57600, 115200),
+        *(230400, 460800, 500000, 576000, 921600, 1000000, 1152000, 1500000, 2000000),
+    )
     if hasattr(termios, f"B{r}")
 }
+#: Linux's TCGETS2 (struct termios2, 44 bytes): the line's rate as a number, custom rates
+#: (14 400, 28 800: pyserial sets them with BOTHER) included; c_ospeed at byte 40.
+_TCGETS2 = 0x802C542A
+_TERMIOS2 = struct.Struct("4I B 19B 2I")
+
+
+def _tty_baud(fd: int) -> int | None:
+    """The output rate a terminal is set to, or None if it cannot be read."""
+    try:
+        buf = bytearray(_TERMIOS2.size)
+        fcntl.ioctl(fd, _TCGETS2, buf)
+        rate = int(_TERMIOS2.unpack(buf)[-1])
+        if rate:
+            return rate
+    except OSError:
+        pass
+    try:
+        return _TERMIOS_BAUD.get(termios.tcgetattr(fd)[4])
+    except termios.error:
+        return None
 
 
 class Line(Protocol):
@@ -84,10 +109,7 @@ class PtyLine:
             os.write(self.master, data)
 
     def host_baud(self) -> int | None:
-        try:
-            return _TERMIOS_BAUD.get(termios.tcgetattr(self.slave)[4])
-        except termios.error:
-            return None
+        return _tty_baud(self.slave)
 
     def close(self) -> None:
         for fd in (self.master, self.slave):

@@ -227,3 +227,22 @@ class Connection:
             return self._ready[0].command  # the next packet of a run: a header
         rs = self._rs
         return rs.buf[rs.pos] if rs.pos < len(rs.buf) else None
+
+    def peek_timer(self, header: int) -> int | None:
+        """The timer of the next packet if it is here whole, with ``header`` and a timer, else None.
+
+        The plausibility check's look-ahead: nothing is decoded or consumed,
+        and a packet not yet received whole is no answer (nothing waits).
+        """
+        ready = self._ready
+        if ready:
+            nxt = ready[0]  # the next packet of a run decoded at once
+            return nxt.timer if nxt.command == header else None
+        rs = self._rs
+        buf, pos = rs.buf, rs.pos
+        if len(buf) - pos < 4 or buf[pos] != header:
+            return None
+        size, has_timer = LAYOUTS[header & 0x3F][:2]
+        if not has_timer or len(buf) - pos < size or not buf[pos + 1 : pos + size].isascii():
+            return None
+        return (buf[pos + 2] << 7) | buf[pos + 3]

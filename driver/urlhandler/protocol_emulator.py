@@ -9,7 +9,8 @@ URL and gets it unstarted.
 
 Options: ``seed=N`` (motion and faults), ``preset=NAME`` (default ``wander``),
 ``baud=B`` (the line rate the emulator paces at until the host's port says
-otherwise), ``serial=S`` (the serial number it reports). Unknown options are
+otherwise), ``serial=S`` (the serial number it reports: at most 31 Latin-1
+bytes, what the SDK's 32-byte buffer holds with its NUL). Unknown options are
 refused with the URL form in the message.
 
 A *preset* is a factory ``(seed) -> EmulatedArm``: the joint source and what
@@ -39,6 +40,7 @@ from ..emulator import (
     PacketRecord,
     StaticSource,
     WanderingSource,
+    check_identity,
 )
 from ..params import DH05Block
 
@@ -125,6 +127,11 @@ def parse_url(url: str) -> EmulatorOptions:
         elif key in ("preset", "serial"):
             if not value:
                 raise ValueError(f"{key} must not be empty in {url!r} ({URL_FORM})")
+            if key == "serial":
+                try:
+                    check_identity("serial", value)
+                except ValueError as exc:
+                    raise ValueError(f"{exc} in {url!r} ({URL_FORM})") from None
             opts[key] = value
         else:
             raise ValueError(f"unknown option {key!r} in {url!r}; expected {URL_FORM}")

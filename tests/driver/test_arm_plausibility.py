@@ -158,6 +158,24 @@ def test_timer_may_advance_as_far_as_host_time_did(quiet: tuple[Arm, Emulator]) 
     assert arm.stats.implausible_by == {"timer": 1}
 
 
+def test_a_flip_hidden_by_a_late_read_is_refused_by_the_packet_after_it(
+    quiet: tuple[Arm, Emulator],
+) -> None:
+    arm, emu = quiet
+    emu.faults.write(b"".join(pkt(BASE, timer) for timer in (100, 101, 102)))  # on time
+    first = readings(arm, 0.05)
+    time.sleep(0.1)
+    # then eight packets that say they were sent a tick apart right after those, read in one
+    # go 0.1 s and more later (a starved reader): 105's timer flipped 32 ticks ahead (137).
+    # Its offset is still 0.1 - 35/900 = 61 ms above the earliest arrival the packets
+    # before allow, so the floor passes it; 106 after it in the same read gives it away.
+    burst = [103, 104, 105 + 32, 106, 107, 108, 109, 110]
+    emu.faults.write(b"".join(pkt(BASE, timer) for timer in burst))
+    got = first + readings(arm)
+    assert [r.t_device for r in got] == [100, 101, 102, 103, 104, 106, 107, 108, 109, 110]
+    assert arm.stats.implausible_by == {"timer": 1}
+
+
 def test_button_the_arm_lacks_is_refused(quiet: tuple[Arm, Emulator]) -> None:
     arm, emu = quiet
     assert arm.info is not None and arm.info.supported_buttons == 0x03

@@ -12,9 +12,11 @@ from collections.abc import Iterator
 import pytest
 from driver_helpers import ReplayDevice, fixture, replay_host
 
+from idcmm.driver import protocol as P
 from idcmm.driver.arm import Arm, JointReading
 from idcmm.driver.errors import ArmTimeoutError
 from idcmm.driver.protocol import StandardPacket
+from idcmm.driver.transcript import DEVICE, HOST, Chunk
 
 
 @pytest.fixture
@@ -85,3 +87,39 @@ def test_a_driver_that_deviates_is_caught(sampling: ReplayDevice) -> None:
     arm.close()
     sampling.wait_done(0.5)
     assert sampling.mismatch is not None and "expected c2, got 23" in sampling.mismatch
+
+
+@pytest.mark.parametrize(
+    "reply", ["c4", "c4 10"], ids=["echo alone (the manual)", "echo and a byte (the SDK's table)"]
+)
+def test_set_baud_is_accepted_with_or_without_a_byte_after_the_echo(reply: str) -> None:
+    """HCI.md: the manual says the C4 echo is the only reply, the SDK's ``packet_size`` counts
+    one data byte after it; no capture settles it. The driver drops whatever follows the
+    echo when it switches (as the SDK, which reopens its port), so either keeps it in step."""
+    chunks = fixture("emulator/sampling.txt")
+    info = chunks[: next(i for i, c in enumerate(chunks) if c.data == bytes([P.HOME_POS]))]
+    sample = next(c for c in chunks if c.direction == DEVICE and c.data[0] == 0xA3)
+    dev = ReplayDevice(
+        [
+            *info,
+            Chunk(HOST, P.set_baud_request(38400)),
+            Chunk(DEVICE, bytes.fromhex(reply)),
+            Chunk(HOST, b"\x23"),
+            Chunk(DEVICE, sample.data),
+            Chunk(HOST, bytes([P.END_SESSION])),
+            Chunk(DEVICE, bytes([P.END_SESSION])),
+        ]
+    )
+    try:
+        arm = Arm(dev.path, timeout=1.0)
+        arm.open()
+        arm.change_baud(38400)
+        assert arm.baudrate == 38400
+        r = arm.read()
+        arm.close()
+        dev.wait_done()
+        assert dev.mismatch is None and dev.consumed == len(dev.chunks)
+        assert r.counts == (13903, 6238, 6868, 2, 3193, 8416) and r.t_device == 55
+        assert arm.stats.decode_errors == 0
+    finally:
+        dev.close()

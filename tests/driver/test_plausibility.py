@@ -238,6 +238,58 @@ def test_a_timer_ahead_hidden_by_a_late_read_does_not_loosen_the_spike_check() -
     assert f.check(HEADER, 0, 100 + 32, moved(d0=656), 10.06) is None
 
 
+def _read_together(f: PlausibilityFilter, packets: list[tuple[int, float]]) -> list[str | None]:
+    """Verdicts with the look-ahead: each packet told the timer of the next one of its read."""
+    out = []
+    for k, (timer, t) in enumerate(packets):
+        nxt = packets[k + 1] if k + 1 < len(packets) else None
+        after = nxt[0] & 0x3FFF if nxt is not None and nxt[1] == t else None
+        out.append(f.check(HEADER, 0, timer & 0x3FFF, BASE, t, True, after))
+    return out
+
+
+def test_the_look_ahead_refuses_a_forward_flip_hidden_by_a_late_read() -> None:
+    # the late read of the test before: packets 3-6 (timers 91, 100, 109, 118) read
+    # together at 10.06, packet 4's timer 32 ticks ahead (132). The floor passes it (its
+    # offset is 15.6 ms below the reference, within the slack); its successor in the same
+    # read says 109: 132 is 23 ticks (25.6 ms) after the packet sent after it, more than
+    # the slack's 18 ticks, and 109 lies 18 ticks past the last accepted (91), within two
+    # of the stream's steps (2 × 9), no host time and the slack (18): believed. Refused.
+    packets = every(0.01, 7)
+    packets[3:7] = [(timer, 10.06) for timer, _ in packets[3:7]]
+    packets[4] = (100 + 32, 10.06)
+    assert _read_together(make(), packets) == [None, None, None, None, "timer", None, None]
+    # the last of its read has no successor to be told: the floor alone judges it. It is
+    # the packet of its read that arrived last, so the least late: here on time (sent at
+    # 10.06), offset 10.06 - 150/900 = 9.8933, 35.6 ms below the reference: refused
+    packets[6] = (118 + 32, 10.06)
+    assert _read_together(make(), packets)[6] == "timer"
+    # the blind spot left: the last of a read that is itself late (30 ms) hides the flip
+    packets[6] = (118 + 32, 10.09)
+    assert _read_together(make(), packets)[6] is None
+    # bit 4 (16 ticks): 116 is 7 ticks after 109, within the slack: accepted
+    packets = every(0.01, 7)
+    packets[3:7] = [(timer, 10.06) for timer, _ in packets[3:7]]
+    packets[4] = (100 + 16, 10.06)
+    assert _read_together(make(), packets) == [None] * 7
+
+
+def test_the_look_ahead_costs_no_genuine_packet_at_a_device_pause_or_a_flip_back() -> None:
+    # a device pause of 60 ms before packet 4 (timer 100 + 54 = 154), read in one burst
+    # with the packets after it: each is after the one before, nothing refused
+    packets = every(0.01, 7)
+    packets = [*packets[:4], *[(timer + 54, t + 0.06) for timer, t in packets[4:]]]
+    packets[3:7] = [(timer, 10.12) for timer, _ in packets[3:7]]
+    assert _read_together(make(), packets) == [None] * 7
+    # packet 5's timer flipped back 32 ticks (109 - 32 = 77): behind the last accepted
+    # (91), it unwraps 16 000 ticks ahead, so packet 4 is not taken for the damaged one;
+    # packet 5 itself is refused by the floor (it reads as ~18 s ahead)
+    packets = every(0.01, 7)
+    packets[3:7] = [(timer, 10.06) for timer, _ in packets[3:7]]
+    packets[5] = (109 - 32, 10.06)
+    assert _read_together(make(), packets) == [None, None, None, None, None, "timer", None]
+
+
 def test_a_timer_refusal_is_bounded_by_the_slack() -> None:
     # the offset of a packet may be below the reference by the slack, not more
     f = make()
