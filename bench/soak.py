@@ -157,6 +157,7 @@ class Checker:
         )
         self.filter: collections.Counter[str] = collections.Counter()
         self._prev: tuple[Any, Any, float] | None = None  # last tip: (msg, record or None, t)
+        self._prev2: tuple[Any, Any, float] | None = None  # the tip before it
         self.status: dict[str, Any] = {}
 
     # ----------------------------------------------------------------- threads
@@ -233,7 +234,7 @@ class Checker:
             t_arrival, counts, self.wrong[-1] if len(self.wrong) > wrong_before else None
         )
         if rec is not False:  # not a duplicate
-            self._prev = (msg, rec, t_arrival)
+            self._prev2, self._prev = self._prev, (msg, rec, t_arrival)
 
     def _spike_filter(
         self, t: float, counts: tuple[int, ...], wrong: dict[str, Any] | None
@@ -350,24 +351,28 @@ class Checker:
         """Which plausibility check must have refused this tip, and the context it saw.
 
         The daemon's spike check compares a packet with the one it received just
-        before; its timer check refuses a timer later than the earliest arrival
-        the recent accepted packets allow, by more than the slack, or later than
-        the next packet of the same read (the look-ahead). The soak sees write
-        and arrival times, not the daemon's reads, so it judges against the
-        packet before, which it knows only when that was published right (the
-        tip before this one came from the packet sent just before this one's).
-        Then this tip is *detectable* when, against that packet, it shows a
-        button the arm lacks, a timer ahead by clearly more than the slack of
-        the clock (the longer of the gap between the two packets' writes and the
-        one between the two tips' arrivals, which a late read stretches), or a
-        joint moved beyond the fastest hand in the time the packets' timers say
-        passed (the driver's limit, worked out here from its constants). The
-        one timer flip that criterion calls detectable and the daemon cannot
-        see: on the last packet of a read that was itself late (its successor
-        in a later read, the earliest arrival raised by the lateness); the
-        look-ahead refuses the others, which passed before it. Otherwise the
-        daemon's reference was a packet it refused or lost (damaged too,
-        perhaps the same way), which no check without a checksum can see past.
+        before. Its timer check unwraps a timer from the earlier of the two
+        packets it accepted last, and refuses one later than the earliest
+        arrival the recent accepted packets allow, by more than the slack, or
+        later than the next packet of the same read (the look-ahead). The soak
+        sees write and arrival times, not the daemon's reads, so it judges
+        against the packet before, which it knows only when that was published
+        right (the tip before this one came from the packet sent just before
+        this one's). Then this tip is *detectable* when, against that packet,
+        it shows a button the arm lacks; a timer ahead by clearly more than the
+        slack of the clock (the longer of the gap between the two packets'
+        writes and the one between the two tips' arrivals, which a late read
+        stretches); a timer gone back behind that packet and the tip published
+        before it, right too (the daemon reads it ~18 s ahead; one behind the
+        packet before only, as a flip of timer bits 0-4 can put it, looks like
+        a late packet); or a joint moved beyond the fastest hand in the time the
+        packets' timers say passed (the driver's limit, worked out here from its
+        constants). One timer flip this calls detectable and the daemon cannot
+        see: forward, on the last packet of a late read (no successor in the
+        read for the look-ahead, the earliest arrival raised by the lateness).
+        Otherwise the daemon's reference was a packet it refused or lost
+        (damaged too, perhaps the same way), which no check without a checksum
+        can see past.
         """
         from idcmm.driver.plausibility import (
             MAX_JOINT_SPEED_DPS,
@@ -382,9 +387,17 @@ class Checker:
         if prev is None or prev[1] is None or before is None or prev[1] is not before:
             return None, "after a refused or lost packet"
         pmsg = prev[0]
-        ticks = (msg["t_device"] - pmsg["t_device"]) % 16384
+        ticks = _ticks(pmsg["t_device"], msg["t_device"])
         clock = max(rec[0] - before[0], t - prev[2])
-        if ticks * TIMER_TICK_S > clock + TIMER_SLACK_S + TIMER_CLEAR_S:
+        if ticks < 0:
+            p2 = self._prev2
+            if (
+                p2 is not None
+                and p2[1] is not None
+                and _ticks(p2[0]["t_device"], msg["t_device"]) < 0
+            ):
+                return "timer", "after a right tip"  # behind both: unwrapped ~18 s ahead
+        elif ticks * TIMER_TICK_S > clock + TIMER_SLACK_S + TIMER_CLEAR_S:
             return "timer", "after a right tip"
         dt = max(WIRE_S, ticks * TIMER_TICK_S)
         prev_counts = self._counts(pmsg["joint_deg"])
@@ -393,6 +406,11 @@ class Checker:
             if min((c - p) % cpr, (p - c) % cpr) > limit:  # published angles: counts mod cpr
                 return "spike", "after a right tip"
         return None, "within the limits after a right tip"
+
+
+def _ticks(before: int, after: int) -> int:
+    """How far the 14-bit timer went from ``before`` to ``after``, in ticks (-8192…8191)."""
+    return (after - before + 8192) % 16384 - 8192
 
 
 def _jump(a: tuple[int, ...], b: tuple[int, ...]) -> int:

@@ -130,6 +130,35 @@ def test_checker_sorts_wrong_tips_into_detectable_and_not():
     assert [w["detectable_by"] for w in checker.wrong] == ["buttons"]
 
 
+def test_checker_calls_a_timer_gone_back_detectable_only_behind_both_tips_before():
+    """The daemon unwraps a timer from the earlier of the two packets it accepted last: one
+    behind both reads as ~18 s ahead and is refused; one behind the last only looks like a
+    late packet (a flip of timer bits 0-4 is jitter). Seed 3's 60 s soak published such a
+    tip (sent 5774, flipped to 5772 after 5773) and the checker called it detectable."""
+    checker = soak.Checker(MODEL, CPR)
+    base = (1071, 2333, 7612, 510, 1868)
+    for i in range(8):  # 1.4 ms apart, one count a packet on joint 1, one tick a packet
+        checker.on_packet(_record(100.0 + 0.0014 * i, (base[0] + i, *base[1:]), 600 + i))
+
+    def at(i: int, timer: int = 0) -> None:
+        tip = _tip((base[0] + i, *base[1:]), 600 + i + timer)
+        checker.inbox.append((100.0015 + 0.0014 * i, tip))
+
+    at(0)
+    at(1)
+    at(2)
+    at(3, timer=-2)  # 601: behind 602, not behind 601: accepted as a late packet would be
+    at(4)
+    at(5)
+    at(6, timer=-3)  # 603: behind 604 and 605, unwrapped ~18 s ahead: the daemon refuses it
+    checker.process(100.1)
+    kinds = [(w["timer"], w["detectable_by"], w["context"]) for w in checker.wrong]
+    assert kinds == [
+        ((601, 603), None, "within the limits after a right tip"),
+        ((603, 606), "timer", "after a right tip"),
+    ]
+
+
 def test_checker_excludes_disturbed_packets_from_the_delivered_fraction():
     checker = soak.Checker(MODEL, CPR)
     base = (1071, 2333, 7612, 510, 1868)
