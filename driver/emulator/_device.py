@@ -16,13 +16,14 @@ It behaves as the facts sheet says (``shared/protocol/HCI.md``):
   14-bit counts with winding and pedal bits. A config code past 0xD3 gets no
   answer (it still ends a stream, as any command does);
 * SET_BAUD is echoed at the old rate, the echo alone (the manual's word; the
-  SDK's ``packet_size`` counts a byte after it but never reads one, and no
+  SDK's ``packet_size`` counts one byte after it, as for INSERT_MARKER, but
+  its ``hci_change_baud`` reads nothing, its parser has no case for it, and no
   capture shows one); then the device switches;
 * HOME_POS reloads the angle registers with the home counts: from then on the
-  registers read ``home_counts`` where the arm stands now. The emulated arm is
-  powered up at home: its registers start as the joint source says, and its
-  home counts, unless given, are the counts of its first sample after
-  power-up;
+  registers read ``home_counts`` where the arm stands now. Power-up preloads
+  them too. Unless given, the home counts are those of the pose the emulated
+  arm is powered up in (its rest): its registers start as the joint source
+  says;
 * EEPROM writes are acknowledged but not applied: the SDK no longer allows
   them either. Identity strings fit the SDK's 32-byte buffers (31 bytes and
   the NUL).
@@ -171,7 +172,7 @@ class Device:
         self.default_baudrate = baudrate
         self.baudrate = baudrate
         self.autobaud_attempts = autobaud_attempts
-        #: what HOME_POS loads into the registers (None: the counts of the first sample)
+        #: what power-up and HOME_POS load into the registers (None: the counts at power-up)
         self.home_counts = None if home_counts is None else tuple(int(c) for c in home_counts)
         self.conn = P.Connection(P.DEVICE)
         #: the REPORT_MOTION running, or None
@@ -181,11 +182,9 @@ class Device:
         #: the baud detection is over: bytes at another rate than ``baudrate`` are noise
         self.locked = False
         self._attempts = 0
-        self._offset: tuple[int, ...] = (
-            0,
-        ) * 5  # registers less the source's counts, set by HOME_POS
-        self._first: tuple[int, ...] | None = None  # the first sample's counts since power-up
-        self._t0 = now
+        self._t0 = now  # power-up: the timer's zero, the pose the home counts default to
+        self._rest: tuple[int, ...] | None = None  # the source's counts at power-up
+        self._offset = self._loaded(now)  # registers less the source's counts
 
     def power_cycle(self, now: float) -> None:
         """Power lost and back: session, stream, baud lock, registers and timer start again."""
@@ -193,9 +192,9 @@ class Device:
         self.stream = None
         self._detect_baud()
         self.baudrate = self.default_baudrate
-        self._offset = (0,) * 5
-        self._first = None
         self._t0 = now
+        self._rest = None
+        self._offset = self._loaded(now)
 
     def hears(self, host_baud: int | None) -> bool:
         """Do bytes at the host's rate reach the device as bytes (else noise, both ways)?
@@ -297,14 +296,34 @@ class Device:
 
     def _home(self, now: float) -> None:
         """HOME_POS: the registers read the home counts where the arm stands now."""
-        if self._first is None and self.home_counts is None:
-            return  # nothing counted since power-up: the registers hold the preload still
-        joint_deg, _ = self.source.sample(now)
-        raw = self._raw(joint_deg)
-        home = self.home_counts if self.home_counts is not None else self._first
-        assert home is not None
-        self._offset = tuple((h - r) & 0x3FFF for h, r in zip(home, raw, strict=True))
-        log.info("emulator: HOME_POS, registers reloaded with %s", list(home))
+        self._offset = self._loaded(now)
+        log.info("emulator: HOME_POS, registers reloaded with the home counts")
+
+    def _loaded(self, now: float) -> tuple[int, ...]:
+        """The offset that makes the registers read the home counts at ``now`` (the preload).
+
+        Without stored ``home_counts`` the home counts are those of the pose the
+        arm was powered up in (its rest): the offset is zero at power-up, and the
+        source is not sampled then.
+        """
+        if self.home_counts is None:
+            if now == self._t0:
+                return (0,) * 5
+            home = self._rest_counts()
+        else:
+            home = self.home_counts
+        raw = self._raw(self.source.sample(now)[0])
+        return tuple((h - r) & 0x3FFF for h, r in zip(home, raw, strict=True))
+
+    def _rest_counts(self) -> tuple[int, ...]:
+        """The source's counts at power-up, asked for at its first packet or HOME_POS.
+
+        A source that is a function of time answers for the power-up time; one
+        that is not (a test's hand-set joints) for the first time it is asked.
+        """
+        if self._rest is None:
+            self._rest = tuple(self._raw(self.source.sample(self._t0)[0]))
+        return self._rest
 
     # ----------------------------------------------------------------- packets
     def _raw(self, joint_deg: Sequence[float]) -> list[int]:
@@ -315,8 +334,8 @@ class Device:
         """The encoder fields a packet with ``n_enc`` of them carries for these angles."""
         off = self._offset
         counts = [(c + o) & 0x3FFF for c, o in zip(self._raw(joint_deg), off, strict=True)]
-        if self._first is None:
-            self._first = tuple(counts)
+        if self._rest is None and self.home_counts is None:
+            self._rest_counts()  # the home pose, before the arm moves on from it
         if n_enc >= 6:
             counts.append(ANGLE5_CONSTANT)
         if n_enc >= 7:

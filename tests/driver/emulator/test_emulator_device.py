@@ -190,3 +190,24 @@ def test_identity_strings_fit_the_sdk_s_32_byte_buffers() -> None:
     for bad in ("9" * 32, "", "40\x0037", "серийный"):
         with pytest.raises(ValueError, match="identity serial must be"):
             Device(source, identity={"serial": bad})
+
+
+class _Moving:
+    """A source that is a function of time: joint 1 turns 100 counts (16384/rev) a second."""
+
+    def sample(self, t: float) -> tuple[tuple[float, ...], int]:
+        return (90.0 + t * 100 * 360 / 16384, 180.0, 45.0, 0.0, 270.0), 0
+
+
+def test_home_pos_before_any_packet_reloads_the_power_up_pose() -> None:
+    """The arm moved since power-up and nothing was read: HOME_POS still loads the rest."""
+    source = _Moving()
+    device = Device(source, autobaud_attempts=1, now=10.0)  # powered up at t = 10
+    (attempt,) = requests(device, P.SIGNON_ATTEMPT)
+    device.answer(attempt, 10.0, 115200)
+    (begin,) = requests(device, P.BEGIN)
+    device.answer(begin, 10.0, 115200)
+    assert _home_pos(device, 12.0) == [b"\xc2"]  # 200 counts on from the rest
+    (ev,) = requests(device, b"\x03")
+    (pkt,) = device.answer(ev, 12.0, 115200)
+    assert isinstance(pkt, Packet) and pkt.counts[:5] == (4096 + 1000, 8192, 1024, 0, 3072)
