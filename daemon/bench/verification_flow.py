@@ -19,7 +19,7 @@ installed gets a demonstration calibration solved from a simulated session,
 and the report says so.
 
 :meth:`VerificationFlow.run` returns the command's exit status: 0 done (and
-passed, when MPEs are given), 1 a test failed its MPE.
+passed, when MPEs are given), 1 a test failed its MPE or, guarded, was indeterminate.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from idcmm.calibration.decision import DEFAULT_DECISION_RULE, Conformance, DecisionRule
 from idcmm.calibration.files import (
     calibration_document,
     parse_calibration,
@@ -47,7 +48,9 @@ from idcmm.calibration.planning.verification import (
 )
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import Session, SessionWriter, read_session
-from idcmm.calibration.verify import Verification, format_report, verify_session
+from idcmm.calibration.uncertainty import NO_COVARIANCE
+from idcmm.calibration.verify import Verification, verify_session
+from idcmm.calibration.verify_report import format_report
 from idcmm.daemon.bench.arms import EMULATED_TRUE, ArmSource
 from idcmm.daemon.bench.display import Display
 from idcmm.daemon.bench.engine import Outcome, OutcomeKind
@@ -112,7 +115,11 @@ class VerificationFlow(Workflow):
     def given(self) -> Remembered:
         o = self.opts
         return Remembered(
-            calibration=o.calibration, mpe_length=o.mpe_length, mpe_spat=o.mpe_spat, plot=o.plot
+            calibration=o.calibration,
+            mpe_length=o.mpe_length,
+            mpe_spat=o.mpe_spat,
+            plot=o.plot,
+            decision_rule=o.decision_rule,
         )
 
     # ----------------------------------------------------------------- checks
@@ -122,15 +129,34 @@ class VerificationFlow(Workflow):
         if self.opts.plot:
             check_plot("--plot", self.opts.plot)
 
+    @property
+    def rule(self) -> DecisionRule:
+        """The decision rule of the verdicts (``--decision-rule``, else the default)."""
+        return DecisionRule(self.remembered.decision_rule or DEFAULT_DECISION_RULE)
+
     def prepare(self) -> None:
         if self.remembered.plot and self.remembered.plot != self.opts.plot:
             check_plot("--plot", self.remembered.plot)
         own = self.source.own_calibration if self.source is not None else None
         self.calibrated = self.choose_calibration(own=own, emulated=self.true_model is not None)
+        self.check_decidable()
 
     def check_model(self) -> KinematicModel:
         """The calibration under verification: the model the readings are checked against."""
         return self.calibrated[0] if self.calibrated is not None else super().check_model()
+
+    def check_decidable(self) -> None:
+        """Refuse MPEs under the guarded rule for a calibration that states no uncertainty."""
+        assert self.calibrated is not None
+        model, source = self.calibrated
+        r = self.remembered
+        mpes = r.mpe_length is not None or r.mpe_spat is not None
+        if mpes and self.rule is DecisionRule.GUARDED and model.covariance is None:
+            raise GuideError(
+                f"{source}: {NO_COVARIANCE}, so the guarded decision rule cannot pass it; "
+                "recalibrate (idcmmd calibrate writes the covariance) or decide by "
+                "--decision-rule simple"
+            )
 
     def run(self) -> int:
         if self.source is not None:
@@ -142,6 +168,7 @@ class VerificationFlow(Workflow):
         emulated = bool(session.header.meta.get("emulated"))
         own = emulated_install_path() if emulated else None
         self.calibrated = self.choose_calibration(own=own, emulated=emulated)
+        self.check_decidable()
         return self.report(session, emulated=emulated)
 
     def choose_calibration(self, *, own: Path | None, emulated: bool) -> tuple[KinematicModel, str]:
@@ -250,6 +277,7 @@ class VerificationFlow(Workflow):
             mpe_length_mm=self.remembered.mpe_length,
             mpe_spat_mm=self.remembered.mpe_spat,
             sources=sources,
+            rule=self.rule,
         )
         if self.options.json:
             self.out.write(json.dumps(verification.to_json(), indent=2) + "\n")
@@ -260,7 +288,7 @@ class VerificationFlow(Workflow):
         if plot:
             plot_verification(verification, plot)
             self.display.line(f"plot written to {plot}")
-        return 1 if verification.passed is False else 0
+        return 0 if verification.decision in (None, Conformance.PASS) else 1
 
     def finish_command(self) -> str:
         cal = self.calibrated[1] if self.calibrated else "CAL.json"
@@ -272,6 +300,7 @@ class VerificationFlow(Workflow):
             *(("--plot", r.plot) if r.plot else ()),
             *(("--mpe-length", r.mpe_length) if r.mpe_length else ()),
             *(("--mpe-spat", r.mpe_spat) if r.mpe_spat else ()),
+            *(("--decision-rule", r.decision_rule) if r.decision_rule else ()),
             "--json" if self.options.json else None,
         )  # fmt: skip
 
