@@ -9,7 +9,8 @@ URL and gets it unstarted.
 
 Options: ``seed=N`` (motion and faults), ``preset=NAME`` (default ``wander``),
 ``baud=B`` (the line rate the emulator paces at until the host's port says
-otherwise), ``serial=S`` (the serial number it reports), ``offset_deg=A,B,C,D,E``
+otherwise), ``serial=S`` (the serial number it reports: at most 31 Latin-1
+bytes, what the SDK's 32-byte buffer holds with its NUL), ``offset_deg=A,B,C,D,E``
 (every reading of joints 1–5 that many degrees more: encoder zeros that moved,
 the drift an interim check must notice). Unknown options are refused with the
 URL form in the message.
@@ -43,6 +44,7 @@ from ..emulator import (
     PacketRecord,
     StaticSource,
     WanderingSource,
+    check_identity,
 )
 from ..params import DH05Block
 
@@ -145,6 +147,11 @@ def parse_url(url: str) -> EmulatorOptions:
         elif key in ("preset", "serial"):
             if not value:
                 raise ValueError(f"{key} must not be empty in {url!r} ({URL_FORM})")
+            if key == "serial":
+                try:
+                    check_identity("serial", value)
+                except ValueError as exc:
+                    raise ValueError(f"{exc} in {url!r} ({URL_FORM})") from None
             opts[key] = value
         elif key == "offset_deg":
             opts[key] = _angles(value, url)
