@@ -376,13 +376,6 @@ def solve_and_report(
         print(report_json(cal), flush=True)
     else:
         display.line(format_table(cal))
-<<<<<<< HEAD
-    if not cal.result.success:  # no calibration at --out that a script could take for one
-        raise GuideError(f"the solve did not converge ({cal.result.message}); {out} not written")
-    keep_backup(out)
-    write_calibration(cal.model, out)
-=======
->>>>>>> main
     for item in cal.outliers:
         command = item["command"].replace("--port URL", arm_flag).replace("--emulate", arm_flag)
         display.line(
@@ -392,6 +385,7 @@ def solve_and_report(
     refused = cal.refusal()
     if refused:  # no calibration at --out that a script could take for one
         raise GuideError(f"{refused}; {out} not written")
+    keep_backup(out)
     write_calibration(cal.model, out)
     display.line(f"calibration written to {out}")
     return cal
