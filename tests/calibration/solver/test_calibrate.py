@@ -107,7 +107,7 @@ def test_command_line_writes_a_calibration_file(
         report["validation_after"]["mean_mm"]
     )
     assert report["parameters"]["e1"]["fixed"] is True
-    assert solve(train, tmp_path / "none.json", out) == 2
+    assert solve(train, tmp_path / "none.json", tmp_path / "other.json") == 2
     assert "none.json" in capsys.readouterr().err
     rc = solve(
         train, nominal, tmp_path / "p.json", "--holdout", "5", "--paper", "--iterations", "50"
