@@ -78,6 +78,21 @@ PARAMETER_UNITS: dict[str, str] = {
 }
 
 
+def wrap_deg(angle: float) -> float:
+    """An angle in the one convention reports use, (−180°, 180°]: 359.9 → −0.1, 270 → −90."""
+    wrapped = math.fmod(angle, 360.0)
+    if wrapped > 180.0:
+        wrapped -= 360.0
+    elif wrapped <= -180.0:
+        wrapped += 360.0
+    return wrapped
+
+
+def reported_value(name: str, value: float) -> float:
+    """A canonical parameter's value as reports show it: angles by :func:`wrap_deg`."""
+    return wrap_deg(value) if PARAMETER_UNITS[name] == "deg" else value
+
+
 @dataclass(frozen=True, slots=True)
 class Joint:
     """Constants of one revolute joint, at the file's units (mm, degrees)."""

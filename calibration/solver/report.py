@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from idcmm.calibration.fileio import jsonable
-from idcmm.calibration.model import PARAMETER_NAMES, PARAMETER_UNITS
+from idcmm.calibration.model import PARAMETER_NAMES, PARAMETER_UNITS, reported_value
 from idcmm.calibration.solver.calibrate import Calibration
 
 
@@ -20,7 +20,7 @@ def report_json(cal: Calibration) -> str:
     x = cal.result.x
     doc["parameters"] = {
         name: {
-            "value": float(x[i]),
+            "value": reported_value(name, float(x[i])),  # angles in (−180°, 180°]
             "unit": PARAMETER_UNITS[name],
             "uncertainty": cal.result.uncertainty.get(name),
             "fixed": name in cal.result.fixed,
@@ -93,7 +93,8 @@ def format_table(cal: Calibration) -> str:
         unc = s["uncertainty"].get(name)
         note = "  held (not identifiable)" if name in s["fixed"] else ""
         lines.append(
-            f"{name:<10}{cal.result.x[i]:>14.5f}{_fmt(unc, 5):>11}  {PARAMETER_UNITS[name]}{note}"
+            f"{name:<10}{reported_value(name, float(cal.result.x[i])):>14.5f}{_fmt(unc, 5):>11}  "
+            f"{PARAMETER_UNITS[name]}{note}"
         )
     lines += ["", "held by construction (no fixture can see them):"]
     lines += [f"  {h['parameter']:<24} {h['reason']}" for h in s["held_by_construction"]]
