@@ -30,6 +30,7 @@ COMMANDS: tuple[str, ...] = (
     "router",
     "calibrate",
     "verify",
+    "check",
     "igtl",
     "ros2",
     "emulate",

@@ -162,6 +162,7 @@ class EmulatedBench:
                 load_preset("paper-nominal"),
                 seed=seed,
                 serial=self.options.emulate_serial or EMULATED_SERIAL,
+                offset_deg=self.options.emulate_offset_deg,
             )
         )
         self._seed = seed
@@ -251,12 +252,13 @@ def emulated_arm(
     hold_s: float = 0.12,
     press_s: float = 0.02,
     seating_deg: float = PAPER_NOISE_DEG,
+    offset_deg: tuple[float, ...] | None = None,
 ) -> Iterator[tuple[str, EmulatedOperator]]:
     """An emulated arm on a pseudo-terminal whose operator does what the prompts say.
 
     Its EEPROM holds ``nominal`` as a DH0.5 block, its joints move as
-    ``true_model``; yields the slave path (open it with :class:`Arm`) and the
-    operator.
+    ``true_model`` (each reading ``offset_deg`` off, when given: a drifted
+    arm); yields the slave path (open it with :class:`Arm`) and the operator.
     """
     from idcmm.calibration.sdk import dh05_from_model
     from idcmm.calibration.simulation.demo_arm import DemoArm
@@ -281,7 +283,7 @@ def emulated_arm(
     )
     alpha, a, d, beta = dh05_from_model(nominal)
     emu = emulator_for_url(
-        emulator_url(seed=seed, serial=serial or None),
+        emulator_url(seed=seed, serial=serial or None, offset_deg=offset_deg),
         arm=EmulatedArm(
             virtual,
             dh05=DH05Block(tuple(alpha), tuple(a), tuple(d), beta),

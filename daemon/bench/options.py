@@ -15,6 +15,7 @@ continue an interrupted run names them all.
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 from collections.abc import Iterator
 from dataclasses import dataclass, fields
@@ -42,6 +43,13 @@ def add_arm_options(parser: Any, *, emulate_help: str) -> None:
         "drawn from --seed (0)",
     )
     parser.add_argument(
+        "--emulate-offset-deg",
+        type=joint_offsets,
+        metavar="A,B,C,D,E",
+        help="with --emulate: every reading of joints 1-5 that many degrees off, zeros that "
+        "moved since the calibration (e.g. 0,0.02,0,0,0: joint 2 drifted 0.02°)",
+    )
+    parser.add_argument(
         "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"
     )
 
@@ -63,6 +71,19 @@ def add_still_options(parser: Any) -> None:
     )
 
 
+def joint_offsets(text: str) -> tuple[float, ...]:
+    """``--emulate-offset-deg``'s value: five finite angles in degrees, comma-separated."""
+    try:
+        angles = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        angles = ()
+    if len(angles) != 5 or not all(math.isfinite(a) for a in angles):
+        raise argparse.ArgumentTypeError(
+            f"expected five angles in degrees, A,B,C,D,E (one per joint), got {text!r}"
+        )
+    return angles
+
+
 @dataclass(frozen=True)
 class ArmOptions:
     """Where the arm is: a port, or an emulated paper arm (with its operator's mistakes)."""
@@ -73,6 +94,8 @@ class ArmOptions:
     emulate_serial: str | None = None
     emulate_mistakes: int = 0
     home: bool = False
+    #: Added to each emulated joint reading (degrees): a drifted arm; ``None``: none.
+    emulate_offset_deg: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -123,6 +146,7 @@ def bench_options(ns: argparse.Namespace) -> BenchOptions:
             emulate_serial=ns.emulate_serial,
             emulate_mistakes=int(ns.emulate_mistakes),
             home=bool(ns.home),
+            emulate_offset_deg=getattr(ns, "emulate_offset_deg", None),
         ),
         still=StillOptions(window_s=ns.window_s, max_spread_deg=float(ns.max_spread_deg)),
         seed=ns.seed,

@@ -130,6 +130,11 @@ class VerificationFlow(Workflow):
             check_plot("--plot", self.opts.plot)
 
     @property
+    def plan_seed(self) -> int:
+        """The seed of the plan (and of a demonstration calibration): ``--seed``'s."""
+        return self.seed
+
+    @property
     def rule(self) -> DecisionRule:
         """The decision rule of the verdicts (``--decision-rule``, else the default)."""
         return DecisionRule(self.remembered.decision_rule or DEFAULT_DECISION_RULE)
@@ -195,7 +200,7 @@ class VerificationFlow(Workflow):
             f"calibration: none given or installed for the emulated arm; verifying {DEMONSTRATION} "
             "(run idcmmd calibrate --emulate --install to verify your own)"
         )
-        model = simulated_calibration(self.seed, self.workdir)
+        model = simulated_calibration(self.plan_seed, self.workdir)
         return model, DEMONSTRATION
 
     # ---------------------------------------------------------------- session
@@ -214,8 +219,9 @@ class VerificationFlow(Workflow):
             "options": self.remembered.to_json(),
         }
         writer, self.plan = new_session(
-            self.opts, path, identity, self.planning_model(), self.tests, seed=self.seed, meta=meta
-        )
+            self.opts, path, identity, self.planning_model(), self.tests, seed=self.plan_seed,
+            meta=meta,
+        )  # fmt: skip
         return writer
 
     def make_steps(self) -> list[Step]:

@@ -106,6 +106,8 @@ class Workflow:
             raise GuideError(f"--emulate-mistakes: expected 0 or more, got {mistakes}")
         if mistakes and self.true_model is None:
             raise GuideError("--emulate-mistakes needs --emulate (a person makes their own)")
+        if self.options.arm.emulate_offset_deg is not None and self.true_model is None:
+            raise GuideError("--emulate-offset-deg needs --emulate (a real arm drifts by itself)")
         if session and Path(session).exists():
             raise GuideError(f"{session} exists: continue it with --resume {session}")
         if session:
