@@ -64,6 +64,25 @@ CHECK_SEED = 0
 FALSE_ALARM = 0.01
 
 
+#: The bench-time model (issue 18's): seconds to place the cuboid, to insert
+#: the ball in one hole and press, to place the cone seat, to take one articulation.
+PLACEMENT_S = 20.0
+INSERTION_S = 6.0
+SEAT_PLACEMENT_S = 20.0
+ARTICULATION_S = 5.0
+
+
+def bench_time_s(plan: VerificationPlan) -> float:
+    """How long a person takes at the bench for ``plan``, by the time model above."""
+    pairs = len(plan.length)
+    articulations = sum(len(place.articulations) for place in plan.spat)
+    return (
+        pairs * (PLACEMENT_S + 2 * INSERTION_S)
+        + len(plan.spat) * SEAT_PLACEMENT_S
+        + articulations * ARTICULATION_S
+    )
+
+
 class Verdict(StrEnum):
     """What a check found."""
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from enum import StrEnum
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -108,3 +109,20 @@ def margin_mm(
             return None
         value = value + np.asarray(expanded_mm, dtype=np.float64)
     return float(mpe_mm - np.max(value))
+
+
+def decided_json(
+    figures: ArrayLike,
+    expanded: ArrayLike | None,
+    mpe: float | None,
+    rule: DecisionRule,
+) -> dict[str, Any]:
+    """A test's MPE, rule, margin and outcome, for its JSON."""
+    decision = None if mpe is None else decide(figures, expanded, mpe, rule)
+    return {
+        "mpe_mm": mpe,
+        "decision_rule": str(rule),
+        "margin_mm": None if mpe is None else margin_mm(figures, expanded, mpe, rule),
+        "passed": None if decision is None else decision is Conformance.PASS,
+        "decision": None if decision is None else str(decision),
+    }

@@ -49,7 +49,7 @@ from idcmm.calibration.decision import (
     Conformance,
     DecisionRule,
     decide,
-    margin_mm,
+    decided_json,
     worst,
 )
 from idcmm.calibration.features import K_COVERAGE
@@ -78,6 +78,10 @@ from idcmm.calibration.uncertainty import NO_COVARIANCE
 def _at_max(values: NDArray[np.float64], expanded: NDArray[np.float64] | None) -> float | None:
     """The expanded uncertainty of the largest value (the figure a summary reports)."""
     return None if expanded is None else float(expanded[int(np.argmax(values))])
+
+
+def _passed(decision: Conformance | None) -> bool | None:
+    return None if decision is None else decision is Conformance.PASS
 
 
 def _u(values: NDArray[np.float64] | None, k: int) -> float | None:
@@ -125,11 +129,8 @@ class LengthResult:
 
     @property
     def passed(self) -> bool | None:
-        """Every |E| (plus its U, guarded) within the MPE.
-
-        ``None`` when no MPE was given, or under the guarded rule without U.
-        """
-        return None if self.decision is None else self.decision is Conformance.PASS
+        """Decided PASS (``None``: no MPE given, or guarded without U)."""
+        return _passed(self.decision)
 
     @property
     def decision(self) -> Conformance | None:
@@ -139,7 +140,6 @@ class LengthResult:
         return decide(np.abs(self.errors_mm), self.expanded_mm, self.mpe_mm, self.rule)
 
     def to_json(self) -> dict[str, Any]:
-        mpe = self.mpe_mm
         return {
             "certified_mm": self.certified_mm,
             "n": self.n,
@@ -147,13 +147,7 @@ class LengthResult:
             "max_abs_U_mm": self.max_abs_expanded_mm,
             "mean_mm": self.mean_mm,
             "std_mm": self.std_mm,
-            "mpe_mm": mpe,
-            "decision_rule": str(self.rule),
-            "margin_mm": None
-            if mpe is None
-            else margin_mm(np.abs(self.errors_mm), self.expanded_mm, mpe, self.rule),
-            "passed": self.passed,
-            "decision": None if self.decision is None else str(self.decision),
+            **decided_json(np.abs(self.errors_mm), self.expanded_mm, self.mpe_mm, self.rule),
             "locations": [
                 {
                     "location": loc,
@@ -353,8 +347,8 @@ class SpatResult:
 
     @property
     def passed(self) -> bool | None:
-        """Every δ (plus its U, guarded) within the MPE (``None``: as for the length test)."""
-        return None if self.decision is None else self.decision is Conformance.PASS
+        """Decided PASS (``None``: as for the length test)."""
+        return _passed(self.decision)
 
     @property
     def decision(self) -> Conformance | None:
@@ -364,7 +358,6 @@ class SpatResult:
         return decide(self.deviations_mm, self.expanded_mm, self.mpe_mm, self.rule)
 
     def to_json(self) -> dict[str, Any]:
-        mpe = self.mpe_mm
         return {
             "n": self.n,
             "max_mm": self.max_mm,
@@ -373,13 +366,7 @@ class SpatResult:
             "two_sigma_U_mm": self.two_sigma_expanded_mm,
             "span_mm": self.span_mm,
             "span_U_mm": self.span_expanded_mm,
-            "mpe_mm": mpe,
-            "decision_rule": str(self.rule),
-            "margin_mm": None
-            if mpe is None
-            else margin_mm(self.deviations_mm, self.expanded_mm, mpe, self.rule),
-            "passed": self.passed,
-            "decision": None if self.decision is None else str(self.decision),
+            **decided_json(self.deviations_mm, self.expanded_mm, self.mpe_mm, self.rule),
             "places": [p.to_json() for p in self.places],
         }
 
@@ -480,8 +467,8 @@ class Verification:
 
     @property
     def passed(self) -> bool | None:
-        """Every test of the last model (the one under verification) within its MPE."""
-        return None if self.decision is None else self.decision is Conformance.PASS
+        """Every test of the last model (the one under verification) decided PASS."""
+        return _passed(self.decision)
 
     @property
     def decision(self) -> Conformance | None:

@@ -1,0 +1,102 @@
+"""``idcmmd check`` end to end: the emulated arm over a real pty, drifted on purpose."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+
+from idcmm.calibration.check import CHECK_ARTICULATIONS, CHECK_PAIRS, read_history
+from idcmm.calibration.files import write_calibration
+from idcmm.calibration.presets import load_preset
+from idcmm.calibration.session import read_session
+from idcmm.calibration.simulation.virtual_arm import PAPER_NOISE_DEG
+from idcmm.calibration.solver.noise import NoiseModel
+from idcmm.calibration.uncertainty import CalibrationCovariance
+from idcmm.daemon.cli import main
+
+
+def run(*argv: str) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(["check", *argv])
+    return rc, out.getvalue(), err.getvalue()
+
+
+def true_calibration(path):
+    """The emulated arm's true model, stating the noise its emulation has (an ideal
+    calibration: what a check of a fresh, good calibration sees)."""
+    noise = NoiseModel.from_counts((16384,) * 5, repeatability_deg=(PAPER_NOISE_DEG,) * 5)
+    cov = CalibrationCovariance(("hx", "hy", "hz"), np.eye(3) * 0.002**2, {}, noise)
+    write_calibration(load_preset("paper-true").replace(covariance=cov), path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def checks(tmp_path_factory):
+    """A reference check, a second check, then one with joint 2's zero moved 0.02°."""
+    folder = tmp_path_factory.mktemp("check")
+    cal = true_calibration(folder / "calibration.json")
+    base = ("--emulate", "--yes", "--calibration", str(cal))
+    runs = []
+    for seed, extra in (("1", ()), ("2", ()), ("4", ("--emulate-offset-deg", "0,0.02,0,0,0"))):
+        session = folder / f"check-{seed}.jsonl"
+        runs.append((*run(*base, "--seed", seed, "--session", str(session), *extra), session))
+    return {"folder": folder, "cal": cal, "runs": runs}
+
+
+def test_the_check_session_is_three_pairs_and_one_seat(checks):
+    session = read_session(checks["runs"][0][3])
+    assert len(session.complete_locations()) == CHECK_PAIRS
+    places = session.spat_readings()
+    assert list(places) == [0] and len(places[0][0]) == CHECK_ARTICULATIONS
+
+
+def test_a_fresh_calibration_is_consistent_and_the_first_check_is_the_reference(checks):
+    rc, out, _, _ = checks["runs"][0]
+    assert rc == 0, out
+    assert "Verdict: CONSISTENT" in out and "this check is the reference" in out
+    assert (checks["folder"] / "check-reference.json").is_file()
+    rc, out, _, _ = checks["runs"][1]
+    assert rc == 0, out
+    assert "positions against the reference of" in out and "Verdict: CONSISTENT" in out
+
+
+def test_a_drifted_joint_2_is_flagged_with_its_figure_and_what_to_do(checks):
+    rc, out, _, _ = checks["runs"][2]
+    assert rc == 1, out
+    verdict = next(line for line in out.splitlines() if line.startswith("Verdict:"))
+    assert verdict.startswith("Verdict: DRIFTED: joint 2's zero +0.0")
+    assert "recalibrate (idcmmd calibrate --install)" in out
+
+
+def test_every_check_is_in_the_history_beside_the_calibration(checks):
+    history = read_history(checks["folder"] / "checks.jsonl")
+    assert [h["verdict"] for h in history] == ["consistent", "consistent", "drifted"]
+    last = history[-1]
+    assert last["calibration"]["source"] == str(checks["cal"])
+    assert last["worst"]["what"] == "joint 2's zero"
+    shift, u = last["worst"]["value_deg"], last["worst"]["U_deg"]
+    # 0.02° moved, found within the check's own uncertainty of it (U is k = 2)
+    assert abs(shift - 0.02) < u and u < 0.01
+
+
+def test_a_complete_check_is_evaluated_again_without_the_arm(checks, tmp_path):
+    session = checks["runs"][1][3]
+    history = tmp_path / "h.jsonl"
+    rc, out, _ = run("--resume", str(session), "--calibration", str(checks["cal"]), "--json",
+                     "--history", str(history))  # fmt: skip
+    doc = json.loads(out)
+    assert rc == 0 and doc["verdict"] == "consistent"
+    assert doc["reference"]["new"] is True  # another history: its own reference
+    assert len(read_history(history)) == 1
+
+
+def test_a_calibration_without_covariance_or_none_at_all_is_refused(tmp_path):
+    rc, _, err = run("--emulate", "--yes", "--calibration", "preset:paper-true")
+    assert rc == 2 and "no covariance" in err
+    rc, _, err = run("--port", "loop://", "--emulate-offset-deg", "0,0.02,0,0,0", "--yes")
+    assert rc == 2 and "needs --emulate" in err
