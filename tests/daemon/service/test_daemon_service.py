@@ -304,13 +304,17 @@ def test_status_and_calibration_queryables_and_liveliness(bus: Bus, calib_file: 
     thetas = [(10.0, 20.0, 30.0, 40.0, 50.0)] * 50
     run = Running(bus, Script(readings(thetas)), _settings(), cal)
     try:
-        wait_for(lambda: len(run.tips) == 50, what="tips")
         wait_for(lambda: alive, what="the liveliness token")
         # the reading loop counts packets at housekeeping, ten times a second
         status = wait_for(
             lambda: (m := StatusMessage.model_validate_json(run.get("status"))).packets == 50 and m,
+            timeout=30.0,
             what="the status to count 50 packets",
         )
+        # the tip publisher drops rather than blocks when Zenoh's queue is full (a
+        # starved machine): some tips are promised, not all 50
+        wait_for(lambda: run.tips, what="tips")
+        assert 0 < len(run.tips) <= 50
         assert status.state == "connected" and status.arm == ARM
         assert status.device is not None and status.device.serial == "12345"
         assert status.calibration is not None and status.calibration.digest == cal.digest
