@@ -163,6 +163,7 @@ class Remembered:
     mpe_length: float | None = None
     mpe_spat: float | None = None
     plot: str | None = None
+    decision_rule: str | None = None
 
     def to_json(self) -> dict[str, Any]:
         doc = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -209,6 +210,7 @@ class CalibrateOptions:
     validation: int = 15
     repeats: int = 16
     remeasure: str | None = None
+    remeasure_articulation: str | None = None
     hole_distance: float | None = None
     bounds: str | None = None
     fixture: str | None = None
@@ -236,6 +238,7 @@ class VerifyOptions:
     mpe_length: float | None = None
     mpe_spat: float | None = None
     plot: str | None = None
+    decision_rule: str | None = None
 
 
 @dataclass(frozen=True)

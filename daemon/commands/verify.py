@@ -10,6 +10,7 @@ import argparse
 import sys
 from typing import TYPE_CHECKING, Any
 
+from idcmm.calibration.decision import DecisionRule
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
 
 if TYPE_CHECKING:
@@ -27,7 +28,12 @@ the same readings, side by side:
   articulation test  the stylus tip in a conical seat, the arm swung through
                      several articulations at several places (SPAT).
 
-Give maximum permissible errors (--mpe-length, --mpe-spat) for a pass/fail.
+Every figure of a calibration that states its uncertainty comes with its
+expanded uncertainty U (k = 2). Give maximum permissible errors (--mpe-length,
+--mpe-spat) for a pass/fail, decided by --decision-rule (after ISO 14253-1):
+guarded (the default) passes only when every figure plus its U is within the
+MPE, fails when a figure less its U is out, and is otherwise indeterminate;
+simple compares the figure alone. The report names the rule.
 Every still pedal press is checked and saved before the next prompt, so an
 interrupted run continues with --resume SESSION; --resume without an arm
 evaluates a complete session again.
@@ -40,7 +46,7 @@ shows the true arm's figures on the same readings: what a perfect calibration
 would reach.
 
 Exit status: 0 done (and passed, when MPEs are given), 1 a test failed its
-MPE, 2 bad input or no arm, 130 interrupted.
+MPE (or was indeterminate, guarded), 2 bad input or no arm, 130 interrupted.
 """
 
 
@@ -97,6 +103,12 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--mpe-length", type=_positive, metavar="MM", help="MPE of the length error")
     p.add_argument("--mpe-spat", type=_positive, metavar="MM", help="MPE of the SPAT deviation")
+    p.add_argument(
+        "--decision-rule",
+        choices=[str(r) for r in DecisionRule],
+        help="how a figure and its U decide against the MPE: guarded (PASS when |E| + U ≤ MPE, "
+        "FAIL when |E| − U > MPE, else INDETERMINATE; the default) or simple (|E| ≤ MPE)",
+    )
     p.add_argument("--seed", type=int, help="plan (and emulation) seed (0; resumed: the session's)")
     add_still_options(p)
     p.add_argument(

@@ -21,7 +21,9 @@ from idcmm.daemon.emulated import EMULATED_SERIAL
 from idcmm.daemon.service.serving import emulated_arm
 from idcmm.driver.arm import Arm
 
-HOLES = ["--repeats", "0", "--locations", "3", "--validation", "1", "--no-articulation"]
+# 10 locations: 3 without repeats cannot identify the arm, and the solve refuses such a
+# design rather than install it (issue 18)
+HOLES = ["--repeats", "0", "--locations", "10", "--validation", "2", "--no-articulation"]
 
 
 class CtrlC:
@@ -85,12 +87,14 @@ def test_verify_resumed_without_its_mpes_still_gives_the_verdict(tmp_path):
     session = tmp_path / "v.jsonl"
     small = ["--locations", "2", "--places", "1", "--articulations", "3"]
     base = ["verify", "--emulate", "--yes", "--calibration", "preset:paper-true", "--json"]
+    base += ["--decision-rule", "simple"]  # the true arm's preset states no U
     args = build_parser().parse_args(
         [*base, *small, "--session", str(session), "--mpe-length", "0.2", "--mpe-spat", "0.5"]
     )
     err = io.StringIO()
     assert verification_flow(args, Display(err, assume_yes=True), wrap=CtrlC).execute() == 130
-    assert "--mpe-length 0.2 --mpe-spat 0.5" in err.getvalue().strip().splitlines()[-1]
+    resume_hint = err.getvalue().strip().splitlines()[-1]
+    assert "--mpe-length 0.2 --mpe-spat 0.5 --decision-rule simple" in resume_hint
     args = build_parser().parse_args(["verify", "--emulate", "--yes", "--resume", str(session)])
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
@@ -98,6 +102,7 @@ def test_verify_resumed_without_its_mpes_still_gives_the_verdict(tmp_path):
     report = out.getvalue()
     assert code == 0, report
     assert "Verdict for calibrated: PASS" in report and "MPE 0.2" in report
+    assert "Decision rule: simple" in report  # remembered, as the MPEs are
 
 
 def test_run_emulate_serves_the_serial_the_guided_flows_calibrate():
