@@ -53,14 +53,16 @@ from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import SessionWriter, read_session
 from idcmm.calibration.simulation.experiment import simulate_preset
 from idcmm.calibration.simulation.virtual_arm import VirtualArm
-from idcmm.calibration.solver.solve import calibrate_session, validation_errors
+from idcmm.calibration.solver.calibrate import calibrate_session
+from idcmm.calibration.solver.fit import FitOptions, Method
+from idcmm.calibration.solver.heldout import validation_errors
 from idcmm.calibration.verify import spat_test
 
-METHODS: dict[str, dict[str, Any]] = {
-    "default spsa+lm": {},
-    "least squares": {"method": "lm"},
-    "spsa alone": {"method": "spsa"},
-    "paper (--paper)": {"method": "spsa", "paper": True},
+METHODS: dict[str, FitOptions] = {
+    "default spsa+lm": FitOptions(),
+    "least squares": FitOptions(method=Method.LM),
+    "spsa alone": FitOptions(method=Method.SPSA),
+    "paper (--paper)": FitOptions(method=Method.PAPER),
 }
 DESIGNS: dict[str, dict[str, Any]] = {
     "guided (default)": {"design": "guided"},
@@ -107,10 +109,10 @@ def ratios(got: dict[str, float], floor: dict[str, float]) -> dict[str, float]:
     }
 
 
-def solve(train: Path, nominal: KinematicModel, kwargs: dict[str, Any], seed: int) -> Any:
+def solve(train: Path, nominal: KinematicModel, options: FitOptions, seed: int) -> Any:
     session = read_session(train)
     t0 = time.perf_counter()
-    cal = calibrate_session(session, nominal, seed=seed, **kwargs)
+    cal = calibrate_session(session, nominal, options, seed=seed)
     return cal, time.perf_counter() - t0
 
 
@@ -119,10 +121,10 @@ def run_case(
     truth: KinematicModel,
     nominal: KinematicModel,
     val: dict[str, Any],
-    kwargs: dict[str, Any],
+    options: FitOptions,
     seed: int,
 ) -> dict[str, Any]:
-    cal, wall = solve(train, nominal, kwargs, seed)
+    cal, wall = solve(train, nominal, options, seed)
     floor = figures(truth.to_vector(), truth, val)
     got = figures(cal.result.x, nominal, val)
     hz = PARAMETER_NAMES.index("hz")
@@ -290,8 +292,8 @@ def in_process_time(train: Path, nominal: KinematicModel, repeat: int) -> dict[s
     """Shortest in-process solve time of each method on one session (read once)."""
     session = read_session(train)
     out = {}
-    for name, kw in METHODS.items():
-        out[name] = best_of(lambda kw=kw: calibrate_session(session, nominal, **kw), repeat)[0]
+    for name, opts in METHODS.items():
+        out[name] = best_of(lambda o=opts: calibrate_session(session, nominal, o), repeat)[0]
     return out
 
 
@@ -340,13 +342,16 @@ def main(argv: list[str] | None = None) -> int:
         default = "guided (default)"
         doc["methods"] = {
             name: summarise(
-                [run_case(trains[(default, s)], truth, nominal, vals[s], kw, s) for s in seeds]
+                [run_case(trains[(default, s)], truth, nominal, vals[s], opts, s) for s in seeds]
             )
-            for name, kw in METHODS.items()
+            for name, opts in METHODS.items()
         }
         doc["designs"] = {
             label: summarise(
-                [run_case(trains[(label, s)], truth, nominal, vals[s], {}, s) for s in seeds[:3]]
+                [
+                    run_case(trains[(label, s)], truth, nominal, vals[s], FitOptions(), s)
+                    for s in seeds[:3]
+                ]
             )
             for label in DESIGNS
         }
@@ -357,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
             path = folder / f"independent-{s}.jsonl"
             gen.write(path, 45, 4)
             val = gen.validation(n_val // 2)
-            independent.append(run_case(path, arm, nominal, val, {}, s))
+            independent.append(run_case(path, arm, nominal, val, FitOptions(), s))
             independent[-1]["spsa_alone"] = run_case(
                 path, arm, nominal, val, METHODS["spsa alone"], s
             )["ratio"]

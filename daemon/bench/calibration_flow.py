@@ -32,6 +32,7 @@ import numpy as np
 
 from idcmm.calibration.files import write_calibration
 from idcmm.calibration.fixture import describe_placement
+from idcmm.calibration.model import N_JOINTS
 from idcmm.calibration.planning.design import condition_number, location_jacobians
 from idcmm.calibration.session import SessionWriter
 from idcmm.daemon.bench.arms import ArmSource
@@ -85,6 +86,9 @@ class CalibrationFlow(Workflow):
         self.cal: CalibrationPlan | None = None
         self.out: Path | None = None
         self.nominal_path: Path | None = None
+        #: The connected arm's encoder counts per revolution (the session header keeps them:
+        #: the solve's noise model takes each joint's resolution from them).
+        self.counts_per_rev: tuple[int, ...] | None = None
 
     def given(self) -> Remembered:
         i = self.opts.install
@@ -143,6 +147,12 @@ class CalibrationFlow(Workflow):
         return self.workdir / (self.session_path.stem + "-calibration.json")
 
     # ---------------------------------------------------------------- session
+    def load_nominal(self, info: ArmInfo | None) -> None:
+        super().load_nominal(info)
+        if info is not None:
+            # the protocol reports a sixth encoder (none on a 5-joint arm): the model's joints
+            self.counts_per_rev = tuple(int(c) for c in info.counts_per_rev[:N_JOINTS])
+
     def open_session(self, path: Path, identity: dict[str, str]) -> SessionWriter:
         assert self.nominal is not None
         if self.options.resume:
@@ -159,6 +169,7 @@ class CalibrationFlow(Workflow):
                 seed=self.seed,
                 remembered=self.remembered,
                 emulated=self.true_model is not None,
+                counts_per_rev=self.counts_per_rev,
             )
         self._keep_nominal(path)
         return writer
@@ -346,27 +357,34 @@ def solve_and_report(
 ) -> Any:
     """Solve the recorded session exactly as ``idcmmd calibrate solve`` does and report.
 
-    Writes ``out`` only for a converged solve (else :class:`GuideError`). With
-    ``as_json`` the JSON report alone goes to standard output (the progress
-    display is then on standard error).
+    Writes ``out`` only for an accepted calibration (converged, consistent and
+    better than the nominal on the held-out records; else :class:`GuideError`
+    with the reason). With ``as_json`` the JSON report alone goes to standard
+    output (the progress display is then on standard error). The records left
+    out as gross errors are named with the command that measures them again.
     """
     from idcmm.calibration.session import read_session
+    from idcmm.calibration.solver.calibrate import DesignRefused, calibrate_session
     from idcmm.calibration.solver.report import format_table, report_json
-    from idcmm.calibration.solver.solve import calibrate_session
 
     session = read_session(session_path)
-    cal = calibrate_session(session, nominal, method="spsa+lm", seed=0)
+    try:
+        cal = calibrate_session(session, nominal, seed=0)
+    except DesignRefused as exc:
+        raise GuideError(f"{exc}; {out} not written") from None
     if as_json:
         print(report_json(cal), flush=True)
     else:
         display.line(format_table(cal))
-    if not cal.result.success:  # no calibration at --out that a script could take for one
-        raise GuideError(f"the solve did not converge ({cal.result.message}); {out} not written")
-    write_calibration(cal.model, out)
     for item in cal.outliers:
+        command = item["command"].replace("--port URL", arm_flag).replace("--emulate", arm_flag)
         display.line(
-            f"location {item['location']} stands out ({item['score']:.1f} σ): re-measure it? "
-            f"idcmmd calibrate {arm_flag} --resume {session_path} --remeasure {item['location']}"
+            f"{item['record']} stands out ({item['score']:.1f} σ, left out of the fit): "
+            f"re-measure it? {command}"
         )
+    refused = cal.refusal()
+    if refused:  # no calibration at --out that a script could take for one
+        raise GuideError(f"{refused}; {out} not written")
+    write_calibration(cal.model, out)
     display.line(f"calibration written to {out}")
     return cal

@@ -234,6 +234,7 @@ class CalibrateOptions:
     validation: int = 15
     repeats: int = 16
     remeasure: str | None = None
+    remeasure_articulation: str | None = None
     hole_distance: float | None = None
     bounds: str | None = None
     fixture: str | None = None

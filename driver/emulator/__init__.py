@@ -14,6 +14,7 @@ Build emulated arms by URL (``emulator://?preset=NAME``, see
 picks a preset's joint source, identity and parameter block.
 """
 
+from ._device import IDENTITY_MAX_BYTES, check_identity
 from ._emulator import DEFAULT_COUNTS_PER_REV, DEFAULT_IDENTITY, Emulator, PacketRecord
 from ._faults import Fault, FaultInjector
 from ._sources import JointSource, OffsetSource, StaticSource, WanderingSource
@@ -21,6 +22,7 @@ from ._sources import JointSource, OffsetSource, StaticSource, WanderingSource
 __all__ = [
     "DEFAULT_COUNTS_PER_REV",
     "DEFAULT_IDENTITY",
+    "IDENTITY_MAX_BYTES",
     "Emulator",
     "Fault",
     "FaultInjector",
@@ -29,4 +31,5 @@ __all__ = [
     "PacketRecord",
     "StaticSource",
     "WanderingSource",
+    "check_identity",
 ]
