@@ -6,7 +6,9 @@ import argparse
 import sys
 from typing import TYPE_CHECKING, Any
 
+from idcmm.daemon.argtypes import positive_mm
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
+from idcmm.daemon.errors import UsageError
 
 if TYPE_CHECKING:
     from idcmm.daemon.bench.arms import OperatorWrap
@@ -74,7 +76,7 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--hole-distance",
-        type=float,
+        type=positive_mm,
         metavar="MM",
         help="the cuboid's certified hole distance D (the paper's 40.05)",
     )
@@ -82,7 +84,7 @@ def register(subparsers: Any) -> None:
     add_still_options(p)
     p.add_argument(
         "--max-distance-error",
-        type=float,
+        type=positive_mm,
         default=3.0,
         metavar="MM",
         help="reject a hole pair this far off D under the nominal model (3)",
@@ -94,12 +96,10 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if not (args.port or args.emulate or args.resume):
-        print(
-            "idcmmd check: no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
-            "(or --resume FILE to evaluate a complete check)",
-            file=sys.stderr,
+        raise UsageError(
+            "no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
+            "(or --resume FILE to evaluate a complete check)"
         )
-        return 2
     from idcmm.daemon.bench.display import Display
 
     display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)
@@ -112,7 +112,8 @@ def check_flow(
     """The check of these arguments: options typed once, the arm (if any) chosen once."""
     from idcmm.daemon.bench.arms import arm_source
     from idcmm.daemon.bench.check_flow import CheckFlow, CheckOptions
-    from idcmm.daemon.bench.options import VerifyOptions, bench_options, from_namespace
+    from idcmm.daemon.argtypes import positive_mm
+from idcmm.daemon.bench.options import VerifyOptions, bench_options, from_namespace
 
     bench = bench_options(args)
     opts = CheckOptions(
