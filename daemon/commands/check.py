@@ -112,8 +112,7 @@ def check_flow(
     """The check of these arguments: options typed once, the arm (if any) chosen once."""
     from idcmm.daemon.bench.arms import arm_source
     from idcmm.daemon.bench.check_flow import CheckFlow, CheckOptions
-    from idcmm.daemon.argtypes import positive_mm
-from idcmm.daemon.bench.options import VerifyOptions, bench_options, from_namespace
+    from idcmm.daemon.bench.options import VerifyOptions, bench_options, from_namespace
 
     bench = bench_options(args)
     opts = CheckOptions(
