@@ -144,7 +144,7 @@ class PlausibilityFilter:
     def reset(self) -> None:
         """A new stream: the next packet has no reference to be compared with."""
         # the previous framed packet, refused or not: the spike check's reference
-        self._t0: float | None = None
+        self._t0 = -_INF  # none yet: no time limits a first packet's motion
         self._counts0: tuple[int, ...] = ()
         self._dev0: int | None = None  # the device time (ticks) the next one counts from
         # The last accepted packet, and the base the timer is unwrapped from: of the last
@@ -221,24 +221,23 @@ class PlausibilityFilter:
             self._dev0 = self._l_dev
             return _TIMER
         self._dev0 = dev if timed else None
-        if t0 is not None:
-            dt = LAYOUTS[command & 0x3F][0] * self._byte_s  # the wire time: a minimum
-            if timed and dev0 is not None:
-                elapsed = (dev - dev0) * TIMER_TICK_S
-                # nor more than the host's time and the slack: a timer ahead by less than
-                # the timer check sees (a late read hides as much) does not loosen this one
-                if elapsed > t - t0 + TIMER_SLACK_S:
-                    elapsed = t - t0 + TIMER_SLACK_S
-                if elapsed > dt:
-                    dt = elapsed
-            elif t - t0 > dt:
-                dt = t - t0
-            for c, c0, rate in zip(counts, counts0, self._rates, strict=False):  # 6 fields, 5 rates
-                d = (c - c0) & 0x3FFF
-                if d > 0x2000:
-                    d = 0x4000 - d
-                if d > rate * dt + SPIKE_MARGIN_COUNTS:
-                    return _SPIKE
+        # (Ternaries, not if statements, below: the same work, and the method stays
+        # within the complexity limit without the cost of a call.)
+        dt = LAYOUTS[command & 0x3F][0] * self._byte_s  # the wire time: a minimum
+        if timed and dev0 is not None:
+            elapsed = (dev - dev0) * TIMER_TICK_S
+            # nor more than the host's time and the slack: a timer ahead by less than
+            # the timer check sees (a late read hides as much) does not loosen this one
+            cap = t - t0 + TIMER_SLACK_S
+            elapsed = elapsed if elapsed < cap else cap
+            dt = elapsed if elapsed > dt else dt
+        else:  # host time (infinite for a first packet, which has no counts to compare)
+            dt = t - t0 if t - t0 > dt else dt
+        for c, c0, rate in zip(counts, counts0, self._rates, strict=False):  # 6 fields, 5 rates
+            d = (c - c0) & 0x3FFF  # the joint moved d or 0x4000 - d counts, the lesser
+            limit = rate * dt + SPIKE_MARGIN_COUNTS
+            if d > limit and 0x4000 - d > limit:
+                return _SPIKE
         if judged:
             # Accepted: the base becomes the earlier of this and the last accepted. A timer
             # a few ticks ahead (bits 0-4 flipped, within the slack) is accepted; were it
@@ -263,8 +262,8 @@ class PlausibilityFilter:
                 self._v_floor = (pair if pair < floor else floor) - TIMER_SLACK_S
             elif pair < self._v_min:
                 self._v_min = pair
-                if pair - TIMER_SLACK_S < self._v_floor:
-                    self._v_floor = pair - TIMER_SLACK_S
+                low = pair - TIMER_SLACK_S
+                self._v_floor = low if low < self._v_floor else self._v_floor
         return None
 
     def _ahead_of_next(self, t: float, dev: int, next_timer: int) -> bool:

@@ -231,15 +231,7 @@ class Device:
             reply = self._config(ev.command)
             return [] if reply is None else [send(reply)]
         if isinstance(ev, ReportMotion):
-            if ev.command & P.CONFIG_BIT:
-                log.debug("emulator: REPORT_MOTION with config byte 0x%02X ignored", ev.command)
-                return []
-            self.stream = ev
-            # changes count from the registers as they are when the command arrives
-            joint_deg, buttons = self.source.sample(now)
-            self.last_counts = tuple(self.counts(joint_deg, 5))
-            self.last_buttons = buttons
-            return [send(MotionStarted(ev.command))]
+            return self._report_motion(ev, now)
         if isinstance(ev, InsertMarker):
             return [send(MarkerEcho(ev.marker))]
         if isinstance(ev, SetBaud):
@@ -247,13 +239,7 @@ class Device:
             log.info("emulator: SET_BAUD 0x%02X, %d baud after the echo", ev.code, new)
             return [send(Echo(P.SET_BAUD)), BaudChange(new)]  # the echo at the old rate
         if isinstance(ev, EndSession):
-            if self.conn.state is not P.State.ENDING:
-                # the C5 of an IMMC attempt sent before the host saw the echo: no session to
-                # end, the rate still right; the device stays locked and echoes the next IMMC
-                return []
-            echo = send(Echo(P.END_SESSION))  # the session's end is echoed ...
-            self._detect_baud()  # ... and the power-up baud detection starts again
-            return [echo]
+            return self._end_session()
         if isinstance(ev, PasswordSubmitted):
             ok = ev.password.decode("latin-1") == self.identity["serial"]
             return [send(PasswordReply(ev.command, ok))]
@@ -262,6 +248,26 @@ class Device:
         elif isinstance(ev, UnknownCommand):
             log.debug("emulator: unknown command 0x%02X ignored", ev.command)
         return []
+
+    def _report_motion(self, ev: ReportMotion, now: float) -> list[Output]:
+        if ev.command & P.CONFIG_BIT:
+            log.debug("emulator: REPORT_MOTION with config byte 0x%02X ignored", ev.command)
+            return []
+        self.stream = ev
+        # changes count from the registers as they are when the command arrives
+        joint_deg, buttons = self.source.sample(now)
+        self.last_counts = tuple(self.counts(joint_deg, 5))
+        self.last_buttons = buttons
+        return [self.conn.send(MotionStarted(ev.command))]
+
+    def _end_session(self) -> list[Output]:
+        if self.conn.state is not P.State.ENDING:
+            # the C5 of an IMMC attempt sent before the host saw the echo: no session to
+            # end, the rate still right; the device stays locked and echoes the next IMMC
+            return []
+        echo = self.conn.send(Echo(P.END_SESSION))  # the session's end is echoed ...
+        self._detect_baud()  # ... and the power-up baud detection starts again
+        return [echo]
 
     def _signon(self, host_baud: int | None) -> list[Output]:
         if not self.hears(host_baud):

@@ -296,33 +296,11 @@ def _config_reply(
     rs: ReadState, expected: tuple[Kind, int, int], pos: int, n: int
 ) -> Event | _NeedData:
     kind, cmd, extra = expected
-    buf = rs.buf
     if kind is Kind.STRING:
-        i = buf.find(0, pos + 1, pos + 2 + MAX_STRING)
-        if i < 0:
-            if n - pos - 1 > MAX_STRING:
-                rs.pos = pos + 1
-                rs.decode_errors += 1
-                return ReplyError(cmd, "string reply longer than 64 bytes", bytes(buf[pos:n]))
-            return NEED_DATA
-        rs.pos = i + 1
-        return parsed(StringReply, cmd, buf[pos + 1 : i].decode("latin-1"))
+        return _string_reply(rs, cmd, pos, n)
     if kind is Kind.PARAMS or kind is Kind.EXT:
-        if n - pos < 2:
-            return NEED_DATA
-        length = buf[pos + 1]
-        if length > MAX_BLOCK:
-            rs.pos = pos + 2
-            rs.decode_errors += 1
-            return ReplyError(
-                cmd, f"block length {length} > {MAX_BLOCK}", bytes(buf[pos : pos + 2])
-            )
-        end = pos + 2 + length
-        if end > n:
-            return NEED_DATA
-        rs.pos = end
-        data = bytes(buf[pos + 2 : end])
-        return parsed(ParamBlock, data) if kind is Kind.PARAMS else parsed(ExtParams, data)
+        return _block_reply(rs, kind, cmd, pos, n)
+    buf = rs.buf
     if kind is Kind.MAXES:
         end = pos + 25
         if end > n:
@@ -349,6 +327,38 @@ def _config_reply(
     if kind is Kind.MOTION:
         return parsed(MotionStarted, extra)
     return parsed(Echo, cmd)
+
+
+def _string_reply(rs: ReadState, cmd: int, pos: int, n: int) -> Event | _NeedData:
+    """A NUL-terminated identity string (at most :data:`MAX_STRING` bytes) after its echo."""
+    buf = rs.buf
+    i = buf.find(0, pos + 1, pos + 2 + MAX_STRING)
+    if i < 0:
+        if n - pos - 1 > MAX_STRING:
+            rs.pos = pos + 1
+            rs.decode_errors += 1
+            return ReplyError(cmd, "string reply longer than 64 bytes", bytes(buf[pos:n]))
+        return NEED_DATA
+    rs.pos = i + 1
+    return parsed(StringReply, cmd, buf[pos + 1 : i].decode("latin-1"))
+
+
+def _block_reply(rs: ReadState, kind: Kind, cmd: int, pos: int, n: int) -> Event | _NeedData:
+    """A GET_PARAMS or GET_EXT_PARAMS block: its echo, a length byte and that many bytes."""
+    buf = rs.buf
+    if n - pos < 2:
+        return NEED_DATA
+    length = buf[pos + 1]
+    if length > MAX_BLOCK:
+        rs.pos = pos + 2
+        rs.decode_errors += 1
+        return ReplyError(cmd, f"block length {length} > {MAX_BLOCK}", bytes(buf[pos : pos + 2]))
+    end = pos + 2 + length
+    if end > n:
+        return NEED_DATA
+    rs.pos = end
+    data = bytes(buf[pos + 2 : end])
+    return parsed(ParamBlock, data) if kind is Kind.PARAMS else parsed(ExtParams, data)
 
 
 # ----------------------------------------------------------- device's readers
