@@ -469,7 +469,7 @@ class Arm:
         header = self._header
         check = self._filter.check if self.plausibility and self._filter is not None else None
         limit = self.timeout if stream.fixed_rate else 2.0 * self.timeout
-        mono, need_data = time.monotonic, P.NEED_DATA
+        mono, need_data, marker = time.monotonic, P.NEED_DATA, P.PACKET_MARKER
         deadline = None if timeout is None else mono() + timeout
         while True:
             ev = conn.next_event()
@@ -494,8 +494,10 @@ class Arm:
             if type(ev) is StandardPacket and ev.command == header:
                 self._last_packet = t = self._rx_time
                 if check is not None:
-                    framed = self._framed()
-                    after = conn.peek_timer(header)  # the next packet's timer, if here already
+                    nxt = self._byte_after()
+                    framed = nxt is None or nxt >= marker
+                    # the look-ahead: the next packet's timer, when it is here whole already
+                    after = None if nxt is None else conn.peek_timer(header)
                     reason = check(header, ev.buttons, ev.timer, ev.encoders, t, framed, after)
                     if reason is not None:
                         self._refuse(ev, reason)
@@ -508,27 +510,24 @@ class Arm:
                     return events[0]
                 return reading
 
-    def _framed(self) -> bool:
-        """Is the byte after the packet just decoded a header (or is there none)?
+    def _byte_after(self) -> int | None:
+        """The byte after the packet just decoded, or None: it is framed if that is a header.
 
         A packet whose header lost some payload bytes, followed by a packet whose
         header was lost, decodes padded with the second one's payload; the byte
         after it is then payload, not a header. When nothing follows yet and the
         packet was completed by a later read than the one that brought its
         start, the driver waits a few byte times for the next byte; if none
-        comes (the end of a burst, a quiet change-triggered stream) the packet
-        is accepted.
+        comes (the end of a burst, a quiet change-triggered stream) there is
+        none, and the packet is accepted as framed.
         """
         conn = self._conn
         nxt = conn.peek()
-        if nxt is None:
-            if not self._fed_onto:
-                return True  # the whole packet came in one read that began at its header
+        if nxt is None and self._fed_onto:
+            # not the whole packet in one read that began at its header: wait a little
             self._feed(FRAMING_WAIT_BYTES * 10.0 / self.baudrate)  # stamps what follows
             nxt = conn.peek()
-            if nxt is None:
-                return True
-        return nxt >= P.PACKET_MARKER
+        return nxt
 
     def _refuse(self, ev: StandardPacket, reason: Reason) -> None:
         stats = self.stats
