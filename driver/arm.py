@@ -494,7 +494,9 @@ class Arm:
             if type(ev) is StandardPacket and ev.command == header:
                 self._last_packet = t = self._rx_time
                 if check is not None:
-                    nxt = self._byte_after()
+                    nxt = conn.peek()  # the byte after the packet, framed if a header
+                    if nxt is None and self._fed_onto:
+                        nxt = self._byte_after()
                     framed = nxt is None or nxt >= marker
                     # the look-ahead: the next packet's timer, when it is here whole already
                     after = None if nxt is None else conn.peek_timer(header)
@@ -511,23 +513,19 @@ class Arm:
                 return reading
 
     def _byte_after(self) -> int | None:
-        """The byte after the packet just decoded, or None: it is framed if that is a header.
+        """The byte after a packet completed by a later read than its start, or None.
 
-        A packet whose header lost some payload bytes, followed by a packet whose
-        header was lost, decodes padded with the second one's payload; the byte
-        after it is then payload, not a header. When nothing follows yet and the
-        packet was completed by a later read than the one that brought its
-        start, the driver waits a few byte times for the next byte; if none
-        comes (the end of a burst, a quiet change-triggered stream) there is
-        none, and the packet is accepted as framed.
+        The framing check: a packet whose header lost some payload bytes,
+        followed by a packet whose header was lost, decodes padded with the
+        second one's payload; the byte after it is then payload, not a header.
+        A packet that came whole in one read beginning at its header needs no
+        wait (the stream loop asks the connection itself); one completed by a
+        later read, with nothing after it yet, waits a few byte times for the
+        next byte. None (the end of a burst, a quiet change-triggered stream):
+        the packet is accepted as framed.
         """
-        conn = self._conn
-        nxt = conn.peek()
-        if nxt is None and self._fed_onto:
-            # not the whole packet in one read that began at its header: wait a little
-            self._feed(FRAMING_WAIT_BYTES * 10.0 / self.baudrate)  # stamps what follows
-            nxt = conn.peek()
-        return nxt
+        self._feed(FRAMING_WAIT_BYTES * 10.0 / self.baudrate)  # stamps what follows
+        return self._conn.peek()
 
     def _refuse(self, ev: StandardPacket, reason: Reason) -> None:
         stats = self.stats
