@@ -56,8 +56,8 @@ from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import read_session
 from idcmm.calibration.simulation.experiment import write_session
 from idcmm.calibration.simulation.virtual_arm import PAPER_NOISE_DEG, VirtualArm
+from idcmm.calibration.solver.calibrate import calibrate_session
 from idcmm.calibration.solver.noise import THREEDX_COUNTS_PER_REV
-from idcmm.calibration.solver.solve import calibrate_session
 from idcmm.calibration.uncertainty import BALL_FORM_MM, point_uncertainty
 
 Array = NDArray[np.float64]

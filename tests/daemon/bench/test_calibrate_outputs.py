@@ -21,7 +21,8 @@ from idcmm.daemon.bench.operators import EmulatedOperator
 from idcmm.daemon.bench.steps import Step
 from idcmm.daemon.cli import main
 
-HOLES = ["--repeats", "2", "--locations", "8", "--validation", "2", "--no-articulation"]
+# 10 training locations: holes only, 8 leave d2 unseen and the solve refuses the design
+HOLES = ["--repeats", "2", "--locations", "10", "--validation", "2", "--no-articulation"]
 
 
 def cli(*argv: str) -> tuple[int, str, str]:
@@ -121,7 +122,7 @@ def test_a_failure_after_collection_names_the_session_and_the_command_that_finis
     session = tmp_path / "s.jsonl"
     out_folder = tmp_path / "results"
     out_folder.mkdir()
-    RemoveOutFolder.folder, RemoveOutFolder.last = out_folder, 2 * (2 + 10) - 1
+    RemoveOutFolder.folder, RemoveOutFolder.last = out_folder, 2 * (2 + 12) - 1
     real_run = calibrate.run
 
     def with_hook(args):
@@ -137,7 +138,7 @@ def test_a_failure_after_collection_names_the_session_and_the_command_that_finis
     assert f"the session {session} is complete" in err
     assert not out_folder.exists()
     s = read_session(session)
-    assert len(s.complete_locations()) == 10 and len(s.repeats) == 4  # nothing lost
+    assert len(s.complete_locations()) == 12 and len(s.repeats) == 4  # nothing lost
     command = err.strip().splitlines()[-1].split("finish with: ", 1)[1]
     argv = shlex.split(command)
     assert argv[:4] == ["idcmmd", "calibrate", "solve", str(session)]
