@@ -8,6 +8,7 @@ file, fsynced and renamed, so a crash leaves the old file or the new one.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import os
 from pathlib import Path
@@ -55,6 +56,21 @@ def problems_from(error: ValidationError) -> list[tuple[str, str]]:
             reason += f" (got {shown if len(shown) <= 60 else shown[:57] + '...'})"
         out.append((_field_path(loc), reason))
     return out
+
+
+def declared_format(text: str | bytes) -> str | None:
+    """The ``format`` a JSON document (or a JSON-lines file's header) declares
+    (``idcmm-frame/1`` …), or None: how a reader tells a file of another kind (a frame
+    given as a calibration) from a broken one."""
+    raw = text.encode() if isinstance(text, str) else text
+    for candidate in (raw, raw.split(b"\n", 1)[0]):
+        try:
+            doc = json.loads(candidate)
+        except ValueError:
+            continue
+        declared = doc.get("format") if isinstance(doc, dict) else None
+        return declared if isinstance(declared, str) else None
+    return None
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

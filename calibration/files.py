@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from idcmm.calibration.fileio import (
     FileFormatError,
     atomic_write_text,
+    declared_format,
     problems_from,
 )
 
@@ -133,6 +134,12 @@ def parse_calibration(text: str | bytes, source: str | Path = "<calibration>") -
     try:
         doc = CalibrationDoc.model_validate_json(text)
     except ValidationError as exc:
+        declared = declared_format(text)
+        if declared is not None and declared != CALIBRATION_FORMAT:  # a frame, a session …
+            expected = f"expected a calibration ({CALIBRATION_FORMAT})"
+            raise FileFormatError(
+                source, [("format", f"this is an {declared} file, {expected}")]
+            ) from None
         raise FileFormatError(source, problems_from(exc)) from None
     except ValueError as exc:  # provenance that is not plain JSON
         raise FileFormatError(source, [("provenance", str(exc))]) from None

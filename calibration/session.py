@@ -44,7 +44,12 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
-from idcmm.calibration.fileio import FileFormatError, fsync_directory, problems_from
+from idcmm.calibration.fileio import (
+    FileFormatError,
+    declared_format,
+    fsync_directory,
+    problems_from,
+)
 
 SESSION_FORMAT: Literal["idcmm-session/1"] = "idcmm-session/1"
 
@@ -329,6 +334,12 @@ def read_session(path: str | Path) -> Session:
     try:
         header = SessionHeader.model_validate_json(head_text)
     except ValidationError as exc:
+        declared = declared_format(data)
+        if declared is not None and declared != SESSION_FORMAT:  # a calibration given as one
+            expected = f"expected a session ({SESSION_FORMAT} JSON lines)"
+            raise FileFormatError(
+                p, [("format", f"this is an {declared} file, {expected}")], line=1
+            ) from None
         raise FileFormatError(p, problems_from(exc), line=1) from None
     session = Session(path=p, header=header)
     bad: list[tuple[int, FileFormatError]] = []

@@ -64,7 +64,9 @@ def check_installable(target: Path) -> None:
     folder = target.parent
     while not folder.exists() and folder != folder.parent:
         folder = folder.parent
-    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+    if not folder.is_dir():  # /etc/passwd/cal.json: a file where a folder must be
+        raise GuideError(f"--install: cannot write {target}: {folder} is a file, not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
         raise GuideError(f"--install: cannot write {target} (no permission in {folder})")
 
 
