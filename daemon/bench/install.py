@@ -21,6 +21,7 @@ from idcmm.calibration.model import KinematicModel
 from idcmm.daemon.bench.display import Display
 from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.options import InstallOptions
+from idcmm.daemon.calspec import file_of
 
 
 def emulated_install_path() -> Path:
@@ -49,12 +50,13 @@ def install_target(opts: InstallOptions, *, own: Path | None) -> Path:
     if own is not None and not opts.config:
         return own
     spec, source = daemon_calibration(opts.config)
-    if spec is None or spec == "arm" or spec.startswith("preset:"):
+    path = file_of(spec)
+    if path is None:
         raise GuideError(
             f"{source or 'the daemon settings'}: `calibration` is {spec!r}, not a file; "
             "set it to a path such as /var/lib/idcmmd/calibration.json or use --install-to"
         )
-    return Path(spec)
+    return path
 
 
 def check_installable(target: Path) -> None:

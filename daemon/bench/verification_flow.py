@@ -33,6 +33,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from idcmm.calibration.decision import DEFAULT_DECISION_RULE, Conformance, DecisionRule
+from idcmm.calibration.fileio import FileFormatError
 from idcmm.calibration.files import (
     calibration_document,
     parse_calibration,
@@ -59,6 +60,7 @@ from idcmm.daemon.bench.install import daemon_calibration, emulated_install_path
 from idcmm.daemon.bench.options import Remembered, VerifyOptions
 from idcmm.daemon.bench.steps import SpatStep, Step, StepKind, next_step, spat_steps
 from idcmm.daemon.bench.workflow import Workflow, command_line
+from idcmm.daemon.calspec import SpecKind, file_of, parse_spec
 from idcmm.daemon.outputs import check_plot
 
 log = logging.getLogger(__name__)
@@ -320,9 +322,9 @@ def installed_calibration(config: str | None, *, own: Path | None) -> Path | Non
     if own is not None and not config:
         return own if own.is_file() else None
     spec, _ = daemon_calibration(config)
-    if spec is None or spec == "arm" or spec.startswith("preset:"):
+    path = file_of(spec)
+    if path is None:  # none, the arm's own, a preset: nothing installed
         return None
-    path = Path(spec)
     if not path.is_file():
         raise GuideError(f"the installed calibration {path} (the daemon's settings) does not exist")
     return path
@@ -330,12 +332,15 @@ def installed_calibration(config: str | None, *, own: Path | None) -> Path | Non
 
 def load_model(spec: str) -> KinematicModel:
     """A model from a calibration file or ``preset:NAME``."""
-    if spec.startswith("preset:"):
-        try:
-            return load_preset(spec.removeprefix("preset:"))
-        except ValueError as exc:
-            raise GuideError(f"--calibration: {exc}") from None
-    return read_calibration(spec)
+    parsed = parse_spec(spec)
+    if parsed.kind is SpecKind.ARM:
+        raise GuideError("--calibration: 'arm' (the EEPROM model) is the nominal, not one to use")
+    try:
+        return parsed.load()
+    except FileFormatError as exc:
+        if parsed.kind is SpecKind.PRESET:
+            raise GuideError(f"--calibration: {exc.problems[0][1]}") from None
+        raise
 
 
 def simulated_calibration(seed: int, workdir: Path) -> KinematicModel:

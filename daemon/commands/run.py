@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from idcmm.daemon.calspec import is_arm
 from idcmm.daemon.config import (
     DEFAULT_CONFIG_PATH,
     EMULATE_CALIBRATION,
@@ -92,7 +93,7 @@ def resolve_calibration(settings: Settings) -> Calibration | None:
                 "(or 'arm' to measure with the arm's own uncalibrated nominal model)"
             )
         spec = EMULATE_CALIBRATION
-    if spec == "arm":
+    if is_arm(spec):
         return None
     from idcmm.calibration.fileio import FileFormatError
     from idcmm.daemon.service.loop import load_calibration

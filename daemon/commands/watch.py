@@ -22,6 +22,7 @@ import sys
 import time
 from typing import Any
 
+from idcmm.daemon.calspec import is_arm
 from idcmm.daemon.config import (
     DEFAULT_ENDPOINT,
     add_zenoh_arguments,
@@ -107,7 +108,7 @@ def calibration_label(status: dict[str, Any], tip: dict[str, Any]) -> str:
     or when the daemon refused a reload (the old calibration still in force)."""
     cal = status.get("calibration") or {}
     text = f"cal {cal.get('digest', tip.get('calibration', '?'))}"
-    if cal.get("source") == "arm":
+    if is_arm(cal.get("source")):
         text += " UNCALIBRATED (the arm's own nominal model)"
     if cal.get("error"):
         text += " (reload refused)"
@@ -125,7 +126,7 @@ class Notices:
         found = {
             "source": "measuring UNCALIBRATED with the arm's own nominal model "
             "(--calibration arm): tips can be millimetres off"
-            if cal.get("source") == "arm"
+            if is_arm(cal.get("source"))
             else "",
             "error": f"a calibration reload was refused; {cal.get('digest')} stays in force: "
             f"{cal['error']}"

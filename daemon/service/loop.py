@@ -33,8 +33,8 @@ from typing import Any, Protocol
 from idcmm.calibration.fileio import FileFormatError
 from idcmm.calibration.files import calibration_document, parse_calibration
 from idcmm.calibration.model import KinematicModel
-from idcmm.calibration.presets import preset_path
 from idcmm.daemon import __version__
+from idcmm.daemon.calspec import ARM, SpecKind, is_arm, parse_spec
 from idcmm.daemon.config import Settings
 from idcmm.daemon.messages import CalibrationInfo, DeviceInfo, State, StatusMessage
 from idcmm.daemon.service.listeners import (
@@ -115,13 +115,7 @@ def _stamp(path: Path) -> tuple[int, int, int] | None:
 
 def load_calibration(spec: str) -> Calibration:
     """Load ``spec``: a file path or ``preset:NAME``. Raises FileFormatError."""
-    if spec.startswith("preset:"):
-        try:
-            path = preset_path(spec.removeprefix("preset:"))
-        except ValueError as exc:
-            raise FileFormatError(spec, [("calibration", str(exc))]) from None
-    else:
-        path = Path(spec)
+    path = parse_spec(spec).path()
     stamp = _stamp(path)
     try:
         data = path.read_bytes()
@@ -140,7 +134,7 @@ def calibration_from_arm(info: Any) -> Calibration:
         raise FileFormatError("arm", [("dh05", "the arm sent no DH0.5 parameter block")])
     model = model_from_dh05(dh.alpha_raw, dh.a_mils, dh.d_mils, dh.beta_raw, arm=info.identity())
     doc = json.dumps(calibration_document(model), indent=2).encode()
-    return Calibration(model, "arm", doc, time.time_ns())
+    return Calibration(model, ARM, doc, time.time_ns())
 
 
 class Service:
@@ -161,8 +155,8 @@ class Service:
         port_label: str,
         notifier: Any = None,
     ) -> None:
-        if calibration is None and settings.calibration != "arm":
-            raise ValueError("a calibration is required unless settings.calibration == 'arm'")
+        if calibration is None and not is_arm(settings.calibration):
+            raise ValueError("a calibration is required unless settings.calibration is 'arm'")
         self.settings = settings
         self._connect = connect
         self._channels = channels
@@ -278,7 +272,7 @@ class Service:
             counts_per_rev=list(info.counts_per_rev),
         )
         self._homed = self.settings.home_on_connect
-        if self.settings.calibration == "arm":
+        if is_arm(self.settings.calibration):
             self._install(calibration_from_arm(info))
         self._check_identity()
         self._connections += 1
@@ -387,7 +381,12 @@ class Service:
     def _check_identity(self) -> None:
         cal, dev = self._cal, self._device
         self._cal_warning = None
-        if cal is None or dev is None or not cal.model.arm or cal.source.startswith("preset:"):
+        if (
+            cal is None
+            or dev is None
+            or not cal.model.arm
+            or parse_spec(cal.source).kind is SpecKind.PRESET
+        ):
             return  # a shipped preset belongs to no particular arm
         want = cal.model.arm.get("serial")
         if want and dev.serial and want != dev.serial:
