@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from idcmm.calibration.geometry import (
+    MIN_SEPARATION_MM,
+    BallRadiusError,
     GeometryError,
     fit_circle,
     fit_cylinder,
@@ -88,6 +90,44 @@ def test_frames_refuse_degenerate_input():
         frame_3point([[0, 0, 0.0]], [[10, 0, 0.0]], [[20, 0, 0.0]])
     with pytest.raises(GeometryError, match="at least 3"):
         fit_plane([[0, 0, 0], [1, 0, 0.0]])
+
+
+
+def test_frames_refuse_points_too_close_to_fix_a_direction():
+    """Issue 19 item 4: an X point 0.001 mm from the origin gave a frame of noise."""
+    o, xy = [[0, 0, 0.0]], [[0, 30, 0.0]]
+    with pytest.raises(GeometryError, match=r"X point is 0\.001 mm from the origin; at least 5"):
+        frame_3point(o, [[0.001, 0, 0]], xy)
+    with pytest.raises(GeometryError, match=r"XY point is 2\.000 mm from the X axis"):
+        frame_3point(o, [[30, 0, 0.0]], [[15, 2, 0.0]])
+    just = MIN_SEPARATION_MM * 1.001  # at the stated separation: a frame
+    frame_3point(o, [[just, 0, 0]], [[0, just, 0]])
+    grid = np.array([[x, y, 0.0] for x in (0, 50, 100) for y in (0, 50, 100)])
+    up = np.tile([0, 0, 1.0], (len(grid), 1))
+    line = np.array([[0, -10, 5.0], [60, -10, 5.0]])
+    frame_321(grid, up, line, [[-10, 20, 5.0]])
+    with pytest.raises(GeometryError, match=r"plane's points span 2\.000 mm across it"):
+        frame_321(grid * [1, 0.02, 1], up, line, [[-10, 20, 5.0]])
+    with pytest.raises(GeometryError, match=r"line's points, seen on the plane span 0\.500"):
+        frame_321(grid, up, [[0, -10, 5.0], [0.5, -10, 40.0]], [[-10, 20, 5.0]])
+
+
+@pytest.mark.parametrize("fit", [fit_sphere, fit_circle, fit_cylinder])
+def test_a_ball_larger_than_the_feature_is_refused_not_a_negative_radius(fit):
+    """Issue 19 item 4: ``fit sphere --ball-radius 20`` on a 12.7 mm sphere said −7.3 mm."""
+    rng = np.random.default_rng(5)
+    t = rng.uniform(0, 2 * np.pi, 40)
+    if fit is fit_sphere:
+        pts = sphere_points(rng, 40, np.zeros(3), 12.7, 0.0)
+    else:
+        z = rng.uniform(0, 30, 40) if fit is fit_cylinder else np.zeros(40)
+        pts = np.column_stack((12.7 * np.cos(t), 12.7 * np.sin(t), z))
+    with pytest.raises(BallRadiusError, match="ball is larger than the feature"):
+        fit(pts, 20.0)
+    for bad in (math.nan, math.inf, -1.0):
+        with pytest.raises(BallRadiusError, match="finite distance >= 0"):
+            fit(pts, bad)
+    assert fit(pts, 20.0, inside=True).params["radius_mm"] == pytest.approx(32.7, abs=1e-6)
 
 
 # -------------------------------------------------------------------------- fits
