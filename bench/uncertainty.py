@@ -21,7 +21,8 @@ articulations, the arm's encoder counts), solves it with ``calibrate_session``
   across the points (:mod:`idcmm.calibration.features`).
 
 Figures, per design: the RMS of the normalised errors (error ÷ u, per axis
-for points) and the share with |error| ≤ 2u. One calibration's error is
+for points) and the share with |error| ≤ 2u, per axis and for the 3-D error
+(:func:`point_figures`). One calibration's error is
 common to all its points, so the figures need many replicates: the points of
 one replicate are not independent draws.
 
@@ -67,6 +68,8 @@ SPHERE_POINTS = 20
 #: Where spheres are put: radius from the base axis (mm), azimuth (deg), height above the plate.
 SPHERE_RADIUS_MM = (260.0, 380.0)
 SPHERE_AZIMUTH_DEG = (-10.0, 35.0)
+#: The χ² (3 degrees of freedom) quantile of 95.45 %, the share a k = 2 interval covers in 1-D.
+CHI2_3_K2 = 8.0249
 
 
 @dataclass(frozen=True)
@@ -225,15 +228,38 @@ def frame_truth(truth: KinematicModel, cal: KinematicModel) -> KinematicModel:
     return KinematicModel.from_vector(x, beta_deg=truth.beta_deg)
 
 
-def held_out_points(d: Design, pl: Plan, cal: KinematicModel, rng: np.random.Generator) -> Array:
-    """Normalised errors (M, 3) of the held-out readings re-processed with ``cal``."""
+def held_out_points(
+    d: Design, pl: Plan, cal: KinematicModel, rng: np.random.Generator
+) -> tuple[Array, Array]:
+    """Errors (M, 3) of the held-out readings re-processed with ``cal``, and their covariances."""
     arm = VirtualArm(d.truth, noise_deg=d.noise_deg, counts_per_rev=THREEDX_COUNTS_PER_REV, rng=rng)
     q = arm.readings(pl.held_gamma)
     truth = frame_truth(d.truth, cal)
     true_tip, _ = truth.tip_and_axis(readings_from_gamma(truth, pl.held_gamma))
     assert cal.covariance is not None
     u = point_uncertainty(cal, cal.covariance, q)
-    return (u.points_mm - true_tip) / u.u_mm
+    return u.points_mm - true_tip, u.covariance
+
+
+def point_figures(errors: Array, cov: Array) -> dict[str, Any]:
+    """Per axis and for the 3-D error: RMS of error/u and the share inside k = 2.
+
+    The norm is read two ways: ``|e| <= 2 u_norm`` with ``u_norm = sqrt(tr Σ)``
+    (the radius a user draws from the three u's: it covers more than 95 %, about
+    99 % for a round budget), and the ellipsoid ``eᵀ Σ⁻¹ e <= χ²₃(95.45 %)``,
+    the 3-D coverage a k = 2 interval has in one dimension.
+    """
+    u = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+    z = errors / u
+    norm = np.linalg.norm(errors, axis=1) / np.sqrt(np.trace(cov, axis1=1, axis2=2))
+    mahalanobis = np.einsum("ni,ni->n", errors, np.linalg.solve(cov, errors[:, :, None])[:, :, 0])
+    return {
+        **summary(z),
+        "per_axis_rms": np.sqrt(np.mean(z**2, axis=0)).tolist(),
+        "per_axis_coverage_k2": np.mean(np.abs(z) <= 2.0, axis=0).tolist(),
+        "norm_coverage_k2": float(np.mean(norm <= 2.0)),
+        "ellipsoid_coverage_95": float(np.mean(mahalanobis <= CHI2_3_K2)),
+    }
 
 
 def sphere_gamma(truth: KinematicModel, rng: np.random.Generator) -> Array:
@@ -291,23 +317,21 @@ def run_design(d: Design, args: argparse.Namespace, folder: Path) -> dict[str, A
     t0 = time.perf_counter()
     pl = plan(d)
     rng = np.random.default_rng(args.seed + d.seed)
-    points: list[Array] = []
+    errors: list[Array] = []
+    covs: list[Array] = []
     spheres: list[tuple[float, float]] = []
     for r in range(args.replicates):
         cal = solve_replicate(d, pl, rng, folder)
-        points.append(held_out_points(d, pl, cal, rng))
+        e, c = held_out_points(d, pl, cal, rng)
+        errors.append(e)
+        covs.append(c)
         spheres += sphere_errors(d, cal, rng, args.spheres)
         print(f"  {d.name}: replicate {r + 1}/{args.replicates}", file=sys.stderr, flush=True)
-    z = np.vstack(points)
     sz = np.array([e / u for e, u in spheres])
     return {
         "design": d.name,
         "replicates": args.replicates,
-        "points": {
-            **summary(z),
-            "per_axis_rms": np.sqrt(np.mean(z**2, axis=0)).tolist(),
-            "per_axis_coverage_k2": np.mean(np.abs(z) <= 2.0, axis=0).tolist(),
-        },
+        "points": point_figures(np.vstack(errors), np.vstack(covs)),
         "spheres": {**summary(sz), "mean_u_mm": float(np.mean([u for _, u in spheres]))},
         "wall_s": time.perf_counter() - t0,
     }
@@ -335,6 +359,16 @@ def main() -> int:
                     "0.8-1.25, 93-97 %",
                 )
                 for i, ax in enumerate("xyz")
+            ),
+            (
+                f"{r['design']}: |e| <= 2 sqrt(tr cov)",
+                f"{100 * p['norm_coverage_k2']:.1f} %",
+                "~99 % (round)",
+            ),
+            (
+                f"{r['design']}: e in 95.45 % ellipsoid",
+                f"{100 * p['ellipsoid_coverage_95']:.1f} %",
+                "93-97 %",
             ),
             (f"{r['design']}: spheres RMS(e/u), {s['n']}", f"{s['rms']:.3f}", "0.8-1.25"),
             (f"{r['design']}: spheres |e| <= 2u", f"{100 * s['coverage_k2']:.1f} %", "93-97 %"),
