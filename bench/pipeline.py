@@ -21,6 +21,10 @@ stamps each tip on arrival):
   this work started), extracted with ``git archive`` into a temporary package
   tree and run from there;
 * ``after``: the daemon of this working tree;
+* ``after_u``: the same daemon with ``--tip-uncertainty`` ``--u-hz`` (2, the default) and a
+  calibration with a covariance (Table 2 and one over its 26 free
+  parameters): every tip carries ``u_mm``, recomputed that often.
+  ``u_cost``: its CPU with a subscriber over ``after``'s, less one;
 * ``arms``: ``--arms`` emulated arms (default 8), one ``after`` daemon per arm,
   each at line rate, one subscriber session for them all.
 
@@ -57,8 +61,8 @@ disturbed, as ``best_of`` in the other benches; its per-thread split and tick
 figure come from that round; every round is in the JSON), delivery and
 latency are over all rounds' tips. Prints JSON, then a readable table.
 
-    python bench/pipeline.py [--seconds 10] [--rounds 3] [--before 8939da3] [--arms 8]
-        [--phases bare,echo,minimal,before,after,arms]
+    python bench/pipeline.py [--seconds 10] [--rounds 3] [--before 8939da3] [--arms 8] [--u-hz 2]
+        [--phases bare,echo,minimal,before,after,after_u,arms]
 """
 
 from __future__ import annotations
@@ -90,6 +94,8 @@ REPO = Path(__file__).resolve().parent.parent
 BEFORE = "8939da3"
 PACKET_BYTES = 16  # 0x23: header, buttons, timer, six encoder fields
 CALIBRATION = "preset:paper-true"
+#: How often the ``after_u`` daemon recomputes a tip's uncertainty (Hz).
+U_HZ = 2.0
 #: The issue's targets (with one subscriber unless said otherwise).
 TARGET_RATIO = 1.4
 TARGET_NOSUB_CPU = 0.06
@@ -541,9 +547,11 @@ def _start(
     seed: int,
     tree: Path | None,
     mode: str = "daemon",
+    u_hz: float = U_HZ,
 ) -> Daemon:
     """An emulator and a publisher, ready when it returns: ``mode`` ``daemon`` (``idcmmd
-    run``), ``bare`` (no emulator), ``minimal`` or ``echo`` (this script's loops)."""
+    run``), ``daemon_u`` (with ``--tip-uncertainty u_hz``), ``bare`` (no emulator),
+    ``minimal`` or ``echo`` (this script's loops)."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     notify_path = folder / f"notify-{arm}"
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -563,9 +571,13 @@ def _start(
         cmd = [sys.executable, __file__, f"--{mode}", endpoint, "--port", link, "--baud", str(baud)]
     else:
         feed = Feed(link, baud, seed)
+        cal = CALIBRATION
+        extra: list[str] = []
+        if mode == "daemon_u":
+            cal, extra = str(covariance_calibration(folder)), ["--tip-uncertainty", str(u_hz)]
         cmd = [sys.executable, "-m", "idcmm.daemon", "run", "--port", link, "--baud", str(baud),
-               "--calibration", CALIBRATION, "--arm", arm, "--listen", endpoint,
-               "--no-scouting"]  # fmt: skip
+               "--calibration", cal, "--arm", arm, "--listen", endpoint,
+               "--no-scouting", *extra]  # fmt: skip
     proc = subprocess.Popen(cmd, env=env, stderr=log, stdout=subprocess.DEVNULL, cwd=folder)
     d = Daemon(name, arm, endpoint, proc, log, feed)
     try:
@@ -577,6 +589,26 @@ def _start(
     finally:
         notify.close()
     return d
+
+
+def covariance_calibration(folder: Path) -> Path:
+    """Table 2 with a covariance over every parameter but the base frame's and D (a file)."""
+    import numpy as np
+
+    from idcmm.calibration.files import write_calibration
+    from idcmm.calibration.model import PARAMETER_NAMES
+    from idcmm.calibration.presets import load_preset
+    from idcmm.calibration.solver.noise import THREEDX_COUNTS_PER_REV, NoiseModel
+    from idcmm.calibration.uncertainty import CalibrationCovariance
+
+    held = {"d1": "the base frame", "e1": "the base frame", "D": "the certificate"}
+    free = tuple(n for n in PARAMETER_NAMES if n not in held)
+    a = np.random.default_rng(0).normal(size=(len(free), len(free))) * 1e-3
+    noise = NoiseModel.from_counts(THREEDX_COUNTS_PER_REV, repeatability_deg=(0.005,) * 5)
+    cov = CalibrationCovariance(free, a @ a.T + 1e-8 * np.eye(len(free)), held, noise)
+    path = folder / "covariance-calibration.json"
+    write_calibration(load_preset("paper-true").replace(covariance=cov), path)
+    return path
 
 
 def _log_text(d: Daemon) -> str:
@@ -763,11 +795,14 @@ def latency_figures(
 
 
 # --------------------------------------------------------------------- phases
-def single(name: str, seconds: float, baud: int, tree: Path | None) -> dict[str, Any]:
+def single(
+    name: str, seconds: float, baud: int, tree: Path | None, u_hz: float = U_HZ
+) -> dict[str, Any]:
     """One publisher: CPU with no subscriber, then CPU, delivery and latency with one."""
     mode = name if name in ("bare", "minimal", "echo") else "daemon"
+    mode = "daemon_u" if name == "after_u" else mode
     with tempfile.TemporaryDirectory(prefix=f"idcmm-bench-{name}-") as tmp:
-        d = _start(name, name, Path(tmp), baud, 1, tree, mode)
+        d = _start(name, name, Path(tmp), baud, 1, tree, mode, u_hz)
         try:
             time.sleep(1.0)  # warm-up
             (nosub,) = _cpu_window([d], seconds).daemons
@@ -794,6 +829,8 @@ def single(name: str, seconds: float, baud: int, tree: Path | None) -> dict[str,
         else:
             out.update(_match(d, t0, t1, w.offset))
             out["sent_rate_hz"] = out["packets_sent"] / (t1 - t0)
+            out["tips_with_u"] = sum(b'"u_mm"' in payload for _, payload in d.received)
+            out["tips_received"] = len(d.received)
         return out
 
 
@@ -844,9 +881,9 @@ def many(n: int, seconds: float, baud: int) -> dict[str, Any]:
 
 #: In the order they run; ``echo``, the floor the others' latency is read against, is on by
 #: default (≈ 2 windows a round): without it a run cannot say what the machine allows.
-PHASES = ("bare", "echo", "minimal", "before", "after", "arms")
+PHASES = ("bare", "echo", "minimal", "before", "after", "after_u", "arms")
 SINGLE = PHASES[:-1]
-PUBLISHERS = ("echo", "minimal", "before", "after")  # compared with ``bare``
+PUBLISHERS = ("echo", "minimal", "before", "after", "after_u")  # compared with ``bare``
 
 
 def _combine(rounds: list[dict[str, Any]]) -> dict[str, Any]:
@@ -865,6 +902,8 @@ def _combine(rounds: list[dict[str, Any]]) -> dict[str, Any]:
         sent = sum(r["packets_sent"] for r in rounds)
         out.update(packets_sent=sent, **latency_figures(sent, *lists))
         out["matched_by_arrival"] = sum(r["matched_by_arrival"] for r in rounds)
+        for k in ("tips_with_u", "tips_received"):
+            out[k] = sum(r.get(k, 0) for r in rounds)
     else:
         out["delivered_fraction"] = min(r["delivered_fraction"] for r in rounds)
     out["rounds"] = rounds
@@ -878,9 +917,11 @@ def run(
     arms: int,
     phases: tuple[str, ...] = PHASES,
     rounds: int = 1,
+    u_hz: float = U_HZ,
 ) -> dict[str, Any]:
     """The phases in order, the single-arm ones ``rounds`` times over, interleaved."""
     out: dict[str, Any] = {
+        "u_hz": u_hz,
         "baud": baud,
         "window_s": seconds,
         "wire_time_ms": PACKET_BYTES * 10 / baud * 1e3,
@@ -898,7 +939,7 @@ def run(
                 if phase not in phases or (phase == "before" and tree is None):
                     continue
                 phase_tree = tree if phase == "before" else None
-                runs.setdefault(phase, []).append(single(phase, seconds, baud, phase_tree))
+                runs.setdefault(phase, []).append(single(phase, seconds, baud, phase_tree, u_hz))
     for phase, results in runs.items():
         out[phase] = _combine(results)
     for phase in PUBLISHERS:
@@ -910,6 +951,13 @@ def run(
                 if b["cpu_one_subscriber_ticks"]
                 else float("nan")
             )
+    if "after" in out and "after_u" in out:
+        out["u_cost"] = (
+            out["after_u"]["cpu_one_subscriber"] / out["after"]["cpu_one_subscriber"] - 1
+        )
+        out["u_cost_no_subscriber"] = (
+            out["after_u"]["cpu_no_subscriber"] / out["after"]["cpu_no_subscriber"] - 1
+        )
     if arms and "arms" in phases:
         out["arms"] = many(arms, seconds, baud)
     out["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
@@ -1027,6 +1075,17 @@ def table(r: dict[str, Any]) -> str:
                 "",
             ),
         ]
+    if "u_cost" in r:
+        rows.append(
+            (
+                f"tips with u_mm ({r['u_hz']:g} Hz): CPU over after's",
+                f"{100 * r['u_cost']:+.1f} % (no subscriber "
+                f"{100 * r['u_cost_no_subscriber']:+.1f} %)",
+                "< 10 %",
+            )
+        )
+        a = r["after_u"]
+        rows.append(("after_u: tips with u_mm", f"{a['tips_with_u']}/{a['tips_received']}", "all"))
     rows.append(("wire time of one packet (floor)", f"{r['wire_time_ms']:.3f} ms", ""))
     rows.append(("load average, start → end", f"{r['load_avg_start']} → {r['load_avg_end']}", ""))
     return figure_table(rows)
@@ -1042,6 +1101,9 @@ def main() -> int:
     )  # fmt: skip
     parser.add_argument(
         "--rounds", type=int, default=3, help="single-arm phases, interleaved (default 3)"
+    )
+    parser.add_argument(
+        "--u-hz", type=float, default=U_HZ, help=f"after_u's --tip-uncertainty (default {U_HZ:g})"
     )
     parser.add_argument("--arms", type=int, default=8, help="arms of the many-arm phase (0: skip)")
     parser.add_argument(
@@ -1064,7 +1126,7 @@ def main() -> int:
     unknown = sorted(set(phases) - set(PHASES))
     if unknown:
         parser.error(f"--phases: unknown {', '.join(unknown)}; choose from {', '.join(PHASES)}")
-    r = run(args.seconds, args.baud, args.before or None, args.arms, phases, args.rounds)
+    r = run(args.seconds, args.baud, args.before or None, args.arms, phases, args.rounds, args.u_hz)
     print(json.dumps(r, indent=2))
     print()
     print(table(r))

@@ -93,9 +93,19 @@ class CalibrationCovariance:
         return np.array([PARAMETER_NAMES.index(n) for n in self.free], dtype=np.int64)
 
     def factor(self) -> Array:
-        """``L`` (K, K) with ``L Lᵀ = covariance`` (eigen-decomposition: semi-definite is fine)."""
-        w, v = np.linalg.eigh(self.covariance)
-        return v * np.sqrt(np.clip(w, 0.0, None))
+        """``L`` (K, K) with ``L Lᵀ = covariance`` (eigen-decomposition: semi-definite is fine).
+
+        Made once and kept (read-only): LAPACK's eigen-solver wakes OpenBLAS's
+        threads, whose busy wait after each call would cost the daemon, which
+        asks for it with every point, far more than the call itself.
+        """
+        kept = self.__dict__.get("_factor")
+        if kept is None:
+            w, v = np.linalg.eigh(self.covariance)
+            kept = v * np.sqrt(np.clip(w, 0.0, None))
+            kept.setflags(write=False)
+            object.__setattr__(self, "_factor", kept)
+        return kept
 
     def standard_uncertainty(self) -> dict[str, float]:
         """Each free parameter's standard uncertainty (file units)."""

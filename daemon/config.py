@@ -111,6 +111,7 @@ class Settings(_Section):
     calibration: str | None = None
     watch_calibration: bool = True
     tip_rate_hz: float = Field(0.0, ge=0.0)
+    tip_uncertainty_hz: float = Field(2.0, ge=0.0)
     status_interval_s: float = Field(1.0, gt=0.0)
     home_on_connect: bool = False
     stream: StreamSettings = Field(default_factory=StreamSettings)

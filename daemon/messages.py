@@ -53,6 +53,15 @@ class TipMessage(_Message):
     )
     buttons: int = Field(description="pedal bitmask: bit 0 right/single, bit 1 left")
     calibration: str = Field(description="digest of the calibration in force")
+    u_mm: Vec3 | None = Field(
+        None,
+        min_length=3,
+        max_length=3,
+        description="standard uncertainty of tip_mm per axis, of the pose at most "
+        "1/tip_uncertainty_hz s before (one reading, no averaging); only with "
+        "tip_uncertainty_hz > 0 and a calibration with covariance: the status's "
+        "calibration.tip_uncertainty says which",
+    )
 
 
 class PointMessage(_Message):
@@ -111,6 +120,9 @@ class CalibrationInfo(_Message):
         None, description="why the last reload was refused (the old calibration stays in force)"
     )
     warning: str | None = Field(None, description="e.g. the file names another arm's serial")
+    tip_uncertainty: str | None = Field(
+        None, description="whether tips carry u_mm, and if not how to get a point's uncertainty"
+    )
 
 
 class State(StrEnum):
@@ -184,16 +196,19 @@ class TipEncoder:
 
     Field order and names are those of :class:`TipMessage`; millimetres carry
     four decimals (0.1 µm), axes seven, joints five (finer than one count).
+    :meth:`encode_u` adds ``u_mm`` (six decimals, 1 nm) at the end.
     """
 
-    __slots__ = ("_fmt",)
+    __slots__ = ("_fmt", "_fmt_u")
 
     def __init__(self, digest: str) -> None:
-        self._fmt = (
+        head = (
             '{"seq":%d,"t_ns":%d,"t_device":%s,"tip_mm":[%.4f,%.4f,%.4f],'
             '"axis":[%.7f,%.7f,%.7f],"joint_deg":[%.5f,%.5f,%.5f,%.5f,%.5f],'
-            '"buttons":%d,"calibration":"' + digest + '"}'
+            '"buttons":%d,"calibration":"' + digest + '"'
         )
+        self._fmt = head + "}"
+        self._fmt_u = head + ',"u_mm":[%.6f,%.6f,%.6f]}'
 
     def encode(
         self,
@@ -215,5 +230,31 @@ class TipEncoder:
                 *axis,
                 *joint_deg,
                 buttons,
+            )
+        ).encode()
+
+    def encode_u(
+        self,
+        seq: int,
+        t_ns: int,
+        t_device: int | None,
+        tip: tuple[float, float, float],
+        axis: tuple[float, float, float],
+        joint_deg: tuple[float, ...],
+        buttons: int,
+        u_mm: tuple[float, float, float],
+    ) -> bytes:
+        """:meth:`encode` with the tip's standard uncertainty per axis."""
+        return (
+            self._fmt_u
+            % (
+                seq,
+                t_ns,
+                "null" if t_device is None else t_device,
+                *tip,
+                *axis,
+                *joint_deg,
+                buttons,
+                *u_mm,
             )
         ).encode()

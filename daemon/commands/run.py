@@ -63,6 +63,14 @@ def register(subparsers: Any) -> None:
     p.add_argument("--arm", metavar="NAME", help="the arm's name in the key expressions")
     p.add_argument("--baud", type=int, dest="baudrate", metavar="B", help="serial baud rate")
     p.add_argument("--seed", type=int, help="seed of the emulated arm (with --emulate)")
+    p.add_argument(
+        "--tip-uncertainty",
+        type=float,
+        dest="tip_uncertainty_hz",
+        metavar="HZ",
+        help="with a calibration that has a covariance, every tip carries u_mm, recomputed HZ "
+        "times a second (default 2; 0: off; pedal points always carry it)",
+    )
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
 
@@ -71,7 +79,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
     """Settings for ``args``: file, then flags. Raises ConfigError."""
     overrides: dict[str, Any] = {
         k: v
-        for k in ("port", "emulate", "calibration", "arm", "baudrate")
+        for k in ("port", "emulate", "calibration", "arm", "baudrate", "tip_uncertainty_hz")
         if (v := getattr(args, k, None)) is not None
     }
     if overrides.get("port"):

@@ -22,7 +22,13 @@ from typing import Any
 
 from idcmm.calibration.model import KinematicModel
 from idcmm.daemon.messages import PointMessage, TipEncoder
-from idcmm.daemon.service.points import PEDALS, Point, PointDetector, uncertainty_fields
+from idcmm.daemon.service.points import (
+    PEDALS,
+    Point,
+    PointDetector,
+    tip_uncertainty,
+    uncertainty_fields,
+)
 from idcmm.driver.arm import ButtonEvent, JointReading
 
 log = logging.getLogger(__name__)
@@ -122,6 +128,67 @@ class TipPublisher(Listener):
         if self._on_first is not None:
             first, self._on_first = self._on_first, None
             first()
+
+
+class UncertainTipPublisher(TipPublisher):
+    """:class:`TipPublisher` whose tips carry ``u_mm``, recomputed every ``1/uncertainty_hz`` s.
+
+    One reading's uncertainty costs its Jacobians (:func:`~.points.tip_uncertainty`),
+    a hundred times the kinematics: computed for every tip it would cost more
+    than the rest of the loop. The budget changes slowly with the pose, so a tip
+    carries the one of the pose at most ``1/uncertainty_hz`` s before it. Without
+    a covariance in the calibration (``model()`` when it comes into force), tips
+    go out as the plain publisher's.
+    """
+
+    def __init__(
+        self,
+        put: Callable[[bytes], Any],
+        clock: WallClock,
+        *,
+        uncertainty_hz: float,
+        model: Callable[[], KinematicModel | None],
+        rate_hz: float = 0.0,
+        on_first: Callable[[], None] | None = None,
+    ) -> None:
+        if uncertainty_hz <= 0:
+            raise ValueError("`uncertainty_hz` must be positive")
+        super().__init__(put, clock, rate_hz=rate_hz, on_first=on_first)
+        self._model = model
+        self._u_period = 1.0 / uncertainty_hz
+        self._u_next = -math.inf
+        self._u: Vec3 | None = None
+
+    def on_calibration(self, digest: str) -> None:
+        enc = TipEncoder(digest)
+        plain, with_u = enc.encode, enc.encode_u
+        model = self._model()
+        if model is None or model.covariance is None:  # no u to compute: plain tips
+            self._encode, self._u, self._u_next = plain, None, math.inf
+            return
+
+        def encode(
+            seq: int,
+            t_ns: int,
+            t_device: int | None,
+            tip: Vec3,
+            axis: Vec3,
+            joint_deg: tuple[float, ...],
+            buttons: int,
+        ) -> bytes:
+            u = self._u
+            if u is None:
+                return plain(seq, t_ns, t_device, tip, axis, joint_deg, buttons)
+            return with_u(seq, t_ns, t_device, tip, axis, joint_deg, buttons, u)
+
+        self._encode = encode
+        self._u, self._u_next = None, -math.inf  # the new calibration's, from the next reading
+
+    def on_tip(self, reading: JointReading, tip: Vec3, axis: Vec3) -> None:
+        if reading.t >= self._u_next:
+            self._u_next = reading.t + self._u_period
+            self._u = tip_uncertainty(self._model(), reading.joint_deg)
+        super().on_tip(reading, tip, axis)
 
 
 class PointPublisher(Listener):

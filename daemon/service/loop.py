@@ -42,8 +42,10 @@ from idcmm.daemon.service.listeners import (
     PointPublisher,
     StreamCounters,
     TipPublisher,
+    UncertainTipPublisher,
     WallClock,
 )
+from idcmm.daemon.service.points import tip_uncertainty_note
 from idcmm.driver.arm import ButtonEvent, JointReading
 from idcmm.driver.errors import ArmError
 
@@ -173,9 +175,7 @@ class Service:
         self._t0 = time.monotonic()
         self._clock = WallClock()
         p = settings.points
-        self._tips = TipPublisher(
-            channels.tip.put, self._clock, rate_hz=settings.tip_rate_hz, on_first=self._ready
-        )
+        self._tips = self._tip_publisher(channels, settings)
         self._points = PointPublisher(
             channels.point.put,
             self._clock,
@@ -201,6 +201,24 @@ class Service:
         channels.status_provider = self.status_bytes
         if calibration is not None:
             self._install(calibration, publish=False)
+
+    def _model(self) -> KinematicModel | None:
+        return self._cal.model if self._cal is not None else None
+
+    def _tip_publisher(self, channels: Publisher, settings: Settings) -> TipPublisher:
+        """Tips with ``u_mm`` (recomputed ``tip_uncertainty_hz`` times a second) or without."""
+        if settings.tip_uncertainty_hz > 0:
+            return UncertainTipPublisher(
+                channels.tip.put,
+                self._clock,
+                uncertainty_hz=settings.tip_uncertainty_hz,
+                model=self._model,
+                rate_hz=settings.tip_rate_hz,
+                on_first=self._ready,
+            )
+        return TipPublisher(
+            channels.tip.put, self._clock, rate_hz=settings.tip_rate_hz, on_first=self._ready
+        )
 
     # --------------------------------------------------------------- control
     def request_stop(self) -> None:
@@ -443,6 +461,7 @@ class Service:
                 loaded_t_ns=cal.loaded_t_ns,
                 error=self._cal_error,
                 warning=self._cal_warning,
+                tip_uncertainty=tip_uncertainty_note(self.settings.tip_uncertainty_hz, cal.model),
             ),
             version=__version__,
             t_ns=time.time_ns(),

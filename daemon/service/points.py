@@ -115,6 +115,38 @@ def uncertainty_fields(model: KinematicModel | None, p: Point) -> dict[str, Any]
     return out
 
 
+def tip_uncertainty(
+    model: KinematicModel | None, joint_deg: tuple[float, ...]
+) -> tuple[float, float, float] | None:
+    """One streamed reading's per-axis standard uncertainty (mm), or None without covariance.
+
+    The same budget as a point's (:func:`uncertainty_fields`) for one reading:
+    the calibration's part and one reading's resolution and repeatability,
+    nothing averaged. It costs the Jacobians of the reading (about 0.65 ms),
+    so the tip stream recomputes it only every ``1/tip_uncertainty_hz`` s.
+    """
+    if model is None or model.covariance is None:
+        return None
+    u = point_uncertainty(model, model.covariance, [joint_deg]).u_mm[0]
+    return (float(u[0]), float(u[1]), float(u[2]))
+
+
+def tip_uncertainty_note(hz: float, model: KinematicModel | None) -> str:
+    """What the status says of the tips' ``u_mm``: that they carry it, or how to get it."""
+    if model is None or model.covariance is None:
+        return f"tips and points carry no u_mm: {NO_COVARIANCE}"
+    if hz > 0:
+        return (
+            f"u_mm on every tip, recomputed every {1 / hz:.3g} s at the pose then (one "
+            "reading's budget, not averaged)"
+        )
+    return (
+        "tips carry no u_mm (tip_uncertainty_hz = 0): pedal points and captures carry u_mm "
+        "and their covariance; `idcmmd run --tip-uncertainty HZ` (or tip_uncertainty_hz; "
+        "2 by default) puts it on every tip, recomputed HZ times a second"
+    )
+
+
 def mean_joints(readings: list[tuple[float, ...]]) -> tuple[float, ...]:
     """The mean of joint readings (degrees in [0, 360)), each joint taken about its first."""
     if not readings or not readings[0]:

@@ -34,7 +34,11 @@ def test_tip_encoder_is_valid_json_of_the_model():
     assert msg.axis == [0.0, 0.6, -0.8]
     assert msg.joint_deg == [10.0, 20.0, 30.0, 359.99999, 0.0]
     assert msg.buttons == 3 and msg.calibration == "0123456789abcdef"
-    assert list(json.loads(raw)) == list(TipMessage.model_fields)  # same field order
+    assert list(json.loads(raw)) == list(TipMessage.model_fields)[:-1]  # same order, no u_mm
+    with_u = enc.encode_u(7, 1, None, (1.0, 2.0, 3.0), (0.0, 0.0, 1.0), (0.0,) * 5, 0,
+                          (0.0123456, 0.002, 0.0031))  # fmt: skip
+    assert list(json.loads(with_u)) == list(TipMessage.model_fields)
+    assert TipMessage.model_validate_json(with_u).u_mm == [0.012346, 0.002, 0.0031]
 
 
 def test_tip_encoder_null_device_time():

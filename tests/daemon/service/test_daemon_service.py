@@ -528,3 +528,43 @@ def test_status_is_its_model_and_counts_the_driver_over_connections(bus: Bus):
     # the published form is the model's own JSON: it validates, and the state is the wire string
     published = StatusMessage.model_validate(run.statuses[-1])
     assert run.statuses[-1]["state"] == "stopping" == published.state.value
+
+
+def test_tips_carry_u_with_tip_uncertainty_hz_and_the_status_says_so(bus: Bus, tmp_path: Path):
+    from idcmm.calibration.model import PARAMETER_NAMES
+    from idcmm.calibration.solver.noise import NoiseModel
+    from idcmm.calibration.uncertainty import CalibrationCovariance, point_uncertainty
+
+    free = ("a2", "d3", "hx", "hy", "hz")
+    held = {n: "held" for n in PARAMETER_NAMES if n not in free}
+    noise = NoiseModel.from_counts((16384, 16384, 8192, 4096, 4096), repeatability_deg=(0.005,) * 5)
+    cov = CalibrationCovariance(free, np.diag([1e-4, 4e-4, 1e-4, 1e-4, 2e-4]), held, noise)
+    path = tmp_path / "cal.json"
+    write_calibration(load_preset("paper-true").replace(covariance=cov), path)
+    cal = load_calibration(str(path))
+    q = (35.0, 50.0, 330.0, 30.0, 160.0)
+    run = Running(bus, Script(readings([q] * 200)), _settings(tip_uncertainty_hz=20), cal)
+    try:
+        wait_for(lambda: len(run.tips) >= 150, what="150 tips")
+        status = run.service.status()
+    finally:
+        run.stop()
+    want = point_uncertainty(cal.model, cov, [q]).u_mm[0]
+    tips = [TipMessage.model_validate(t) for t in run.tips]
+    assert all(t.u_mm is not None for t in tips)
+    np.testing.assert_allclose([t.u_mm for t in tips], np.broadcast_to(want, (len(tips), 3)),
+                               atol=1e-6)  # fmt: skip
+    assert "u_mm on every tip, recomputed every 0.05 s" in status["calibration"]["tip_uncertainty"]
+
+
+def test_by_default_tips_have_no_u_and_the_status_says_how(bus: Bus):
+    cal = load_calibration("preset:paper-true")
+    run = Running(bus, Script(readings([(10.0, 20.0, 30.0, 40.0, 50.0)] * 20)), _settings(), cal)
+    try:
+        wait_for(lambda: len(run.tips) >= 20, what="20 tips")
+        status = run.service.status()
+    finally:
+        run.stop()
+    assert all("u_mm" not in t for t in run.tips)
+    assert "no covariance" in status["calibration"]["tip_uncertainty"]
+    StatusMessage.model_validate(status)
