@@ -24,8 +24,7 @@ whose uncertainty statement is honest is called drifted in 1 % of checks:
 The verdict is *consistent* when both are within their limits, else
 *drifted*, with the figure that departs most and what to do
 (:attr:`CheckResult.advice`). Each check appends a line to a history file
-(:func:`append_history`); :func:`last_check` reads the latest back for the
-daemon's status.
+(:mod:`.check_history`), which the daemon's status reads back.
 """
 
 from __future__ import annotations
@@ -35,7 +34,6 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2, norm
 
+from idcmm.calibration.check_history import Verdict
 from idcmm.calibration.figure_uncertainty import Readings, measured_points
 from idcmm.calibration.fileio import atomic_write_text
 from idcmm.calibration.model import KinematicModel
@@ -53,7 +52,6 @@ from idcmm.calibration.uncertainty import PointUncertainty, contact_jacobians
 
 Array = NDArray[np.float64]
 
-HISTORY_FORMAT = "idcmm-check/1"
 REFERENCE_FORMAT = "idcmm-check-reference/1"
 #: The check's readings: hole pairs of the cuboid, articulations in the one seat.
 CHECK_PAIRS = 3
@@ -81,13 +79,6 @@ def bench_time_s(plan: VerificationPlan) -> float:
         + len(plan.spat) * SEAT_PLACEMENT_S
         + articulations * ARTICULATION_S
     )
-
-
-class Verdict(StrEnum):
-    """What a check found."""
-
-    CONSISTENT = "consistent"
-    DRIFTED = "drifted"
 
 
 def plan_check(model: KinematicModel, *, seed: int = CHECK_SEED) -> VerificationPlan:
@@ -459,55 +450,3 @@ def evaluate_check(
         return CheckResult(figures, None, lengths, deviations, new, True)
     positions = _positions(model, readings, points, reference)
     return CheckResult(figures, positions, lengths, deviations, reference, False)
-
-
-# ------------------------------------------------------------------------ history
-def history_record(
-    result: CheckResult, *, now: datetime, calibration: Mapping[str, Any], session: str
-) -> dict[str, Any]:
-    """One line of the history file."""
-    return {
-        "format": HISTORY_FORMAT,
-        "time": now.isoformat(),
-        "verdict": str(result.verdict),
-        "calibration": dict(calibration),
-        "session": session,
-        **result.to_json(),
-    }
-
-
-def append_history(path: Path, record: Mapping[str, Any]) -> None:
-    """Append one check to the history (JSON lines; the folder is made if missing)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a", encoding="utf-8") as f:
-        f.write(json.dumps(record, separators=(",", ":")) + "\n")
-        f.flush()
-
-
-def read_history(path: Path) -> list[dict[str, Any]]:
-    """Every readable check of the history, oldest first (a torn last line is skipped)."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError:
-        return []
-    out = []
-    for line in text.splitlines():
-        try:
-            doc = json.loads(line)
-        except ValueError:
-            continue
-        if isinstance(doc, dict) and doc.get("format") == HISTORY_FORMAT:
-            out.append(doc)
-    return out
-
-
-def last_check(path: Path) -> dict[str, Any] | None:
-    """The latest check of the history, if any."""
-    checks = read_history(path)
-    return checks[-1] if checks else None
-
-
-def last_passed(path: Path) -> dict[str, Any] | None:
-    """The latest consistent check of the history, if any."""
-    checks = [c for c in read_history(path) if c.get("verdict") == Verdict.CONSISTENT]
-    return checks[-1] if checks else None

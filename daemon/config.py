@@ -110,6 +110,7 @@ class Settings(_Section):
     emulate: bool = False
     calibration: str | None = None
     watch_calibration: bool = True
+    check_period_days: float = Field(30.0, gt=0.0)
     tip_rate_hz: float = Field(0.0, ge=0.0)
     status_interval_s: float = Field(1.0, gt=0.0)
     home_on_connect: bool = False

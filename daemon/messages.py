@@ -103,6 +103,14 @@ class DeviceInfo(_Message):
     counts_per_rev: list[int]
 
 
+class LastCheck(_Message):
+    """The latest ``idcmmd check`` of the calibration in force, from its history."""
+
+    time: str = Field(description="when, ISO 8601")
+    verdict: str = Field(description="consistent or drifted")
+    worst: str | None = Field(description="the figure furthest out for its U")
+
+
 class CalibrationInfo(_Message):
     digest: str = Field(description="KinematicModel.digest() of the model in force")
     source: str = Field(description="file path, 'preset:NAME' or 'arm' (nominal from EEPROM)")
@@ -111,6 +119,17 @@ class CalibrationInfo(_Message):
         None, description="why the last reload was refused (the old calibration stays in force)"
     )
     warning: str | None = Field(None, description="e.g. the file names another arm's serial")
+    age_days: float | None = Field(
+        None, description="days since the calibration file was written (its modification time)"
+    )
+    last_check: LastCheck | None = Field(
+        None, description="the latest interim check of this calibration (idcmmd check)"
+    )
+    recalibrate: str | None = Field(
+        None,
+        description="why to recalibrate (the latest check found the arm drifted, or none "
+        "passed within check_period_days); null: no need",
+    )
 
 
 class State(StrEnum):

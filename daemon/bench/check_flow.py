@@ -34,14 +34,18 @@ from idcmm.calibration.check import (
     CHECK_SEED,
     CheckResult,
     Chi2,
-    Verdict,
-    append_history,
     check_readings,
     evaluate_check,
-    history_record,
     plan_digest,
     read_reference,
     write_reference,
+)
+from idcmm.calibration.check_history import (
+    REFERENCE_NAME,
+    Verdict,
+    append_history,
+    history_beside,
+    history_record,
 )
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.planning.verification import VerificationPlan
@@ -53,15 +57,6 @@ from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.options import VerifyOptions
 from idcmm.daemon.bench.verification_flow import VerificationFlow, installed_calibration
 from idcmm.daemon.bench.workflow import command_line
-
-#: The history's and the reference's names, beside the calibration checked.
-HISTORY_NAME = "checks.jsonl"
-REFERENCE_NAME = "check-reference.json"
-
-
-def history_path(calibration: Path) -> Path:
-    """Where the checks of the calibration file ``calibration`` are kept: beside it."""
-    return calibration.with_name(HISTORY_NAME)
 
 
 @dataclass(frozen=True)
@@ -125,7 +120,7 @@ class CheckFlow(VerificationFlow):
         if self.check_opts.history:
             return Path(self.check_opts.history)
         assert self.calibrated is not None
-        return history_path(Path(self.calibrated[1]))
+        return history_beside(Path(self.calibrated[1]))
 
     def report(self, session: Session, *, emulated: bool) -> int:
         assert self.calibrated is not None

@@ -2,7 +2,8 @@
 
 Subscribes to ``idcmm/<arm>/tip``, ``point`` and ``status`` (every arm with
 ``--arm '*'``, the default) and prints, twice a second, one line per arm: the
-latest tip, the tip rate seen here, the daemon's state; every digitised
+latest tip, the tip rate seen here, the daemon's state, the calibration's age and
+latest check (and RECALIBRATE when the status says so); every digitised
 point gets a line of its own as it arrives. ``--points`` prints only points;
 ``--frame`` shows part coordinates. When no daemon answers within 3 s it says
 so, naming the endpoint, and keeps waiting; a disconnected arm's line shows
@@ -49,6 +50,24 @@ def register(subparsers: Any) -> None:
     p.add_argument("--frame", metavar="FRAME.json", help="show part coordinates of this frame file")
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
+
+
+def calibration_note(cal: Any) -> str:
+    """The calibration's age and latest check for the arm's line, and RECALIBRATE with why."""
+    if not isinstance(cal, dict):
+        return ""
+    parts = []
+    if isinstance(cal.get("age_days"), int | float):
+        parts.append(f"{cal['age_days']:.0f} d old")
+    last = cal.get("last_check")
+    if isinstance(last, dict):
+        parts.append(f"checked {str(last.get('time', '?'))[:10]} {last.get('verdict', '?')}")
+    elif "last_check" in cal:
+        parts.append("never checked")
+    note = f" ({', '.join(parts)})" if parts else ""
+    if cal.get("recalibrate"):
+        note += f"  RECALIBRATE: {cal['recalibrate']}"
+    return note
 
 
 class _Board:
@@ -173,7 +192,8 @@ def run(args: argparse.Namespace) -> int:
                     cal = (st.get("calibration") or {}).get("digest", tip.get("calibration", "?"))
                     print(
                         f"{name} {_state(st):12s} tip {_fmt3(_part(frame, tip.get('tip_mm')))} mm "
-                        f"{rate:6.1f} Hz  points {st.get('points', 0)}  cal {cal}",
+                        f"{rate:6.1f} Hz  points {st.get('points', 0)}  cal {cal}"
+                        f"{calibration_note(st.get('calibration'))}",
                         flush=True,
                     )
             last_t = now

@@ -27,16 +27,23 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Protocol
 
+from idcmm.calibration.check_history import (
+    CalibrationHealth,
+    calibration_health,
+    history_beside,
+    read_history,
+)
 from idcmm.calibration.fileio import FileFormatError
 from idcmm.calibration.files import calibration_document, parse_calibration
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.presets import preset_path
 from idcmm.daemon import __version__
 from idcmm.daemon.config import Settings
-from idcmm.daemon.messages import CalibrationInfo, DeviceInfo, State, StatusMessage
+from idcmm.daemon.messages import CalibrationInfo, DeviceInfo, LastCheck, State, StatusMessage
 from idcmm.daemon.service.listeners import (
     Listener,
     PointPublisher,
@@ -198,6 +205,9 @@ class Service:
         self._connections = 0
         self._last_error: str | None = None
         self._status_due = self._watchdog_due = self._file_due = 0.0
+        #: The interim checks beside the calibration file, re-read when their file changes.
+        self._checks: list[dict[str, Any]] = []
+        self._checks_stamp: tuple[int, int, int] | None = None
         channels.status_provider = self.status_bytes
         if calibration is not None:
             self._install(calibration, publish=False)
@@ -343,6 +353,7 @@ class Service:
             changed = self._reload_calibration()
         if now >= self._file_due:
             self._file_due = now + FILE_POLL_S
+            self._read_checks()
         self._clock.resync()
         if now >= self._status_due:
             self._publish_status(now)
@@ -372,10 +383,33 @@ class Service:
         log.info("calibration %s from %s in force", new.digest, new.source)
         return True
 
+    def _read_checks(self, *, force: bool = False) -> None:
+        """The history of ``idcmmd check`` beside the calibration file, when it changed."""
+        cal = self._cal
+        if cal is None or cal.path is None:
+            self._checks, self._checks_stamp = [], None
+            return
+        path = history_beside(cal.path)
+        stamp = _stamp(path)
+        if force or stamp != self._checks_stamp:
+            self._checks, self._checks_stamp = read_history(path), stamp
+
+    def _health(self, cal: Calibration) -> CalibrationHealth | None:
+        if cal.path is None or cal.stamp is None:
+            return None
+        return calibration_health(
+            self._checks,
+            digest=cal.digest,
+            calibrated=datetime.fromtimestamp(cal.stamp[0] / 1e9, UTC),
+            now=datetime.now(UTC),
+            period_days=self.settings.check_period_days,
+        )
+
     def _install(self, cal: Calibration, *, publish: bool = True) -> None:
         """Put ``cal`` in force: listeners, the calibration queryable, the status."""
         self._cal = cal
         self._cal_error = None
+        self._read_checks(force=True)
         digest = cal.digest
         for listener in self.listeners:
             listener.on_calibration(digest)
@@ -435,17 +469,31 @@ class Service:
             points_rejected=self._points.rejected,
             uptime_s=round(now - self._t0, 3),
             last_error=self._last_error,
-            calibration=None
-            if cal is None
-            else CalibrationInfo(
-                digest=cal.digest,
-                source=cal.source,
-                loaded_t_ns=cal.loaded_t_ns,
-                error=self._cal_error,
-                warning=self._cal_warning,
-            ),
+            calibration=None if cal is None else self._calibration_info(cal),
             version=__version__,
             t_ns=time.time_ns(),
+        )
+
+    def _calibration_info(self, cal: Calibration) -> CalibrationInfo:
+        health = self._health(cal)
+        last = None
+        if health is not None and health.last_check_time is not None:
+            last = LastCheck(
+                time=health.last_check_time,
+                verdict=health.last_check_verdict or "",
+                worst=health.last_check_worst,
+            )
+        return CalibrationInfo(
+            digest=cal.digest,
+            source=cal.source,
+            loaded_t_ns=cal.loaded_t_ns,
+            error=self._cal_error,
+            warning=self._cal_warning,
+            age_days=None
+            if health is None or health.age_days is None
+            else round(health.age_days, 3),
+            last_check=last,
+            recalibrate=None if health is None else health.recalibrate,
         )
 
     def status(self, now: float | None = None) -> dict[str, Any]:

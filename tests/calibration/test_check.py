@@ -16,17 +16,19 @@ from idcmm.calibration.check import (
     PLACEMENT_S,
     SEAT_PLACEMENT_S,
     CheckReadings,
-    Verdict,
     _chi2,
-    append_history,
     bench_time_s,
     evaluate_check,
-    last_check,
-    last_passed,
     plan_check,
-    read_history,
     read_reference,
     write_reference,
+)
+from idcmm.calibration.check_history import (
+    Verdict,
+    append_history,
+    last_check,
+    last_passed,
+    read_history,
 )
 from idcmm.calibration.figure_uncertainty import Readings
 from idcmm.calibration.presets import load_preset

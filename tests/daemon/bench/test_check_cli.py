@@ -9,7 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from idcmm.calibration.check import CHECK_ARTICULATIONS, CHECK_PAIRS, read_history
+from idcmm.calibration.check import CHECK_ARTICULATIONS, CHECK_PAIRS
+from idcmm.calibration.check_history import read_history
 from idcmm.calibration.files import write_calibration
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import read_session
