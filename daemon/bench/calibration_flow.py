@@ -50,9 +50,9 @@ from idcmm.daemon.bench.engine import Outcome, OutcomeKind, Phase
 from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.install import check_installable, install, install_target
 from idcmm.daemon.bench.options import CalibrateOptions, InstallOptions, Remembered
-from idcmm.daemon.bench.outputs import check_output
 from idcmm.daemon.bench.steps import SpatStep, Step, StepKind
 from idcmm.daemon.bench.workflow import Workflow, command_line
+from idcmm.daemon.outputs import check_output, keep_backup
 from idcmm.driver.arm import ArmInfo
 
 log = logging.getLogger(__name__)
@@ -138,7 +138,7 @@ class CalibrationFlow(Workflow):
         if self.opts.no_solve:
             return
         self.out = Path(self.remembered.out) if self.remembered.out else self.default_out()
-        check_output("--out", self.out)
+        check_output("--out", self.out, overwrite=True)
         if self.installing:
             check_installable(self.install_path())
 
@@ -385,6 +385,7 @@ def solve_and_report(
     refused = cal.refusal()
     if refused:  # no calibration at --out that a script could take for one
         raise GuideError(f"{refused}; {out} not written")
+    keep_backup(out)
     write_calibration(cal.model, out)
     display.line(f"calibration written to {out}")
     return cal

@@ -18,7 +18,7 @@ from idcmm.daemon.commands.calibrate import guided_flow
 from idcmm.daemon.commands.verify import verification_flow
 from idcmm.daemon.config import Settings
 from idcmm.daemon.emulated import EMULATED_SERIAL
-from idcmm.daemon.service.serving import emulated_arm
+from idcmm.daemon.service.serving import emulated_pty
 from idcmm.driver.arm import Arm
 
 # 10 locations: 3 without repeats cannot identify the arm, and the solve refuses such a
@@ -106,7 +106,7 @@ def test_verify_resumed_without_its_mpes_still_gives_the_verdict(tmp_path):
 
 
 def test_run_emulate_serves_the_serial_the_guided_flows_calibrate():
-    with emulated_arm(Settings(), 0) as path:
+    with emulated_pty(Settings(), 0) as path:
         arm = Arm(path)
         try:
             info = arm.open()
