@@ -15,10 +15,13 @@ continue an interrupted run names them all.
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from typing import Any, TypeVar
+
+from idcmm.daemon.argtypes import number, seconds
 
 T = TypeVar("T")
 
@@ -42,6 +45,13 @@ def add_arm_options(parser: Any, *, emulate_help: str) -> None:
         "drawn from --seed (0)",
     )
     parser.add_argument(
+        "--emulate-offset-deg",
+        type=joint_offsets,
+        metavar="A,B,C,D,E",
+        help="with --emulate: every reading of joints 1-5 that many degrees off, zeros that "
+        "moved since the calibration (e.g. 0,0.02,0,0,0: joint 2 drifted 0.02°)",
+    )
+    parser.add_argument(
         "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"
     )
 
@@ -50,17 +60,30 @@ def add_still_options(parser: Any) -> None:
     """``--window-s`` and ``--max-spread-deg``: when a pedal press counts as still."""
     parser.add_argument(
         "--window-s",
-        type=float,
+        type=seconds,
         metavar="S",
         help="still window before a press, seconds (0.25; 0.1 emulated)",
     )
     parser.add_argument(
         "--max-spread-deg",
-        type=float,
+        type=number("degrees", above=0.0),
         default=0.05,
         metavar="DEG",
         help="largest joint motion allowed in the still window, degrees (0.05)",
     )
+
+
+def joint_offsets(text: str) -> tuple[float, ...]:
+    """``--emulate-offset-deg``'s value: five finite angles in degrees, comma-separated."""
+    try:
+        angles = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        angles = ()
+    if len(angles) != 5 or not all(math.isfinite(a) for a in angles):
+        raise argparse.ArgumentTypeError(
+            f"expected five angles in degrees, A,B,C,D,E (one per joint), got {text!r}"
+        )
+    return angles
 
 
 @dataclass(frozen=True)
@@ -73,6 +96,8 @@ class ArmOptions:
     emulate_serial: str | None = None
     emulate_mistakes: int = 0
     home: bool = False
+    #: Added to each emulated joint reading (degrees): a drifted arm; ``None``: none.
+    emulate_offset_deg: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -123,6 +148,7 @@ def bench_options(ns: argparse.Namespace) -> BenchOptions:
             emulate_serial=ns.emulate_serial,
             emulate_mistakes=int(ns.emulate_mistakes),
             home=bool(ns.home),
+            emulate_offset_deg=getattr(ns, "emulate_offset_deg", None),
         ),
         still=StillOptions(window_s=ns.window_s, max_spread_deg=float(ns.max_spread_deg)),
         seed=ns.seed,
@@ -210,6 +236,7 @@ class CalibrateOptions:
     validation: int = 15
     repeats: int = 16
     remeasure: str | None = None
+    remeasure_articulation: str | None = None
     hole_distance: float | None = None
     bounds: str | None = None
     fixture: str | None = None

@@ -40,8 +40,8 @@ from idcmm.daemon.bench.display import Display
 from idcmm.daemon.bench.engine import Guide, Outcome, Phase, collect
 from idcmm.daemon.bench.errors import GuideError, OperatorQuit
 from idcmm.daemon.bench.options import BenchOptions, Remembered
-from idcmm.daemon.bench.outputs import check_output
 from idcmm.daemon.bench.steps import SpatStep, Step
+from idcmm.daemon.outputs import check_output
 from idcmm.driver.arm import ArmInfo
 
 log = logging.getLogger(__name__)
@@ -106,10 +106,12 @@ class Workflow:
             raise GuideError(f"--emulate-mistakes: expected 0 or more, got {mistakes}")
         if mistakes and self.true_model is None:
             raise GuideError("--emulate-mistakes needs --emulate (a person makes their own)")
+        if self.options.arm.emulate_offset_deg is not None and self.true_model is None:
+            raise GuideError("--emulate-offset-deg needs --emulate (a real arm drifts by itself)")
         if session and Path(session).exists():
             raise GuideError(f"{session} exists: continue it with --resume {session}")
         if session:
-            check_output("--session", session)
+            check_output("--session", session, overwrite=False)
         if resume and not Path(resume).is_file():
             raise GuideError(f"--resume {resume}: no such session file")
 

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from typing import TYPE_CHECKING, Any
 
-from idcmm.daemon.config import DEFAULT_ENDPOINT, ConfigError, add_zenoh_arguments, open_session
+from idcmm.daemon.argtypes import rate_hz, seconds
+from idcmm.daemon.config import DEFAULT_ENDPOINT, add_zenoh_arguments, open_zenoh, viewer_settings
+from idcmm.daemon.errors import UsageError
 
 if TYPE_CHECKING:
     from idcmm.daemon.config import ZenohSettings
@@ -45,12 +46,12 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--rate",
-        type=float,
+        type=rate_hz,
         default=0.0,
         metavar="HZ",
-        help="at most HZ poses a second (default 0: every tip)",
+        help="at most HZ poses a second; 0: every tip (default 0)",
     )
-    p.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--seconds", type=seconds, metavar="S", help="stop after S seconds")
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
 
@@ -68,13 +69,10 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"ROS_DOMAIN_ID {text!r}: expected a number")
             domain = int(text)
         names = Ros2Names(domain, args.namespace, args.node, args.frame_id)
-        if args.rate < 0:
-            raise ValueError(f"--rate must not be negative, got {args.rate}")
-        settings, how = ros2_zenoh_settings(args)
-        session = open_session(settings)
-    except (ValueError, ConfigError) as exc:
-        print(f"idcmmd ros2: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    settings, how = ros2_zenoh_settings(args)
+    session = open_zenoh(settings)
     bridge = None
     try:
         bridge = Ros2Bridge(session, args.arm, names, rate_hz=args.rate)
@@ -104,16 +102,17 @@ def ros2_zenoh_settings(
     there makes the bridge its client; otherwise the bridge stays a peer that
     connects and does not listen, as every bridge is by default.
     """
-    from idcmm.daemon.config import ZenohSettings, zenoh_settings_from
+    from idcmm.daemon.config import ZenohMode
     from idcmm.daemon.zenoh_probe import Answer, probe
 
-    defaults = ZenohSettings(mode="peer", listen=[], connect=[default_connect])
-    settings = zenoh_settings_from(args, defaults)
+    settings = viewer_settings(args, default_connect)
     if args.mode is not None or args.listen is not None or args.zenoh_config is not None:
-        return settings, f"{settings.mode} as configured"
+        return settings, f"{settings.mode.value} as configured"
     routers = [ep for ep in settings.connect if probe(ep) is Answer.ROUTER]
     if routers:
-        client = settings.model_copy(update={"mode": "client", "listen": [], "connect": routers})
+        client = settings.model_copy(
+            update={"mode": ZenohMode.CLIENT, "listen": [], "connect": routers}
+        )
         return client, f"client of the router on {', '.join(routers)}: ROS 2 nodes on it see this"
     return settings, (
         f"peer of {', '.join(settings.connect)}: no Zenoh router answers there, so ROS 2 "
