@@ -21,6 +21,8 @@ quantisation, the cuboid on tilted plates at random heights, random wrist
 postures, cone seats at random places, no repeat records) — the solver's
 defaults were chosen on none of these; (4) the wall time of the whole
 ``idcmmd calibrate solve`` command beside the interpreter's start-up.
+Planted operator mistakes (a wrong hole, mis-seats, a lifted ball) and the
+under-determined design are ``bench/calibration_mistakes.py``.
 
     python bench/calibration.py [--quick] [--json-only]
 
@@ -74,10 +76,13 @@ HELD_OUT_HEIGHTS = (30.0, 55.0, 80.0, 110.0)
 
 
 # ----------------------------------------------------------------- validation data
-def held_out(truth: KinematicModel, seed: int, n: int) -> dict[str, Any]:
-    """Fresh hole pairs and cone-seat places read by ``truth`` (never trained on)."""
+def held_out(
+    truth: KinematicModel, seed: int, n: int, counts_per_rev: tuple[int, ...] | None = None
+) -> dict[str, Any]:
+    """Fresh hole pairs and cone-seat places read by ``truth`` (never trained on), with its
+    encoders' ``counts_per_rev`` if it has them (the arm's own readings)."""
     rng = np.random.default_rng(10_000 + seed)
-    arm = VirtualArm(truth, rng=rng)
+    arm = VirtualArm(truth, counts_per_rev=counts_per_rev, rng=rng)
     placements = plan_placements(
         n, rng, heights_mm=(30.0, 80.0), wrist_flip="alternate", true_model=truth
     )
@@ -246,7 +251,10 @@ class Independent:
         q0, q1 = self.pairs(n)
         seats = self.seats(n_places)
         zero = [0.0] * 5
-        with SessionWriter.create(path, hole_distance_mm=D, bounds_mm=PAPER_BOUNDS_MM) as w:
+        counts = (self.COUNTS,) * 5  # recorded, as a real arm's session does
+        with SessionWriter.create(
+            path, hole_distance_mm=D, bounds_mm=PAPER_BOUNDS_MM, counts_per_rev=counts
+        ) as w:
             for j in range(n):
                 for hole, q in ((0, q0[j]), (1, q1[j])):
                     w.insertion(location=j, hole=hole, joint_deg=q, joint_std_deg=zero, samples=30)
