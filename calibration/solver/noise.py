@@ -386,6 +386,13 @@ class TermBudget:
     seating: float
     total: float
 
+    def dominant(self) -> str:
+        """The largest single contribution, in words (e.g. ``resolution of joint 4``)."""
+        parts = {f"resolution of joint {j + 1}": v for j, v in enumerate(self.resolution)}
+        parts |= {f"repeatability of joint {j + 1}": v for j, v in enumerate(self.repeatability)}
+        parts["seating"] = self.seating
+        return max(parts, key=lambda k: parts[k])
+
     def to_json(self) -> dict[str, Any]:
         u = self.unit
         return {
@@ -393,6 +400,7 @@ class TermBudget:
             f"repeatability_{u}": list(self.repeatability),
             f"seating_{u}": self.seating,
             f"total_{u}": self.total,
+            "dominant": self.dominant(),
         }
 
 

@@ -147,6 +147,10 @@ def _noise_lines(s: dict[str, Any]) -> list[str]:
                 f"  {term.replace('_', ' ')} ({unit}){'':<16}{'':>45}"
                 f"{b[f'seating_{unit}']:>10.5f}{b[f'total_{unit}']:>10.5f}"
             )
+        lines.append(
+            "  largest part: "
+            + "; ".join(f"{t.replace('_', ' ')}: {b['dominant']}" for t, b in s["budget"].items())
+        )
     return lines
 
 

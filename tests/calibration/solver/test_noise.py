@@ -220,4 +220,11 @@ def test_budget_parts_add_up_to_the_covariance(truth: KinematicModel) -> None:
     assert axis.total == pytest.approx(math.degrees(math.sqrt(in_plane)), rel=1e-9)
     # at the wrist the coarse encoder (0.025°) outweighs the repeatability (0.006°, 0.002°)
     assert all(dist.resolution[j] > dist.repeatability[j] for j in (3, 4))
-    assert set(dist.to_json()) == {"resolution_mm", "repeatability_mm", "seating_mm", "total_mm"}
+    keys = {"resolution_mm", "repeatability_mm", "seating_mm", "total_mm", "dominant"}
+    assert set(dist.to_json()) == keys
+    # the largest single part, named: the biggest of the ten joint shares and the seating
+    shares = {**{f"resolution of joint {j + 1}": v for j, v in enumerate(dist.resolution)},
+              **{f"repeatability of joint {j + 1}": v for j, v in enumerate(dist.repeatability)},
+              "seating": dist.seating}  # fmt: skip
+    assert dist.dominant() == max(shares, key=shares.__getitem__)
+    assert dist.dominant().startswith("resolution")
