@@ -21,6 +21,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from typing import Any, TypeVar
 
+from idcmm.daemon.argtypes import number, seconds
+
 T = TypeVar("T")
 
 
@@ -58,13 +60,13 @@ def add_still_options(parser: Any) -> None:
     """``--window-s`` and ``--max-spread-deg``: when a pedal press counts as still."""
     parser.add_argument(
         "--window-s",
-        type=float,
+        type=seconds,
         metavar="S",
         help="still window before a press, seconds (0.25; 0.1 emulated)",
     )
     parser.add_argument(
         "--max-spread-deg",
-        type=float,
+        type=number("degrees", above=0.0),
         default=0.05,
         metavar="DEG",
         help="largest joint motion allowed in the still window, degrees (0.05)",

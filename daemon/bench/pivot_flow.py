@@ -40,10 +40,10 @@ from idcmm.daemon.bench.install import (
     put_in_place,
 )
 from idcmm.daemon.bench.options import InstallOptions, PivotOptions, Remembered
-from idcmm.daemon.bench.outputs import check_output
 from idcmm.daemon.bench.steps import SpatStep, Step, spat_steps
 from idcmm.daemon.bench.verification_flow import installed_calibration, load_model
 from idcmm.daemon.bench.workflow import Workflow, command_line
+from idcmm.daemon.outputs import check_output, keep_backup
 from idcmm.driver.arm import ArmInfo
 
 TOOL = "idcmmd probe pivot"
@@ -99,7 +99,7 @@ class PivotFlow(Workflow):
     def check_outputs(self) -> None:
         if not self.out:
             raise GuideError("--out: name the calibration to write, e.g. --out new-stylus.json")
-        check_output("--out", self.out)
+        check_output("--out", self.out, overwrite=True)
         if self.remembered.install:
             check_installable(self.install_path())
 
@@ -246,6 +246,7 @@ class PivotFlow(Workflow):
             **{k: v for k, v in self.result.items() if k != "previous_tip_mm"},
         }
         model = self.nominal.replace(tip_mm=tip, provenance=provenance)
+        keep_backup(self.out)
         write_calibration(model, self.out)
         self.display.line(f"calibration with the new tip written to {self.out}")
         if self.remembered.install:

@@ -57,9 +57,9 @@ from idcmm.daemon.bench.engine import Outcome, OutcomeKind
 from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.install import daemon_calibration, emulated_install_path
 from idcmm.daemon.bench.options import Remembered, VerifyOptions
-from idcmm.daemon.bench.outputs import check_plot
 from idcmm.daemon.bench.steps import SpatStep, Step, StepKind, next_step, spat_steps
 from idcmm.daemon.bench.workflow import Workflow, command_line
+from idcmm.daemon.outputs import check_plot
 
 log = logging.getLogger(__name__)
 
