@@ -6,8 +6,10 @@ latest tip, the tip rate seen here, the daemon's state; every digitised
 point gets a line of its own as it arrives. ``--points`` prints only points;
 ``--frame`` shows part coordinates. When no daemon answers within 3 s it says
 so, naming the endpoint, and keeps waiting; a disconnected arm's line shows
-the daemon's last error; a calibration reload the daemon refused, and a
-daemon measuring with the arm's own uncalibrated model, are said on stderr.
+the daemon's last error; a calibration reload the daemon refused, a daemon
+measuring with the arm's own uncalibrated model, and a calibration due for
+recalibration (its last ``idcmmd check`` failed, or none passed within
+``check_period_days``; the line shows its age and last check) are said on stderr.
 Zenoh callbacks only store the newest message; this thread prints, and ends
 when its stdout is closed (``watch | head``).
 """
@@ -111,7 +113,25 @@ def calibration_label(status: dict[str, Any], tip: dict[str, Any]) -> str:
         text += " UNCALIBRATED (the arm's own nominal model)"
     if cal.get("error"):
         text += " (reload refused)"
-    return text
+    return text + calibration_note(cal)
+
+
+def calibration_note(cal: Any) -> str:
+    """The calibration's age and latest check for the arm's line, and RECALIBRATE with why."""
+    if not isinstance(cal, dict):
+        return ""
+    parts = []
+    if isinstance(cal.get("age_days"), int | float):
+        parts.append(f"{cal['age_days']:.0f} d old")
+    last = cal.get("last_check")
+    if isinstance(last, dict):
+        parts.append(f"checked {str(last.get('time', '?'))[:10]} {last.get('verdict', '?')}")
+    elif "last_check" in cal:
+        parts.append("never checked")
+    note = f" ({', '.join(parts)})" if parts else ""
+    if cal.get("recalibrate"):
+        note += "  RECALIBRATE"
+    return note
 
 
 class Notices:
@@ -132,6 +152,7 @@ class Notices:
             if cal.get("error")
             else "",
             "warning": f"calibration warning: {cal['warning']}" if cal.get("warning") else "",
+            "recalibrate": f"RECALIBRATE: {cal['recalibrate']}" if cal.get("recalibrate") else "",
         }
         out = []
         for kind, text in found.items():
