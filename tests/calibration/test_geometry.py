@@ -92,7 +92,6 @@ def test_frames_refuse_degenerate_input():
         fit_plane([[0, 0, 0], [1, 0, 0.0]])
 
 
-
 def test_frames_refuse_points_too_close_to_fix_a_direction():
     """Issue 19 item 4: an X point 0.001 mm from the origin gave a frame of noise."""
     o, xy = [[0, 0, 0.0]], [[0, 30, 0.0]]
