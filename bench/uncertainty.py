@@ -231,11 +231,18 @@ def frame_truth(truth: KinematicModel, cal: KinematicModel) -> KinematicModel:
 def held_out_points(
     d: Design, pl: Plan, cal: KinematicModel, rng: np.random.Generator
 ) -> tuple[Array, Array]:
-    """Errors (M, 3) of the held-out readings re-processed with ``cal``, and their covariances."""
+    """Errors (M, 3) of the held-out readings re-processed with ``cal``, and their covariances.
+
+    The true tip is the true arm's at its own noise-free readings, read in the
+    calibration's base frame (:func:`frame_truth`): the frame turns with ``e1``,
+    so the same readings, not the same joint angles, are compared (the angles
+    would give the tip in the true arm's frame, off by the turn ``Δe1`` across
+    the reach).
+    """
     arm = VirtualArm(d.truth, noise_deg=d.noise_deg, counts_per_rev=THREEDX_COUNTS_PER_REV, rng=rng)
     q = arm.readings(pl.held_gamma)
     truth = frame_truth(d.truth, cal)
-    true_tip, _ = truth.tip_and_axis(readings_from_gamma(truth, pl.held_gamma))
+    true_tip, _ = truth.tip_and_axis(readings_from_gamma(d.truth, pl.held_gamma))
     assert cal.covariance is not None
     u = point_uncertainty(cal, cal.covariance, q)
     return u.points_mm - true_tip, u.covariance

@@ -1,0 +1,57 @@
+"""The honest-uncertainty bench's own arithmetic (``bench/uncertainty.py``): its true errors.
+
+A calibration that is the true arm itself, but for the base frame's
+convention (``d1``, ``e1`` at the nominal's, as every solve holds them), has
+no error beyond the readings' rounding: the bench must find none, whatever
+the turn ``Δe1`` between the two frames.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from idcmm.calibration.model import PARAMETER_NAMES, KinematicModel
+from idcmm.calibration.presets import load_preset
+from idcmm.calibration.simulation.virtual_arm import VirtualArm
+from idcmm.calibration.solver.noise import NoiseModel
+from idcmm.calibration.uncertainty import CalibrationCovariance
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "bench"))
+_spec = importlib.util.spec_from_file_location(
+    "idcmm_bench_uncertainty", ROOT / "bench" / "uncertainty.py"
+)
+assert _spec is not None and _spec.loader is not None
+bench = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = bench
+_spec.loader.exec_module(bench)
+
+
+def test_a_calibration_equal_to_the_truth_but_its_frame_has_no_error() -> None:
+    truth = load_preset("paper-true")
+    nominal = load_preset("paper-nominal").to_vector()
+    x = truth.to_vector()
+    i_d1, i_e1 = PARAMETER_NAMES.index("d1"), PARAMETER_NAMES.index("e1")
+    assert abs(x[i_e1] - nominal[i_e1]) > 0.1  # the frames turn by more than 0.1°
+    x[i_d1], x[i_e1] = nominal[i_d1], nominal[i_e1]
+    free = ("a2", "hx")
+    held = {n: "held" for n in PARAMETER_NAMES if n not in free}
+    noise = NoiseModel.from_counts((16384, 16384, 8192, 4096, 4096))
+    cal = KinematicModel.from_vector(x, beta_deg=truth.beta_deg).replace(
+        covariance=CalibrationCovariance(free, np.eye(2) * 1e-4, held, noise)
+    )
+    arm = VirtualArm(truth, noise_deg=0.0)
+    centre = np.array([[300.0, 50.0, 60.0], [250.0, -40.0, 90.0], [350.0, 120.0, 40.0]])
+    gamma = arm.solve_ik(centre, np.broadcast_to([0.0, 0.0, -1.0], (3, 3)))
+    design = SimpleNamespace(truth=truth, noise_deg=0.0)
+    errors, cov = bench.held_out_points(design, SimpleNamespace(held_gamma=gamma), cal,
+                                        np.random.default_rng(0))  # fmt: skip
+    # one count of joint 1 at 400 mm is 0.15 mm: the rounding, and nothing of the 0.12° turn
+    assert np.abs(errors).max() < 0.2, errors
+    assert np.sqrt(np.mean(errors**2)) < 0.1
+    assert cov.shape == (3, 3, 3)
