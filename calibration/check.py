@@ -54,8 +54,11 @@ Array = NDArray[np.float64]
 
 REFERENCE_FORMAT = "idcmm-check-reference/1"
 #: The check's readings: hole pairs of the cuboid, articulations in the one seat.
-CHECK_PAIRS = 3
-CHECK_ARTICULATIONS = 6
+#: An articulation costs 5 s and a pair 32 s at the bench, and each gives one
+#: point against the reference (a pair two): two pairs keep the length test,
+#: twelve articulations find a joint's zero to u ≈ 0.003° (bench/check.py).
+CHECK_PAIRS = 2
+CHECK_ARTICULATIONS = 12
 #: The plan's seed: the same places every time (a check station).
 CHECK_SEED = 0
 #: Probability of calling an arm that has not drifted drifted, per comparison.

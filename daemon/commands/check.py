@@ -17,8 +17,8 @@ if TYPE_CHECKING:
 DESCRIPTION = """\
 A two-minute interim check of the arm against its calibration, guided step by step.
 
-Three hole pairs of the cuboid and one cone-seat place with six articulations,
-always in the same places (leave the cuboid and the seat where the first check
+Two hole pairs of the cuboid and one cone-seat place with twelve articulations
+(2 min 24 s at the bench), always in the same places (leave the cuboid and the seat where the first check
 put them). The readings are compared with what the calibration predicts,
 within its stated uncertainty: each pair's length against the certified
 distance, each articulation against the seat's mean, and every position

@@ -165,7 +165,7 @@ def test_the_check_takes_at_most_150_s_at_the_bench_by_the_time_model():
     pairs, arts = len(plan.length), sum(len(p.articulations) for p in plan.spat)
     by_hand = pairs * PLACEMENT_S + 2 * pairs * INSERTION_S
     by_hand += len(plan.spat) * SEAT_PLACEMENT_S + arts * ARTICULATION_S
-    assert bench_time_s(plan) == by_hand == 146.0
+    assert bench_time_s(plan) == by_hand == 144.0
 
 
 def test_reference_and_history_round_trip_and_a_torn_line_is_skipped(tmp_path):

@@ -49,7 +49,7 @@ def checks(tmp_path_factory):
     return {"folder": folder, "cal": cal, "runs": runs}
 
 
-def test_the_check_session_is_three_pairs_and_one_seat(checks):
+def test_the_check_session_is_its_hole_pairs_and_one_seat(checks):
     session = read_session(checks["runs"][0][3])
     assert len(session.complete_locations()) == CHECK_PAIRS
     places = session.spat_readings()
