@@ -18,12 +18,13 @@ DESCRIPTION = """\
 A two-minute interim check of the arm against its calibration, guided step by step.
 
 Two hole pairs of the cuboid and one cone-seat place with twelve articulations
-(2 min 24 s at the bench), always in the same places (leave the cuboid and the seat where the first check
-put them). The readings are compared with what the calibration predicts,
-within its stated uncertainty: each pair's length against the certified
-distance, each articulation against the seat's mean, and every position
-against the reference: the first check of this calibration (or the one taken
-with --new-reference). A joint whose zero moved shows there.
+(2 min 24 s at the bench), always in the same places: leave the cuboid and the
+seat where the first check put them. The readings are compared with what the
+calibration predicts, within its stated uncertainty: each pair's length
+against the certified distance, each articulation against the seat's mean,
+and every position against the reference: the first check of this
+calibration (or the one taken with --new-reference): a joint whose zero
+moved shows there.
 
 The verdict (consistent or drifted, the figure furthest out with its U and
 what to do) is appended to the history, checks.jsonl beside the calibration
