@@ -24,6 +24,7 @@ prompts say.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,7 @@ from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.install import check_installable, install, install_target
 from idcmm.daemon.bench.options import CalibrateOptions, InstallOptions, Remembered
 from idcmm.daemon.bench.outputs import check_output
+from idcmm.daemon.bench.running import ARM_PARAMETERS
 from idcmm.daemon.bench.steps import SpatStep, Step, StepKind
 from idcmm.daemon.bench.workflow import Workflow, command_line
 from idcmm.driver.arm import ArmInfo
@@ -78,6 +80,7 @@ class CalibrationFlow(Workflow):
     noun = "insertions"
     folder_prefix = "idcmm-calibrate-"
     file_prefix = "session-"
+    check_free = ARM_PARAMETERS
 
     def __init__(self, opts: CalibrateOptions, source: ArmSource, display: Display) -> None:
         self.opts = opts
@@ -316,6 +319,7 @@ class CalibrationFlow(Workflow):
             self.display,
             as_json=self.options.json,
             arm_flag=self.arm_flag,
+            bench=self.bench_json(),
         )
         if not self.session.spat:
             self.display.line(UNSEEN_WITHOUT_ARTICULATION)
@@ -343,12 +347,14 @@ def solve_and_report(
     *,
     as_json: bool,
     arm_flag: str = "--port URL",
+    bench: dict[str, Any] | None = None,
 ) -> Any:
     """Solve the recorded session exactly as ``idcmmd calibrate solve`` does and report.
 
     Writes ``out`` only for a converged solve (else :class:`GuideError`). With
     ``as_json`` the JSON report alone goes to standard output (the progress
-    display is then on standard error).
+    display is then on standard error), with ``bench`` (the flow's bench time,
+    refusals and mistakes) as its ``bench`` section.
     """
     from idcmm.calibration.session import read_session
     from idcmm.calibration.solver.report import format_table, report_json
@@ -357,7 +363,10 @@ def solve_and_report(
     session = read_session(session_path)
     cal = calibrate_session(session, nominal, method="spsa+lm", seed=0)
     if as_json:
-        print(report_json(cal), flush=True)
+        doc = json.loads(report_json(cal))
+        if bench is not None:
+            doc["bench"] = bench
+        print(json.dumps(doc, indent=2), flush=True)
     else:
         display.line(format_table(cal))
     if not cal.result.success:  # no calibration at --out that a script could take for one

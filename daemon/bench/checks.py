@@ -1,51 +1,195 @@
-"""Readings checked the moment they are taken: a wrong hole, a ball out of its seat.
+"""Readings checked the moment they are taken: a wrong hole, a ball not seated or lifted.
 
-A gross error is not noise: a stylus in the wrong hole puts a pair's holes
-mm (or tens of mm) from the fixture's distance D, a ball rolled out of the
-cone seat puts an articulation's tip mm from where the others put it. Each
-reading is checked against the model the flow holds (the nominal while
-calibrating, the calibration while verifying) before it is recorded; a
-refused one is asked for again with the reason.
+Two kinds of check, each with its reason and a re-take:
+
+* **Gross**, against the model the flow starts from (the nominal while
+  calibrating, the calibration while verifying): a stylus in the wrong hole
+  puts a pair's holes mm (or tens of mm) from the fixture's distance D, a ball
+  rolled out of the cone seat puts an articulation's tip mm from the others.
+* **Fine**, against the :class:`~idcmm.daemon.bench.running.RunningFit` of
+  the readings accepted so far: each hole pair against the distance the fit
+  predicts, each articulation against its place's running mean, each repeat
+  against the ones before it (their median). A ball not fully seated in a
+  hole (0.3 mm) is refused when its pair lies more than :data:`PAIR_SIGMAS`
+  standard deviations and :data:`FLOOR_MM` from the prediction, a repeat
+  beyond :data:`PREDICT_SIGMAS`; a ball lifted out of the cone seat when its
+  tip sits that much *higher* than the place's mean (a ball out of its seat
+  is never lower), or :data:`SIDEWAYS_MM` to the side.
+
+Early readings are judged by a fit that knows little, so after every accepted
+reading :meth:`PromptChecks.review` looks back: a pair, an articulation or a
+repeat that now stands out from the others by :data:`REVIEW_SIGMAS` is
+refused after the fact and asked for again (the worst one at a time).
+
+A re-take that reproduces a refused reading of its step (within
+:data:`AGREE_MM`) is accepted: the same reading twice is what the arm
+measures there, not a slip; so a check can never loop. Every refusal is a
+``refusal`` record in the session (a resume keeps it; the report counts them
+by :class:`RefusalKind`).
 """
 
 from __future__ import annotations
 
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import numpy as np
+from numpy.typing import NDArray
 
 from idcmm.calibration.collect import Insertion
 from idcmm.calibration.model import KinematicModel
-from idcmm.calibration.session import Session
-from idcmm.daemon.bench.steps import SpatStep, Step
+from idcmm.calibration.session import RefusalRecord, Session
+from idcmm.daemon.bench.running import Prediction, RunningFit
+from idcmm.daemon.bench.steps import SpatStep, Step, StepKind
 
-#: An articulation whose tip lies this far (mm, checking model) from its place's first is refused.
+#: An articulation whose tip lies this far (mm, starting model) from its place's first is refused.
 MAX_SPAT_SPREAD_MM = 25.0
 #: Largest difference of the stylus direction between the two holes of a pair (degrees).
 MAX_PAIR_ANGLE_DEG = 5.0
+#: A reading is refused at the prompt beyond this many standard deviations of the prediction …
+PREDICT_SIGMAS = 3.0
+#: A pair's distance, whose noise is smaller against a slip (a false refusal costs one re-take).
+PAIR_SIGMAS = 2.5
+#: … or after the fact, beyond this many of the fit that holds it.
+REVIEW_SIGMAS = 4.0
+#: … and never for less than this (mm): the arm's own scatter reaches a tenth of a mm.
+FLOOR_MM = 0.15
+#: A ball beside its seat's centre by this much (mm) is out of it, whatever its height.
+SIDEWAYS_MM = 0.5
+#: A re-take this close (mm) to a refused reading of its step repeats it: accepted.
+AGREE_MM = 0.1
+#: Repeats of one hole before their own scatter replaces the running fit's tip noise.
+MIN_REPEATS_FOR_SCALE = 4
+
+
+class RefusalKind(enum.StrEnum):
+    """Why a reading was refused: the first word of its reason, and the report's counts."""
+
+    WRONG_HOLE = "wrong hole"
+    TILTED = "tilted"
+    NOT_SEATED = "not seated"
+    OUT_OF_SEAT = "out of the seat"
+    REPEAT = "repeat differs"
+    REVIEW = "stands out"
+
+    @classmethod
+    def of(cls, reason: str) -> RefusalKind | None:
+        """The kind of a refusal's reason (the gross checks' say "implausible: …")."""
+        for start, kind in _GROSS.items():
+            if reason.startswith(start):
+                return kind
+        head = reason.partition(":")[0]
+        return next((k for k in cls if k.value == head), None)
+
+
+_GROSS = {
+    "implausible: the holes come out": RefusalKind.WRONG_HOLE,
+    "implausible: the stylus leans": RefusalKind.TILTED,
+    "implausible: the tip is": RefusalKind.OUT_OF_SEAT,
+}
+
+
+def refusal_counts(session: Session) -> dict[str, int]:
+    """The session's refusals by kind (those of no known kind as ``other``)."""
+    counts: dict[str, int] = {}
+    for r in session.refusals:
+        kind = RefusalKind.of(r.reason)
+        key = str(kind) if kind is not None else "other"
+        counts[key] = counts.get(key, 0) + 1
+    return counts
+
+
+@dataclass(frozen=True)
+class Retake:
+    """Recorded steps found wrong after the fact: refuse them (reason), take them again."""
+
+    steps: tuple[Step, ...]
+    reason: str
+
+
+def _refused(session: Session, step: Step) -> list[RefusalRecord]:
+    kind = str(step.kind)
+    out = []
+    for r in session.refusals:
+        at = r.articulation if r.refused == "spat" else r.hole
+        if (r.refused, r.location, at) == (kind, step.location, step.hole):
+            out.append(r)
+    return out
+
+
+def recorded_reading(session: Session, step: Step) -> tuple[float, ...] | None:
+    """The reading the session holds for ``step`` (``None``: not recorded)."""
+    if isinstance(step, SpatStep):
+        rec = session.spat.get((step.location, step.hole))
+        return tuple(rec.joint_deg) if rec is not None else None
+    if step.kind is StepKind.REPEAT:
+        for r in session.repeats:
+            if (r.location, r.hole) == (step.location, step.hole):
+                return tuple(r.joint_deg)
+        return None
+    ins = session.insertions.get((step.location, step.hole))
+    return tuple(ins.joint_deg) if ins is not None else None
 
 
 class PromptChecks:
-    """The checks of one flow's readings; see the module docstring."""
+    """The checks of one flow's readings; see the module docstring.
+
+    :meth:`start` gives the model and the parameters the running fit may
+    move, once the flow knows them.
+    """
 
     def __init__(self, *, max_distance_error_mm: float) -> None:
         self.max_error = float(max_distance_error_mm)
-        #: The last accepted pair's distance off D under the checking model (mm).
+        self.fit: RunningFit | None = None
+        #: The last accepted pair's distance off D under the starting model (mm).
         self.last_error_mm: float | None = None
 
-    def check(
-        self, model: KinematicModel, step: Step, insertion: Insertion, session: Session
-    ) -> str | None:
+    def start(self, model: KinematicModel, free: Sequence[int], session: Session) -> None:
+        self.fit = RunningFit(model, free)
+        self.refit(session)
+
+    @property
+    def model(self) -> KinematicModel:
+        assert self.fit is not None, "start first"
+        return self.fit.start
+
+    def refit(self, session: Session) -> None:
+        """Fit the running model to everything the session holds (after a record or undo)."""
+        if self.fit is None:
+            return
+        q0, q1, _ = session.pairs()
+        places = {k: q for k, (_, q) in session.spat_readings().items()}
+        self.fit.refit((q0, q1), places, session.hole_distance_mm)
+
+    # ------------------------------------------------------------- the prompt
+    def check(self, step: Step, insertion: Insertion, session: Session) -> str | None:
         """``None`` to accept ``insertion`` as ``step``'s reading, else the reason not to."""
         if isinstance(step, SpatStep):
-            return self._seat(model, step, insertion, session)
-        return self._pair(model, step, insertion, session)
+            gross = self._seat_gross(step, insertion, session)
+            fine = None if gross else self._seat_fine(step, insertion, session)
+        else:
+            gross = self._pair_gross(step, insertion, session)
+            fine = None if gross else self._hole_fine(step, insertion, session)
+        if gross is not None:
+            return gross
+        if fine is not None and self._repeats_refused(step, insertion.joint_deg, session):
+            return None
+        return fine
 
-    def _seat(
-        self, model: KinematicModel, step: SpatStep, insertion: Insertion, session: Session
-    ) -> str | None:
+    def _repeats_refused(self, step: Step, reading: Sequence[float], session: Session) -> bool:
+        """Whether ``reading`` reproduces a refused reading of ``step`` (see the docstring)."""
+        refused = _refused(session, step)
+        if not refused or self.fit is None:
+            return False
+        tips = self.fit.tips(np.array([reading, *(r.joint_deg for r in refused)]))
+        return bool(np.min(np.linalg.norm(tips[1:] - tips[0], axis=1)) < AGREE_MM)
+
+    def _seat_gross(self, step: SpatStep, insertion: Insertion, session: Session) -> str | None:
         first = next((r for (p, _), r in sorted(session.spat.items()) if p == step.location), None)
         if first is None:
             return None
-        tips, _ = model.tip_and_axis(np.array([first.joint_deg, insertion.joint_deg]))
+        tips, _ = self.model.tip_and_axis(np.array([first.joint_deg, insertion.joint_deg]))
         gap = float(np.linalg.norm(tips[0] - tips[1]))
         if gap > MAX_SPAT_SPREAD_MM:
             return (
@@ -54,14 +198,27 @@ class PromptChecks:
             )
         return None
 
-    def _pair(
-        self, model: KinematicModel, step: Step, insertion: Insertion, session: Session
-    ) -> str | None:
+    def _seat_fine(self, step: SpatStep, insertion: Insertion, session: Session) -> str | None:
+        others = _place_readings(session, step.location)
+        if self.fit is None or len(others) == 0:
+            return None
+        pred = self.fit.tip_off(insertion.joint_deg, others)
+        if not _out_of_seat(pred, PREDICT_SIGMAS):
+            return None
+        up = float(pred.deviation[2])
+        return (
+            f"{RefusalKind.OUT_OF_SEAT}: the tip is {pred.size_mm():.2f} mm from the place's other "
+            f"articulations ({up:+.2f} mm up; {pred.sigmas():.1f} σ) — is the ball down in the "
+            "seat? Seat it again"
+        )
+
+    def _pair_gross(self, step: Step, insertion: Insertion, session: Session) -> str | None:
         partner = step.partner(session)
         if partner is None:
-            self.last_error_mm = None
+            if step.kind is not StepKind.REPEAT:
+                self.last_error_mm = None
             return None
-        (p0, p1), (z0, z1) = model.tip_and_axis(np.array([partner, insertion.joint_deg]))
+        (p0, p1), (z0, z1) = self.model.tip_and_axis(np.array([partner, insertion.joint_deg]))
         dist = float(np.linalg.norm(p0 - p1))
         angle = float(np.degrees(np.arccos(np.clip(z0 @ z1, -1.0, 1.0))))
         err = dist - session.hole_distance_mm
@@ -79,3 +236,154 @@ class PromptChecks:
             )
         self.last_error_mm = err
         return None
+
+    def _hole_fine(self, step: Step, insertion: Insertion, session: Session) -> str | None:
+        if self.fit is None:
+            return None
+        if step.kind is StepKind.REPEAT:
+            return self._repeat_fine(step, insertion.joint_deg, session)
+        partner = step.partner(session)
+        if partner is None:
+            return None
+        q0, q1 = (
+            (partner, insertion.joint_deg) if step.hole == 1 else (insertion.joint_deg, partner)
+        )
+        pred = self.fit.pair(q0, q1, session.hole_distance_mm)
+        if pred.sigmas() <= PAIR_SIGMAS or pred.size_mm() <= FLOOR_MM:
+            return None
+        return (
+            f"{RefusalKind.NOT_SEATED}: the holes come out {float(pred.deviation[0]):+.2f} mm off "
+            f"the distance the readings so far predict ({pred.sigmas():.1f} σ) — is the ball fully "
+            f"seated in hole {step.hole}? Insert again"
+        )
+
+    def _repeat_fine(self, step: Step, reading: Sequence[float], session: Session) -> str | None:
+        assert self.fit is not None
+        before = [r.joint_deg for r in session.repeats if r.hole == step.hole]
+        if not before:
+            return None
+        tips = self.fit.tips(np.array([reading, *before]))
+        dev = tips[0] - np.median(tips[1:], axis=0)
+        sd = self._repeat_sd(tips[1:]) * np.sqrt(1.0 + 1.0 / len(before))
+        size = float(np.linalg.norm(dev))
+        sig = float(np.max(np.abs(dev)) / sd)
+        if sig <= PREDICT_SIGMAS or size <= FLOOR_MM:
+            return None
+        return (
+            f"{RefusalKind.REPEAT}: hole {step.hole} is {size:.2f} mm from where the repeats "
+            f"before put it ({sig:.1f} σ) — is it the same hole, fully seated? Insert again"
+        )
+
+    def _repeat_sd(self, tips: NDArray[np.float64]) -> float:
+        assert self.fit is not None
+        if len(tips) >= MIN_REPEATS_FOR_SCALE:
+            from idcmm.calibration.solver.noise import robust_scale
+
+            return max(self.fit.tip_mm / 2, robust_scale(tips - np.median(tips, axis=0)))
+        return self.fit.tip_mm
+
+    # ---------------------------------------------------------- after the fact
+    def review(self, steps: Sequence[Step], session: Session) -> Retake | None:
+        """The recorded reading that stands out most, if one does (see the module docstring)."""
+        if self.fit is None:
+            return None
+        found = [*self._review_pairs(steps, session), *self._review_seats(steps, session)]
+        found += self._review_repeats(steps, session)
+        found = [f for f in found if not self._confirmed(f[1], session)]
+        if not found:
+            return None
+        _, retake = max(found, key=lambda f: f[0])
+        return retake
+
+    def _confirmed(self, retake: Retake, session: Session) -> bool:
+        """A recorded reading that repeats a refused one of its step is kept."""
+        for step in retake.steps:
+            reading = recorded_reading(session, step)
+            if reading is not None and self._repeats_refused(step, reading, session):
+                return True
+        return False
+
+    def _review_pairs(self, steps: Sequence[Step], session: Session) -> list[tuple[float, Retake]]:
+        assert self.fit is not None
+        q0, q1, locs = session.pairs()
+        if len(locs) < 3:
+            return []
+        worst = self.fit.stand_out_pairs((q0, q1), session.hole_distance_mm)
+        if worst is None:
+            return []
+        k, sig, size = worst
+        if sig <= REVIEW_SIGMAS or size <= FLOOR_MM:
+            return []
+        loc = int(locs[k])
+        pair = tuple(s for s in steps if s.kind is StepKind.INSERTION and s.location == loc)
+        reason = (
+            f"{RefusalKind.REVIEW}: location {loc}'s holes are {size:.2f} mm off the distance "
+            f"every other pair predicts ({sig:.1f} σ) — place the cuboid there again, both holes"
+        )
+        return [(sig, Retake(pair, reason))] if pair else []
+
+    def _review_seats(self, steps: Sequence[Step], session: Session) -> list[tuple[float, Retake]]:
+        assert self.fit is not None
+        found: list[tuple[float, Retake]] = []
+        for place, (arts, q) in session.spat_readings().items():
+            if len(arts) < 3:
+                continue
+            for art, pred in zip(arts, self.fit.place_deviations(q), strict=True):
+                if not _out_of_seat(pred, REVIEW_SIGMAS):
+                    continue
+                step = next(
+                    (s for s in steps if isinstance(s, SpatStep)
+                     and (s.location, s.hole) == (place, art)), None
+                )  # fmt: skip
+                if step is not None:
+                    reason = (
+                        f"{RefusalKind.REVIEW}: articulation {art + 1} at place {place + 1} is "
+                        f"{pred.size_mm():.2f} mm from the others ({pred.sigmas():.1f} σ) — "
+                        "seat the ball there again"
+                    )
+                    found.append((pred.sigmas(), Retake((step,), reason)))
+        return found
+
+    def _review_repeats(
+        self, steps: Sequence[Step], session: Session
+    ) -> list[tuple[float, Retake]]:
+        assert self.fit is not None
+        found: list[tuple[float, Retake]] = []
+        for hole in (0, 1):
+            recs = [r for r in session.repeats if r.hole == hole]
+            if len(recs) < 3:
+                continue
+            tips = self.fit.tips(np.array([r.joint_deg for r in recs]))
+            dev = tips - np.median(tips, axis=0)
+            sd = self._repeat_sd(tips)
+            sig = np.max(np.abs(dev), axis=1) / sd
+            i = int(np.argmax(sig))
+            size = float(np.linalg.norm(dev[i]))
+            if sig[i] <= REVIEW_SIGMAS or size <= FLOOR_MM:
+                continue
+            r = recs[i]
+            step = next(
+                (s for s in steps if s.kind is StepKind.REPEAT
+                 and (s.location, s.hole) == (r.location, hole)), None
+            )  # fmt: skip
+            if step is not None:
+                reason = (
+                    f"{RefusalKind.REVIEW}: repeat {r.location + 1}'s hole {hole} is {size:.2f} mm "
+                    f"from the other repeats ({sig[i]:.1f} σ) — insert there again"
+                )
+                found.append((float(sig[i]), Retake((step,), reason)))
+        return found
+
+
+def _out_of_seat(pred: Prediction, sigmas: float) -> bool:
+    """A ball lifted from the cone seat sits higher (base z) than the place's other
+    articulations put it; one that rolled out is also far to the side."""
+    up = float(pred.deviation[2])
+    if up > FLOOR_MM and up / float(pred.sd[2]) > sigmas:
+        return True
+    return pred.size_mm() > SIDEWAYS_MM and pred.sigmas() > sigmas
+
+
+def _place_readings(session: Session, place: int) -> NDArray[np.float64]:
+    rows = [r.joint_deg for (p, _), r in sorted(session.spat.items()) if p == place]
+    return np.array(rows, dtype=np.float64).reshape(-1, 5)

@@ -23,7 +23,7 @@ import enum
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Protocol
 
 from idcmm.calibration.collect import (
     Collector,
@@ -33,6 +33,7 @@ from idcmm.calibration.collect import (
     TooFewSamplesError,
 )
 from idcmm.calibration.session import Session, SessionWriter
+from idcmm.daemon.bench.checks import Retake, recorded_reading
 from idcmm.daemon.bench.display import Display, KeyInput
 from idcmm.daemon.bench.errors import GuideError, OperatorQuit
 from idcmm.daemon.bench.operators import MAIN_PEDAL, UNDO_PEDAL, Operator
@@ -76,8 +77,20 @@ class _Timed:
     buttons: int
 
 
-#: ``check(step, insertion, session)``: ``None`` accepts the reading, a string is the reason not to.
-Check = Callable[[Step, Insertion, Session], str | None]
+class Checker(Protocol):
+    """What a flow checks its readings with (:class:`~idcmm.daemon.bench.checks.PromptChecks`)."""
+
+    def check(self, step: Step, insertion: Insertion, session: Session) -> str | None:
+        """``None`` accepts the reading as ``step``'s, a string is the reason not to."""
+        ...
+
+    def refit(self, session: Session) -> None:
+        """Take in what the session holds now (after a record or an undo)."""
+        ...
+
+    def review(self, steps: Sequence[Step], session: Session) -> Retake | None:
+        """A recorded reading found wrong after the fact, to refuse and take again."""
+        ...
 
 
 class OutcomeKind(enum.StrEnum):
@@ -151,7 +164,7 @@ class Guide:
         operator: Operator,
         *,
         rule: StillnessRule | None = None,
-        check: Check | None = None,
+        checks: Checker | None = None,
         keys: KeyInput | None = None,
         step_timeout_s: float | None = None,
     ) -> None:
@@ -160,7 +173,7 @@ class Guide:
         self.display = display
         self.operator = operator
         self.collector = Collector(rule)
-        self.check = check
+        self.checks = checks
         self.keys = keys
         self.step_timeout_s = step_timeout_s
         self.counts = Counts()
@@ -227,17 +240,11 @@ class Guide:
             self.counts.refused += 1
             return Outcome(OutcomeKind.REFUSED, step, str(result))
         assert isinstance(result, Insertion)
-        if self.check is not None:
-            reason = self.check(step, result, self.session)
+        if self.checks is not None:
+            reason = self.checks.check(step, result, self.session)
             if reason is not None:
                 self.counts.rejected += 1
-                self.writer.refusal(
-                    refused="spat" if isinstance(step, SpatStep) else _hole_kind(step),
-                    location=step.location,
-                    index=step.hole,
-                    reason=reason,
-                    joint_deg=result.joint_deg,
-                )
+                self._refuse(step, reason, result.joint_deg)
                 return Outcome(OutcomeKind.REJECTED, step, reason, result)
         if isinstance(step, SpatStep):
             self.writer.spat(
@@ -259,6 +266,38 @@ class Guide:
             )
         return Outcome(OutcomeKind.RECORDED, step, "", result)
 
+    def _refuse(self, step: Step, reason: str, joint_deg: Sequence[float]) -> None:
+        self.writer.refusal(
+            refused="spat" if isinstance(step, SpatStep) else _hole_kind(step),
+            location=step.location,
+            index=step.hole,
+            reason=reason,
+            joint_deg=joint_deg,
+        )
+
+    def _cancel(self, step: Step) -> None:
+        if isinstance(step, SpatStep):
+            self.writer.undo_spat(place=step.location, articulation=step.hole)
+        else:
+            self.writer.undo(kind=_hole_kind(step), location=step.location, hole=step.hole)
+
+    def review(self, steps: Sequence[Step]) -> Retake | None:
+        """Refit the checks to the session; refuse (and undo) what now stands out."""
+        if self.checks is None:
+            return None
+        self.checks.refit(self.session)
+        retake = self.checks.review(steps, self.session)
+        if retake is None:
+            return None
+        for step in retake.steps:
+            reading = recorded_reading(self.session, step)
+            if reading is not None:
+                self._refuse(step, retake.reason, reading)
+                self._cancel(step)
+        self.counts.rejected += 1
+        self.checks.refit(self.session)
+        return retake
+
     def summary(self, count: int, noun: str, seconds: float) -> str:
         c = self.counts
         return (
@@ -271,10 +310,7 @@ class Guide:
         last = last_recorded(steps, self.session)
         if last is None:
             return Outcome(OutcomeKind.NOTHING_TO_UNDO, None, "nothing to undo")
-        if isinstance(last, SpatStep):
-            self.writer.undo_spat(place=last.location, articulation=last.hole)
-        else:
-            self.writer.undo(kind=_hole_kind(last), location=last.location, hole=last.hole)
+        self._cancel(last)
         self.counts.undone += 1
         return Outcome(OutcomeKind.UNDONE, last, f"undone: {last.describe()}")
 
@@ -301,6 +337,10 @@ class Guide:
             attempts[step.index] = attempt + 1
             if outcome.kind is not OutcomeKind.RECORDED:
                 self.display.line(f"  ✗ {outcome.message}")
+            if outcome.kind in (OutcomeKind.RECORDED, OutcomeKind.UNDONE):
+                retake = self.review(steps)
+                if retake is not None:
+                    self.display.line(f"  ✗ {retake.reason}")
             if progress is not None:
                 text = progress(outcome)
                 if text:
@@ -321,7 +361,7 @@ def collect(
     prompt: Callable[[Step, int], str],
     settings: CollectSettings,
     progress: Callable[[Outcome], str | None] | None = None,
-    check: Check | None = None,
+    checks: Checker | None = None,
 ) -> Guide:
     """A guided flow's whole collection: stream, take each phase's missing steps, stop.
 
@@ -337,11 +377,13 @@ def collect(
         display,
         operator,
         rule=rule,
-        check=check,
+        checks=checks,
         keys=keys,
         step_timeout_s=settings.step_timeout_s,
     )
     guide.start()
+    if checks is not None:
+        checks.refit(writer.session)
     try:
         for phase in phases:
             guide.run(phase.steps, prompt=prompt, progress=progress, stop=phase.stop)

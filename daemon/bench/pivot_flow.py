@@ -41,6 +41,7 @@ from idcmm.daemon.bench.install import (
 )
 from idcmm.daemon.bench.options import InstallOptions, PivotOptions, Remembered
 from idcmm.daemon.bench.outputs import check_output
+from idcmm.daemon.bench.running import TIP_PARAMETERS
 from idcmm.daemon.bench.steps import SpatStep, Step, spat_steps
 from idcmm.daemon.bench.verification_flow import installed_calibration, load_model
 from idcmm.daemon.bench.workflow import Workflow, command_line
@@ -60,6 +61,7 @@ class PivotFlow(Workflow):
     noun = "readings"
     folder_prefix = "idcmm-pivot-"
     file_prefix = "pivot-"
+    check_free = TIP_PARAMETERS
 
     def __init__(self, opts: PivotOptions, source: ArmSource | None, display: Display) -> None:
         self.opts = opts

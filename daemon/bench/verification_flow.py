@@ -252,7 +252,11 @@ class VerificationFlow(Workflow):
             sources=sources,
         )
         if self.options.json:
-            self.out.write(json.dumps(verification.to_json(), indent=2) + "\n")
+            doc = verification.to_json()
+            bench = self.bench_json()
+            if bench is not None:
+                doc["bench"] = bench
+            self.out.write(json.dumps(doc, indent=2) + "\n")
         else:
             self.out.write(format_report(verification) + "\n")
         self.out.flush()

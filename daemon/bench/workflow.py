@@ -27,7 +27,7 @@ import time
 from contextlib import ExitStack
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from idcmm.calibration.collect import Insertion
 from idcmm.calibration.fileio import FileFormatError
@@ -35,13 +35,14 @@ from idcmm.calibration.files import read_calibration
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.session import Session, SessionWriter, read_session
 from idcmm.daemon.bench.arms import ArmSource, check_homed
-from idcmm.daemon.bench.checks import PromptChecks
+from idcmm.daemon.bench.checks import PromptChecks, refusal_counts
 from idcmm.daemon.bench.display import Display
 from idcmm.daemon.bench.engine import Guide, Outcome, Phase, collect
 from idcmm.daemon.bench.errors import GuideError, OperatorQuit
 from idcmm.daemon.bench.options import BenchOptions, Remembered
 from idcmm.daemon.bench.outputs import check_output
 from idcmm.daemon.bench.steps import SpatStep, Step
+from idcmm.daemon.bench.timing import time_model_json, work_done, work_planned
 from idcmm.driver.arm import ArmInfo
 
 log = logging.getLogger(__name__)
@@ -60,6 +61,8 @@ class Workflow:
     #: Prefixes of the emulated run's temporary folder and of a new session's file name.
     folder_prefix: ClassVar[str] = "idcmm-"
     file_prefix: ClassVar[str] = "session-"
+    #: The parameters the checks' running fit may move (:mod:`.running`; none: the model is given).
+    check_free: ClassVar[tuple[int, ...]] = ()
 
     def __init__(self, options: BenchOptions, source: ArmSource | None, display: Display) -> None:
         self.options = options
@@ -77,6 +80,8 @@ class Workflow:
         self.collected = False
         self.checks = PromptChecks(max_distance_error_mm=options.max_distance_error)
         self.guide: Guide | None = None
+        #: Seconds the collection took on the clock (``None``: nothing collected in this run).
+        self.collection_s: float | None = None
 
     @property
     def session(self) -> Session:
@@ -300,6 +305,8 @@ class Workflow:
                 "already recorded"
             )
             self.display.line(self.plan_line())
+            self.display.line(f"bench time planned: {work_planned(self.steps).describe()}")
+            self.checks.start(self.check_model(), self.check_free, self.session)
             operator = self.source.operator(self.steps, self.session)
             for mistake in self.source.mistakes:
                 self.display.line(f"emulated operator will make a mistake: {mistake.describe()}")
@@ -311,11 +318,20 @@ class Workflow:
                 self.phases(),
                 prompt=self.prompt,
                 progress=self.progress,
-                check=self.check,
+                checks=self.checks,
                 settings=self.source.settings,
             )
             assert not self.steps_left()
-            self.display.line(self.guide.summary(len(self.steps), self.noun, time.monotonic() - t0))
+            self.collection_s = time.monotonic() - t0
+            self.display.line(self.guide.summary(len(self.steps), self.noun, self.collection_s))
+            self.display.line(
+                f"bench time taken: {work_done(self.session).describe()} "
+                f"({self.collection_s:.0f} s on the clock)"
+            )
+            counts = refusal_counts(self.session)
+            if counts:
+                said = ", ".join(f"{k} {n}" for k, n in counts.items())
+                self.display.line(f"refused: {sum(counts.values())} ({said})")
 
     def nominal_label(self) -> str:
         """How the start-up line names the nominal model."""
@@ -323,10 +339,31 @@ class Workflow:
             return self.options.nominal
         return "the arm's own EEPROM parameters"
 
+    def bench_json(self) -> dict[str, Any] | None:
+        """The ``--json`` report's ``bench`` section: the time model, the estimate and what it
+        took, the refusals by kind, the emulated operator's mistakes and whether each was
+        caught. ``None`` when this run collected nothing."""
+        if self.writer is None or not self.steps:
+            return None
+        session = self.session
+        mistakes = self.source.mistakes if self.source is not None else []
+        return {
+            "time_model": time_model_json(),
+            "estimate": work_planned(self.steps).to_json(),
+            "actual": {
+                **work_done(session).to_json(),
+                "clock_s": None if self.collection_s is None else round(self.collection_s, 1),
+            },
+            "refusals": {"total": len(session.refusals), **refusal_counts(session)},
+            "mistakes": [{**m.to_json(), "caught": caught(session, m.step)} for m in mistakes],
+        }
+
     # ------------------------------------------------------------ shared checks
     def check(self, step: Step, insertion: Insertion, session: Session) -> str | None:
-        """Refuse a reading that cannot belong to its step (wrong hole, wrong seat)."""
-        return self.checks.check(self.check_model(), step, insertion, session)
+        """Refuse a reading that cannot belong to its step (:mod:`.checks`)."""
+        if self.checks.fit is None:
+            self.checks.start(self.check_model(), self.check_free, session)
+        return self.checks.check(step, insertion, session)
 
     @property
     def last_error_mm(self) -> float | None:
@@ -346,6 +383,15 @@ class Workflow:
             f"{head}{where}\n  articulation {step.hole + 1} of {len(step.spat.articulations)}: "
             f"tip in the seat, {what}; press the pedal{again}   [other pedal or 'u': undo]"
         )
+
+
+def caught(session: Session, step: Step) -> bool:
+    """Whether the session refused a reading of ``step`` (a mistake made there was caught)."""
+    at = (str(step.kind), step.location, step.hole)
+    return any(
+        (r.refused, r.location, r.articulation if r.refused == "spat" else r.hole) == at
+        for r in session.refusals
+    )
 
 
 def command_line(*parts: str | Path | None) -> str:
