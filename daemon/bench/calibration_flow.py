@@ -162,6 +162,7 @@ class CalibrationFlow(Workflow):
                 seed=self.seed,
                 remembered=self.remembered,
                 emulated=self.true_model is not None,
+                counts_per_rev=self.counts_per_rev,
             )
         self._keep_nominal(path)
         return writer

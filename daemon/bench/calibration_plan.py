@@ -171,8 +171,10 @@ def new_session(
     seed: int,
     remembered: Remembered,
     emulated: bool,
+    counts_per_rev: tuple[int, ...] | None = None,
 ) -> tuple[SessionWriter, CalibrationPlan]:
-    """Plan the session (holes for conditioning, cone-seat places) and create its file."""
+    """Plan the session (holes for conditioning, cone-seat places) and create its file
+    (``counts_per_rev``: the arm's encoder resolution, for the header)."""
     d = opts.hole_distance
     bounds = parse_bounds(opts.bounds)
     hole_distance = d if d is not None else DEFAULT_HOLE_DISTANCE_MM
@@ -210,6 +212,7 @@ def new_session(
             bounds_mm=bounds or DEFAULT_BOUNDS_MM,
             arm=identity,
             meta=meta,
+            counts_per_rev=counts_per_rev,
         )
     except FileExistsError:
         raise GuideError(f"{path} exists: continue it with --resume {path}") from None

@@ -5,16 +5,20 @@ Two kinds of check, each with its reason and a re-take:
 * **Gross**, against the model the flow starts from (the nominal while
   calibrating, the calibration while verifying): a stylus in the wrong hole
   puts a pair's holes mm (or tens of mm) from the fixture's distance D, a ball
-  rolled out of the cone seat puts an articulation's tip mm from the others.
+  rolled out of the cone seat puts an articulation's tip mm from the others,
+  an articulation in another posture than the prompt's (the pedal pressed
+  twice) points the stylus tens of degrees away or turns the wrist over.
 * **Fine**, against the :class:`~idcmm.daemon.bench.running.RunningFit` of
   the readings accepted so far: each hole pair against the distance the fit
-  predicts, each articulation against its place's running mean, each repeat
-  against the ones before it (their median). A ball not fully seated in a
-  hole (0.3 mm) is refused when its pair lies more than :data:`PAIR_SIGMAS`
-  standard deviations and :data:`FLOOR_MM` from the prediction, a repeat
-  beyond :data:`PREDICT_SIGMAS`; a ball lifted out of the cone seat when its
-  tip sits that much *higher* than the place's mean (a ball out of its seat
-  is never lower), or :data:`SIDEWAYS_MM` to the side.
+  predicts, each articulation against its place's running mean (once
+  :data:`MIN_SEAT_OTHERS` are in), each repeat against the ones before it
+  (their median). A ball not fully seated in a hole (0.3 mm) is refused when
+  its pair lies more than :data:`PAIR_SIGMAS` standard deviations and
+  :data:`FLOOR_MM` from the prediction, a repeat beyond :data:`PREDICT_SIGMAS`;
+  a ball lifted out of the cone seat when its tip sits :data:`UP_SIGMAS`
+  *higher* (base z) than the place's mean (a one-sided test: a ball out of its
+  seat is never lower), or :data:`SIDEWAYS_MM` and :data:`PREDICT_SIGMAS` to
+  the side.
 
 Early readings are judged by a fit that knows little, so after every accepted
 reading :meth:`PromptChecks.review` looks back: a pair, an articulation or a
@@ -40,6 +44,7 @@ from numpy.typing import NDArray
 from idcmm.calibration.collect import Insertion
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.session import RefusalRecord, Session
+from idcmm.calibration.solver.noise import THREEDX_COUNTS_PER_REV, count_deg, robust_scale
 from idcmm.daemon.bench.running import Prediction, RunningFit
 from idcmm.daemon.bench.steps import SpatStep, Step, StepKind
 
@@ -47,10 +52,16 @@ from idcmm.daemon.bench.steps import SpatStep, Step, StepKind
 MAX_SPAT_SPREAD_MM = 25.0
 #: Largest difference of the stylus direction between the two holes of a pair (degrees).
 MAX_PAIR_ANGLE_DEG = 5.0
+#: Holes closer than this (mm) are one hole taken twice.
+SAME_HOLE_MM = 5.0
+#: An articulation whose stylus points this far (degrees) from the prompt's is another posture.
+MAX_POSE_DEG = 15.0
 #: A reading is refused at the prompt beyond this many standard deviations of the prediction …
 PREDICT_SIGMAS = 3.0
 #: A pair's distance, whose noise is smaller against a slip (a false refusal costs one re-take).
 PAIR_SIGMAS = 2.5
+#: A ball higher than its place's mean, one-sided (a ball out of its seat is never lower).
+UP_SIGMAS = 2.5
 #: … or after the fact, beyond this many of the fit that holds it.
 REVIEW_SIGMAS = 4.0
 #: … and never for less than this (mm): the arm's own scatter reaches a tenth of a mm.
@@ -59,6 +70,8 @@ FLOOR_MM = 0.15
 SIDEWAYS_MM = 0.5
 #: A re-take this close (mm) to a refused reading of its step repeats it: accepted.
 AGREE_MM = 0.1
+#: Articulations of a place before the next is judged at the prompt (fewer: a review judges it).
+MIN_SEAT_OTHERS = 3
 #: Repeats of one hole before their own scatter replaces the running fit's tip noise.
 MIN_REPEATS_FOR_SCALE = 4
 
@@ -70,6 +83,7 @@ class RefusalKind(enum.StrEnum):
     TILTED = "tilted"
     NOT_SEATED = "not seated"
     OUT_OF_SEAT = "out of the seat"
+    WRONG_POSE = "wrong posture"
     REPEAT = "repeat differs"
     REVIEW = "stands out"
 
@@ -166,7 +180,7 @@ class PromptChecks:
     def check(self, step: Step, insertion: Insertion, session: Session) -> str | None:
         """``None`` to accept ``insertion`` as ``step``'s reading, else the reason not to."""
         if isinstance(step, SpatStep):
-            gross = self._seat_gross(step, insertion, session)
+            gross = self._seat_gross(step, insertion, session) or self._pose(step, insertion)
             fine = None if gross else self._seat_fine(step, insertion, session)
         else:
             gross = self._pair_gross(step, insertion, session)
@@ -198,18 +212,37 @@ class PromptChecks:
             )
         return None
 
+    def _pose(self, step: SpatStep, insertion: Insertion) -> str | None:
+        """An articulation taken in another posture than the prompt's (a pedal pressed twice
+        keeps the last one): the stylus :data:`MAX_POSE_DEG` off, or the wrist the other way."""
+        assert step.spat is not None
+        art = step.spat.articulations[step.hole]
+        _, axes = self.model.tip_and_axis(np.array([insertion.joint_deg]))
+        angle = float(np.degrees(np.arccos(np.clip(axes[0] @ np.array(art.axis), -1.0, 1.0))))
+        turn = (insertion.joint_deg[3] - art.gamma_deg[3] + 180.0) % 360.0 - 180.0
+        if angle <= MAX_POSE_DEG and abs(turn) <= 90.0:
+            return None
+        wrist = "wrist turned over" if art.wrist_flipped else "wrist normal"
+        found = f"the stylus is {angle:.0f}° off the posture asked for"
+        if abs(turn) > 90.0:
+            found = "the wrist is the other way round"
+        return (
+            f"{RefusalKind.WRONG_POSE}: {found} (pedal pressed twice?) — tilt the stylus "
+            f"{art.tilt_deg:.0f}° toward {art.toward_deg:.0f}°, {wrist}, and press once"
+        )
+
     def _seat_fine(self, step: SpatStep, insertion: Insertion, session: Session) -> str | None:
         others = _place_readings(session, step.location)
-        if self.fit is None or len(others) == 0:
+        if self.fit is None or len(others) < MIN_SEAT_OTHERS:
             return None
         pred = self.fit.tip_off(insertion.joint_deg, others)
-        if not _out_of_seat(pred, PREDICT_SIGMAS):
+        if not _out_of_seat(pred, PREDICT_SIGMAS, UP_SIGMAS):
             return None
         up = float(pred.deviation[2])
         return (
             f"{RefusalKind.OUT_OF_SEAT}: the tip is {pred.size_mm():.2f} mm from the place's other "
-            f"articulations ({up:+.2f} mm up; {pred.sigmas():.1f} σ) — is the ball down in the "
-            "seat? Seat it again"
+            f"articulations ({abs(up):.2f} mm {'higher' if up > 0 else 'lower'}; "
+            f"{pred.sigmas():.1f} σ) — is the ball down in the seat? Seat it again"
         )
 
     def _pair_gross(self, step: Step, insertion: Insertion, session: Session) -> str | None:
@@ -224,10 +257,15 @@ class PromptChecks:
         err = dist - session.hole_distance_mm
         other = 1 - step.hole
         if abs(err) > self.max_error:
+            asked = f"is the stylus in hole {step.hole}?"
+            if dist < SAME_HOLE_MM:
+                asked = (
+                    f"the same hole twice, or the pedal pressed twice? Put it in hole {step.hole}"
+                )
             return (
-                f"implausible: the holes come out {dist:.2f} mm apart under the nominal model, "
-                f"the fixture's are {session.hole_distance_mm:.2f} mm — is the stylus in hole "
-                f"{step.hole}? Insert again (if hole {other} was the wrong one, undo it)"
+                f"implausible: the holes come out {dist:.2f} mm apart, the fixture's are "
+                f"{session.hole_distance_mm:.2f} mm — {asked}. Insert again (if hole {other} "
+                "was the wrong one, undo it)"
             )
         if angle > MAX_PAIR_ANGLE_DEG:
             return (
@@ -262,23 +300,38 @@ class PromptChecks:
         before = [r.joint_deg for r in session.repeats if r.hole == step.hole]
         if not before:
             return None
-        tips = self.fit.tips(np.array([reading, *before]))
-        dev = tips[0] - np.median(tips[1:], axis=0)
-        sd = self._repeat_sd(tips[1:]) * np.sqrt(1.0 + 1.0 / len(before))
-        size = float(np.linalg.norm(dev))
-        sig = float(np.max(np.abs(dev)) / sd)
-        if sig <= PREDICT_SIGMAS or size <= FLOOR_MM:
+        found = self._repeat_deviations(np.array([reading, *before]), session, len(before))
+        size, beyond, sig = (float(v[0]) for v in found)
+        if sig <= PREDICT_SIGMAS or beyond <= FLOOR_MM:
             return None
         return (
             f"{RefusalKind.REPEAT}: hole {step.hole} is {size:.2f} mm from where the repeats "
-            f"before put it ({sig:.1f} σ) — is it the same hole, fully seated? Insert again"
+            f"before put it ({beyond:.2f} mm beyond the encoders' counts, {sig:.1f} σ) — is it "
+            "the same hole, fully seated? Insert again"
         )
+
+    def _repeat_deviations(
+        self, q: NDArray[np.float64], session: Session, others: int | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Each of the repeats ``q`` of one hole against the median of ``others`` of them (the
+        last ones; default all): its tip's distance (mm), the distance beyond one encoder
+        count of each joint (the part the arm's resolution cannot explain, mm), and that in
+        standard deviations of the repeats' scatter."""
+        assert self.fit is not None
+        ref = q[len(q) - (others or len(q)) :]
+        med = np.median(ref, axis=0)
+        dq = q - med
+        excess = np.sign(dq) * np.maximum(np.abs(dq) - count_deg(_counts(session)), 0.0)
+        tips = self.fit.tips(np.vstack([med, q, med + excess]))
+        n = len(q)
+        size = np.linalg.norm(tips[1 : n + 1] - tips[0], axis=1)
+        beyond = tips[n + 1 :] - tips[0]
+        sd = self._repeat_sd(self.fit.tips(ref)) * np.sqrt(1.0 + 1.0 / len(ref))
+        return size, np.linalg.norm(beyond, axis=1), np.max(np.abs(beyond), axis=1) / sd
 
     def _repeat_sd(self, tips: NDArray[np.float64]) -> float:
         assert self.fit is not None
         if len(tips) >= MIN_REPEATS_FOR_SCALE:
-            from idcmm.calibration.solver.noise import robust_scale
-
             return max(self.fit.tip_mm / 2, robust_scale(tips - np.median(tips, axis=0)))
         return self.fit.tip_mm
 
@@ -353,13 +406,11 @@ class PromptChecks:
             recs = [r for r in session.repeats if r.hole == hole]
             if len(recs) < 3:
                 continue
-            tips = self.fit.tips(np.array([r.joint_deg for r in recs]))
-            dev = tips - np.median(tips, axis=0)
-            sd = self._repeat_sd(tips)
-            sig = np.max(np.abs(dev), axis=1) / sd
-            i = int(np.argmax(sig))
-            size = float(np.linalg.norm(dev[i]))
-            if sig[i] <= REVIEW_SIGMAS or size <= FLOOR_MM:
+            size, beyond, sig = self._repeat_deviations(
+                np.array([r.joint_deg for r in recs]), session
+            )
+            i = int(np.argmax(np.where(beyond > FLOOR_MM, sig, 0.0)))
+            if sig[i] <= REVIEW_SIGMAS or beyond[i] <= FLOOR_MM:
                 continue
             r = recs[i]
             step = next(
@@ -368,18 +419,25 @@ class PromptChecks:
             )  # fmt: skip
             if step is not None:
                 reason = (
-                    f"{RefusalKind.REVIEW}: repeat {r.location + 1}'s hole {hole} is {size:.2f} mm "
-                    f"from the other repeats ({sig[i]:.1f} σ) — insert there again"
+                    f"{RefusalKind.REVIEW}: repeat {r.location + 1}'s hole {hole} is "
+                    f"{size[i]:.2f} mm from the other repeats ({sig[i]:.1f} σ) — insert there again"
                 )
                 found.append((float(sig[i]), Retake((step,), reason)))
         return found
 
 
-def _out_of_seat(pred: Prediction, sigmas: float) -> bool:
+def _counts(session: Session) -> tuple[int, ...]:
+    """The arm's counts per revolution from the session's header (else a 3DX's)."""
+    counts = session.header.counts_per_rev
+    return tuple(counts) if counts else THREEDX_COUNTS_PER_REV
+
+
+def _out_of_seat(pred: Prediction, sigmas: float, up_sigmas: float | None = None) -> bool:
     """A ball lifted from the cone seat sits higher (base z) than the place's other
-    articulations put it; one that rolled out is also far to the side."""
+    articulations put it (beyond ``up_sigmas``, one-sided; default ``sigmas``); one that
+    rolled out is also far to the side."""
     up = float(pred.deviation[2])
-    if up > FLOOR_MM and up / float(pred.sd[2]) > sigmas:
+    if up > FLOOR_MM and up / float(pred.sd[2]) > (sigmas if up_sigmas is None else up_sigmas):
         return True
     return pred.size_mm() > SIDEWAYS_MM and pred.sigmas() > sigmas
 

@@ -18,11 +18,15 @@ Repeats of one hole therefore measure something, as at a real bench.
 mistakes a person makes, at ``N`` prompts drawn from the seed, cycling
 through the kinds of :class:`MistakeKind`: the stylus in the wrong hole, an
 insertion not fully seated (0.3–0.5 mm along the cuboid's hole line, the
-direction its hole distance sees) and the ball lifted out of the cone seat
-(0.3–0.5 mm up). A hole mistake is made at the second hole of a pair (or a
+direction its hole distance sees), the ball lifted out of the cone seat
+(0.3–0.5 mm up) and the pedal pressed twice (the step recorded where the one
+before was). A hole mistake is made at the second hole of a pair (or a
 repeat after the first), where the pair check can tell which insertion is
-wrong; a lifted ball at an articulation after a place's first. A flow without
-such steps gets the next kind that fits (``probe pivot``: lifted balls only).
+wrong; a lifted ball at an articulation after a place's first; a double
+press at a pair's second hole or at an articulation whose posture differs
+from the one before (:data:`DOUBLE_PRESS_DEG`). A flow without such steps
+gets the next kind that fits (``probe pivot``: lifted balls and double
+presses only).
 Each mistake is made once, at the first press of its step; the retake is
 the step's ordinary seating, so a flow that catches every mistake records
 what it would have without them.
@@ -32,7 +36,7 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -51,6 +55,8 @@ UNDO_PEDAL = 0x02
 SEATING_MM = 0.003
 #: Size of a planted mis-seat and of a lifted ball (mm, uniform).
 MISTAKE_MM = (0.3, 0.5)
+#: A double press is planted only where the posture before differs by this much (degrees).
+DOUBLE_PRESS_DEG = 30.0
 
 
 class Operator(Protocol):
@@ -152,6 +158,7 @@ class MistakeKind(enum.StrEnum):
     WRONG_HOLE = "wrong hole"
     MIS_SEAT = "mis-seat"
     LIFTED_BALL = "lifted ball"
+    DOUBLE_PRESS = "double press"
 
 
 @dataclass(frozen=True)
@@ -179,7 +186,8 @@ class PlantedMistake:
         }
 
     def describe(self) -> str:
-        size = "" if self.kind is MistakeKind.WRONG_HOLE else f" by {self.size_mm:.2f} mm"
+        exact = (MistakeKind.WRONG_HOLE, MistakeKind.DOUBLE_PRESS)
+        size = "" if self.kind in exact else f" by {self.size_mm:.2f} mm"
         return f"{self.kind}{size} at {self.step.describe()}"
 
 
@@ -187,6 +195,10 @@ def _admits(kind: MistakeKind, step: Step) -> bool:
     """Whether ``kind`` can be planted at ``step`` (see the module docstring)."""
     if kind is MistakeKind.LIFTED_BALL:
         return isinstance(step, SpatStep) and step.hole >= 1
+    if kind is MistakeKind.DOUBLE_PRESS:
+        if isinstance(step, SpatStep):
+            return step.hole >= 1 and _other_posture(step)
+        return step.kind is StepKind.INSERTION and step.hole == 1
     if isinstance(step, SpatStep):
         return False
     if step.kind is StepKind.REPEAT:
@@ -215,6 +227,23 @@ def plan_mistakes(steps: Sequence[Step], count: int, seed: int) -> list[PlantedM
         size = float(rng.uniform(*MISTAKE_MM))
         out.append(PlantedMistake(kind, step, size, _direction(kind, step, rng)))
     return sorted(out, key=lambda m: m.step.index)
+
+
+def _other_posture(step: SpatStep) -> bool:
+    """Whether the articulation before ``step`` is another posture than its own: the wrist
+    the other way, or the stylus :data:`DOUBLE_PRESS_DEG` apart (a press twice at nearly one
+    posture records what the prompt asked for)."""
+    assert step.spat is not None
+    a, b = step.spat.articulations[step.hole - 1], step.spat.articulations[step.hole]
+    cos = float(np.clip(np.dot(a.axis, b.axis), -1.0, 1.0))
+    return (
+        a.wrist_flipped != b.wrist_flipped or float(np.degrees(np.arccos(cos))) > DOUBLE_PRESS_DEG
+    )
+
+
+def previous(step: Step) -> Step:
+    """The step prompted just before ``step`` in its pair or place (a double press's pose)."""
+    return replace(step, index=step.index - 1, hole=step.hole - 1)
 
 
 def _direction(
@@ -250,7 +279,9 @@ class MistakeOperator:
         if mistake is None or touched(self.session, step):
             self.inner.perform(step, attempt)
             return
-        if mistake.kind is MistakeKind.WRONG_HOLE and not isinstance(step, SpatStep):
+        if mistake.kind is MistakeKind.DOUBLE_PRESS:
+            gamma = self.inner.target(previous(step))
+        elif mistake.kind is MistakeKind.WRONG_HOLE and not isinstance(step, SpatStep):
             gamma = self.inner.target(step, hole=1 - step.hole)
             if step.kind is StepKind.REPEAT and step.hole == 0:
                 gamma = self.inner.target(step, hole=1)

@@ -38,8 +38,8 @@ def add_arm_options(parser: Any, *, emulate_help: str) -> None:
         default=0,
         metavar="N",
         help="with --emulate: the virtual operator makes N of a person's mistakes (a wrong "
-        "hole, an insertion not fully seated, a ball lifted out of the seat) at prompts "
-        "drawn from --seed (0)",
+        "hole, an insertion not fully seated, a ball lifted out of the seat, the pedal "
+        "pressed twice, in turn) at prompts drawn from --seed (0)",
     )
     parser.add_argument(
         "--home", action="store_true", help="send HOME_POS first (the arm sits in its home rest)"

@@ -162,7 +162,12 @@ class PivotFlow(Workflow):
         }
         try:
             return SessionWriter.create(
-                path, hole_distance_mm=d, bounds_mm=(d - 0.25, d + 0.25), arm=identity, meta=meta
+                path,
+                hole_distance_mm=d,
+                bounds_mm=(d - 0.25, d + 0.25),
+                arm=identity,
+                meta=meta,
+                counts_per_rev=self.counts_per_rev,
             )
         except FileExistsError:
             raise GuideError(f"{path} exists: continue it with --resume {path}") from None

@@ -13,10 +13,12 @@ a few standard deviations (:mod:`.checks`), so while the fit knows little
 the check is lenient and it tightens as the fit converges.
 
 The fit is a checker, not the calibration: it weights every pair and
-articulation alike and uses the robust scale of its own residuals as their
-noise (with :data:`DEFAULT_PAIR_MM` and :data:`DEFAULT_TIP_MM` until there
-are enough). ``calibrate`` frees every parameter but D, ``probe pivot`` the
-stylus tip only, ``verify`` none (the calibration under test is the model).
+articulation alike (a residual beyond :data:`HUBER` standard deviations
+less, so that a slip not caught yet barely moves the prediction) and uses
+the robust scale of its own residuals as their noise (with
+:data:`DEFAULT_PAIR_MM` and :data:`DEFAULT_TIP_MM` until there are enough).
+``calibrate`` frees every parameter but D, ``probe pivot`` the stylus tip
+only, ``verify`` none (the calibration under test is the model).
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ DEFAULT_TIP_MM = 0.06
 PRIOR_SCALED = 1.0
 #: Residual degrees of freedom before the fit's own scale replaces the defaults.
 MIN_DOF_FOR_SCALE = 8
+#: Residuals beyond this many standard deviations are down-weighted (Huber).
+HUBER = 2.0
 #: Gauss–Newton steps per refit (the fit starts from the last one).
 STEPS = 3
 
@@ -113,7 +117,7 @@ class RunningFit:
         prior = np.eye(n) / PRIOR_SCALED**2
         steps = 0 if n == 0 else STEPS if self._cold else 1
         for _ in range(steps):
-            r, j, _, _ = self._rows(q0, q1, blocks, d_mm)
+            r, j = _huber(*self._rows(q0, q1, blocks, d_mm)[:2])
             y = (self.x[self.free] - self.x0[self.free]) / self.scales
             step = np.linalg.solve(j.T @ j + prior, -(j.T @ r) - prior @ y)
             self.x[self.free] += step * self.scales
@@ -123,7 +127,8 @@ class RunningFit:
         r, j, pair_r, tip_r = self._rows(q0, q1, blocks, d_mm)
         self._scales(pair_r, tip_r, len(blocks))
         if n:
-            self.cov = np.linalg.inv(j.T @ j + prior)
+            _, jw = _huber(r, j)
+            self.cov = np.asarray(np.linalg.inv(jw.T @ jw + prior), dtype=np.float64)
 
     def _rows(
         self,
@@ -224,3 +229,12 @@ class RunningFit:
         sig = np.where(keep, np.abs(e) / (self.pair_mm * np.sqrt(np.maximum(1.0 - h, 0.05))), 0.0)
         k = int(np.argmax(sig))
         return k, float(sig[k]), float(abs(deleted[k]))
+
+
+def _huber(
+    r: NDArray[np.float64], j: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Whitened rows down-weighted beyond :data:`HUBER` standard deviations (Huber's weights),
+    so that one slip the checks have not caught yet moves the prediction little."""
+    w = np.sqrt(np.minimum(1.0, HUBER / np.maximum(np.abs(r), 1e-12)))
+    return r * w, j * w[:, None]

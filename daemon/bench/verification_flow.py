@@ -187,7 +187,14 @@ class VerificationFlow(Workflow):
             "options": self.remembered.to_json(),
         }
         writer, self.plan = new_session(
-            self.opts, path, identity, self.planning_model(), self.tests, seed=self.seed, meta=meta
+            self.opts,
+            path,
+            identity,
+            self.planning_model(),
+            self.tests,
+            seed=self.seed,
+            meta=meta,
+            counts_per_rev=self.counts_per_rev,
         )
         return writer
 
@@ -360,6 +367,7 @@ def new_session(
     *,
     seed: int,
     meta: dict[str, Any],
+    counts_per_rev: tuple[int, ...] | None = None,
 ) -> tuple[SessionWriter, VerificationPlan]:
     """Plan the tests and create the session; ``meta`` goes into its header, with the plan."""
     d = opts.hole_distance or PAPER_HOLE_DISTANCE_MM
@@ -381,6 +389,7 @@ def new_session(
             bounds_mm=bounds,
             arm=identity,
             meta={**meta, "plan": plan.to_json()},
+            counts_per_rev=counts_per_rev,
         )
     except FileExistsError:
         raise GuideError(f"{path} exists: continue it with --resume {path}") from None

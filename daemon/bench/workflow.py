@@ -80,6 +80,8 @@ class Workflow:
         self.collected = False
         self.checks = PromptChecks(max_distance_error_mm=options.max_distance_error)
         self.guide: Guide | None = None
+        #: The arm's encoder counts per revolution (5 joints), for a new session's header.
+        self.counts_per_rev: tuple[int, ...] | None = None
         #: Seconds the collection took on the clock (``None``: nothing collected in this run).
         self.collection_s: float | None = None
 
@@ -295,6 +297,7 @@ class Workflow:
             self.display.line(f"nominal model: {self.nominal_label()} ({self.nominal.digest()})")
             homed = getattr(info, "homed", None)
             check_homed(arm, self.display, home_now=self.options.arm.home, homed=homed)
+            self.counts_per_rev = tuple(int(c) for c in info.counts_per_rev[:5])
             self.writer = self.open_session(self.session_path, info.identity())
             stack.callback(self.writer.close)
             self.steps = self.make_steps()

@@ -254,42 +254,44 @@ def test_resume_refused_for_another_fixture(tmp_path):
 
 
 @pytest.mark.slow
-def test_full_emulated_flow_flags_an_outlier_then_remeasures_installs_threefold(tmp_path):
-    """16 repeats + 45 + 15 locations; one insertion seated badly is flagged in the report,
-    re-measured on resume, and the installed calibration is ≥ 3× better held-out."""
+def test_full_emulated_flow_refuses_an_outlier_at_the_prompt_then_remeasures_installs_threefold(
+    tmp_path,
+):
+    """The default design; one insertion seated badly (the wrist 0.3° off) is refused at the
+    prompt (or after the fact) and taken again, so the report flags nothing; a location
+    re-measured on resume is taken again and the installed calibration is ≥ 3× better
+    held-out."""
     target = tmp_path / "daemon" / "calibration.json"
     target.parent.mkdir()
     write_calibration(load_preset("paper-nominal"), target)  # the daemon's old file
     old = target.read_text()
     path = tmp_path / "s.jsonl"
     hooks: list[Mistakes] = []
+    first = 2 * parse().repeats  # the repeats come first
 
     def hook(op):
-        hooks.append(Mistakes(op, off=32 + 2 * 5 + 1))  # location 5, hole 1
+        hooks.append(Mistakes(op, off=first + 2 * 5 + 1))  # location 5, hole 1
         return hooks[0]
 
     code, text = run(parse("--session", str(path)), hook)
     assert code == 0, text[-3000:]
     assert hooks[0].done == ["off"]
     s = read_session(path)
-    assert len(s.repeats) == 32
-    assert len(s.complete_locations(validation=False)) == 45
-    assert len(s.complete_locations(validation=True)) == 15
-    assert "held-out" in text and "location 5 stands out" in text
-    assert f"idcmmd calibrate --emulate --resume {path} --remeasure 5" in text
-    bad = s.insertions[(5, 1)].joint_deg
+    refused = [(r.refused, r.location, r.hole) for r in s.refusals]
+    assert ("insertion", 5, 1) in refused  # at the prompt, or after the fact by a review
+    assert "held-out" in text and "location 5 stands out" not in text
+    bad = s.refusals[refused.index(("insertion", 5, 1))].joint_deg
+    assert s.insertions[(5, 1)].joint_deg != bad
     args = parse(
         "--resume", str(path), "--remeasure", "5", "--install", "--install-to", str(target)
     )
     code, text = run(args)
     assert code == 0, text[-3000:]
-    assert "stands out" not in text and f"installed {target}" in text
-    s = read_session(path)
-    assert s.insertions[(5, 1)].joint_deg != bad
+    assert f"installed {target}" in text
     assert (tmp_path / "daemon" / "calibration.json.bak").read_text() == old
     # independent check of the figure: nominal vs installed on the held-out pairs
     installed = read_calibration(target)
-    q0, q1, _ = s.pairs(validation=True)
+    q0, q1, _ = read_session(path).pairs(validation=True)
     before = pair_errors(load_preset("paper-nominal"), q0, q1, 40.05).mean()
     after = pair_errors(installed, q0, q1, 40.05).mean()
     assert after * 3 <= before, (before, after)
