@@ -21,6 +21,8 @@ quantisation, the cuboid on tilted plates at random heights, random wrist
 postures, cone seats at random places, no repeat records) — the solver's
 defaults were chosen on none of these; (4) the wall time of the whole
 ``idcmmd calibrate solve`` command beside the interpreter's start-up.
+Planted operator mistakes (a wrong hole, mis-seats, a lifted ball) and the
+under-determined design are ``bench/calibration_mistakes.py``.
 
     python bench/calibration.py [--quick] [--json-only]
 
@@ -53,14 +55,16 @@ from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import SessionWriter, read_session
 from idcmm.calibration.simulation.experiment import simulate_preset
 from idcmm.calibration.simulation.virtual_arm import VirtualArm
-from idcmm.calibration.solver.solve import calibrate_session, validation_errors
+from idcmm.calibration.solver.calibrate import calibrate_session
+from idcmm.calibration.solver.fit import FitOptions, Method
+from idcmm.calibration.solver.heldout import validation_errors
 from idcmm.calibration.verify import spat_test
 
-METHODS: dict[str, dict[str, Any]] = {
-    "default spsa+lm": {},
-    "least squares": {"method": "lm"},
-    "spsa alone": {"method": "spsa"},
-    "paper (--paper)": {"method": "spsa", "paper": True},
+METHODS: dict[str, FitOptions] = {
+    "default spsa+lm": FitOptions(),
+    "least squares": FitOptions(method=Method.LM),
+    "spsa alone": FitOptions(method=Method.SPSA),
+    "paper (--paper)": FitOptions(method=Method.PAPER),
 }
 DESIGNS: dict[str, dict[str, Any]] = {
     "guided (default)": {"design": "guided"},
@@ -72,10 +76,13 @@ HELD_OUT_HEIGHTS = (30.0, 55.0, 80.0, 110.0)
 
 
 # ----------------------------------------------------------------- validation data
-def held_out(truth: KinematicModel, seed: int, n: int) -> dict[str, Any]:
-    """Fresh hole pairs and cone-seat places read by ``truth`` (never trained on)."""
+def held_out(
+    truth: KinematicModel, seed: int, n: int, counts_per_rev: tuple[int, ...] | None = None
+) -> dict[str, Any]:
+    """Fresh hole pairs and cone-seat places read by ``truth`` (never trained on), with its
+    encoders' ``counts_per_rev`` if it has them (the arm's own readings)."""
     rng = np.random.default_rng(10_000 + seed)
-    arm = VirtualArm(truth, rng=rng)
+    arm = VirtualArm(truth, counts_per_rev=counts_per_rev, rng=rng)
     placements = plan_placements(
         n, rng, heights_mm=(30.0, 80.0), wrist_flip="alternate", true_model=truth
     )
@@ -107,10 +114,10 @@ def ratios(got: dict[str, float], floor: dict[str, float]) -> dict[str, float]:
     }
 
 
-def solve(train: Path, nominal: KinematicModel, kwargs: dict[str, Any], seed: int) -> Any:
+def solve(train: Path, nominal: KinematicModel, options: FitOptions, seed: int) -> Any:
     session = read_session(train)
     t0 = time.perf_counter()
-    cal = calibrate_session(session, nominal, seed=seed, **kwargs)
+    cal = calibrate_session(session, nominal, options, seed=seed)
     return cal, time.perf_counter() - t0
 
 
@@ -119,10 +126,10 @@ def run_case(
     truth: KinematicModel,
     nominal: KinematicModel,
     val: dict[str, Any],
-    kwargs: dict[str, Any],
+    options: FitOptions,
     seed: int,
 ) -> dict[str, Any]:
-    cal, wall = solve(train, nominal, kwargs, seed)
+    cal, wall = solve(train, nominal, options, seed)
     floor = figures(truth.to_vector(), truth, val)
     got = figures(cal.result.x, nominal, val)
     hz = PARAMETER_NAMES.index("hz")
@@ -244,7 +251,10 @@ class Independent:
         q0, q1 = self.pairs(n)
         seats = self.seats(n_places)
         zero = [0.0] * 5
-        with SessionWriter.create(path, hole_distance_mm=D, bounds_mm=PAPER_BOUNDS_MM) as w:
+        counts = (self.COUNTS,) * 5  # recorded, as a real arm's session does
+        with SessionWriter.create(
+            path, hole_distance_mm=D, bounds_mm=PAPER_BOUNDS_MM, counts_per_rev=counts
+        ) as w:
             for j in range(n):
                 for hole, q in ((0, q0[j]), (1, q1[j])):
                     w.insertion(location=j, hole=hole, joint_deg=q, joint_std_deg=zero, samples=30)
@@ -290,8 +300,8 @@ def in_process_time(train: Path, nominal: KinematicModel, repeat: int) -> dict[s
     """Shortest in-process solve time of each method on one session (read once)."""
     session = read_session(train)
     out = {}
-    for name, kw in METHODS.items():
-        out[name] = best_of(lambda kw=kw: calibrate_session(session, nominal, **kw), repeat)[0]
+    for name, opts in METHODS.items():
+        out[name] = best_of(lambda o=opts: calibrate_session(session, nominal, o), repeat)[0]
     return out
 
 
@@ -340,13 +350,16 @@ def main(argv: list[str] | None = None) -> int:
         default = "guided (default)"
         doc["methods"] = {
             name: summarise(
-                [run_case(trains[(default, s)], truth, nominal, vals[s], kw, s) for s in seeds]
+                [run_case(trains[(default, s)], truth, nominal, vals[s], opts, s) for s in seeds]
             )
-            for name, kw in METHODS.items()
+            for name, opts in METHODS.items()
         }
         doc["designs"] = {
             label: summarise(
-                [run_case(trains[(label, s)], truth, nominal, vals[s], {}, s) for s in seeds[:3]]
+                [
+                    run_case(trains[(label, s)], truth, nominal, vals[s], FitOptions(), s)
+                    for s in seeds[:3]
+                ]
             )
             for label in DESIGNS
         }
@@ -357,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
             path = folder / f"independent-{s}.jsonl"
             gen.write(path, 45, 4)
             val = gen.validation(n_val // 2)
-            independent.append(run_case(path, arm, nominal, val, {}, s))
+            independent.append(run_case(path, arm, nominal, val, FitOptions(), s))
             independent[-1]["spsa_alone"] = run_case(
                 path, arm, nominal, val, METHODS["spsa alone"], s
             )["ratio"]

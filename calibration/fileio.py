@@ -1,4 +1,4 @@
-"""File errors and atomic writes, shared by every file the project reads or writes.
+"""File errors, atomic writes and JSON-safe values, shared by every file the project writes.
 
 A bad file is refused with its name, the field path and what was expected
 (:class:`FileFormatError`); a file that matters is written to a temporary
@@ -8,8 +8,10 @@ file, fsynced and renamed, so a crash leaves the old file or the new one.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from pathlib import Path
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -57,21 +59,34 @@ def problems_from(error: ValidationError) -> list[tuple[str, str]]:
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Replace ``path`` by ``text`` so that a crash leaves either the old or the new file."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Replace ``path`` by ``data`` so that a crash leaves either the old or the new file.
+
+    An error names ``path``, never the temporary file next to it.
+    """
     target = Path(path)
     folder = target.parent if str(target.parent) else Path(".")
     # One fixed temporary name per target: a writer killed mid-write leaves at
     # most this one file, which the next write reuses.
     tmp = folder / f".{target.name}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror, str(target)) from exc
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.filename == str(tmp):
+            raise OSError(exc.errno, exc.strerror, str(target)) from exc
         raise
     fsync_directory(folder)
 
@@ -88,3 +103,21 @@ def fsync_directory(folder: Path) -> None:
         pass
     finally:
         os.close(dfd)
+
+
+def jsonable(obj: Any) -> Any:
+    """Plain JSON types only: numpy scalars and arrays converted, tuples listed, NaN to None.
+
+    Duck-typed (``tolist``, ``item``), so that this module needs no numpy.
+    """
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [jsonable(v) for v in obj]
+    if hasattr(obj, "tolist") and hasattr(obj, "shape"):  # an array (or a numpy scalar)
+        return jsonable(obj.tolist())
+    if hasattr(obj, "item") and not isinstance(obj, str | bytes):
+        return jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

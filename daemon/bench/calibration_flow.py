@@ -50,10 +50,10 @@ from idcmm.daemon.bench.engine import Outcome, OutcomeKind, Phase
 from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.install import check_installable, install, install_target
 from idcmm.daemon.bench.options import CalibrateOptions, InstallOptions, Remembered
-from idcmm.daemon.bench.outputs import check_output
 from idcmm.daemon.bench.running import ARM_PARAMETERS
 from idcmm.daemon.bench.steps import SpatStep, Step, StepKind
 from idcmm.daemon.bench.workflow import Workflow, command_line
+from idcmm.daemon.outputs import check_output, keep_backup
 from idcmm.driver.arm import ArmInfo
 
 log = logging.getLogger(__name__)
@@ -137,7 +137,7 @@ class CalibrationFlow(Workflow):
         if self.opts.no_solve:
             return
         self.out = Path(self.remembered.out) if self.remembered.out else self.default_out()
-        check_output("--out", self.out)
+        check_output("--out", self.out, overwrite=True)
         if self.installing:
             check_installable(self.install_path())
 
@@ -352,17 +352,23 @@ def solve_and_report(
 ) -> Any:
     """Solve the recorded session exactly as ``idcmmd calibrate solve`` does and report.
 
-    Writes ``out`` only for a converged solve (else :class:`GuideError`). With
-    ``as_json`` the JSON report alone goes to standard output (the progress
-    display is then on standard error), with ``bench`` (the flow's bench time,
-    refusals and mistakes) as its ``bench`` section.
+    Writes ``out`` only for an accepted calibration (converged, consistent and
+    better than the nominal on the held-out records; else :class:`GuideError`
+    with the reason). With ``as_json`` the JSON report alone goes to standard
+    output (the progress display is then on standard error). The records left
+    out as gross errors are named with the command that measures them again.
+    ``bench`` (the flow's bench time, refusals and mistakes) is the JSON report's
+    ``bench`` section.
     """
     from idcmm.calibration.session import read_session
+    from idcmm.calibration.solver.calibrate import DesignRefused, calibrate_session
     from idcmm.calibration.solver.report import format_table, report_json
-    from idcmm.calibration.solver.solve import calibrate_session
 
     session = read_session(session_path)
-    cal = calibrate_session(session, nominal, method="spsa+lm", seed=0)
+    try:
+        cal = calibrate_session(session, nominal, seed=0)
+    except DesignRefused as exc:
+        raise GuideError(f"{exc}; {out} not written") from None
     if as_json:
         doc = json.loads(report_json(cal))
         if bench is not None:
@@ -370,13 +376,16 @@ def solve_and_report(
         print(json.dumps(doc, indent=2), flush=True)
     else:
         display.line(format_table(cal))
-    if not cal.result.success:  # no calibration at --out that a script could take for one
-        raise GuideError(f"the solve did not converge ({cal.result.message}); {out} not written")
-    write_calibration(cal.model, out)
     for item in cal.outliers:
+        command = item["command"].replace("--port URL", arm_flag).replace("--emulate", arm_flag)
         display.line(
-            f"location {item['location']} stands out ({item['score']:.1f} σ): re-measure it? "
-            f"idcmmd calibrate {arm_flag} --resume {session_path} --remeasure {item['location']}"
+            f"{item['record']} stands out ({item['score']:.1f} σ, left out of the fit): "
+            f"re-measure it? {command}"
         )
+    refused = cal.refusal()
+    if refused:  # no calibration at --out that a script could take for one
+        raise GuideError(f"{refused}; {out} not written")
+    keep_backup(out)
+    write_calibration(cal.model, out)
     display.line(f"calibration written to {out}")
     return cal

@@ -32,7 +32,7 @@ from typing import Any, ClassVar
 from idcmm.calibration.collect import Insertion
 from idcmm.calibration.fileio import FileFormatError
 from idcmm.calibration.files import read_calibration
-from idcmm.calibration.model import KinematicModel
+from idcmm.calibration.model import N_JOINTS, KinematicModel
 from idcmm.calibration.session import Session, SessionWriter, read_session
 from idcmm.daemon.bench.arms import ArmSource, check_homed
 from idcmm.daemon.bench.checks import PromptChecks, refusal_counts
@@ -40,9 +40,9 @@ from idcmm.daemon.bench.display import Display
 from idcmm.daemon.bench.engine import Guide, Outcome, Phase, collect
 from idcmm.daemon.bench.errors import GuideError, OperatorQuit
 from idcmm.daemon.bench.options import BenchOptions, Remembered
-from idcmm.daemon.bench.outputs import check_output
 from idcmm.daemon.bench.steps import SpatStep, Step
 from idcmm.daemon.bench.timing import time_model_json, work_done, work_planned
+from idcmm.daemon.outputs import check_output
 from idcmm.driver.arm import ArmInfo
 
 log = logging.getLogger(__name__)
@@ -80,7 +80,8 @@ class Workflow:
         self.collected = False
         self.checks = PromptChecks(max_distance_error_mm=options.max_distance_error)
         self.guide: Guide | None = None
-        #: The arm's encoder counts per revolution (5 joints), for a new session's header.
+        #: The arm's encoder counts per revolution, for a new session's header (the solve's
+        #: noise model takes each joint's resolution from them).
         self.counts_per_rev: tuple[int, ...] | None = None
         #: Seconds the collection took on the clock (``None``: nothing collected in this run).
         self.collection_s: float | None = None
@@ -113,10 +114,12 @@ class Workflow:
             raise GuideError(f"--emulate-mistakes: expected 0 or more, got {mistakes}")
         if mistakes and self.true_model is None:
             raise GuideError("--emulate-mistakes needs --emulate (a person makes their own)")
+        if self.options.arm.emulate_offset_deg is not None and self.true_model is None:
+            raise GuideError("--emulate-offset-deg needs --emulate (a real arm drifts by itself)")
         if session and Path(session).exists():
             raise GuideError(f"{session} exists: continue it with --resume {session}")
         if session:
-            check_output("--session", session)
+            check_output("--session", session, overwrite=False)
         if resume and not Path(resume).is_file():
             raise GuideError(f"--resume {resume}: no such session file")
 
@@ -297,7 +300,8 @@ class Workflow:
             self.display.line(f"nominal model: {self.nominal_label()} ({self.nominal.digest()})")
             homed = getattr(info, "homed", None)
             check_homed(arm, self.display, home_now=self.options.arm.home, homed=homed)
-            self.counts_per_rev = tuple(int(c) for c in info.counts_per_rev[:5])
+            # the protocol reports a sixth encoder (none on a 5-joint arm): the model's joints
+            self.counts_per_rev = tuple(int(c) for c in info.counts_per_rev[:N_JOINTS])
             self.writer = self.open_session(self.session_path, info.identity())
             stack.callback(self.writer.close)
             self.steps = self.make_steps()

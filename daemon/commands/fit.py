@@ -13,6 +13,9 @@ import json
 import sys
 from typing import Any
 
+from idcmm.daemon.argtypes import millimetres
+from idcmm.daemon.errors import Failure, UsageError
+
 KINDS = ("plane", "line", "circle", "sphere", "cylinder")
 NAME = "idcmmd fit"
 
@@ -29,7 +32,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("points", metavar="POINTS", help="the point file")
     p.add_argument(
         "--ball-radius",
-        type=float,
+        type=millimetres,
         default=0.0,
         metavar="R",
         help="the points are centres of a ball of radius R mm: take it off the size (a sphere's, "
@@ -40,23 +43,30 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="the feature was probed from inside (a bore, a socket): the ball adds to its size",
     )
+    p.add_argument(
+        "--calibration",
+        metavar="CAL",
+        help="the calibration the points were captured with: each quantity's standard "
+        "uncertainty u and expanded U (k = 2), its part correlated across the points",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON document instead of text")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from idcmm.calibration.fileio import FileFormatError
-    from idcmm.calibration.geometry import FITS, GeometryError, offset_plane, orient
+    from idcmm.calibration.geometry import (
+        FITS,
+        SIZED_FITS,
+        BallRadiusError,
+        GeometryError,
+        offset_plane,
+        orient,
+    )
+    from idcmm.daemon.digitising.budget import fit_report
+    from idcmm.daemon.digitising.budget import moved_mm as compensated_mm
     from idcmm.daemon.digitising.pointfiles import read_points
 
-    if args.ball_radius < 0:
-        print(f"{NAME}: --ball-radius must not be negative", file=sys.stderr)
-        return 2
-    try:
-        points = read_points(args.points)
-    except FileFormatError as exc:
-        print(f"{NAME}: {exc}", file=sys.stderr)
-        return 2
+    points = read_points(args.points)
     moved = compensated_mm(points.comments)
     if args.ball_radius and moved:
         print(
@@ -70,35 +80,31 @@ def run(args: argparse.Namespace) -> int:
         if args.kind in ("plane", "line"):
             fit = FITS[args.kind](points.xyz_mm)
         else:
-            fit = FITS[args.kind](points.xyz_mm, args.ball_radius, inside=args.inside)
+            fit = SIZED_FITS[args.kind](points.xyz_mm, args.ball_radius, inside=args.inside)
         if args.kind == "plane" and points.axes is not None:
             fit = orient(fit, points.axes)  # the normal out of the material
         if args.kind == "plane" and args.ball_radius:
             if points.axes is None:
-                raise GeometryError(
-                    "--ball-radius on a plane needs the stylus directions (ax,ay,az) to know "
-                    "which side the material is"
+                raise UsageError(
+                    f"{args.points}: --ball-radius on a plane needs the stylus directions "
+                    "(ax,ay,az) to know which side the material is"
                 )
             fit = offset_plane(fit, -args.ball_radius)
-    except GeometryError as exc:
-        print(f"{NAME}: {args.points}: {exc}", file=sys.stderr)
-        return 1
+    except BallRadiusError as exc:  # an impossible --ball-radius: bad input
+        raise UsageError(f"{args.points}: {exc}") from None
+    except GeometryError as exc:  # points that do not determine the shape
+        raise Failure(f"{args.points}: {exc}") from None
     doc = {"points": str(points.path), **fit.to_json()}
+    if args.calibration:  # a refused calibration file (FileFormatError): exit 2 in cli.main
+        doc["budget"] = fit_report(
+            args.kind, fit, points, args.calibration, ball_radius_mm=args.ball_radius,
+            inside=args.inside,
+        )  # fmt: skip
     if args.json:
         print(json.dumps(doc, indent=2))
     else:
         print(format_fit(doc))
     return 0
-
-
-def compensated_mm(comments: dict[str, str]) -> float:
-    """The ball radius ``capture --ball-radius`` already moved a file's points by (its header
-    comment ``ball_radius_mm: R (…)``); 0 for centres, or a file from anything else."""
-    words = comments.get("ball_radius_mm", "").split()
-    try:
-        return float(words[0]) if words else 0.0
-    except ValueError:
-        return 0.0
 
 
 def _value(v: Any) -> str:
@@ -113,7 +119,7 @@ def format_fit(doc: dict[str, Any]) -> str:
     """The fit as aligned lines: parameters with their uncertainty, then the quality."""
     unc = doc["uncertainty"]
     lines = [f"{doc['kind']} through {doc['n']} points of {doc['points']}"]
-    skip = {"kind", "points", "n", "uncertainty", "rms_mm", "form_mm"}
+    skip = {"kind", "points", "n", "uncertainty", "rms_mm", "form_mm", "budget"}
     skip |= {"residual_min_mm", "residual_max_mm"}
     for name, value in doc.items():
         if name in skip:
@@ -127,4 +133,7 @@ def format_fit(doc: dict[str, Any]) -> str:
             lines.append(f"  {'± ' + name:18s} {_value(unc[name])}")
     lines.append(f"  {'form_mm':18s} {doc['form_mm']:.4f}  (max − min residual)")
     lines.append(f"  {'rms_mm':18s} {doc['rms_mm']:.4f}")
+    from idcmm.daemon.digitising.budget import NO_CALIBRATION, budget_lines
+
+    lines += budget_lines(doc["budget"]) if "budget" in doc else [f"  {NO_CALIBRATION}"]
     return "\n".join(lines)

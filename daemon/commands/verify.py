@@ -10,7 +10,10 @@ import argparse
 import sys
 from typing import TYPE_CHECKING, Any
 
+from idcmm.calibration.decision import DecisionRule
+from idcmm.daemon.argtypes import positive_mm
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
+from idcmm.daemon.errors import UsageError
 
 if TYPE_CHECKING:
     from idcmm.daemon.bench.arms import OperatorWrap
@@ -27,7 +30,12 @@ the same readings, side by side:
   articulation test  the stylus tip in a conical seat, the arm swung through
                      several articulations at several places (SPAT).
 
-Give maximum permissible errors (--mpe-length, --mpe-spat) for a pass/fail.
+Every figure of a calibration that states its uncertainty comes with its
+expanded uncertainty U (k = 2). Give maximum permissible errors (--mpe-length,
+--mpe-spat) for a pass/fail, decided by --decision-rule (after ISO 14253-1):
+guarded (the default) passes only when every figure plus its U is within the
+MPE, fails when a figure less its U is out, and is otherwise indeterminate;
+simple compares the figure alone. The report names the rule.
 Every still pedal press is checked and saved before the next prompt, so an
 interrupted run continues with --resume SESSION; --resume without an arm
 evaluates a complete session again.
@@ -40,18 +48,8 @@ shows the true arm's figures on the same readings: what a perfect calibration
 would reach.
 
 Exit status: 0 done (and passed, when MPEs are given), 1 a test failed its
-MPE, 2 bad input or no arm, 130 interrupted.
+MPE (or was indeterminate, guarded), 2 bad input or no arm, 130 interrupted.
 """
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected millimetres, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive value in mm, got {value}")
-    return value
 
 
 def register(subparsers: Any) -> None:
@@ -91,17 +89,23 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--hole-distance",
-        type=_positive,
+        type=positive_mm,
         metavar="MM",
         help="certified length D of the cuboid (40.05)",
     )
-    p.add_argument("--mpe-length", type=_positive, metavar="MM", help="MPE of the length error")
-    p.add_argument("--mpe-spat", type=_positive, metavar="MM", help="MPE of the SPAT deviation")
+    p.add_argument("--mpe-length", type=positive_mm, metavar="MM", help="MPE of the length error")
+    p.add_argument("--mpe-spat", type=positive_mm, metavar="MM", help="MPE of the SPAT deviation")
+    p.add_argument(
+        "--decision-rule",
+        choices=[str(r) for r in DecisionRule],
+        help="how a figure and its U decide against the MPE: guarded (PASS when |E| + U ≤ MPE, "
+        "FAIL when |E| − U > MPE, else INDETERMINATE; the default) or simple (|E| ≤ MPE)",
+    )
     p.add_argument("--seed", type=int, help="plan (and emulation) seed (0; resumed: the session's)")
     add_still_options(p)
     p.add_argument(
         "--max-distance-error",
-        type=float,
+        type=positive_mm,
         default=3.0,
         metavar="MM",
         help="reject a hole pair this far off D under the nominal model (3)",
@@ -114,12 +118,10 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if not (args.port or args.emulate or args.resume):
-        print(
-            "idcmmd verify: no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
-            "(or --resume FILE to evaluate a complete session)",
-            file=sys.stderr,
+        raise UsageError(
+            "no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
+            "(or --resume FILE to evaluate a complete session)"
         )
-        return 2
     from idcmm.daemon.bench.display import Display
 
     display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)

@@ -11,7 +11,8 @@ from idcmm.calibration.files import read_calibration, write_calibration
 from idcmm.calibration.model import PARAMETER_NAMES
 from idcmm.calibration.session import read_session
 from idcmm.calibration.simulation.experiment import simulate_preset
-from idcmm.calibration.solver.solve import calibrate_session
+from idcmm.calibration.solver.calibrate import calibrate_session
+from idcmm.calibration.solver.fit import FitOptions, Method
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +20,9 @@ def solved(tmp_path_factory: pytest.TempPathFactory) -> tuple:
     folder = tmp_path_factory.mktemp("solved")
     paths = simulate_preset(folder, seed=5, locations=20, validation=2)
     session = read_session(paths["train"])
-    cal = calibrate_session(session, read_calibration(paths["nominal"]), method="lm")
+    cal = calibrate_session(
+        session, read_calibration(paths["nominal"]), FitOptions(method=Method.LM)
+    )
     write_calibration(cal.model, folder / "cal.json")
     return cal, read_calibration(folder / "cal.json")
 
