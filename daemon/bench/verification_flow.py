@@ -220,7 +220,7 @@ class VerificationFlow(Workflow):
         }
         writer, self.plan = new_session(
             self.opts, path, identity, self.planning_model(), self.tests, seed=self.plan_seed,
-            meta=meta,
+            meta=meta, counts_per_rev=self.counts_per_rev,
         )  # fmt: skip
         return writer
 
@@ -286,7 +286,11 @@ class VerificationFlow(Workflow):
             rule=self.rule,
         )
         if self.options.json:
-            self.out.write(json.dumps(verification.to_json(), indent=2) + "\n")
+            doc = verification.to_json()
+            bench = self.bench_json()
+            if bench is not None:
+                doc["bench"] = bench
+            self.out.write(json.dumps(doc, indent=2) + "\n")
         else:
             self.out.write(format_report(verification) + "\n")
         self.out.flush()
@@ -390,6 +394,7 @@ def new_session(
     *,
     seed: int,
     meta: dict[str, Any],
+    counts_per_rev: tuple[int, ...] | None = None,
 ) -> tuple[SessionWriter, VerificationPlan]:
     """Plan the tests and create the session; ``meta`` goes into its header, with the plan."""
     d = opts.hole_distance or PAPER_HOLE_DISTANCE_MM
@@ -411,6 +416,7 @@ def new_session(
             bounds_mm=bounds,
             arm=identity,
             meta={**meta, "plan": plan.to_json()},
+            counts_per_rev=counts_per_rev,
         )
     except FileExistsError:
         raise GuideError(f"{path} exists: continue it with --resume {path}") from None
