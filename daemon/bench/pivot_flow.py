@@ -40,6 +40,7 @@ from idcmm.daemon.bench.install import (
     put_in_place,
 )
 from idcmm.daemon.bench.options import InstallOptions, PivotOptions, Remembered
+from idcmm.daemon.bench.running import TIP_PARAMETERS
 from idcmm.daemon.bench.steps import SpatStep, Step, spat_steps
 from idcmm.daemon.bench.verification_flow import installed_calibration, load_model
 from idcmm.daemon.bench.workflow import Workflow, command_line
@@ -60,6 +61,7 @@ class PivotFlow(Workflow):
     noun = "readings"
     folder_prefix = "idcmm-pivot-"
     file_prefix = "pivot-"
+    check_free = TIP_PARAMETERS
 
     def __init__(self, opts: PivotOptions, source: ArmSource | None, display: Display) -> None:
         self.opts = opts
@@ -160,7 +162,12 @@ class PivotFlow(Workflow):
         }
         try:
             return SessionWriter.create(
-                path, hole_distance_mm=d, bounds_mm=(d - 0.25, d + 0.25), arm=identity, meta=meta
+                path,
+                hole_distance_mm=d,
+                bounds_mm=(d - 0.25, d + 0.25),
+                arm=identity,
+                meta=meta,
+                counts_per_rev=self.counts_per_rev,
             )
         except FileExistsError:
             raise GuideError(f"{path} exists: continue it with --resume {path}") from None
