@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import logging
 import re
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -21,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from idcmm.daemon.messages import State, key, state_of
+from idcmm.daemon.signals import StopSignals
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +36,7 @@ class Tip:
 
 
 @dataclass(frozen=True, slots=True)
-class Point:
+class FeedPoint:
     """One published pedal point."""
 
     seq: int
@@ -48,7 +48,7 @@ class Point:
 
 class FeedListener(Protocol):
     def on_tip(self, tip: Tip) -> None: ...
-    def on_point(self, point: Point) -> None: ...
+    def on_point(self, point: FeedPoint) -> None: ...
     def on_state(self, live: bool, why: str) -> None: ...
 
 
@@ -75,9 +75,11 @@ def parse_tip(payload: bytes) -> Tip:
     return Tip(int(m["seq"]), int(m["t_ns"]), _vec3(m["tip_mm"]), _vec3(m["axis"]))
 
 
-def parse_point(payload: bytes) -> Point:
+def parse_point(payload: bytes) -> FeedPoint:
     m = json.loads(payload)
-    return Point(int(m["seq"]), int(m["t_ns"]), str(m["pedal"]), _vec3(m["tip_mm"]), int(m["n"]))
+    return FeedPoint(
+        int(m["seq"]), int(m["t_ns"]), str(m["pedal"]), _vec3(m["tip_mm"]), int(m["n"])
+    )
 
 
 def describe_status(status: dict[str, Any]) -> tuple[bool, str]:
@@ -193,9 +195,7 @@ def run_until_stopped(
 
     Returns that reason, or None for a normal stop. Signal handlers are restored.
     """
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
+    with StopSignals() as stop:
         deadline = time.monotonic() + seconds if seconds else None
         while not stop.wait(0.5):
             why = failed() if failed is not None else None
@@ -204,6 +204,3 @@ def run_until_stopped(
             if deadline is not None and time.monotonic() >= deadline:
                 break
         return None
-    finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)

@@ -34,7 +34,7 @@ import numpy as np
 import pyigtl
 
 from idcmm.daemon.bridges.fanout import FanOutServer
-from idcmm.daemon.bridges.feed import DaemonFeed, Point, Tip
+from idcmm.daemon.bridges.feed import DaemonFeed, FeedPoint, Tip
 from idcmm.daemon.bridges.stylus_frame import StylusFrame
 
 log = logging.getLogger(__name__)
@@ -72,7 +72,7 @@ def transform_bytes(
     return pyigtl.TransformMessage(m, timestamp=ts, device_name=name).pack()
 
 
-def points_bytes(points: list[Point], name: str) -> bytes:
+def points_bytes(points: list[FeedPoint], name: str) -> bytes:
     msg = pyigtl.PointMessage(
         positions=[p.tip_mm for p in points],
         names=[f"P{p.seq}" for p in points],
@@ -111,7 +111,7 @@ class IgtlBridge:
         #: the feed's verdict as last reported to us; read and written under _lock, so
         #: no transform can follow the Status that says the arm is down
         self._live = False
-        self._points: list[Point] = []
+        self._points: list[FeedPoint] = []
         self._points_msg: bytes | None = None
         self._status_msg = string_bytes("starting", self.names.status)
         self._stop = threading.Event()
@@ -134,7 +134,7 @@ class IgtlBridge:
             elif self._live:
                 self._send(tip)
 
-    def on_point(self, point: Point) -> None:
+    def on_point(self, point: FeedPoint) -> None:
         with self._lock:
             self._points.append(point)
             self._points_msg = points_bytes(self._points, self.names.points)
@@ -186,7 +186,7 @@ class IgtlBridge:
         self.transforms_out += 1
 
     @property
-    def points(self) -> list[Point]:
+    def points(self) -> list[FeedPoint]:
         with self._lock:
             return list(self._points)
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from idcmm.daemon.bridges import rmw_zenoh as rmw
-from idcmm.daemon.bridges.feed import DaemonFeed, Point, Tip
+from idcmm.daemon.bridges.feed import DaemonFeed, FeedPoint, Tip
 from idcmm.daemon.bridges.stylus_frame import StylusFrame, quaternion_xyzw
 
 log = logging.getLogger(__name__)
@@ -157,7 +157,7 @@ class Ros2Bridge:
             self._last_pub_ns = tip.t_ns
             self.stylus.publish(self.pose_message(tip))
 
-    def on_point(self, point: Point) -> None:
+    def on_point(self, point: FeedPoint) -> None:
         msg = self._types[POINT](header=self._header(point.t_ns), point=self._point(point.tip_mm))
         self.points.publish(msg)
 

@@ -32,7 +32,7 @@ from idcmm.daemon.config import (
 )
 
 if TYPE_CHECKING:
-    from idcmm.daemon.service.loop import Calibration
+    from idcmm.daemon.service.loop import ServedCalibration
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +91,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
     return settings
 
 
-def resolve_calibration(settings: Settings) -> Calibration | None:
+def resolve_calibration(settings: Settings) -> ServedCalibration | None:
     """The calibration to start with (None: taken from the arm at connection)."""
     spec = settings.calibration
     if spec is None:
@@ -112,7 +112,7 @@ def resolve_calibration(settings: Settings) -> Calibration | None:
         raise ConfigError(f"calibration refused: {exc}") from None
 
 
-def banner(settings: Settings, calibration: Calibration | None, url: str) -> None:
+def banner(settings: Settings, calibration: ServedCalibration | None, url: str) -> None:
     """One line on stderr once the daemon serves: which arm, which calibration, where."""
     print(
         f"idcmmd run: arm {url}, calibration "

@@ -4,7 +4,11 @@ The loop (:class:`~idcmm.daemon.service.loop.Service`) turns each reading into a
 tip and hands ``(reading, tip, axis)`` to every listener's :meth:`on_tip`,
 and each pedal change to :meth:`on_button`. A listener keeps its own state
 and never touches the arm, so the loop stays the one place that does, and
-adding a consumer (a recorder, a bridge in-process) is adding a listener.
+adding a consumer (a recorder, a bridge in-process) is adding a listener:
+``Service(…, listeners=[…])`` or :meth:`Service.add_listener`, fed after the
+built-in ones. :meth:`on_error` hears each device fault (the loop reconnects
+by itself) and :meth:`on_stop` the end of the loop, where a recording
+listener flushes.
 
 They run on the loop's thread, at line rate: :meth:`on_tip` must cost no more
 than the work it owns (the tip publisher: one ``%`` format and one ``put``;
@@ -79,6 +83,12 @@ class Listener:
 
     def on_calibration(self, digest: str) -> None:
         """A new calibration is in force from the next reading on."""
+
+    def on_error(self, exc: BaseException) -> None:
+        """A device fault ended the connection; the loop backs off and reconnects."""
+
+    def on_stop(self) -> None:
+        """The loop has stopped: no reading follows (flush here)."""
 
 
 class TipPublisher(Listener):

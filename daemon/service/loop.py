@@ -25,7 +25,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -99,7 +99,7 @@ class Publisher(Protocol):
 
 
 @dataclass(frozen=True)
-class Calibration:
+class ServedCalibration:
     """A model in force with where it came from and the exact bytes that were validated."""
 
     model: KinematicModel
@@ -122,7 +122,7 @@ def _stamp(path: Path) -> tuple[int, int, int] | None:
     return (st.st_mtime_ns, st.st_size, st.st_ino)
 
 
-def load_calibration(spec: str) -> Calibration:
+def load_calibration(spec: str) -> ServedCalibration:
     """Load ``spec``: a file path or ``preset:NAME``. Raises FileFormatError."""
     path = parse_spec(spec).path()
     stamp = _stamp(path)
@@ -131,10 +131,10 @@ def load_calibration(spec: str) -> Calibration:
     except OSError as exc:
         raise FileFormatError(path, [("", f"cannot read: {exc.strerror or exc}")]) from exc
     model = parse_calibration(data, path)
-    return Calibration(model, spec, data, time.time_ns(), path, stamp)
+    return ServedCalibration(model, spec, data, time.time_ns(), path, stamp)
 
 
-def calibration_from_arm(info: Any) -> Calibration:
+def calibration_from_arm(info: Any) -> ServedCalibration:
     """The nominal model from the arm's own EEPROM block (``calibration = "arm"``)."""
     from idcmm.calibration.sdk import model_from_dh05
 
@@ -143,7 +143,7 @@ def calibration_from_arm(info: Any) -> Calibration:
         raise FileFormatError("arm", [("dh05", "the arm sent no DH0.5 parameter block")])
     model = model_from_dh05(dh.alpha_raw, dh.a_mils, dh.d_mils, dh.beta_raw, arm=info.identity())
     doc = json.dumps(calibration_document(model), indent=2).encode()
-    return Calibration(model, ARM, doc, time.time_ns())
+    return ServedCalibration(model, ARM, doc, time.time_ns())
 
 
 class Service:
@@ -160,9 +160,10 @@ class Service:
         connect: Connector,
         channels: Publisher,
         *,
-        calibration: Calibration | None,
+        calibration: ServedCalibration | None,
         port_label: str,
         notifier: Any = None,
+        listeners: Sequence[Listener] = (),
     ) -> None:
         if calibration is None and not is_arm(settings.calibration):
             raise ValueError("a calibration is required unless settings.calibration is 'arm'")
@@ -187,8 +188,8 @@ class Service:
         )
         self._counters = StreamCounters(self._t0)
         #: fed in this order: the tip goes out before anything else looks at it
-        self.listeners: list[Listener] = [self._tips, self._points, self._counters]
-        self._cal: Calibration | None = None
+        self.listeners: list[Listener] = [self._tips, self._points, self._counters, *listeners]
+        self._cal: ServedCalibration | None = None
         self._cal_error: str | None = None
         self._cal_warning: str | None = None
         self._state = State.STARTING
@@ -225,6 +226,11 @@ class Service:
         )
 
     # --------------------------------------------------------------- control
+    def add_listener(self, listener: Listener) -> None:
+        """Feed ``listener`` too, after the others (from the next connection on, if one
+        is streaming: the stream takes its listeners when it starts)."""
+        self.listeners.append(listener)
+
     def request_stop(self) -> None:
         """Safe from a signal handler or another thread."""
         self._stop.set()
@@ -234,7 +240,7 @@ class Service:
         self._reload = True
 
     @property
-    def calibration(self) -> Calibration | None:
+    def calibration(self) -> ServedCalibration | None:
         return self._cal
 
     # ------------------------------------------------------------------ loop
@@ -276,6 +282,7 @@ class Service:
             if not self._stop.is_set():
                 self._wait(backoff.next())
         self._set_state(State.STOPPING)
+        self._tell_listeners(lambda listener: listener.on_stop())
         if self._notifier is not None:
             self._notifier.stopping()
 
@@ -406,7 +413,7 @@ class Service:
         if force or stamp != self._checks_stamp:
             self._checks, self._checks_stamp = read_history(path), stamp
 
-    def _health(self, cal: Calibration) -> CalibrationHealth | None:
+    def _health(self, cal: ServedCalibration) -> CalibrationHealth | None:
         if cal.path is None or cal.stamp is None:
             return None
         return calibration_health(
@@ -417,7 +424,7 @@ class Service:
             period_days=self.settings.check_period_days,
         )
 
-    def _install(self, cal: Calibration, *, publish: bool = True) -> None:
+    def _install(self, cal: ServedCalibration, *, publish: bool = True) -> None:
         """Put ``cal`` in force: listeners, the calibration queryable, the status."""
         self._cal = cal
         self._cal_error = None
@@ -454,6 +461,16 @@ class Service:
             log.warning("arm on %s: %s", self._port_label, text)
         self._last_error = text
         self._set_state(State.DISCONNECTED)
+        self._tell_listeners(lambda listener: listener.on_error(exc))
+
+    def _tell_listeners(self, tell: Callable[[Listener], None]) -> None:
+        """A fault or the stop, to every listener; one that raises is logged, not fatal (the
+        loop outlives its consumers, as it outlives the arm)."""
+        for listener in self.listeners:
+            try:
+                tell(listener)
+            except Exception:
+                log.exception("listener %s failed", type(listener).__name__)
 
     # ----------------------------------------------------------------- status
     def _set_state(self, state: State) -> None:
@@ -491,7 +508,7 @@ class Service:
             t_ns=time.time_ns(),
         )
 
-    def _calibration_info(self, cal: Calibration) -> CalibrationInfo:
+    def _calibration_info(self, cal: ServedCalibration) -> CalibrationInfo:
         health = self._health(cal)
         last = None
         if health is not None and health.last_check_time is not None:

@@ -25,7 +25,7 @@ from idcmm.daemon.signals import StopSignals
 if TYPE_CHECKING:
     import zenoh
 
-    from idcmm.daemon.service.loop import Calibration
+    from idcmm.daemon.service.loop import ServedCalibration
 
 log = logging.getLogger(__name__)
 
@@ -132,7 +132,7 @@ def zenoh_logs_to_stderr() -> None:
 
 def serve(
     settings: Settings,
-    calibration: Calibration | None,
+    calibration: ServedCalibration | None,
     url: str,
     on_serving: Callable[[], None] | None = None,
 ) -> int:

@@ -26,6 +26,7 @@ from idcmm.calibration.presets import load_preset
 from idcmm.calibration.simulation.demo_arm import DemoArm
 from idcmm.daemon.config import Settings
 from idcmm.daemon.messages import PointMessage, StatusMessage, TipMessage
+from idcmm.daemon.service.listeners import Listener
 from idcmm.daemon.service.loop import Service, load_calibration
 from idcmm.daemon.service.publish import Channels
 from idcmm.driver.arm import ArmInfo, ArmStats, ButtonEvent, JointReading
@@ -125,7 +126,9 @@ class Bus:
 class Running:
     """A Service on a thread, with a viewer that records tips, points and statuses."""
 
-    def __init__(self, bus: Bus, script: Script, settings: Settings, calibration=None) -> None:
+    def __init__(
+        self, bus: Bus, script: Script, settings: Settings, calibration=None, listeners=()
+    ) -> None:
         self.bus = bus
         self.tips: list[dict] = []
         self.points: list[dict] = []
@@ -140,7 +143,12 @@ class Running:
         wait_for(lambda: self.channels.tip.matching_status, what="the viewer's subscriber")
         wait_for(lambda: self.channels.status.matching_status, what="the status subscriber")
         self.service = Service(
-            settings, script, self.channels, calibration=calibration, port_label="scripted"
+            settings,
+            script,
+            self.channels,
+            calibration=calibration,
+            port_label="scripted",
+            listeners=listeners,
         )
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -572,3 +580,64 @@ def test_by_default_tips_have_no_u_and_the_status_says_how(bus: Bus):
     assert all("u_mm" not in t for t in run.tips)
     assert "no covariance" in status["calibration"]["tip_uncertainty"]
     StatusMessage.model_validate(status)
+
+
+class Recorder(Listener):
+    """A recording consumer: keeps what it was fed, flushes to a real file on stop."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.rows: list[float] = []
+        self.errors: list[str] = []
+        self.flushed = False
+
+    def on_tip(self, reading, tip, axis) -> None:
+        self.rows.append(reading.joint_deg[0])
+
+    def on_error(self, exc: BaseException) -> None:
+        self.errors.append(str(exc))
+
+    def on_stop(self) -> None:
+        self.path.write_text("".join(f"{v}\n" for v in self.rows))
+        self.flushed = True
+
+
+class Fragile(Listener):
+    """A consumer whose fault and stop hooks fail: the loop must not fail with them."""
+
+    def on_error(self, exc: BaseException) -> None:
+        raise RuntimeError("the recorder's disk is gone")
+
+    def on_stop(self) -> None:
+        raise RuntimeError("cannot flush")
+
+
+def test_given_and_added_listeners_hear_every_tip_each_fault_and_the_stop(bus: Bus, tmp_path):
+    """Issue 20: listeners can be given (``Service(…, listeners=…)``) or added, with
+    ``on_error`` on each device fault and ``on_stop`` where a recorder flushes."""
+    given, added = Recorder(tmp_path / "given.txt"), Recorder(tmp_path / "added.txt")
+    script = Script(
+        [*readings([(10.0, 20.0, 30.0, 40.0, 50.0)] * 30), ArmConnectionError("cable pulled")],
+        ArmConnectionError("cannot open /dev/ttyUSB0"),
+        readings([(11.0, 20.0, 30.0, 40.0, 50.0)] * 40),
+    )
+    services: list[Service] = []
+
+    def connect():  # the third connection adds a listener as it opens: from then on it hears
+        if script.calls == 2:
+            services[0].add_listener(added)
+        return script()
+
+    cal = load_calibration("preset:paper-true")
+    run = Running(bus, connect, _settings(), cal, listeners=[given, Fragile()])
+    services.append(run.service)
+    try:
+        wait_for(lambda: len(run.tips) == 70, what="tips after reconnecting")
+    finally:
+        run.stop()
+    assert run.service.listeners[-3:] == [given, run.service.listeners[-2], added]
+    assert given.rows == [t["joint_deg"][0] for t in run.tips] == [10.0] * 30 + [11.0] * 40
+    assert added.rows == [11.0] * 40  # the reconnected stream took it
+    assert given.errors == ["cable pulled", "cannot open /dev/ttyUSB0"] and added.errors == []
+    for r in (given, added):
+        assert r.flushed and r.path.read_text().splitlines() == [str(v) for v in r.rows]
