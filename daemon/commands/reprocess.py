@@ -12,10 +12,12 @@ format follows its extension; a CSV has ``x_mm, y_mm, z_mm``,
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 from typing import Any
+
+from idcmm.daemon.argtypes import millimetres
+from idcmm.daemon.errors import Failure, UsageError
 
 NAME = "idcmmd reprocess"
 
@@ -39,7 +41,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--frame", metavar="FRAME.json", help="write part coordinates of this frame")
     p.add_argument(
         "--ball-radius",
-        type=float,
+        type=millimetres,
         default=0.0,
         metavar="R",
         help="move each point R mm along the stylus, from the ball's centre to its contact",
@@ -50,35 +52,25 @@ def register(subparsers: Any) -> None:
     p.set_defaults(run=run)
 
 
-def _fail(message: str, code: int) -> int:
-    print(f"{NAME}: {message}", file=sys.stderr)
-    return code
-
-
 def run(args: argparse.Namespace) -> int:
-    from idcmm.calibration.fileio import FileFormatError, atomic_write_text
+    from idcmm.calibration.fileio import atomic_write_text
     from idcmm.calibration.files import read_calibration
     from idcmm.daemon.digitising.framefile import read_frame
     from idcmm.daemon.digitising.pointfiles import format_of, points_text
     from idcmm.daemon.digitising.readings import read_readings, reprocess
-    from idcmm.daemon.outputs import check_output
+    from idcmm.daemon.outputs import check_output, keep_backup
 
     out = Path(args.out)
     try:
         ext = format_of(out)
     except ValueError as exc:
-        return _fail(f"--out {exc}", 2)
-    if not (math.isfinite(args.ball_radius) and args.ball_radius >= 0):
-        return _fail("--ball-radius must be a finite distance of 0 mm or more", 2)
+        raise UsageError(f"--out {exc}") from None
     if Path(args.input).resolve() == out.resolve():
-        return _fail(f"--out {out}: is the input; write the re-processed points elsewhere", 2)
+        raise UsageError(f"--out {out}: is the input; write the re-processed points elsewhere")
     check_output("--out", out, overwrite=args.overwrite)  # OutputError: exit 2
-    try:
-        model = read_calibration(args.calibration)
-        frame, frame_doc = read_frame(args.frame) if args.frame else (None, None)
-        readings = read_readings(args.input)
-    except FileFormatError as exc:
-        return _fail(str(exc), 2)
+    model = read_calibration(args.calibration)  # a refused file: exit 2 in cli.main
+    frame, frame_doc = read_frame(args.frame) if args.frame else (None, None)
+    readings = read_readings(args.input)
     digest = model.digest()
     if frame_doc is not None and frame_doc.calibration not in (None, digest):
         print(f"{NAME}: warning: the frame was made with calibration {frame_doc.calibration}, "
@@ -99,11 +91,10 @@ def run(args: argparse.Namespace) -> int:
         else points[0].u_note or "",
     }
     try:
-        if out.exists():
-            atomic_write_text(out.with_name(out.name + ".bak"), out.read_text(encoding="utf-8"))
+        keep_backup(out)
         atomic_write_text(out, points_text(ext, comments, points))
     except OSError as exc:
-        return _fail(f"--out {out}: cannot write: {exc.strerror or exc}", 1)
+        raise Failure(f"--out {out}: cannot write: {exc.strerror or exc}") from None
     print(f"{len(points)} points of {readings.path} re-made with calibration {digest} "
           f"into {out}")  # fmt: skip
     if model.covariance is None:

@@ -204,8 +204,9 @@ def test_jsonl_without_readings_ply_input_and_bad_options(files, tmp_path, capsy
     assert "read from .csv or .jsonl" in capsys.readouterr().err
     assert reprocess(files[".csv"], *cal, "--out", tmp_path / "o.txt") == 2
     assert "unknown point format" in capsys.readouterr().err
-    assert reprocess(files[".csv"], *cal, "--out", tmp_path / "o.csv", "--ball-radius", "-1") == 2
-    assert "--ball-radius" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # a usage error: argparse's exit 2, one line
+        reprocess(files[".csv"], *cal, "--out", tmp_path / "o.csv", "--ball-radius", "-1")
+    assert exc.value.code == 2 and "--ball-radius" in capsys.readouterr().err
     assert reprocess(files[".csv"], "--calibration", tmp_path / "none.json", "--out",
                      tmp_path / "o.csv") == 2  # fmt: skip
     assert "none.json: cannot read" in capsys.readouterr().err
