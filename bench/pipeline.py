@@ -317,10 +317,10 @@ def _tip_publisher(session: Any, arm: str) -> Any:
     """A tip publisher declared as :class:`idcmm.daemon.service.publish.Channels` declares it."""
     import zenoh
 
-    from idcmm.daemon.messages import key
+    from idcmm.daemon.messages import Leaf, key
 
     return session.declare_publisher(
-        key(arm, "tip"),
+        key(arm, Leaf.TIP),
         encoding=zenoh.Encoding.APPLICATION_JSON,
         congestion_control=zenoh.CongestionControl.DROP,
     )

@@ -545,7 +545,3 @@ class SessionWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def header_json(header: SessionHeader) -> dict[str, Any]:
-    return json.loads(header.model_dump_json())

@@ -24,8 +24,19 @@ SCHEMA_DIR = Path(__file__).with_name("schemas")
 KEY_ROOT = "idcmm"
 
 
-def key(arm: str, leaf: str) -> str:
-    """The key expression of ``leaf`` (tip, point, status, calibration, alive) for ``arm``."""
+class Leaf(StrEnum):
+    """The last part of a key, ``idcmm/<arm>/<leaf>``: what kind of message is under it."""
+
+    TIP = "tip"
+    POINT = "point"
+    STATUS = "status"
+    CALIBRATION = "calibration"
+    ALIVE = "alive"
+
+
+def key(arm: str, leaf: Leaf | Literal["*"]) -> str:
+    """The key expression of ``leaf`` (tip, point, status, calibration, alive; ``*``: all)
+    for ``arm``."""
     return f"{KEY_ROOT}/{arm}/{leaf}"
 
 

@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from idcmm.daemon.messages import State, key, state_of
+from idcmm.daemon.messages import Leaf, State, key, state_of
 from idcmm.daemon.signals import StopSignals
 
 log = logging.getLogger(__name__)
@@ -103,16 +103,16 @@ class DaemonFeed:
         self._why = f"waiting for the daemon of arm {arm!r}"
         self.bad_messages = 0
         self._entities: list[Any] = [
-            session.declare_subscriber(key(arm, "status"), self._on_status),
-            session.liveliness().declare_subscriber(key(arm, "alive"), self._on_alive),
-            session.declare_subscriber(key(arm, "point"), self._on_point),
-            session.declare_subscriber(key(arm, "tip"), self._on_tip),
+            session.declare_subscriber(key(arm, Leaf.STATUS), self._on_status),
+            session.liveliness().declare_subscriber(key(arm, Leaf.ALIVE), self._on_alive),
+            session.declare_subscriber(key(arm, Leaf.POINT), self._on_point),
+            session.declare_subscriber(key(arm, Leaf.TIP), self._on_tip),
         ]
         # The current state, for a bridge started after the daemon.
-        for reply in session.liveliness().get(key(arm, "alive"), timeout=2.0):
+        for reply in session.liveliness().get(key(arm, Leaf.ALIVE), timeout=2.0):
             if reply.ok is not None:
                 self._set(present=True)
-        for reply in session.get(key(arm, "status"), timeout=2.0):
+        for reply in session.get(key(arm, Leaf.STATUS), timeout=2.0):
             if reply.ok is not None:
                 self._on_status(reply.ok)
         self.listener.on_state(self.live, self._why)

@@ -17,7 +17,7 @@ from idcmm.daemon.argtypes import integer, millimetres, positive_mm
 from idcmm.daemon.config import add_zenoh_arguments
 from idcmm.daemon.console import stdout_closed
 from idcmm.daemon.errors import Failure, UsageError
-from idcmm.daemon.messages import State, state_of
+from idcmm.daemon.messages import Leaf, State, state_of
 from idcmm.daemon.outputs import OutputError, check_output, keep_backup
 from idcmm.daemon.signals import StopSignals
 
@@ -152,7 +152,7 @@ def _collect(
                 if item is None:
                     continue
                 leaf, msg = item
-                if leaf == "status":
+                if leaf == Leaf.STATUS:
                     said = watch.change(msg)
                     if said:
                         live.end()
@@ -185,7 +185,7 @@ def _point(
     from idcmm.daemon.digitising.client import scatter_mm
     from idcmm.daemon.digitising.pointfiles import CapturedPoint, PointKind
 
-    if leaf == "tip":
+    if leaf == Leaf.TIP:
         pedal = scan.feed(msg) if scan else None
         if pedal is None:
             return None

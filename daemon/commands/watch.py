@@ -34,7 +34,7 @@ from idcmm.daemon.config import (
 )
 from idcmm.daemon.console import stdout_closed
 from idcmm.daemon.errors import UsageError
-from idcmm.daemon.messages import State, key, state_of
+from idcmm.daemon.messages import Leaf, State, key, state_of
 from idcmm.daemon.signals import StopSignals
 
 REFRESH_S = 0.5
@@ -79,12 +79,12 @@ class _Board:
         if not isinstance(msg, dict):
             return
         self.heard = True
-        if leaf == "tip":
+        if leaf == Leaf.TIP:
             self.tips[arm] = msg
             self.counts[arm] = self.counts.get(arm, 0) + 1
-        elif leaf == "status":
+        elif leaf == Leaf.STATUS:
             self.status[arm] = msg
-        elif leaf == "point":
+        elif leaf == Leaf.POINT:
             self.points.put((arm, msg))
 
 
@@ -175,19 +175,19 @@ def run(args: argparse.Namespace) -> int:
         frame, _ = read_frame(args.frame)
     arm = args.arm if args.arm == "*" else re.sub(r"(?<!\$)\*", "$*", args.arm)  # left-* → left-$*
     try:
-        zenoh.KeyExpr(key(arm, "tip"))
+        zenoh.KeyExpr(key(arm, Leaf.TIP))
     except zenoh.ZError as exc:
         raise UsageError(f"--arm {args.arm!r} is not a usable name or pattern: {exc}") from None
     settings = viewer_settings(args)
     board = _Board()
     notices = Notices()
-    leaves = ("point", "status") if args.points else ("tip", "point", "status")
+    leaves = (Leaf.POINT, Leaf.STATUS) if args.points else (Leaf.TIP, Leaf.POINT, Leaf.STATUS)
     subs = []
     with StopSignals() as stop:
         session = open_zenoh(settings)
         try:
             subs = [session.declare_subscriber(key(arm, leaf), board.on_sample) for leaf in leaves]
-            for reply in session.get(key(arm, "status"), timeout=2.0):
+            for reply in session.get(key(arm, Leaf.STATUS), timeout=2.0):
                 if reply.ok is not None:
                     board.on_sample(reply.ok)
             where = endpoints_of(settings).reached_via()

@@ -31,7 +31,7 @@ import numpy as np
 from idcmm.calibration.geometry import Frame
 from idcmm.calibration.uncertainty import BALL_FORM_MM
 from idcmm.daemon.config import ZenohSettings, endpoints_of, open_zenoh, viewer_settings
-from idcmm.daemon.messages import State, key, state_of
+from idcmm.daemon.messages import Leaf, State, key, state_of
 
 if TYPE_CHECKING:
     import zenoh
@@ -50,7 +50,7 @@ def query_status(
     session: Any, arm: str, timeout: float = STATUS_TIMEOUT_S
 ) -> dict[str, Any] | None:
     """The daemon's status for ``arm`` (the first reply), or None if none answered."""
-    for reply in session.get(key(arm, "status"), timeout=timeout):
+    for reply in session.get(key(arm, Leaf.STATUS), timeout=timeout):
         if reply.ok is not None:
             try:
                 return json.loads(reply.ok.payload.to_bytes())
@@ -72,7 +72,7 @@ class Feed:
 
     def __init__(self, session: Any, arm: str, *, tips: bool = False, status: bool = False) -> None:
         self.queue: queue.SimpleQueue[tuple[str, dict[str, Any]]] = queue.SimpleQueue()
-        leaves = ("point", *(("tip",) if tips else ()), *(("status",) if status else ()))
+        leaves = (Leaf.POINT, *((Leaf.TIP,) if tips else ()), *((Leaf.STATUS,) if status else ()))
         self._subs = [session.declare_subscriber(key(arm, leaf), self._on) for leaf in leaves]
 
     def _on(self, sample: Any) -> None:

@@ -25,7 +25,7 @@ from typing import Any
 
 import zenoh
 
-from idcmm.daemon.messages import key
+from idcmm.daemon.messages import Leaf, key
 
 log = logging.getLogger(__name__)
 
@@ -37,8 +37,8 @@ class Channels:
 
     def __init__(self, session: zenoh.Session, arm: str) -> None:
         self.arm = arm
-        self._status_key = key(arm, "status")
-        self._calibration_key = key(arm, "calibration")
+        self._status_key = key(arm, Leaf.STATUS)
+        self._calibration_key = key(arm, Leaf.CALIBRATION)
         self._status_bytes = b"{}"
         self._calibration_bytes = b"{}"
         self._entities: list[Any] = []
@@ -46,14 +46,14 @@ class Channels:
         self.status_provider: Callable[[], bytes] | None = None
         self.tip = self._keep(
             session.declare_publisher(
-                key(arm, "tip"),
+                key(arm, Leaf.TIP),
                 encoding=JSON,
                 congestion_control=zenoh.CongestionControl.DROP,
             )
         )
         self.point = self._keep(
             session.declare_publisher(
-                key(arm, "point"),
+                key(arm, Leaf.POINT),
                 encoding=JSON,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 priority=zenoh.Priority.INTERACTIVE_HIGH,
@@ -69,7 +69,7 @@ class Channels:
         )
         self._keep(session.declare_queryable(self._status_key, self._reply_status))
         self._keep(session.declare_queryable(self._calibration_key, self._reply_calibration))
-        self._keep(session.liveliness().declare_token(key(arm, "alive")))
+        self._keep(session.liveliness().declare_token(key(arm, Leaf.ALIVE)))
 
     def _keep(self, entity: Any) -> Any:
         self._entities.append(entity)

@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING
 
 from idcmm.daemon.config import ConfigError, Settings, ZenohUnreachable, open_zenoh
-from idcmm.daemon.messages import key
+from idcmm.daemon.messages import Leaf, key
 from idcmm.daemon.sdnotify import Notifier
 from idcmm.daemon.signals import StopSignals
 
@@ -60,11 +60,11 @@ def check_arm_name_free(session: zenoh.Session, arm: str) -> None:
     says which arm it serves, for the message. Two daemons under one name would
     interleave their tips and points into one stream no viewer could untangle.
     """
-    for reply in session.liveliness().get(key(arm, "alive"), timeout=ALIVE_QUERY_S):
+    for reply in session.liveliness().get(key(arm, Leaf.ALIVE), timeout=ALIVE_QUERY_S):
         if reply.ok is None:
             continue
         other = ""
-        for status_reply in session.get(key(arm, "status"), timeout=ALIVE_QUERY_S):
+        for status_reply in session.get(key(arm, Leaf.STATUS), timeout=ALIVE_QUERY_S):
             if status_reply.ok is not None:
                 other = _describe_other(status_reply.ok.payload.to_bytes())
                 break

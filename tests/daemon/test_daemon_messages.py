@@ -6,7 +6,15 @@ import json
 
 import pytest
 
-from idcmm.daemon.messages import MESSAGES, SCHEMA_DIR, TipEncoder, TipMessage, key, schema_text
+from idcmm.daemon.messages import (
+    MESSAGES,
+    SCHEMA_DIR,
+    Leaf,
+    TipEncoder,
+    TipMessage,
+    key,
+    schema_text,
+)
 
 
 @pytest.mark.parametrize("leaf", sorted(MESSAGES))
@@ -48,4 +56,5 @@ def test_tip_encoder_null_device_time():
 
 
 def test_keys():
-    assert key("arm0", "tip") == "idcmm/arm0/tip"
+    assert key("arm0", Leaf.TIP) == "idcmm/arm0/tip" and key("arm0", "*") == "idcmm/arm0/*"
+    assert {str(leaf) for leaf in Leaf} == {"tip", "point", "status", "calibration", "alive"}
