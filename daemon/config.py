@@ -29,7 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from idcmm.calibration.fileio import FileFormatError, problems_from
 from idcmm.daemon.errors import Failure, UsageError
-from idcmm.driver.stream import StreamSettings as DriverStreamSettings
+from idcmm.driver.stream import StreamSettings
 
 if TYPE_CHECKING:
     import zenoh
@@ -55,8 +55,9 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
-class StreamSettings(_Section):
-    """REPORT_MOTION arguments (see the protocol sheet); all zero = fixed rate at line speed."""
+class StreamSection(_Section):
+    """``[stream]``: REPORT_MOTION arguments (see the protocol sheet; all zero = fixed rate
+    at line speed) and the daemon's packet checks. The driver's part: :meth:`driver_stream`."""
 
     delay_ms: int = Field(0, ge=0, le=65535)
     min_change_counts: int = Field(0, ge=0, le=65535)
@@ -67,9 +68,9 @@ class StreamSettings(_Section):
     #: the spike check's limit: the fastest a hand turns a joint, degrees per second
     max_joint_speed_dps: float = Field(720.0, gt=0.0, le=100000.0)
 
-    def driver_stream(self) -> DriverStreamSettings:
+    def driver_stream(self) -> StreamSettings:
         """The REPORT_MOTION part, as the driver takes it."""
-        return DriverStreamSettings(
+        return StreamSettings(
             delay_ms=self.delay_ms, timer=self.timer, min_change_counts=self.min_change_counts
         )
 
@@ -168,7 +169,7 @@ class Settings(_Section):
     tip_uncertainty_hz: float = Field(2.0, ge=0.0)
     status_interval_s: float = Field(1.0, gt=0.0)
     home_on_connect: bool = False
-    stream: StreamSettings = Field(default_factory=StreamSettings)
+    stream: StreamSection = Field(default_factory=StreamSection)
     points: PointSettings = Field(default_factory=PointSettings)
     reconnect: ReconnectSettings = Field(default_factory=ReconnectSettings)
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
