@@ -21,6 +21,7 @@ second, at "housekeeping".
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
@@ -61,6 +62,8 @@ log = logging.getLogger(__name__)
 HOUSEKEEPING_S = 0.1
 FILE_POLL_S = 1.0
 EVENT_TIMEOUT_S = 0.2
+#: How often a connection attempt in progress looks for a stop request.
+STOP_POLL_S = 0.05
 
 
 class ArmStatsLike(Protocol):
@@ -258,12 +261,14 @@ class Service:
             if self._state is State.STARTING:
                 self._set_state(State.SIGNING_ON)
             try:
-                arm = self._connect()
+                opened = self._open_arm()
             except (ArmError, OSError) as exc:
                 self._fault(exc)
                 self._wait(backoff.next())
                 continue
-            self._arm = arm
+            if opened is None:  # a stop came during the sign-on
+                break
+            arm = self._arm = opened
             packets = self._counters.packets
             try:
                 self._on_connected(arm)
@@ -285,6 +290,42 @@ class Service:
         self._tell_listeners(lambda listener: listener.on_stop())
         if self._notifier is not None:
             self._notifier.stopping()
+
+    def _open_arm(self) -> ArmLike | None:
+        """``connect()`` on a thread of its own, so that a stop is not held up by a sign-on
+        to an arm that does not answer (the driver tries for up to 3 s): None once a stop
+        is asked first. An arm that opens after that is closed by the attempt itself."""
+        lock = threading.Lock()
+        done = threading.Event()
+        abandoned = False
+        outcome: list[ArmLike | BaseException] = []
+
+        def attempt() -> None:
+            result: ArmLike | BaseException
+            try:
+                result = self._connect()
+            except BaseException as exc:
+                result = exc
+            with lock:
+                if not abandoned:
+                    outcome.append(result)
+                    done.set()
+                    return
+            if not isinstance(result, BaseException):
+                with contextlib.suppress(ArmError, OSError):
+                    result.close()
+
+        threading.Thread(target=attempt, name="idcmm-connect", daemon=True).start()
+        while not done.wait(STOP_POLL_S):
+            if self._stop.is_set():
+                with lock:
+                    if not done.is_set():
+                        abandoned = True
+                        return None
+        result = outcome[0]
+        if isinstance(result, BaseException):
+            raise result
+        return result
 
     def _wait(self, seconds: float) -> None:
         """Back off, still pinging the watchdog and serving reloads."""

@@ -165,7 +165,10 @@ class Running:
         self.thread.join(5)
         assert not self.thread.is_alive(), "the service did not stop within 5 s"
         if self.error is None:  # its last word, before the viewer stops listening
-            wait_for(lambda: self.statuses[-1]["state"] == "stopping", what="status stopping")
+            wait_for(
+                lambda: self.statuses and self.statuses[-1]["state"] == "stopping",
+                what="status stopping",
+            )
         self.channels.close()
         for s in self._subs:
             s.undeclare()
@@ -641,3 +644,24 @@ def test_given_and_added_listeners_hear_every_tip_each_fault_and_the_stop(bus: B
     assert given.errors == ["cable pulled", "cannot open /dev/ttyUSB0"] and added.errors == []
     for r in (given, added):
         assert r.flushed and r.path.read_text().splitlines() == [str(v) for v in r.rows]
+
+
+def test_a_stop_during_a_sign_on_that_hangs_ends_the_loop_and_closes_the_late_arm(bus: Bus):
+    """Issue 19 item 14: SIGTERM waited for a sign-on to an arm that does not answer (the
+    driver tries for 3 s). The loop ends while the attempt still hangs; the arm that attempt
+    opens afterwards is closed, not leaked."""
+    release = threading.Event()
+    opened: list[ScriptedArm] = []
+
+    def connect() -> ScriptedArm:
+        release.wait(30)  # a sign-on that gets no answer
+        arm = ScriptedArm([])
+        opened.append(arm)
+        return arm
+
+    run = Running(bus, connect, _settings(), load_calibration("preset:paper-true"))
+    wait_for(lambda: run.statuses and run.statuses[-1]["state"] == "signing-on", what="sign-on")
+    run.stop()  # returns only once the loop has ended (it joins the loop's thread)
+    assert not release.is_set() and opened == []  # ended while the attempt hung
+    release.set()
+    wait_for(lambda: opened and opened[0].closed, what="the late arm closed")
