@@ -149,3 +149,16 @@ def test_ctrl_c_in_a_command_exits_130(monkeypatch):
 
     monkeypatch.setattr(info, "run", interrupted)
     assert main(["info", "--port", "loop://"]) == 130
+
+
+def test_rate_means_the_same_in_both_bridges():
+    """Issue 19 item 11: ``--rate`` was '> 0' for igtl and '0 = every tip' for ros2."""
+    parser = build_parser()
+    for name in ("idcmmd igtl", "idcmmd ros2"):
+        sub = next(p for n, p in _parsers(parser) if n == name)
+        rate = next(a for a in sub._actions if "--rate" in a.option_strings)
+        assert "0: every tip" in rate.help, (name, rate.help)
+        assert rate.type("0") == 0.0 and rate.type("25") == 25.0
+        for bad in ("-1", "nan", "inf"):
+            with pytest.raises(argparse.ArgumentTypeError):
+                rate.type(bad)
