@@ -22,7 +22,8 @@ largest deviation) of removed; every mistake named; the written calibration
 accepted. Scenarios: the guided design with a continuous sensor (the one the
 solver's defaults were chosen on), the same with a 3DX's encoders
 (16384/16384/8192/4096/4096 counts per revolution; held-out readings quantised
-the same way), and the independent generator of ``bench/calibration.py``
+the same way), each also with 4 repeats per hole instead of 16, and the independent
+generator of ``bench/calibration.py``
 (another arm, Student-t noise, 2¹⁶ counts, no repeats; nothing was tuned on it).
 Then the under-determined design: 3 locations, no repeats, no articulations,
 which must be refused (exit 1 from the command line, nothing written).
@@ -65,7 +66,13 @@ from idcmm.calibration.solver.fit import fit
 from idcmm.calibration.solver.noise import THREEDX_COUNTS_PER_REV, noise_from_session
 from idcmm.daemon.cli import main as idcmmd
 
-SCENARIOS = ("guided, continuous", "guided, 3DX encoders", "independent")
+SCENARIOS = (
+    "guided, continuous",
+    "guided, continuous, 4 repeats",
+    "guided, 3DX encoders",
+    "guided, 3DX encoders, 4 repeats",
+    "independent",
+)
 
 
 def training(
@@ -84,7 +91,10 @@ def training(
         out, seed=seed, design="guided", validation=0, held_out_places=0, counts_per_rev=counts
     )
     truth = load_preset("paper-true")
-    return out / "train.jsonl", truth, held_out(truth, seed, n_val, counts)
+    train = out / "train.jsonl"
+    if scenario.endswith("4 repeats"):  # the same session with 4 of its 16 repeats per hole
+        train = rewrite_session(read_session(train), out / "four.jsonl", max_repeats=4).path
+    return Path(train), truth, held_out(truth, seed, n_val, counts)
 
 
 def kept_fit(session: Session, nominal: KinematicModel) -> np.ndarray:
@@ -256,14 +266,14 @@ def print_tables(doc: dict[str, Any]) -> None:
         "\nratios to the true arm on the same held-out readings (hole / articulation max / "
         f"articulation 2σ), median over seeds {doc['seeds']}"
     )
-    head = f"{'scenario':<24}{'solve':<10}{'hole':>8}{'art max':>9}{'art 2σ':>8}"
+    head = f"{'scenario':<34}{'solve':<10}{'hole':>8}{'art max':>9}{'art 2σ':>8}"
     print(head)
     for sc, s in doc["summary"].items():
         for part in ("nominal", "kept", "clean", "robust", "removed"):
             m = s["median_ratio"][part]
-            print(f"{sc:<24}{part:<10}{m['hole']:>8.3f}{m['spat_max']:>9.3f}{m['spat_2s']:>8.3f}")
+            print(f"{sc:<34}{part:<10}{m['hole']:>8.3f}{m['spat_max']:>9.3f}{m['spat_2s']:>8.3f}")
     print(
-        f"\n{'scenario':<24}{'robust/removed max':>20}{'caught':>10}{'false':>7}"
+        f"\n{'scenario':<34}{'robust/removed max':>20}{'caught':>10}{'false':>7}"
         f"{'clean false':>12}{'refused':>9}"
     )
     for sc, s in doc["summary"].items():
@@ -271,7 +281,7 @@ def print_tables(doc: dict[str, Any]) -> None:
         ratio = f"{w['hole']:.3f} / {w['spat_max']:.3f}"
         refused = f"{s['robust_refused']}+{s['clean_refused']}"
         print(
-            f"{sc:<24}{ratio:>20}{s['caught']:>5} of {s['planted']:<2}{s['false_alarms']:>7}"
+            f"{sc:<34}{ratio:>20}{s['caught']:>5} of {s['planted']:<2}{s['false_alarms']:>7}"
             f"{s['clean_false_alarms']:>12}{refused:>9}"
         )
     print("  (targets: robust/removed ≤ 1.02 holes, ≤ 1.03 articulation; refused: robust+clean)")

@@ -94,11 +94,13 @@ def rewrite_session(
     drop: Collection[tuple[int, int]] = (),
     drop_spat: Collection[tuple[int, int]] = (),
     repeats: bool = True,
+    max_repeats: int | None = None,
     articulations: bool = True,
 ) -> Session:
     """Rewrite ``src`` at ``path`` (its header's fixture, arm, meta and counts per revolution),
     editing or dropping insertions (location, hole) and articulations (place, articulation),
-    or leaving out the repeats or every articulation."""
+    keeping only the first ``max_repeats`` repeats of each hole, or leaving out the repeats
+    or every articulation."""
     fx, head = src.header.fixture, src.header
     with SessionWriter.create(
         path,
@@ -120,7 +122,11 @@ def rewrite_session(
                 samples=rec.samples,
                 validation=rec.validation,
             )
+        taken = {0: 0, 1: 0}
         for r in src.repeats if repeats else ():
+            taken[r.hole] += 1
+            if max_repeats is not None and taken[r.hole] > max_repeats:
+                continue
             w.insertion(
                 location=r.location,
                 hole=r.hole,
