@@ -24,6 +24,7 @@ prompts say.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,6 @@ import numpy as np
 
 from idcmm.calibration.files import write_calibration
 from idcmm.calibration.fixture import describe_placement
-from idcmm.calibration.model import N_JOINTS
 from idcmm.calibration.planning.design import condition_number, location_jacobians
 from idcmm.calibration.session import SessionWriter
 from idcmm.daemon.bench.arms import ArmSource
@@ -50,6 +50,7 @@ from idcmm.daemon.bench.engine import Outcome, OutcomeKind, Phase
 from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.install import check_installable, install, install_target
 from idcmm.daemon.bench.options import CalibrateOptions, InstallOptions, Remembered
+from idcmm.daemon.bench.running import ARM_PARAMETERS
 from idcmm.daemon.bench.steps import SpatStep, Step, StepKind
 from idcmm.daemon.bench.workflow import Workflow, command_line
 from idcmm.daemon.outputs import check_output, keep_backup
@@ -79,6 +80,7 @@ class CalibrationFlow(Workflow):
     noun = "insertions"
     folder_prefix = "idcmm-calibrate-"
     file_prefix = "session-"
+    check_free = ARM_PARAMETERS
 
     def __init__(self, opts: CalibrateOptions, source: ArmSource, display: Display) -> None:
         self.opts = opts
@@ -86,9 +88,6 @@ class CalibrationFlow(Workflow):
         self.cal: CalibrationPlan | None = None
         self.out: Path | None = None
         self.nominal_path: Path | None = None
-        #: The connected arm's encoder counts per revolution (the session header keeps them:
-        #: the solve's noise model takes each joint's resolution from them).
-        self.counts_per_rev: tuple[int, ...] | None = None
 
     def given(self) -> Remembered:
         i = self.opts.install
@@ -147,12 +146,6 @@ class CalibrationFlow(Workflow):
         return self.workdir / (self.session_path.stem + "-calibration.json")
 
     # ---------------------------------------------------------------- session
-    def load_nominal(self, info: ArmInfo | None) -> None:
-        super().load_nominal(info)
-        if info is not None:
-            # the protocol reports a sixth encoder (none on a 5-joint arm): the model's joints
-            self.counts_per_rev = tuple(int(c) for c in info.counts_per_rev[:N_JOINTS])
-
     def open_session(self, path: Path, identity: dict[str, str]) -> SessionWriter:
         assert self.nominal is not None
         if self.options.resume:
@@ -327,6 +320,7 @@ class CalibrationFlow(Workflow):
             self.display,
             as_json=self.options.json,
             arm_flag=self.arm_flag,
+            bench=self.bench_json(),
         )
         if not self.session.spat:
             self.display.line(UNSEEN_WITHOUT_ARTICULATION)
@@ -354,6 +348,7 @@ def solve_and_report(
     *,
     as_json: bool,
     arm_flag: str = "--port URL",
+    bench: dict[str, Any] | None = None,
 ) -> Any:
     """Solve the recorded session exactly as ``idcmmd calibrate solve`` does and report.
 
@@ -362,6 +357,8 @@ def solve_and_report(
     with the reason). With ``as_json`` the JSON report alone goes to standard
     output (the progress display is then on standard error). The records left
     out as gross errors are named with the command that measures them again.
+    ``bench`` (the flow's bench time, refusals and mistakes) is the JSON report's
+    ``bench`` section.
     """
     from idcmm.calibration.session import read_session
     from idcmm.calibration.solver.calibrate import DesignRefused, calibrate_session
@@ -373,7 +370,10 @@ def solve_and_report(
     except DesignRefused as exc:
         raise GuideError(f"{exc}; {out} not written") from None
     if as_json:
-        print(report_json(cal), flush=True)
+        doc = json.loads(report_json(cal))
+        if bench is not None:
+            doc["bench"] = bench
+        print(json.dumps(doc, indent=2), flush=True)
     else:
         display.line(format_table(cal))
     for item in cal.outliers:
