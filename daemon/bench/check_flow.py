@@ -5,8 +5,8 @@ a few hole pairs of the cuboid, one cone-seat place with its articulations),
 always planned from the same seed so that the fixture goes to the same places
 every time. Its readings are compared with what the calibration in force
 predicts, within the calibration's stated uncertainty
-(:func:`~idcmm.calibration.check.evaluate_check`); the first check of a
-calibration is also its reference for the positions.
+(:func:`~idcmm.calibration.check.evaluate_check`); the first consistent check
+of a calibration is also its reference for the positions.
 
 Where its files go: the history (``checks.jsonl``) and the reference
 (``check-reference.json``) sit beside the calibration file checked, in the
@@ -136,8 +136,8 @@ class CheckFlow(VerificationFlow):
         result = evaluate_check(
             readings, model, plan=plan_digest(plan), reference=reference, now=now
         )
-        if result.new_reference:
-            write_reference(result.reference, reference_path)
+        if result.new_reference and result.verdict is Verdict.CONSISTENT:
+            write_reference(result.reference, reference_path)  # never a failed check's
         record = history_record(
             result,
             now=now,

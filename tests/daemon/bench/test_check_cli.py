@@ -11,7 +11,7 @@ import pytest
 
 from idcmm.calibration.check import CHECK_ARTICULATIONS, CHECK_PAIRS
 from idcmm.calibration.check_history import read_history
-from idcmm.calibration.files import write_calibration
+from idcmm.calibration.files import read_calibration, write_calibration
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import read_session
 from idcmm.calibration.simulation.virtual_arm import PAPER_NOISE_DEG
@@ -101,3 +101,17 @@ def test_a_calibration_without_covariance_or_none_at_all_is_refused(tmp_path):
     assert rc == 2 and "no covariance" in err
     rc, _, err = run("--port", "loop://", "--emulate-offset-deg", "0,0.02,0,0,0", "--yes")
     assert rc == 2 and "needs --emulate" in err
+
+
+def test_a_first_check_that_fails_its_figures_is_no_reference(checks, tmp_path):
+    """A stylus 1 mm off what the calibration says: the lengths and the seat disagree."""
+    bent = tmp_path / "bent.json"
+    model = read_calibration(checks["cal"])
+    tip = (model.tip_mm[0] + 1.0, *model.tip_mm[1:])
+    write_calibration(model.replace(tip_mm=tip, covariance=model.covariance), bent)
+    history = tmp_path / "checks.jsonl"
+    argv = ("--resume", str(checks["runs"][0][3]), "--calibration", str(bent))
+    rc, out, _ = run(*argv, "--history", str(history))
+    assert rc == 1 and "Verdict: DRIFTED: " in out and "stylus" in out
+    assert read_history(history)[-1]["verdict"] == "drifted"
+    assert not (tmp_path / "check-reference.json").exists()
