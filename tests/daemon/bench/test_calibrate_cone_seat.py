@@ -20,6 +20,7 @@ from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import read_session
 from idcmm.daemon.bench.calibration_flow import UNSEEN_WITHOUT_ARTICULATION
 from idcmm.daemon.bench.display import Display
+from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.operators import EmulatedOperator
 from idcmm.daemon.bench.steps import SpatStep, Step
 from idcmm.daemon.cli import build_parser
@@ -199,3 +200,25 @@ def test_held_out_places_are_never_trained_on_and_give_the_held_out_spread(tmp_p
     again = calibrate_session(s, nominal, FitOptions(method=Method.SPSA_LM), seed=0)
     assert again.articulation_after is not None and again.articulation_after["places"] == 1
     assert again.articulation_after["max_mm"] < again.articulation_before["max_mm"]
+
+
+def test_remeasure_articulation_on_resume_takes_that_record_again(tmp_path):
+    """The command the solve names for a cone-seat outlier (issue 18) undoes and re-takes it."""
+    path = tmp_path / "s.jsonl"
+    code, text = run(parse(*HOLES, *CONE, "--no-solve", "--session", str(path)))
+    assert code == 0, text
+    before = read_session(path)
+    n = len(before.log)
+    code, text = run(parse("--resume", str(path), "--remeasure-articulation", "1:2", "--no-solve"))
+    assert code == 0, text
+    s = read_session(path)
+    tail = [(r.kind, getattr(r, "undo", None)) for r in s.log[n:]]
+    assert tail == [("undo", "spat"), ("spat", None)]
+    assert s.spat[(1, 2)].t > before.spat[(1, 2)].t  # a new record (the emulated seat repeats)
+    assert set(s.spat) == set(before.spat)
+    with pytest.raises(GuideError, match="place 1 has no articulation 9"):
+        run(parse("--resume", str(path), "--remeasure-articulation", "1:9", "--no-solve"))
+    with pytest.raises(GuideError, match="place:articulation"):
+        run(parse("--resume", str(path), "--remeasure-articulation", "1-2", "--no-solve"))
+    with pytest.raises(GuideError, match="needs --resume"):
+        run(parse("--session", str(tmp_path / "n.jsonl"), "--remeasure-articulation", "0:0"))
