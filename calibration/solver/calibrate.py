@@ -359,7 +359,7 @@ def calibrate_session(
         f"{o['message']} ({o['score']:.0f} sigma): excluded from the fit" for o in outliers
     ]
     agreed = consistency(found, counts_recorded=session.header.counts_per_rev is not None)
-    verdict = judge(agreed, before, after, warnings)
+    verdict = judge(agreed, before, after, warnings, held.locations, list(held.places))
     cal = Calibration(
         result=result,
         model=result.model,
@@ -399,8 +399,15 @@ def judge(
     before: tuple[dict[str, Any] | None, dict[str, Any] | None],
     after: tuple[dict[str, Any] | None, dict[str, Any] | None],
     warnings: list[str],
+    held_locations: Sequence[tuple[str, int]] = (),
+    held_places: Sequence[int] = (),
 ) -> Verdict:
-    """Accept a calibration only when consistent and better than the nominal where held out."""
+    """Accept a calibration only when consistent and better than the nominal where held out.
+
+    A refusal says what to measure again: more training locations (the fit
+    did not find the arm), or the held-out record that is worst after it (a
+    mistake there makes any calibration look bad).
+    """
     reasons = list(agreed.reasons)
     warnings.extend(agreed.notes)
     better_holes = better_arts = None
@@ -410,15 +417,20 @@ def judge(
         if not better_holes:
             reasons.append(
                 f"held-out hole-distance error {a:.4f} mm is not better than the nominal's "
-                f"{b:.4f} mm"
+                f"{b:.4f} mm" + _remedy(after[0]["per_location_mm"], held_locations)
             )
     if before[1] is not None and after[1] is not None:
         b, a = before[1]["two_sigma_mm"], after[1]["two_sigma_mm"]
         better_arts = a < b
         if not better_arts:
+            per_place = after[1]["per_place_max_mm"]
+            worst = int(np.argmax(per_place))
+            name = held_places[worst] if len(held_places) == len(per_place) else worst
             reasons.append(
                 f"held-out articulation spread (2 sigma) {a:.4f} mm is not better than the "
-                f"nominal's {b:.4f} mm"
+                f"nominal's {b:.4f} mm: take more cone-seat places, or re-measure held-out "
+                f"cone-seat place {name} (an articulation {per_place[worst]:.3f} mm off its "
+                "point after calibrating, the worst)"
             )
     if better_holes is None and better_arts is None:
         warnings.append(
@@ -426,6 +438,22 @@ def judge(
             "(use --holdout K or --validate SESSION)"
         )
     return Verdict(agreed, tuple(reasons), better_holes, better_arts)
+
+
+def _remedy(errors_mm: Sequence[float], where: Sequence[tuple[str, int]]) -> str:
+    """What to measure again when the held-out holes refuse a calibration."""
+    text = (
+        ": measure more training locations, over both plate heights and wrist postures "
+        "(the guided default plans enough)"
+    )
+    if len(where) == len(errors_mm) and len(where) > 0:
+        k = int(np.argmax(errors_mm))
+        path, loc = where[k]
+        text += (
+            f", or re-measure held-out location {loc} of {path} "
+            f"(off by {errors_mm[k]:.3f} mm after calibrating, the worst)"
+        )
+    return text
 
 
 # -------------------------------------------------------------------- provenance

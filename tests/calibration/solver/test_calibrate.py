@@ -119,6 +119,8 @@ def test_command_line_writes_a_calibration_file(
     # this assertion was rc == 0 before a calibration had to beat the nominal).
     assert rc == 1 and "spsa (paper)" in table and "held-out" in table
     assert "not better than the nominal" in printed.err and not (tmp_path / "p.json").exists()
+    assert "measure more training locations" in printed.err  # and what to measure again
+    assert "re-measure held-out location" in printed.err
     png = tmp_path / "report.png"
     rc = solve(
         train, nominal, tmp_path / "q.json", "--method", "lm", "--holdout", "5", "--plot", str(png)
