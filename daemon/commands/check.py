@@ -22,14 +22,15 @@ Two hole pairs of the cuboid and one cone-seat place with twelve articulations
 seat where the first check put them. The readings are compared with what the
 calibration predicts, within its stated uncertainty: each pair's length
 against the certified distance, each articulation against the seat's mean,
-and every position against the reference: the first check of this
-calibration (or the one taken with --new-reference): a joint whose zero
+and every position against the reference: the first consistent check of
+this calibration (or the one taken with --new-reference): a joint whose zero
 moved shows there.
 
 The verdict (consistent or drifted, the figure furthest out with its U and
 what to do) is appended to the history, checks.jsonl beside the calibration
 file checked (--history FILE elsewhere); the daemon's status and
-'idcmmd watch' show the latest and say "recalibrate" when it failed.
+'idcmmd watch' show the latest and say "recalibrate" when it failed (or when
+none passed within the daemon's check_period_days).
 
 Exit status: 0 consistent, 1 drifted (or a failure after the collection),
 2 bad input or no arm, 130 interrupted.
