@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from idcmm.calibration.fileio import jsonable
-from idcmm.calibration.model import INDEX_D, KinematicModel
+from idcmm.calibration.model import INDEX_D, N_PARAMETERS, KinematicModel
 from idcmm.calibration.session import Session
 from idcmm.calibration.solver.fit import (
     HELD_REASONS,
@@ -294,6 +294,19 @@ def check_design(
     )
 
 
+def minimum_locations(places: int = 0, articulations: int = 0) -> int:
+    """The fewest training locations :func:`check_design` could accept (necessary only).
+
+    Counts as it does: every parameter but :data:`ALWAYS_UNSEEN` (and ``hz``
+    once there are cone-seat records) plus 3 per place, against 3 equations per
+    hole pair and per articulation; at least 2 locations. A planner can refuse
+    a design below it before anything is measured.
+    """
+    unknowns = N_PARAMETERS - len(ALWAYS_UNSEEN) + (1 if places else 0) + 3 * places
+    need = unknowns + MIN_DOF - 3 * places * articulations
+    return max(2, math.ceil(need / 3))
+
+
 # ----------------------------------------------------------------------- solving
 def calibrate_session(
     session: Session,
@@ -516,4 +529,5 @@ __all__ = [
     "calibrate_session",
     "check_design",
     "judge",
+    "minimum_locations",
 ]

@@ -106,6 +106,23 @@ def check_counts(opts: CalibrateOptions) -> None:
         raise GuideError("--cone-places: at least 1; --articulations: at least 2")
     if opts.cone_held_out < 0:
         raise GuideError("--cone-held-out must not be negative")
+    if not opts.no_solve and not opts.bench.resume:
+        check_identifiable(opts)
+
+
+def check_identifiable(opts: CalibrateOptions) -> None:
+    """Refuse, before anything is measured, a plan the solve could only refuse (issue 18)."""
+    from idcmm.calibration.solver.calibrate import minimum_locations
+
+    places = 0 if opts.no_articulation else opts.cone_places
+    need = minimum_locations(places, opts.articulations if places else 0)
+    if opts.locations < need:
+        seat = "no cone seat" if not places else f"{places} cone-seat places"
+        raise GuideError(
+            f"--locations {opts.locations}: with {seat} the arm's parameters outnumber what "
+            f"{opts.locations} locations measure, and the solve would refuse the session; "
+            f"plan at least {need} (the default plans {CalibrateOptions.locations})"
+        )
 
 
 # ------------------------------------------------------------------------- steps

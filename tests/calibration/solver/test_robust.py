@@ -19,7 +19,7 @@ from idcmm.calibration.simulation.mistakes import (
     plant_mistakes,
     without_mistakes,
 )
-from idcmm.calibration.solver.calibrate import DesignRefused, calibrate_session
+from idcmm.calibration.solver.calibrate import DesignRefused, calibrate_session, minimum_locations
 from idcmm.calibration.solver.fit import FitOptions, Method
 from idcmm.calibration.solver.robust import chi2_band
 from idcmm.daemon.cli import main
@@ -95,8 +95,12 @@ def test_three_locations_without_repeats_are_refused_before_solving(
     src = read_session(noisy["train"])
     keep = {(loc, h) for loc in (0, 1, 2) for h in (0, 1)}
     small = copy_session(src, tmp_path / "3.jsonl", drop=set(src.insertions) - keep, repeats=False)
-    with pytest.raises(DesignRefused, match="degrees of freedom"):
+    with pytest.raises(DesignRefused, match="degrees of freedom") as refused:
         calibrate_session(small, load_preset("paper-nominal"), LM)
+    # what a planner is told before measuring is what the solve counts after
+    assert f"measure at least {minimum_locations()} locations" in str(refused.value)
+    assert minimum_locations() == 8  # 23 parameters a holes-only fixture can see, + 1 dof
+    assert minimum_locations(4, 8) == 2  # 96 articulation equations carry the design
     out = tmp_path / "cal.json"
     assert solve(tmp_path / "3.jsonl", noisy["nominal"], out) == 1
     err = capsys.readouterr().err

@@ -322,3 +322,12 @@ def test_bad_fixture_options_refused_before_anything_is_written(tmp_path):
     with pytest.raises(GuideError, match="expected LO,HI"):
         run(parse("--bounds", "40", "--session", str(path), "--no-solve"))
     assert not path.exists()
+
+
+def test_a_design_the_solve_would_refuse_is_refused_before_anything_is_measured(tmp_path):
+    """Issue 18: 3 locations, no repeats, no cone seat once became an installed calibration."""
+    path = tmp_path / "s.jsonl"
+    small = ["--repeats", "0", "--locations", "3", "--validation", "1", "--install"]
+    with pytest.raises(GuideError, match="plan at least 8"):
+        run(parse(*small, "--session", str(path)))
+    assert not path.exists()
