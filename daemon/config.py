@@ -165,7 +165,7 @@ class Settings(_Section):
     watch_calibration: bool = True
     check_period_days: float = Field(30.0, gt=0.0)
     tip_rate_hz: float = Field(0.0, ge=0.0)
-    tip_uncertainty_hz: float = Field(2.0, ge=0.0)
+    tip_uncertainty_hz: float = Field(0.0, ge=0.0)
     status_interval_s: float = Field(1.0, gt=0.0)
     home_on_connect: bool = False
     stream: StreamSettings = Field(default_factory=StreamSettings)

@@ -70,7 +70,7 @@ def register(subparsers: Any) -> None:
         dest="tip_uncertainty_hz",
         metavar="HZ",
         help="with a calibration that has a covariance, every tip carries u_mm, recomputed HZ "
-        "times a second (default 2; 0: off; pedal points always carry it)",
+        "times a second (2 costs no measurable CPU; default 0: off; pedal points always carry it)",
     )
     add_zenoh_arguments(p)
     p.set_defaults(run=run)

@@ -142,8 +142,8 @@ def tip_uncertainty_note(hz: float, model: KinematicModel | None) -> str:
         )
     return (
         "tips carry no u_mm (tip_uncertainty_hz = 0): pedal points and captures carry u_mm "
-        "and their covariance; `idcmmd run --tip-uncertainty HZ` (or tip_uncertainty_hz; "
-        "2 by default) puts it on every tip, recomputed HZ times a second"
+        "and their covariance; `idcmmd run --tip-uncertainty HZ` (or tip_uncertainty_hz, "
+        "e.g. 2) puts it on every tip, recomputed HZ times a second"
     )
 
 
