@@ -76,7 +76,8 @@ def _sample_stds(
     return draws.std(axis=2, ddof=1)
 
 
-def write_session(
+# One keyword-only argument per field of the session format it writes.
+def write_session(  # noqa: PLR0913
     path: str | Path,
     placements: Sequence[Placement],
     q0: ArrayLike,
@@ -194,7 +195,9 @@ GUIDED_HEIGHTS_MM: tuple[float, ...] = (30.0, 80.0)
 GUIDED_HELD_OUT_HEIGHTS_MM: tuple[float, ...] = (55.0, 110.0, 30.0)
 
 
-def simulate_preset(
+# The experiment's design knobs, keyword-only with the paper's defaults, as the
+# bench scripts and tests vary them one at a time.
+def simulate_preset(  # noqa: PLR0913
     out_dir: str | Path,
     *,
     preset: str = "paper",

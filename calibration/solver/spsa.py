@@ -275,7 +275,9 @@ def _iterate(
     return x, nit, status, history, best
 
 
-def minimize_spsa(
+# The paper's gains and SciPy's minimize options, each keyword-only with its
+# default (as scipy.optimize.minimize takes them): a bundle would hide them.
+def minimize_spsa(  # noqa: PLR0913
     fun: Callable[..., Any],
     x0: ArrayLike,
     *,
