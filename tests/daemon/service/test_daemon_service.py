@@ -549,7 +549,9 @@ def test_tips_carry_u_with_tip_uncertainty_hz_and_the_status_says_so(bus: Bus, t
     q = (35.0, 50.0, 330.0, 30.0, 160.0)
     run = Running(bus, Script(readings([q] * 200)), _settings(tip_uncertainty_hz=20), cal)
     try:
-        wait_for(lambda: len(run.tips) >= 150, what="150 tips")
+        # the packet count, not the tips: the dropping tip publisher may drop some when starved
+        wait_for(lambda: run.service.status()["packets"] == 200, what="all readings")
+        wait_for(lambda: len(run.tips) >= 10, what="10 tips")
         status = run.service.status()
     finally:
         run.stop()
@@ -565,7 +567,8 @@ def test_by_default_tips_have_no_u_and_the_status_says_how(bus: Bus):
     cal = load_calibration("preset:paper-true")
     run = Running(bus, Script(readings([(10.0, 20.0, 30.0, 40.0, 50.0)] * 20)), _settings(), cal)
     try:
-        wait_for(lambda: len(run.tips) >= 20, what="20 tips")
+        wait_for(lambda: run.service.status()["packets"] == 20, what="all readings")
+        wait_for(lambda: len(run.tips) >= 1, what="a tip")
         status = run.service.status()
     finally:
         run.stop()
