@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from idcmm.calibration.fileio import jsonable
-from idcmm.calibration.model import INDEX_D, KinematicModel
+from idcmm.calibration.model import INDEX_D, N_PARAMETERS, KinematicModel
 from idcmm.calibration.session import Session
 from idcmm.calibration.solver.fit import (
     HELD_REASONS,
@@ -294,6 +294,19 @@ def check_design(
     )
 
 
+def minimum_locations(places: int = 0, articulations: int = 0) -> int:
+    """The fewest training locations :func:`check_design` could accept (necessary only).
+
+    Counts as it does: every parameter but :data:`ALWAYS_UNSEEN` (and ``hz``
+    once there are cone-seat records) plus 3 per place, against 3 equations per
+    hole pair and per articulation; at least 2 locations. A planner can refuse
+    a design below it before anything is measured.
+    """
+    unknowns = N_PARAMETERS - len(ALWAYS_UNSEEN) + (1 if places else 0) + 3 * places
+    need = unknowns + MIN_DOF - 3 * places * articulations
+    return max(2, math.ceil(need / 3))
+
+
 # ----------------------------------------------------------------------- solving
 def calibrate_session(
     session: Session,
@@ -359,7 +372,7 @@ def calibrate_session(
         f"{o['message']} ({o['score']:.0f} sigma): excluded from the fit" for o in outliers
     ]
     agreed = consistency(found, counts_recorded=session.header.counts_per_rev is not None)
-    verdict = judge(agreed, before, after, warnings)
+    verdict = judge(agreed, before, after, warnings, held.locations, list(held.places))
     cal = Calibration(
         result=result,
         model=result.model,
@@ -399,8 +412,15 @@ def judge(
     before: tuple[dict[str, Any] | None, dict[str, Any] | None],
     after: tuple[dict[str, Any] | None, dict[str, Any] | None],
     warnings: list[str],
+    held_locations: Sequence[tuple[str, int]] = (),
+    held_places: Sequence[int] = (),
 ) -> Verdict:
-    """Accept a calibration only when consistent and better than the nominal where held out."""
+    """Accept a calibration only when consistent and better than the nominal where held out.
+
+    A refusal says what to measure again: more training locations (the fit
+    did not find the arm), or the held-out record that is worst after it (a
+    mistake there makes any calibration look bad).
+    """
     reasons = list(agreed.reasons)
     warnings.extend(agreed.notes)
     better_holes = better_arts = None
@@ -410,15 +430,20 @@ def judge(
         if not better_holes:
             reasons.append(
                 f"held-out hole-distance error {a:.4f} mm is not better than the nominal's "
-                f"{b:.4f} mm"
+                f"{b:.4f} mm" + _remedy(after[0]["per_location_mm"], held_locations)
             )
     if before[1] is not None and after[1] is not None:
         b, a = before[1]["two_sigma_mm"], after[1]["two_sigma_mm"]
         better_arts = a < b
         if not better_arts:
+            per_place = after[1]["per_place_max_mm"]
+            worst = int(np.argmax(per_place))
+            name = held_places[worst] if len(held_places) == len(per_place) else worst
             reasons.append(
                 f"held-out articulation spread (2 sigma) {a:.4f} mm is not better than the "
-                f"nominal's {b:.4f} mm"
+                f"nominal's {b:.4f} mm: take more cone-seat places, or re-measure held-out "
+                f"cone-seat place {name} (an articulation {per_place[worst]:.3f} mm off its "
+                "point after calibrating, the worst)"
             )
     if better_holes is None and better_arts is None:
         warnings.append(
@@ -426,6 +451,22 @@ def judge(
             "(use --holdout K or --validate SESSION)"
         )
     return Verdict(agreed, tuple(reasons), better_holes, better_arts)
+
+
+def _remedy(errors_mm: Sequence[float], where: Sequence[tuple[str, int]]) -> str:
+    """What to measure again when the held-out holes refuse a calibration."""
+    text = (
+        ": measure more training locations, over both plate heights and wrist postures "
+        "(the guided default plans enough)"
+    )
+    if len(where) == len(errors_mm) and len(where) > 0:
+        k = int(np.argmax(errors_mm))
+        path, loc = where[k]
+        text += (
+            f", or re-measure held-out location {loc} of {path} "
+            f"(off by {errors_mm[k]:.3f} mm after calibrating, the worst)"
+        )
+    return text
 
 
 # -------------------------------------------------------------------- provenance
@@ -488,4 +529,5 @@ __all__ = [
     "calibrate_session",
     "check_design",
     "judge",
+    "minimum_locations",
 ]
