@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -49,9 +50,11 @@ from idcmm.daemon.bench.display import Display
 from idcmm.daemon.bench.engine import Outcome, OutcomeKind, Phase
 from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.install import check_installable, install, install_target
+from idcmm.daemon.bench.operators import touched
 from idcmm.daemon.bench.options import CalibrateOptions, InstallOptions, Remembered
 from idcmm.daemon.bench.running import ARM_PARAMETERS
 from idcmm.daemon.bench.steps import SpatStep, Step, StepKind
+from idcmm.daemon.bench.targets import EarlyStop, Prediction, hole_prediction, seat_prediction
 from idcmm.daemon.bench.workflow import Workflow, command_line
 from idcmm.daemon.outputs import check_output, keep_backup
 from idcmm.driver.arm import ArmInfo
@@ -88,6 +91,7 @@ class CalibrationFlow(Workflow):
         self.cal: CalibrationPlan | None = None
         self.out: Path | None = None
         self.nominal_path: Path | None = None
+        self.stops: list[EarlyStop | None] = []
 
     def given(self) -> Remembered:
         i = self.opts.install
@@ -181,8 +185,77 @@ class CalibrationFlow(Workflow):
         return make_steps(self.cal)
 
     def phases(self) -> list[Phase]:
-        repeat_steps = [s for s in self.steps if s.kind is StepKind.REPEAT]
-        return [Phase(repeat_steps, self.repeatability_line), Phase(self.steps)]
+        """Repeats; training locations; validation; training places; held-out places. The
+        training parts stop early once their targets are met (:mod:`.targets`)."""
+        steps = self.steps
+        repeats = [s for s in steps if s.kind is StepKind.REPEAT]
+        holes = [s for s in steps if s.kind is StepKind.INSERTION]
+        seats = [s for s in steps if isinstance(s, SpatStep)]
+        parts = [
+            [s for s in holes if not s.validation],
+            [s for s in holes if s.validation],
+            [s for s in seats if not s.validation],
+            [s for s in seats if s.validation],
+        ]
+        later = [[s for part in parts[k + 1 :] for s in part] for k in range(len(parts))]
+        session = self.session
+        for k in (0, 2):  # a resumed session that went on to a later part stopped this one
+            if any(s.done_in(session) for s in later[k]):
+                self._skip([s for s in parts[k] if not touched(session, s)])
+                parts[k] = [s for s in parts[k] if touched(session, s)]
+        o = self.opts
+        self.stops = [
+            self._stop(parts[0], o.target_hole_mm, self._hole_prediction),
+            self._stop(parts[2], o.target_articulation_mm, self._seat_prediction),
+        ]
+        return [
+            Phase(repeats, self.repeatability_line),
+            Phase(parts[0], stop=self.stops[0]),
+            Phase(parts[1]),
+            Phase(parts[2], stop=self.stops[1]),
+            Phase(parts[3]),
+        ]
+
+    def _stop(
+        self,
+        part: list[Step],
+        target: float | None,
+        predict: Callable[[float], Prediction | None],
+    ) -> EarlyStop | None:
+        if target is None:
+            return None
+        session, display = (lambda: self.session), self.display
+        return EarlyStop(part, session, lambda: predict(target), display, self._skip)
+
+    def _hole_prediction(self, target: float) -> Prediction | None:
+        assert self.checks.fit is not None
+        return hole_prediction(self.checks.fit, self.session, target)
+
+    def _seat_prediction(self, target: float) -> Prediction | None:
+        assert self.checks.fit is not None
+        training = [p for p in range(len(self.cone_seats)) if p not in self.held_out_places]
+        return seat_prediction(self.checks.fit, self.session, training, target)
+
+    def _skip(self, left: list[Step]) -> None:
+        """Take steps an early stop left out of the plan (:meth:`steps_left` then ends)."""
+        gone = {s.index for s in left}
+        self.steps = [s for s in self.steps if s.index not in gone]
+
+    def bench_json(self) -> dict[str, Any] | None:
+        doc = super().bench_json()
+        if doc is not None:
+            doc["stopped_early"] = self.stopped_early()
+        return doc
+
+    def stopped_early(self) -> list[dict[str, Any]]:
+        """What each early stop of this run found (the ``--json`` report's ``bench``)."""
+        out = []
+        for stop in self.stops:
+            if stop is not None and stop.reached is not None:
+                r = stop.reached
+                out.append({"what": r.what, "after": r.after, "predicted_mm": r.predicted_mm,
+                            "noise_mm": r.floor_mm, "target_mm": r.target_mm})  # fmt: skip
+        return out
 
     def describe_arm(self, info: ArmInfo) -> str:
         return (

@@ -10,6 +10,7 @@ one is refused when it is another fixture's or another arm's.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -106,6 +107,12 @@ def check_counts(opts: CalibrateOptions) -> None:
         raise GuideError("--cone-places: at least 1; --articulations: at least 2")
     if opts.cone_held_out < 0:
         raise GuideError("--cone-held-out must not be negative")
+    for flag, value in (
+        ("--target-hole-mm", opts.target_hole_mm),
+        ("--target-articulation-mm", opts.target_articulation_mm),
+    ):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise GuideError(f"{flag}: expected a positive number of mm, got {value}")
 
 
 # ------------------------------------------------------------------------- steps

@@ -366,7 +366,9 @@ def collect(
     """A guided flow's whole collection: stream, take each phase's missing steps, stop.
 
     Every step of a phase not yet in the session is taken in order (until the
-    phase's ``stop``), then its ``after(display)`` reports on it. Returns the
+    phase's ``stop``), then its ``after(display)`` reports on it. An earlier
+    phase's step that a review refused after the fact is taken again first
+    (the steps a ``stop`` skipped are not). Returns the
     guide (its counts of refusals, rejections and undos).
     """
     rule = StillnessRule(window_s=settings.window_s, max_spread_deg=settings.max_spread_deg)
@@ -385,10 +387,13 @@ def collect(
     if checks is not None:
         checks.refit(writer.session)
     try:
+        before: list[Step] = []  # the earlier phases' steps taken (a review may undo one)
         for phase in phases:
-            guide.run(phase.steps, prompt=prompt, progress=progress, stop=phase.stop)
+            steps = [*before, *phase.steps]
+            guide.run(steps, prompt=prompt, progress=progress, stop=phase.stop)
             if phase.after is not None:
                 phase.after(display)
+            before += [s for s in phase.steps if s.done_in(writer.session)]
     finally:
         guide.stop()
         keys.close()

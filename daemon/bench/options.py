@@ -232,19 +232,21 @@ class CalibrateOptions:
 
     bench: BenchOptions = BenchOptions()
     install: InstallOptions = InstallOptions()
-    locations: int = 45
-    validation: int = 15
-    repeats: int = 16
+    locations: int = 18
+    validation: int = 3
+    repeats: int = 8
     remeasure: str | None = None
     remeasure_articulation: str | None = None
     hole_distance: float | None = None
     bounds: str | None = None
     fixture: str | None = None
     heights: str = "30,80"
-    cone_places: int = 4
+    cone_places: int = 6
     cone_held_out: int = 2
-    articulations: int = 8
+    articulations: int = 6
     no_articulation: bool = False
+    target_hole_mm: float | None = None
+    target_articulation_mm: float | None = None
     out: str | None = None
     no_solve: bool = False
 

@@ -207,6 +207,35 @@ class RunningFit:
         var = self.tip_mm**2 * (1.0 + 1.0 / (k - 1)) + np.einsum("kin,nm,kim->ki", g, self.cov, g)
         return [Prediction(p[i] - others_p[i], np.sqrt(var[i])) for i in range(k)]
 
+    def predicted_pair_mm(
+        self, pairs: tuple[NDArray[np.float64], NDArray[np.float64]], d_mm: float
+    ) -> tuple[float, float]:
+        """The RMS distance error of a held-out pair at these pairs' poses, as the fit predicts
+        it (the noise and the fit's own uncertainty there), and the noise alone (mm)."""
+        q0, q1 = pairs
+        _, j = self._pair_rows(q0, q1, d_mm)
+        fit_var = float(np.mean(np.einsum("mn,nk,mk->m", j, self.cov, j))) if len(j) else 0.0
+        return float(np.sqrt(self.pair_mm**2 + fit_var)), self.pair_mm
+
+    def predicted_spread_mm(self, places: Sequence[NDArray[np.float64]]) -> tuple[float, float]:
+        """The RMS distance of an articulation's tip from its place's mean at these places'
+        poses, as the fit predicts it (noise and uncertainty), and the noise alone (mm)."""
+        total = floor = 0.0
+        count = 0
+        for q in places:
+            k = len(q)
+            if k < 2:
+                continue
+            _, dp = self._kin(np.asarray(q, dtype=np.float64))
+            g = dp - dp.mean(axis=0)
+            noise = 3.0 * self.tip_mm**2 * (k - 1)
+            total += noise + float(np.einsum("kin,nm,kim->", g, self.cov, g))
+            floor += noise
+            count += k
+        if count == 0:
+            return float("inf"), 0.0
+        return float(np.sqrt(total / count)), float(np.sqrt(floor / count))
+
     def tips(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
         p, _, _, _ = kinematics(
             self.x, np.asarray(q, dtype=np.float64), self.beta, derivatives=False

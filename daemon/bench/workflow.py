@@ -41,7 +41,7 @@ from idcmm.daemon.bench.engine import Guide, Outcome, Phase, collect
 from idcmm.daemon.bench.errors import GuideError, OperatorQuit
 from idcmm.daemon.bench.options import BenchOptions, Remembered
 from idcmm.daemon.bench.steps import SpatStep, Step
-from idcmm.daemon.bench.timing import time_model_json, work_done, work_planned
+from idcmm.daemon.bench.timing import BenchWork, time_model_json, work_done, work_planned
 from idcmm.daemon.outputs import check_output
 from idcmm.driver.arm import ArmInfo
 
@@ -83,6 +83,8 @@ class Workflow:
         #: The arm's encoder counts per revolution, for a new session's header (the solve's
         #: noise model takes each joint's resolution from them).
         self.counts_per_rev: tuple[int, ...] | None = None
+        #: The plan's bench work, counted before the collection (an early stop takes less).
+        self.planned: BenchWork | None = None
         #: Seconds the collection took on the clock (``None``: nothing collected in this run).
         self.collection_s: float | None = None
 
@@ -312,7 +314,8 @@ class Workflow:
                 "already recorded"
             )
             self.display.line(self.plan_line())
-            self.display.line(f"bench time planned: {work_planned(self.steps).describe()}")
+            self.planned = work_planned(self.steps)
+            self.display.line(f"bench time planned: {self.planned.describe()}")
             self.checks.start(self.check_model(), self.check_free, self.session)
             operator = self.source.operator(self.steps, self.session)
             for mistake in self.source.mistakes:
@@ -356,7 +359,7 @@ class Workflow:
         mistakes = self.source.mistakes if self.source is not None else []
         return {
             "time_model": time_model_json(),
-            "estimate": work_planned(self.steps).to_json(),
+            "estimate": (self.planned or work_planned(self.steps)).to_json(),
             "actual": {
                 **work_done(session).to_json(),
                 "clock_s": None if self.collection_s is None else round(self.collection_s, 1),

@@ -140,13 +140,13 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--nominal", metavar="CAL", help="start from this calibration file")
     flow = parser.add_argument_group("collection")
     flow.add_argument(
-        "--locations", type=int, default=45, metavar="N", help="training locations (45)"
+        "--locations", type=int, default=18, metavar="N", help="training locations (18)"
     )
     flow.add_argument(
-        "--validation", type=int, default=15, metavar="N", help="held-out locations (15)"
+        "--validation", type=int, default=3, metavar="N", help="held-out locations (3)"
     )
     flow.add_argument(
-        "--repeats", type=int, default=16, metavar="N", help="repeated pairs for the noise (16)"
+        "--repeats", type=int, default=8, metavar="N", help="repeated pairs for the noise (8)"
     )
     files = flow.add_mutually_exclusive_group()
     files.add_argument("--session", metavar="FILE", help="new session file to record into")
@@ -188,9 +188,9 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     cone.add_argument(
         "--cone-places",
         type=int,
-        default=4,
+        default=6,
         metavar="N",
-        help="places of the conical seat, on both heights (4)",
+        help="places of the conical seat, on both heights (6)",
     )
     cone.add_argument(
         "--cone-held-out",
@@ -203,10 +203,10 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     cone.add_argument(
         "--articulations",
         type=int,
-        default=8,
+        default=6,
         metavar="N",
         help="articulations at each place: stylus tilted up to 30° in several directions, "
-        "both wrist postures (8)",
+        "both wrist postures (6)",
     )
     cone.add_argument(
         "--no-articulation",
@@ -214,6 +214,7 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
         help="skip the cone seat (a bench without one): a holes-only calibration, "
         "which leaves the tip offset along the stylus unseen",
     )
+    _add_stop_options(parser)
     out = parser.add_argument_group("result")
     out.add_argument("--out", metavar="CAL", help="calibration file to write (beside the session)")
     out.add_argument("--no-solve", action="store_true", help="stop after collecting")
@@ -225,6 +226,24 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     )
     out.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument("--yes", action="store_true", help="answer every question with its default")
+
+
+def _add_stop_options(parser: argparse.ArgumentParser) -> None:
+    stop = parser.add_argument_group("stopping early (docs/calibration.md, Bench time)")
+    stop.add_argument(
+        "--target-hole-mm",
+        type=float,
+        metavar="MM",
+        help="skip the training locations left once the predicted held-out hole error (RMS) "
+        "is this small (none: every location)",
+    )
+    stop.add_argument(
+        "--target-articulation-mm",
+        type=float,
+        metavar="MM",
+        help="skip the cone-seat places left once the predicted articulation spread (RMS) is "
+        "this small (none: every place)",
+    )
 
 
 def run(args: argparse.Namespace, *, wrap: OperatorWrap | None = None) -> int:
