@@ -28,7 +28,8 @@ def sampling() -> Iterator[ReplayDevice]:
 
 @pytest.fixture
 def streaming() -> Iterator[ReplayDevice]:
-    dev = ReplayDevice(fixture("emulator/streaming.txt"))
+    # recorded at delay 10: the packets' timers 9 ticks (10 ms) apart, paced so again
+    dev = ReplayDevice(fixture("emulator/streaming.txt"), gap_s=0.01)
     yield dev
     dev.close()
 

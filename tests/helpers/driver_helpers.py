@@ -94,10 +94,15 @@ class ReplayDevice:
 
     It waits for each host chunk (the bytes must match exactly), then writes
     the device chunks that follow. ``mismatch`` holds the first difference.
+    A transcript keeps no times: ``gap_s`` is the pause before each device
+    chunk that follows another one, the pacing of a recorded stream (its
+    packets written at once carry device timers the driver's timer check
+    rightly refuses as ahead of their arrival).
     """
 
-    def __init__(self, chunks: Sequence[Chunk]) -> None:
+    def __init__(self, chunks: Sequence[Chunk], gap_s: float = 0.0) -> None:
         self.chunks = list(chunks)
+        self.gap_s = gap_s
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
         self.path = os.ttyname(self.slave)
@@ -113,6 +118,8 @@ class ReplayDevice:
         while not self._stop.is_set() and i < len(self.chunks):
             c = self.chunks[i]
             if c.direction == DEVICE:
+                if self.gap_s and i > 0 and self.chunks[i - 1].direction == DEVICE:
+                    time.sleep(self.gap_s)
                 os.write(self.master, c.data)
                 i += 1
                 self.consumed = i

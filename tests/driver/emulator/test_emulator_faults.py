@@ -158,9 +158,13 @@ def test_garbage_and_corruption_are_counted_and_survived(
         ev = arm.next_event(0.5)
         if isinstance(ev, JointReading):
             readings.append(ev)
+    t1 = time.monotonic()
     emulator.faults.corrupt_rate = emulator.faults.drop_rate = 0.0
     assert arm.stats.decode_errors > 0
-    assert len(readings) > 500  # most packets still arrive
+    # most packets still arrive: of those written in the second (fewer than 720 when the
+    # machine is busy, the emulator's thread starved too), a few lost to the damage
+    written = sum(t0 <= rec.t_written < t1 for rec in journal)
+    assert written > 200 and len(readings) > 0.7 * written
     sent = {rec.counts for rec in journal}
     # a corrupted byte keeps bit 7 clear half the time: such packets decode to other counts.
     # Everything else the driver reports was sent.
