@@ -3,9 +3,12 @@
 For each design (the default guided one, and one the defaults were not chosen
 on: another true arm, other plate heights, fewer locations, more cone-seat
 places) the locations and cone-seat places are planned once; then each
-replicate draws new reading noise for a whole session (hole pairs, repeats,
-articulations, the arm's encoder counts), solves it with ``calibrate_session``
-(default method) and takes, with the calibration it wrote:
+replicate takes the plan's poses a little elsewhere, as another session would
+(:func:`moved`: without it the encoders' rounding, larger than the reading
+noise, would be mostly the same in every replicate), draws new reading noise
+for a whole session (hole pairs, repeats, articulations, the arm's encoder
+counts), solves it with ``calibrate_session`` (default method) and takes,
+with the calibration it wrote:
 
 * **held-out points**: readings the calibration never saw (the held-out
   locations' two holes and the held-out cone-seat places' articulations),
@@ -26,7 +29,7 @@ for points) and the share with |error| ≤ 2u, per axis and for the 3-D error
 common to all its points, so the figures need many replicates: the points of
 one replicate are not independent draws.
 
-    python bench/uncertainty.py [--replicates 20] [--spheres 10] [--seed 0]
+    python bench/uncertainty.py [--replicates 20] [--spheres 10] [--seed 0] [--same-poses]
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ from numpy.typing import NDArray
 from idcmm.calibration.features import fit_uncertainty
 from idcmm.calibration.fixture import PAPER_HOLE_DISTANCE_MM, Placement
 from idcmm.calibration.geometry import fit_sphere
-from idcmm.calibration.ik import readings_from_gamma, wrap_clearance
+from idcmm.calibration.ik import IK_TOLERANCE, readings_from_gamma, solve_pose, wrap_clearance
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.planning.articulations import plan_cone_seats
 from idcmm.calibration.planning.design import make_plan
@@ -68,6 +71,13 @@ SPHERE_POINTS = 20
 #: Where spheres are put: radius from the base axis (mm), azimuth (deg), height above the plate.
 SPHERE_RADIUS_MM = (260.0, 380.0)
 SPHERE_AZIMUTH_DEG = (-10.0, 35.0)
+#: How far each replicate moves the planned poses: every tip (a hole pair, a cone-seat place
+#: together) by this much per axis (mm, sd) and every stylus by a tilt (deg, sd).
+MOVE_MM = 1.0
+TILT_DEG = 0.5
+#: A moved pose further than this from its plan (deg, any joint) is near the wrist's
+#: singularity, where the plan's branch is not kept: its group keeps the planned poses.
+MAX_TURN_DEG = 3.0
 #: The χ² (3 degrees of freedom) quantile of 95.45 %, the share a k = 2 interval covers in 1-D.
 CHI2_3_K2 = 8.0249
 
@@ -197,12 +207,71 @@ def plan(d: Design) -> Plan:
     )
 
 
-def solve_replicate(d: Design, pl: Plan, rng: np.random.Generator, folder: Path) -> KinematicModel:
-    """A whole session with new noise, solved; the calibration as its file holds it."""
+def moved(
+    truth: KinematicModel,
+    gamma: Array,
+    groups: NDArray[np.int64],
+    rng: np.random.Generator,
+    *,
+    tilt_per_group: bool = False,
+    move: bool = True,
+) -> Array:
+    """The planned poses (N, 5) as another session takes them: a little elsewhere.
+
+    An operator never puts the arm at the same joint angles twice to within an
+    encoder count (0.022–0.088°), and the reading noise (0.003–0.004°) is
+    smaller than a count: at poses repeated exactly, most of a wrist reading's
+    rounding error (70 % of its variance for joints 4 and 5) would be the same
+    in every replicate, so the replicates would not sample the error a stated
+    ``u`` describes. Each group of rows (a hole pair, a cone-seat place) has its
+    tip moved alike by :data:`MOVE_MM`, each row (or each group, for a hole
+    pair's parallel holes) its stylus tilted by :data:`TILT_DEG`; the arm is
+    solved from the plan. A group some row of which moves more than
+    :data:`MAX_TURN_DEG` or comes near the readings' wrap keeps its plan.
+    Without ``move``, the plan itself (``--same-poses``).
+    """
+    if not move:
+        return gamma
+    tip, axis = truth.tip_and_axis(readings_from_gamma(truth, gamma))
+    labels, inverse = np.unique(groups, return_inverse=True)
+    shift = rng.normal(0.0, MOVE_MM, (labels.size, 3))[inverse]
+    tilt = rng.normal(
+        0.0, math.radians(TILT_DEG), (labels.size if tilt_per_group else len(gamma), 3)
+    )
+    axis = axis + (tilt[inverse] if tilt_per_group else tilt)
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    new, err = solve_pose(truth, tip + shift, axis, gamma)
+    bad = (
+        (err > IK_TOLERANCE)
+        | (np.max(np.abs(new - gamma), axis=1) > MAX_TURN_DEG)
+        | (wrap_clearance(truth, new) <= WRAP_MARGIN_DEG)
+    )
+    keep = np.isin(inverse, np.unique(inverse[bad]))
+    new[keep] = gamma[keep]
+    return new
+
+
+def solve_replicate(
+    d: Design, pl: Plan, rng: np.random.Generator, folder: Path, *, move: bool = True
+) -> KinematicModel:
+    """A whole session with new noise and its poses :func:`moved`, solved; the calibration
+    as its file holds it."""
     arm = VirtualArm(d.truth, noise_deg=d.noise_deg, counts_per_rev=THREEDX_COUNTS_PER_REV, rng=rng)
-    q0, q1 = (arm.readings(g) for g in pl.train_gamma)
-    r0, r1 = (arm.readings(g) for g in pl.repeat_gamma)
-    spat = {k: arm.readings(g) for k, g in enumerate(pl.seats_gamma)}
+    m = len(pl.train)
+    pair = np.tile(np.arange(m), 2)
+    g0, g1 = np.split(
+        moved(d.truth, np.vstack(pl.train_gamma), pair, rng, tilt_per_group=True, move=move), 2
+    )
+    q0, q1 = arm.readings(g0), arm.readings(g1)
+    one = np.zeros(2 * d.repeats, dtype=np.int64)  # one placement, measured again and again
+    g0, g1 = np.split(
+        moved(d.truth, np.vstack(pl.repeat_gamma), one, rng, tilt_per_group=True, move=move), 2
+    )
+    r0, r1 = arm.readings(g0), arm.readings(g1)
+    spat = {
+        k: arm.readings(moved(d.truth, g, np.zeros(len(g), dtype=np.int64), rng, move=move))
+        for k, g in enumerate(pl.seats_gamma)
+    }
     path = folder / f"train-{rng.integers(1 << 30)}.jsonl"
     write_session(
         path,
@@ -229,10 +298,11 @@ def frame_truth(truth: KinematicModel, cal: KinematicModel) -> KinematicModel:
 
 
 def held_out_points(
-    d: Design, pl: Plan, cal: KinematicModel, rng: np.random.Generator
+    d: Design, pl: Plan, cal: KinematicModel, rng: np.random.Generator, *, move: bool = True
 ) -> tuple[Array, Array]:
     """Errors (M, 3) of the held-out readings re-processed with ``cal``, and their covariances.
 
+    The held-out poses are the plan's :func:`moved`, each on its own.
     The true tip is the true arm's at its own noise-free readings, read in the
     calibration's base frame (:func:`frame_truth`): the frame turns with ``e1``,
     so the same readings, not the same joint angles, are compared (the angles
@@ -240,9 +310,10 @@ def held_out_points(
     the reach).
     """
     arm = VirtualArm(d.truth, noise_deg=d.noise_deg, counts_per_rev=THREEDX_COUNTS_PER_REV, rng=rng)
-    q = arm.readings(pl.held_gamma)
+    gamma = moved(d.truth, pl.held_gamma, np.arange(len(pl.held_gamma)), rng, move=move)
+    q = arm.readings(gamma)
     truth = frame_truth(d.truth, cal)
-    true_tip, _ = truth.tip_and_axis(readings_from_gamma(d.truth, pl.held_gamma))
+    true_tip, _ = truth.tip_and_axis(readings_from_gamma(d.truth, gamma))
     assert cal.covariance is not None
     u = point_uncertainty(cal, cal.covariance, q)
     return u.points_mm - true_tip, u.covariance
@@ -328,8 +399,8 @@ def run_design(d: Design, args: argparse.Namespace, folder: Path) -> dict[str, A
     covs: list[Array] = []
     spheres: list[tuple[float, float]] = []
     for r in range(args.replicates):
-        cal = solve_replicate(d, pl, rng, folder)
-        e, c = held_out_points(d, pl, cal, rng)
+        cal = solve_replicate(d, pl, rng, folder, move=not args.same_poses)
+        e, c = held_out_points(d, pl, cal, rng, move=not args.same_poses)
         errors.append(e)
         covs.append(c)
         spheres += sphere_errors(d, cal, rng, args.spheres)
@@ -349,6 +420,11 @@ def main() -> int:
     ap.add_argument("--replicates", type=int, default=20, help="sessions per design (20)")
     ap.add_argument("--spheres", type=int, default=10, help="spheres per replicate (10)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--same-poses",
+        action="store_true",
+        help="every replicate at the plan's exact poses (their rounding mostly the same each time)",
+    )
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="idcmm-unc-") as tmp:
         results = [run_design(d, args, Path(tmp)) for d in designs(args.seed)]
