@@ -11,10 +11,16 @@ frame's origin and axes) take the points' uncertainty through it
 * ``ball``: the stylus ball's radius, common to every point;
 * ``joints``: each point's own reading noise, which a fit of many points does
   average;
-* ``form``: the residuals' scatter beyond what the joints explain (the part's
-  own form, a point not quite on it), from the fit's residuals in the manner
-  of ``σ² (JᵀJ)⁻¹``: the excess variance ``max(0, Σr²/(n − p) − σ̄²)`` along
-  each point's normal, propagated like the joints' part.
+* ``form``: the residuals' scatter beyond what the budget explains (the
+  part's own form, a point not quite on it): one variance ``σ_f²`` along each
+  point's normal, propagated like the joints' part, from the residuals by
+  their expectation ``E[rᵀr] = tr(M C Mᵀ)`` (``M`` the residuals' derivatives
+  by the points, ``C`` the points' covariance): ``σ_f²`` is what ``rᵀr``
+  leaves beyond the joints', the ball's and the calibration's shares, divided
+  by ``tr(M P Mᵀ)`` (``P`` the normals' projectors), never below 0. The
+  calibration's share is the part of its error that bends the feature (a
+  different tip error at each stylus direction over a sphere): it is in the
+  residuals and already in the ``calibration`` part, so it is not counted again.
 
 The expanded uncertainty is ``U = k·u`` with ``k = 2`` (about 95 % for a
 normal distribution). Directions report a tilt: the standard deviation of
@@ -52,8 +58,6 @@ Array = NDArray[np.float64]
 
 #: The coverage factor of every expanded uncertainty reported.
 K_COVERAGE = 2.0
-#: Parameters each fit estimates (for the residuals' degrees of freedom).
-FIT_PARAMETERS = {"plane": 3, "line": 4, "circle": 6, "sphere": 4, "cylinder": 5}
 PARTS = ("calibration", "ball", "joints", "form")
 
 
@@ -117,16 +121,30 @@ def _aligned(v: Array, ref: Array) -> Array:
     return v if float(v @ ref) >= 0.0 else -v
 
 
+def residual_vector(fit: Fit, points_mm: Array) -> Array:
+    """The residuals a fit leaves, as a vector: a surface's signed distances (N,),
+    a line's offsets across it (3N,: two directions per point)."""
+    if fit.kind != "line":
+        return fit.residuals_mm
+    d = fit.params["direction"]
+    v = points_mm - fit.params["point_mm"]
+    return (v - np.outer(v @ d, d)).ravel()
+
+
 def _fit_function(
     kind: str, base: Fit, *, ball_radius_mm: float, inside: bool, axes: Array | None
 ) -> tuple[Callable[[Array], Array], Layout]:
-    """The fit as a function of the points, and how to read its result."""
+    """The fit as a function of the points, and how to read its result.
+
+    The function returns the layout's values followed by the fit's
+    :func:`residual_vector`.
+    """
     c0 = base.params.get("point_mm", base.params.get("centre_mm"))
     if kind == "sphere":
 
         def sphere(x: Array) -> Array:
             f = fit_sphere(x, ball_radius_mm, inside=inside)
-            return np.array([*f.params["centre_mm"], f.params["diameter_mm"]])
+            return np.array([*f.params["centre_mm"], f.params["diameter_mm"], *f.residuals_mm])
 
         return sphere, [
             ("centre_mm", slice(0, 3), per_axis),
@@ -138,7 +156,7 @@ def _fit_function(
         def circle(x: Array) -> Array:
             f = fit_circle(x, ball_radius_mm, inside=inside)
             n = _aligned(f.params["normal"], n0)
-            return np.array([*f.params["centre_mm"], f.params["diameter_mm"], *n])
+            return np.array([*f.params["centre_mm"], f.params["diameter_mm"], *n, *f.residuals_mm])
 
         return circle, [
             ("centre_mm", slice(0, 3), per_axis),
@@ -154,7 +172,7 @@ def _fit_function(
             v = f.params["point_mm"] - c0
             across = v - (v @ d) * d
             size = [f.params["diameter_mm"]] if kind == "cylinder" else []
-            return np.array([*across, *d, *size])
+            return np.array([*across, *d, *size, *residual_vector(f, x)])
 
         name = "offset_mm" if kind == "line" else "point_mm"
         layout: Layout = [(name, slice(0, 3), largest), ("tilt_deg", slice(3, 6), tilt_deg)]
@@ -165,12 +183,13 @@ def _fit_function(
 
     def plane(x: Array) -> Array:
         f = fit_plane(x)
+        r = f.residuals_mm
         if axes is not None:
             f = orient(f, axes)
         if ball_radius_mm:
             f = offset_plane(f, -ball_radius_mm)
         n = _aligned(f.params["normal"], n0)
-        return np.array([float(n @ (f.params["point_mm"] - c0)), *n])
+        return np.array([float(n @ (f.params["point_mm"] - c0)), *n, *r])
 
     return plane, [("offset_mm", slice(0, 1), per_axis), ("tilt_deg", slice(1, 4), tilt_deg)]
 
@@ -216,14 +235,16 @@ def fit_uncertainty(
     """
     ax = None if axes is None else np.asarray(axes, dtype=np.float64)
     fn, layout = _fit_function(kind, fit, ball_radius_mm=ball_radius_mm, inside=inside, axes=ax)
-    value, s = sensitivities(fn, points.points_mm)
-    prop = propagate_sensitivities(value, s, points)
+    values, sens = sensitivities(fn, points.points_mm)
+    nq = max(sl.stop for _, sl, _ in layout)
+    s, m = sens[:nq], sens[nq:]  # the quantities' and the residuals' derivatives
+    prop = propagate_sensitivities(values[:nq], s, points)
     proj = residual_directions(fit, points.points_mm)
-    per_point = float(np.trace(proj[0])) if fit.n else 1.0
-    dof = per_point * fit.n - FIT_PARAMETERS[kind]
-    observed = float(fit.residuals_mm @ fit.residuals_mm) / dof if dof > 0 else 0.0
-    explained = float(np.mean(np.einsum("nij,nji->n", proj, points.joints))) / per_point
-    excess = max(observed - explained, 0.0)
+    observed = float(values[nq:] @ values[nq:])
+    shared = np.einsum("rni,nik->rk", m, points.common_factor)
+    explained = float(np.einsum("rni,nij,rnj->", m, points.joints, m)) + float(np.sum(shared**2))
+    unit = float(np.einsum("rni,nij,rnj->", m, proj, m))
+    excess = max(observed - explained, 0.0) / unit if unit > 1e-12 * len(m) else 0.0
     form = excess * np.einsum("qni,nij,pnj->qp", s, proj, s)
     return quantities(prop, layout, form)
 

@@ -105,6 +105,35 @@ def test_form_beyond_the_joints_noise_shows_as_form() -> None:
     )
 
 
+def test_a_calibration_bend_of_its_stated_size_is_not_counted_again_as_form() -> None:
+    """Points bent by the calibration's own error: the residuals show it, the form adds nothing.
+
+    The calibration's factor moves each point its own way (a different tip
+    error at each stylus direction), so its error bends the sphere. Bent by
+    0.9 of its expected residual size, the residuals hold no more than the
+    budget explains: the form is 0, and the diameter's u is the calibration's
+    and the joints' alone. The points' own wobble (``lobed``) still shows.
+    """
+    rng = np.random.default_rng(5)
+    pts = sphere_points(20, 12.7, rng)
+    common = rng.normal(size=(20, 3, 4)) * 0.01
+    _, s = sensitivities(lambda x: fit_sphere(x).residuals_mm, pts)  # (N residuals, N, 3)
+    shared = np.einsum("rni,nik->rk", s, common)
+    expected = float(np.sum(shared**2)) + 0.0005**2 * float(np.sum(s**2))
+    bend = np.einsum("nik,k->ni", common, np.ones(4))
+    along = np.einsum("rni,ni->r", s, bend)
+    bent = pts + bend * math.sqrt(0.9 * expected / float(along @ along))
+    u = budget(bent, common, joint_sd=0.0005)
+    fit = fit_sphere(bent)
+    assert float(fit.residuals_mm @ fit.residuals_mm) > 5 * 0.0005**2 * 16  # far above the joints'
+    q = by_name(fit_uncertainty("sphere", fit, u))["diameter_mm"]
+    assert q.parts["form"][0] == 0.0
+    assert q.parts["calibration"][0] > 3 * q.parts["joints"][0]
+    lobed = bent + (bent - fit.params["centre_mm"]) * 0.01 * np.sign(np.sin(7 * bent[:, :1]))
+    q2 = by_name(fit_uncertainty("sphere", fit_sphere(lobed), budget(lobed, common, 0.0005)))
+    assert q2["diameter_mm"].parts["form"][0] > 0.5 * q2["diameter_mm"].parts["calibration"][0]
+
+
 def test_plane_offset_and_tilt_by_hand() -> None:
     """A common shift along the normal moves the plane, a common turn tilts it."""
     g = np.linspace(-20, 20, 5)
