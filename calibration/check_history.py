@@ -2,8 +2,9 @@
 
 Each check appends one JSON line (:func:`history_record`, format
 ``idcmm-check/1``): when, the calibration checked (digest and source), the
-verdict, the figure furthest out with its U, what to do. A line torn by a
-crash is skipped on reading.
+session checked, the verdict, the figure furthest out with its U, what to
+do. A check evaluated again is found by :func:`find_check` and not appended
+twice. A line torn by a crash is skipped on reading.
 
 :func:`calibration_health` is what the daemon's status and ``idcmmd watch``
 show: the calibration's age, its latest check, and whether to recalibrate:
@@ -43,17 +44,38 @@ def history_beside(calibration: Path) -> Path:
 
 
 def history_record(
-    result: CheckResult, *, now: datetime, calibration: Mapping[str, Any], session: str
+    result: CheckResult,
+    *,
+    now: datetime,
+    calibration: Mapping[str, Any],
+    session: str,
+    session_created: str | None = None,
 ) -> dict[str, Any]:
-    """One line of the history file."""
+    """One line of the history file; ``session`` and ``session_created`` (its header's time)
+    name the check's readings, so that evaluating them again is known as the same check."""
+    named = {} if session_created is None else {"session_created": session_created}
     return {
         "format": HISTORY_FORMAT,
         "time": now.isoformat(),
         "verdict": str(result.verdict),
         "calibration": dict(calibration),
         "session": session,
+        **named,
         **result.to_json(),
     }
+
+
+def find_check(checks: list[dict[str, Any]], record: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The check of ``checks`` that ``record`` repeats: the same session (file and creation
+    time) checked against the same calibration; ``None`` when it is a new check."""
+
+    def key(doc: Mapping[str, Any]) -> tuple[Any, ...]:
+        cal = doc.get("calibration")
+        digest = cal.get("digest") if isinstance(cal, Mapping) else None
+        return doc.get("session"), doc.get("session_created"), digest
+
+    mine = key(record)
+    return next((c for c in reversed(checks) if key(c) == mine), None)
 
 
 def append_history(path: Path, record: Mapping[str, Any]) -> None:

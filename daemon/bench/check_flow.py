@@ -44,8 +44,10 @@ from idcmm.calibration.check_history import (
     REFERENCE_NAME,
     Verdict,
     append_history,
+    find_check,
     history_beside,
     history_record,
+    read_history,
 )
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.planning.verification import VerificationPlan
@@ -54,7 +56,7 @@ from idcmm.calibration.uncertainty import NO_COVARIANCE
 from idcmm.daemon.bench.arms import ArmSource
 from idcmm.daemon.bench.display import Display
 from idcmm.daemon.bench.errors import GuideError
-from idcmm.daemon.bench.options import VerifyOptions
+from idcmm.daemon.bench.options import Remembered, VerifyOptions
 from idcmm.daemon.bench.verification_flow import VerificationFlow, installed_calibration
 from idcmm.daemon.bench.workflow import command_line
 
@@ -85,8 +87,12 @@ class CheckFlow(VerificationFlow):
     def __init__(
         self, opts: CheckOptions, source: ArmSource | None, display: Display, out: TextIO
     ) -> None:
-        super().__init__(check_verify_options(opts.verify), source, display, out)
         self.check_opts = opts
+        super().__init__(check_verify_options(opts.verify), source, display, out)
+
+    def given(self) -> Remembered:
+        o = self.check_opts
+        return replace(super().given(), history=o.history, new_reference=o.new_reference)
 
     @property
     def plan_seed(self) -> int:
@@ -97,7 +103,7 @@ class CheckFlow(VerificationFlow):
         """The calibration given or installed; never a demonstration one."""
         spec = self.remembered.calibration
         if spec == "simulated" or (
-            spec is None and installed_calibration(self.opts.config, own=own) is None
+            spec is None and installed_calibration(self.remembered.config, own=own) is None
         ):
             raise GuideError(
                 "no calibration to check: none is installed (emulated: idcmmd calibrate "
@@ -117,8 +123,9 @@ class CheckFlow(VerificationFlow):
 
     @property
     def history(self) -> Path:
-        if self.check_opts.history:
-            return Path(self.check_opts.history)
+        """The history file: ``--history`` (given or remembered), else beside the calibration."""
+        if self.remembered.history:
+            return Path(self.remembered.history)
         assert self.calibrated is not None
         return history_beside(Path(self.calibrated[1]))
 
@@ -131,7 +138,7 @@ class CheckFlow(VerificationFlow):
         except (KeyError, TypeError, ValueError) as exc:
             raise GuideError(f"{session.path}: not a complete check session ({exc})") from None
         reference_path = self.history.with_name(REFERENCE_NAME)
-        reference = None if self.check_opts.new_reference else read_reference(reference_path)
+        reference = None if self.remembered.new_reference else read_reference(reference_path)
         now = datetime.now(UTC)
         result = evaluate_check(
             readings, model, plan=plan_digest(plan), reference=reference, now=now
@@ -142,13 +149,23 @@ class CheckFlow(VerificationFlow):
             result,
             now=now,
             calibration={"digest": model.digest(), "source": source},
-            session=str(session.path),
+            session=str(Path(session.path).resolve()),
+            session_created=session.header.created.isoformat(),
         )
-        append_history(self.history, record)
+        held = find_check(read_history(self.history), record)
+        if held is None:
+            append_history(self.history, record)
+            said = f"history: appended to {self.history}"
+        else:
+            said = (
+                f"history: {self.history} already holds this check (evaluated {held.get('time')}, "
+                f"{held.get('verdict')}): not appended again"
+            )
         if self.options.json:
             self.out.write(json.dumps(record, indent=2) + "\n")
+            self.display.line(said)
         else:
-            self.out.write(format_check(result, source=source, history=self.history) + "\n")
+            self.out.write(format_check(result, source=source, history=said) + "\n")
         self.out.flush()
         return 0 if result.verdict is Verdict.CONSISTENT else 1
 
@@ -158,13 +175,15 @@ class CheckFlow(VerificationFlow):
         return command_line(
             "idcmmd", "check", "--resume", self.session_path,
             *(("--calibration", spec) if spec else ()),
-            *(("--history", self.check_opts.history) if self.check_opts.history else ()),
+            *(("--history", self.remembered.history) if self.remembered.history else ()),
+            "--new-reference" if self.remembered.new_reference else None,
             "--json" if self.options.json else None,
         )  # fmt: skip
 
 
-def format_check(result: CheckResult, *, source: str, history: Path) -> str:
-    """The check's report: every figure with its U, the comparisons, the verdict, what to do."""
+def format_check(result: CheckResult, *, source: str, history: str) -> str:
+    """The check's report: every figure with its U, the comparisons, the verdict, what to do,
+    and ``history``: the line saying what became of the history."""
     ref = result.reference
     lines = [
         f"Interim check of the calibration {source} (digest {ref.calibration_digest})",
@@ -184,7 +203,7 @@ def format_check(result: CheckResult, *, source: str, history: Path) -> str:
     lines += [
         f"Verdict: {verdict.upper()}{worst}",
         f"What to do: {result.advice}",
-        f"history: appended to {history}",
+        history,
     ]
     return "\n".join(lines)
 

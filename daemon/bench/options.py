@@ -190,6 +190,9 @@ class Remembered:
     mpe_spat: float | None = None
     plot: str | None = None
     decision_rule: str | None = None
+    #: ``idcmmd check``'s: where its verdict goes, and whether it is the new reference.
+    history: str | None = None
+    new_reference: bool = False
 
     def to_json(self) -> dict[str, Any]:
         doc = {f.name: getattr(self, f.name) for f in fields(self)}

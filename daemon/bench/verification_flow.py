@@ -118,6 +118,7 @@ class VerificationFlow(Workflow):
         o = self.opts
         return Remembered(
             calibration=o.calibration,
+            config=o.config,
             mpe_length=o.mpe_length,
             mpe_spat=o.mpe_spat,
             plot=o.plot,
@@ -187,7 +188,7 @@ class VerificationFlow(Workflow):
         if spec is not None and spec != "simulated":
             return load_model(spec), spec
         if spec is None:
-            installed = installed_calibration(self.opts.config, own=own)
+            installed = installed_calibration(self.remembered.config, own=own)
             if installed is not None:
                 self.display.line(f"calibration: the installed one, {installed}")
                 return read_calibration(installed), str(installed)

@@ -5,6 +5,12 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -115,3 +121,97 @@ def test_a_first_check_that_fails_its_figures_is_no_reference(checks, tmp_path):
     assert rc == 1 and "Verdict: DRIFTED: " in out and "stylus" in out
     assert read_history(history)[-1]["verdict"] == "drifted"
     assert not (tmp_path / "check-reference.json").exists()
+
+
+class CtrlC:
+    """The emulated operator, until the technician presses Ctrl-C at the third step."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def go_home(self):
+        self.inner.go_home()
+
+    def perform(self, step, attempt):
+        if step.index == 3:
+            raise KeyboardInterrupt
+        self.inner.perform(step, attempt)
+
+
+def interrupted_check(*argv: str) -> tuple[int, str]:
+    from idcmm.daemon.bench.display import Display
+    from idcmm.daemon.cli import build_parser
+    from idcmm.daemon.commands.check import check_flow
+
+    args = build_parser().parse_args(["check", "--emulate", "--yes", *argv])
+    out = io.StringIO()
+    return check_flow(args, Display(out, assume_yes=True), wrap=CtrlC).execute(), out.getvalue()
+
+
+def test_a_resumed_check_remembers_its_history_and_reference_options(checks, tmp_path):
+    """--history and --new-reference shape where the verdict goes: the session keeps them,
+    the printed command names them, and a resume with the session alone honours them."""
+    session, history = tmp_path / "s.jsonl", tmp_path / "elsewhere" / "h.jsonl"
+    cal = str(checks["cal"])
+    code, text = interrupted_check("--calibration", cal, "--session", str(session),
+                                   "--history", str(history), "--new-reference")  # fmt: skip
+    assert code == 130, text
+    command = text.strip().splitlines()[-1].split("continue with ", 1)[1]
+    argv = shlex.split(command)
+    assert argv[:5] == ["idcmmd", "check", "--emulate", "--resume", str(session)]
+    assert argv[argv.index("--history") + 1] == str(history) and "--new-reference" in argv
+    assert argv[argv.index("--calibration") + 1] == cal
+    rc, out, err = run("--emulate", "--yes", "--resume", str(session))
+    assert rc == 0, out + err
+    assert [h["session"] for h in read_history(history)] == [str(session.resolve())]
+    assert (history.parent / "check-reference.json").is_file()
+
+
+def test_evaluating_a_check_again_adds_no_second_history_line(checks, tmp_path):
+    session = tmp_path / "s.jsonl"
+    session.write_bytes(checks["runs"][1][3].read_bytes())
+    history = tmp_path / "h.jsonl"
+    argv = ("--resume", str(session), "--calibration", str(checks["cal"]))
+    argv += ("--history", str(history))
+    rc, out, _ = run(*argv)
+    assert rc == 0 and f"history: appended to {history}" in out
+    rc, again, _ = run(*argv)
+    assert rc == 0 and "Verdict: CONSISTENT" in again
+    assert f"history: {history} already holds this check" in again
+    assert len(read_history(history)) == 1
+    rc, out, _ = run(*argv, "--json")
+    assert rc == 0 and json.loads(out)["verdict"] == "consistent"
+    assert len(read_history(history)) == 1
+
+
+def test_ctrl_c_mid_check_keeps_the_readings_and_prints_a_command_that_finishes(checks, tmp_path):
+    """A real SIGINT to the command's process group, as a terminal's Ctrl-C sends it."""
+    session, history = tmp_path / "s.jsonl", tmp_path / "h.jsonl"
+    idcmmd = [sys.executable, "-m", "idcmm.daemon"]
+    argv = ["check", "--emulate", "--yes", "--calibration", str(checks["cal"])]
+    argv += ["--session", session.name, "--history", history.name, "--new-reference"]
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True}
+    proc = subprocess.Popen([*idcmmd, *argv], cwd=tmp_path, start_new_session=True, **pipes)
+    try:
+        deadline = time.monotonic() + 60
+        while not session.is_file() or len(session.read_text().splitlines()) < 3:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[0]
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, out
+    recorded = read_session(session)
+    assert 1 <= len(recorded.insertions) < 2 * CHECK_PAIRS and not history.exists()
+    last = out.strip().splitlines()[-1]
+    assert last.startswith(f"interrupted (Ctrl-C); everything recorded is in {session.name}: ")
+    command = shlex.split(last.split("continue with ", 1)[1])
+    assert command[:2] == ["idcmmd", "check"]
+    done = subprocess.run([*idcmmd, *command[1:]], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "Verdict: CONSISTENT" in done.stdout
+    assert len(read_history(history)) == 1 and (tmp_path / "check-reference.json").is_file()
