@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from idcmm.calibration.fileio import FileFormatError
 from idcmm.calibration.files import read_calibration, write_calibration
 from idcmm.daemon.argtypes import integer, numbers, positive_mm
-from idcmm.daemon.bench.options import add_arm_options, add_still_options
+from idcmm.daemon.bench.options import CalibrateOptions, add_arm_options, add_still_options
 from idcmm.daemon.errors import Failure, UsageError
 from idcmm.daemon.outputs import check_output, check_output_folder, check_plot, keep_backup
 
@@ -77,6 +77,9 @@ USAGE = """\
 idcmmd calibrate (--port URL | --emulate | --resume SESSION) [options]
        idcmmd calibrate simulate --out DIR [options]
        idcmmd calibrate solve SESSION --nominal CAL --out CAL [options]"""
+
+#: The guided run's defaults, shown and used by the command line (one source).
+GUIDED = CalibrateOptions()
 
 
 class _Steps(argparse._SubParsersAction):
@@ -140,14 +143,23 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--nominal", metavar="CAL", help="start from this calibration file")
     flow = parser.add_argument_group("collection")
     flow.add_argument(
-        "--locations", type=int, default=18, metavar="N", help="training locations (18)"
+        "--locations",
+        type=int,
+        default=GUIDED.locations,
+        metavar="N",
+        help="training locations (%(default)s)",
     )
     flow.add_argument(
-        "--validation", type=int, default=3, metavar="N", help="held-out locations (3)"
+        "--validation",
+        type=int,
+        default=GUIDED.validation,
+        metavar="N",
+        help="held-out locations (%(default)s)",
     )
     flow.add_argument(
-        "--repeats", type=int, default=8, metavar="N", help="repeated pairs for the noise (8)"
-    )
+        "--repeats", type=int, default=GUIDED.repeats, metavar="N",
+        help="repeated pairs for the noise (%(default)s)",
+    )  # fmt: skip
     files = flow.add_mutually_exclusive_group()
     files.add_argument("--session", metavar="FILE", help="new session file to record into")
     files.add_argument("--resume", metavar="FILE", help="continue this session where it stopped")
@@ -172,41 +184,42 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     flow.add_argument("--fixture", metavar="NAME", help="the fixture's name or serial number")
     flow.add_argument(
         "--heights",
-        default="30,80",  # calibration.plan.DEFAULT_HEIGHTS_MM
+        default=GUIDED.heights,
         metavar="MM,MM",
-        help="plate height and spacer-block top above the base, mm (30,80)",
+        help="plate height and spacer-block top above the base, mm (%(default)s)",
     )
     flow.add_argument(
         "--max-distance-error",
         type=positive_mm,
-        default=3.0,
+        default=GUIDED.bench.max_distance_error,
         metavar="MM",
-        help="reject an insertion whose hole distance is this far off D under the nominal (3)",
+        help="reject an insertion whose hole distance is this far off D under the nominal "
+        "(%(default)s)",
     )
     add_still_options(flow)
     cone = parser.add_argument_group("cone seat (after the hole pairs)")
     cone.add_argument(
         "--cone-places",
         type=int,
-        default=6,
+        default=GUIDED.cone_places,
         metavar="N",
-        help="places of the conical seat, on both heights (6)",
+        help="places of the conical seat, on both heights (%(default)s)",
     )
     cone.add_argument(
         "--cone-held-out",
         type=int,
-        default=2,
+        default=GUIDED.cone_held_out,
         metavar="N",
         help="more places kept out of the solve, to show the articulation spread before and "
-        "after on places it never saw (2)",
+        "after on places it never saw (%(default)s)",
     )
     cone.add_argument(
         "--articulations",
         type=int,
-        default=6,
+        default=GUIDED.articulations,
         metavar="N",
         help="articulations at each place: stylus tilted up to 30° in several directions, "
-        "both wrist postures (6)",
+        "both wrist postures (%(default)s)",
     )
     cone.add_argument(
         "--no-articulation",

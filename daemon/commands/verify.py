@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 
 from idcmm.calibration.decision import DecisionRule
 from idcmm.daemon.argtypes import positive_mm
-from idcmm.daemon.bench.options import add_arm_options, add_still_options
+from idcmm.daemon.bench.options import VerifyOptions, add_arm_options, add_still_options
 from idcmm.daemon.errors import UsageError
 
 if TYPE_CHECKING:
@@ -51,6 +51,9 @@ Exit status: 0 done (and passed, when MPEs are given), 1 a test failed its
 MPE (or was indeterminate, guarded), 2 bad input or no arm, 130 interrupted.
 """
 
+#: The run's defaults, shown and used by the command line (one source).
+DEFAULTS = VerifyOptions()
+
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
@@ -77,9 +80,19 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--test", choices=("length", "spat", "all"), default="all", help="which tests (all)"
     )
-    p.add_argument("--locations", type=int, default=15, help="length-test locations (15)")
-    p.add_argument("--places", type=int, default=5, help="articulation-test places (5)")
-    p.add_argument("--articulations", type=int, default=5, help="articulations per place (5)")
+    p.add_argument(
+        "--locations",
+        type=int,
+        default=DEFAULTS.locations,
+        help="length-test locations (%(default)s)",
+    )
+    p.add_argument(
+        "--places", type=int, default=DEFAULTS.places, help="articulation-test places (%(default)s)"
+    )
+    p.add_argument(
+        "--articulations", type=int, default=DEFAULTS.articulations,
+        help="articulations per place (%(default)s)",
+    )  # fmt: skip
     files = p.add_mutually_exclusive_group()
     files.add_argument("--session", metavar="FILE", help="new session file to record into")
     files.add_argument(
@@ -106,9 +119,9 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--max-distance-error",
         type=positive_mm,
-        default=3.0,
+        default=DEFAULTS.bench.max_distance_error,
         metavar="MM",
-        help="reject a hole pair this far off D under the nominal model (3)",
+        help="reject a hole pair this far off D under the nominal model (%(default)s)",
     )
     p.add_argument("--json", action="store_true", help="print the report as JSON (prompts: stderr)")
     p.add_argument("--plot", metavar="FILE", help="draw per-location errors (PNG, matplotlib)")

@@ -162,3 +162,25 @@ def test_rate_means_the_same_in_both_bridges():
         for bad in ("-1", "nan", "inf"):
             with pytest.raises(argparse.ArgumentTypeError):
                 rate.type(bad)
+
+
+def test_the_guided_commands_defaults_are_their_options_defaults():
+    """Issue 20: CLI defaults come from one place (the typed options), so the two cannot
+    drift; every flag the options know has the options' default."""
+    from dataclasses import fields
+
+    from idcmm.daemon.bench.options import BenchOptions, CalibrateOptions, VerifyOptions
+
+    parser = build_parser()
+    for name, options in (("idcmmd calibrate", CalibrateOptions()),
+                          ("idcmmd verify", VerifyOptions())):  # fmt: skip
+        sub = next(p for n, p in _parsers(parser) if n == name)
+        dests = {a.dest for a in sub._actions}
+        checked = []
+        for f in (*fields(options), *fields(BenchOptions)):
+            if f.name in dests and f.name not in ("bench", "install") and f.name != "seed":
+                value = getattr(options.bench if f in fields(BenchOptions) else options, f.name)
+                if value is not None:
+                    assert sub.get_default(f.name) == value, (name, f.name)
+                    checked.append(f.name)
+        assert {"locations", "max_distance_error"} <= set(checked), (name, checked)
