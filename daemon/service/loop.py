@@ -21,11 +21,12 @@ second, at "housekeeping".
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -61,6 +62,8 @@ log = logging.getLogger(__name__)
 HOUSEKEEPING_S = 0.1
 FILE_POLL_S = 1.0
 EVENT_TIMEOUT_S = 0.2
+#: How often a connection attempt in progress looks for a stop request.
+STOP_POLL_S = 0.05
 
 
 class ArmStatsLike(Protocol):
@@ -99,7 +102,7 @@ class Publisher(Protocol):
 
 
 @dataclass(frozen=True)
-class Calibration:
+class ServedCalibration:
     """A model in force with where it came from and the exact bytes that were validated."""
 
     model: KinematicModel
@@ -122,7 +125,7 @@ def _stamp(path: Path) -> tuple[int, int, int] | None:
     return (st.st_mtime_ns, st.st_size, st.st_ino)
 
 
-def load_calibration(spec: str) -> Calibration:
+def load_calibration(spec: str) -> ServedCalibration:
     """Load ``spec``: a file path or ``preset:NAME``. Raises FileFormatError."""
     path = parse_spec(spec).path()
     stamp = _stamp(path)
@@ -131,10 +134,10 @@ def load_calibration(spec: str) -> Calibration:
     except OSError as exc:
         raise FileFormatError(path, [("", f"cannot read: {exc.strerror or exc}")]) from exc
     model = parse_calibration(data, path)
-    return Calibration(model, spec, data, time.time_ns(), path, stamp)
+    return ServedCalibration(model, spec, data, time.time_ns(), path, stamp)
 
 
-def calibration_from_arm(info: Any) -> Calibration:
+def calibration_from_arm(info: Any) -> ServedCalibration:
     """The nominal model from the arm's own EEPROM block (``calibration = "arm"``)."""
     from idcmm.calibration.sdk import model_from_dh05
 
@@ -143,7 +146,7 @@ def calibration_from_arm(info: Any) -> Calibration:
         raise FileFormatError("arm", [("dh05", "the arm sent no DH0.5 parameter block")])
     model = model_from_dh05(dh.alpha_raw, dh.a_mils, dh.d_mils, dh.beta_raw, arm=info.identity())
     doc = json.dumps(calibration_document(model), indent=2).encode()
-    return Calibration(model, ARM, doc, time.time_ns())
+    return ServedCalibration(model, ARM, doc, time.time_ns())
 
 
 class Service:
@@ -160,9 +163,10 @@ class Service:
         connect: Connector,
         channels: Publisher,
         *,
-        calibration: Calibration | None,
+        calibration: ServedCalibration | None,
         port_label: str,
         notifier: Any = None,
+        listeners: Sequence[Listener] = (),
     ) -> None:
         if calibration is None and not is_arm(settings.calibration):
             raise ValueError("a calibration is required unless settings.calibration is 'arm'")
@@ -187,8 +191,8 @@ class Service:
         )
         self._counters = StreamCounters(self._t0)
         #: fed in this order: the tip goes out before anything else looks at it
-        self.listeners: list[Listener] = [self._tips, self._points, self._counters]
-        self._cal: Calibration | None = None
+        self.listeners: list[Listener] = [self._tips, self._points, self._counters, *listeners]
+        self._cal: ServedCalibration | None = None
         self._cal_error: str | None = None
         self._cal_warning: str | None = None
         self._state = State.STARTING
@@ -225,6 +229,11 @@ class Service:
         )
 
     # --------------------------------------------------------------- control
+    def add_listener(self, listener: Listener) -> None:
+        """Feed ``listener`` too, after the others (from the next connection on, if one
+        is streaming: the stream takes its listeners when it starts)."""
+        self.listeners.append(listener)
+
     def request_stop(self) -> None:
         """Safe from a signal handler or another thread."""
         self._stop.set()
@@ -234,7 +243,7 @@ class Service:
         self._reload = True
 
     @property
-    def calibration(self) -> Calibration | None:
+    def calibration(self) -> ServedCalibration | None:
         return self._cal
 
     # ------------------------------------------------------------------ loop
@@ -252,12 +261,14 @@ class Service:
             if self._state is State.STARTING:
                 self._set_state(State.SIGNING_ON)
             try:
-                arm = self._connect()
+                opened = self._open_arm()
             except (ArmError, OSError) as exc:
                 self._fault(exc)
                 self._wait(backoff.next())
                 continue
-            self._arm = arm
+            if opened is None:  # a stop came during the sign-on
+                break
+            arm = self._arm = opened
             packets = self._counters.packets
             try:
                 self._on_connected(arm)
@@ -276,8 +287,45 @@ class Service:
             if not self._stop.is_set():
                 self._wait(backoff.next())
         self._set_state(State.STOPPING)
+        self._tell_listeners(lambda listener: listener.on_stop())
         if self._notifier is not None:
             self._notifier.stopping()
+
+    def _open_arm(self) -> ArmLike | None:
+        """``connect()`` on a thread of its own, so that a stop is not held up by a sign-on
+        to an arm that does not answer (the driver tries for up to 3 s): None once a stop
+        is asked first. An arm that opens after that is closed by the attempt itself."""
+        lock = threading.Lock()
+        done = threading.Event()
+        abandoned = False
+        outcome: list[ArmLike | BaseException] = []
+
+        def attempt() -> None:
+            result: ArmLike | BaseException
+            try:
+                result = self._connect()
+            except BaseException as exc:
+                result = exc
+            with lock:
+                if not abandoned:
+                    outcome.append(result)
+                    done.set()
+                    return
+            if not isinstance(result, BaseException):
+                with contextlib.suppress(ArmError, OSError):
+                    result.close()
+
+        threading.Thread(target=attempt, name="idcmm-connect", daemon=True).start()
+        while not done.wait(STOP_POLL_S):
+            if self._stop.is_set():
+                with lock:
+                    if not done.is_set():
+                        abandoned = True
+                        return None
+        result = outcome[0]
+        if isinstance(result, BaseException):
+            raise result
+        return result
 
     def _wait(self, seconds: float) -> None:
         """Back off, still pinging the watchdog and serving reloads."""
@@ -406,7 +454,7 @@ class Service:
         if force or stamp != self._checks_stamp:
             self._checks, self._checks_stamp = read_history(path), stamp
 
-    def _health(self, cal: Calibration) -> CalibrationHealth | None:
+    def _health(self, cal: ServedCalibration) -> CalibrationHealth | None:
         if cal.path is None or cal.stamp is None:
             return None
         return calibration_health(
@@ -417,7 +465,7 @@ class Service:
             period_days=self.settings.check_period_days,
         )
 
-    def _install(self, cal: Calibration, *, publish: bool = True) -> None:
+    def _install(self, cal: ServedCalibration, *, publish: bool = True) -> None:
         """Put ``cal`` in force: listeners, the calibration queryable, the status."""
         self._cal = cal
         self._cal_error = None
@@ -454,6 +502,16 @@ class Service:
             log.warning("arm on %s: %s", self._port_label, text)
         self._last_error = text
         self._set_state(State.DISCONNECTED)
+        self._tell_listeners(lambda listener: listener.on_error(exc))
+
+    def _tell_listeners(self, tell: Callable[[Listener], None]) -> None:
+        """A fault or the stop, to every listener; one that raises is logged, not fatal (the
+        loop outlives its consumers, as it outlives the arm)."""
+        for listener in self.listeners:
+            try:
+                tell(listener)
+            except Exception:
+                log.exception("listener %s failed", type(listener).__name__)
 
     # ----------------------------------------------------------------- status
     def _set_state(self, state: State) -> None:
@@ -491,7 +549,7 @@ class Service:
             t_ns=time.time_ns(),
         )
 
-    def _calibration_info(self, cal: Calibration) -> CalibrationInfo:
+    def _calibration_info(self, cal: ServedCalibration) -> CalibrationInfo:
         health = self._health(cal)
         last = None
         if health is not None and health.last_check_time is not None:
