@@ -23,6 +23,7 @@ from idcmm.daemon.outputs import check_output, check_output_folder, check_plot, 
 
 if TYPE_CHECKING:
     from idcmm.calibration.session import Session
+    from idcmm.daemon.commands import Subparsers
 
 if TYPE_CHECKING:
     from idcmm.daemon.bench.arms import OperatorWrap
@@ -86,12 +87,15 @@ class _Steps(argparse._SubParsersAction):
     """The offline steps; an option of the guided calibration given before one is refused
     (it would be ignored: ``calibrate --install solve …`` installs nothing).
 
-    ``guided`` maps the guided options' destinations to their flag and default.
+    ``guided`` maps the guided options' destinations to their flag and default (set by
+    ``register`` once the options are there).
     """
 
-    def __init__(self, *args: Any, guided: dict[str, tuple[str, Any]], **kwargs: Any) -> None:
+    guided: dict[str, tuple[str, Any]]
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self.guided = guided
+        self.guided = {}
 
     def __call__(
         self,
@@ -107,7 +111,7 @@ class _Steps(argparse._SubParsersAction):
         super().__call__(parser, namespace, values, option_string)
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     parser = subparsers.add_parser(
         "calibrate",
         help="calibrate the arm with the two-hole fixture (guided), or simulate / solve",
@@ -127,9 +131,10 @@ def register(subparsers: Any) -> None:
         metavar="STEP",
         prog="idcmmd calibrate",  # not the custom usage: each step's own starts with its name
         action=_Steps,
-        guided=guided,
         title="offline steps",
     )
+    assert isinstance(verbs, _Steps)
+    verbs.guided = guided
     _register_simulate(verbs)
     _register_solve(verbs)
 
@@ -142,24 +147,11 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     )
     src.add_argument("--nominal", metavar="CAL", help="start from this calibration file")
     flow = parser.add_argument_group("collection")
-    flow.add_argument(
-        "--locations",
-        type=int,
-        default=GUIDED.locations,
-        metavar="N",
-        help="training locations (%(default)s)",
-    )
-    flow.add_argument(
-        "--validation",
-        type=int,
-        default=GUIDED.validation,
-        metavar="N",
-        help="held-out locations (%(default)s)",
-    )
-    flow.add_argument(
-        "--repeats", type=int, default=GUIDED.repeats, metavar="N",
-        help="repeated pairs for the noise (%(default)s)",
-    )  # fmt: skip
+    counts = {"locations": "training locations", "validation": "held-out locations",
+              "repeats": "repeated pairs for the noise"}  # fmt: skip
+    for name, what in counts.items():
+        flow.add_argument(f"--{name}", type=int, default=getattr(GUIDED, name), metavar="N",
+                          help=f"{what} (%(default)s)")  # fmt: skip
     files = flow.add_mutually_exclusive_group()
     files.add_argument("--session", metavar="FILE", help="new session file to record into")
     files.add_argument("--resume", metavar="FILE", help="continue this session where it stopped")
@@ -197,6 +189,22 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
         "(%(default)s)",
     )
     add_still_options(flow)
+    _add_cone_options(parser)
+    _add_stop_options(parser)
+    out = parser.add_argument_group("result")
+    out.add_argument("--out", metavar="CAL", help="calibration file to write (beside the session)")
+    out.add_argument("--no-solve", action="store_true", help="stop after collecting")
+    out.add_argument("--install", action="store_true", help="install where the daemon reads it")
+    out.add_argument("--install-to", metavar="PATH", help="the daemon's calibration file")
+    out.add_argument("--config", metavar="FILE", help="idcmmd.toml naming the daemon's calibration")
+    out.add_argument(
+        "--reload-pid", type=int, metavar="PID", help="SIGHUP this daemon after install"
+    )
+    out.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument("--yes", action="store_true", help="answer every question with its default")
+
+
+def _add_cone_options(parser: argparse.ArgumentParser) -> None:
     cone = parser.add_argument_group("cone seat (after the hole pairs)")
     cone.add_argument(
         "--cone-places",
@@ -227,18 +235,6 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
         help="skip the cone seat (a bench without one): a holes-only calibration, "
         "which leaves the tip offset along the stylus unseen",
     )
-    _add_stop_options(parser)
-    out = parser.add_argument_group("result")
-    out.add_argument("--out", metavar="CAL", help="calibration file to write (beside the session)")
-    out.add_argument("--no-solve", action="store_true", help="stop after collecting")
-    out.add_argument("--install", action="store_true", help="install where the daemon reads it")
-    out.add_argument("--install-to", metavar="PATH", help="the daemon's calibration file")
-    out.add_argument("--config", metavar="FILE", help="idcmmd.toml naming the daemon's calibration")
-    out.add_argument(
-        "--reload-pid", type=int, metavar="PID", help="SIGHUP this daemon after install"
-    )
-    out.add_argument("--json", action="store_true", help="print the report as JSON")
-    parser.add_argument("--yes", action="store_true", help="answer every question with its default")
 
 
 def _add_stop_options(parser: argparse.ArgumentParser) -> None:

@@ -22,13 +22,14 @@ from idcmm.daemon.outputs import OutputError, check_output, keep_backup
 from idcmm.daemon.signals import StopSignals
 
 if TYPE_CHECKING:
+    from idcmm.daemon.commands import Subparsers
     from idcmm.daemon.digitising.client import PartTransform
     from idcmm.daemon.digitising.pointfiles import CapturedPoint, PointWriter
 
 NAME = "idcmmd capture"
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "capture",
         help="write the digitised points of a running daemon to a file",

@@ -13,6 +13,7 @@ from idcmm.daemon.errors import UsageError
 if TYPE_CHECKING:
     from idcmm.daemon.bench.arms import OperatorWrap
     from idcmm.daemon.bench.check_flow import CheckFlow
+    from idcmm.daemon.commands import Subparsers
 
 DESCRIPTION = """\
 A two-minute interim check of the arm against its calibration, guided step by step.
@@ -37,7 +38,7 @@ Exit status: 0 consistent, 1 drifted (or a failure after the collection),
 """
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "check",
         help="interim check: a few readings against the installed calibration",

@@ -12,17 +12,20 @@ from __future__ import annotations
 
 import argparse
 import logging
-from typing import Any
+from typing import TYPE_CHECKING
 
 from idcmm.daemon.errors import Failure, UsageError
 from idcmm.daemon.signals import StopSignals
+
+if TYPE_CHECKING:
+    from idcmm.daemon.commands import Subparsers
 
 log = logging.getLogger(__name__)
 
 PRESETS = ("paper", "3dx")
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "emulate",
         help="serve an emulated arm on a pseudo-terminal or TCP port",

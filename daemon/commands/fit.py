@@ -11,16 +11,19 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from idcmm.daemon.argtypes import millimetres
 from idcmm.daemon.errors import Failure, UsageError
+
+if TYPE_CHECKING:
+    from idcmm.daemon.commands import Subparsers
 
 KINDS = ("plane", "line", "circle", "sphere", "cylinder")
 NAME = "idcmmd fit"
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "fit",
         help="fit a plane, line, circle, sphere or cylinder to a point file",

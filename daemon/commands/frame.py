@@ -12,12 +12,15 @@ from __future__ import annotations
 
 import argparse
 import re
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from idcmm.daemon.argtypes import millimetres
 from idcmm.daemon.config import add_zenoh_arguments
 from idcmm.daemon.errors import Failure, UsageError
 from idcmm.daemon.outputs import check_output, keep_backup
+
+if TYPE_CHECKING:
+    from idcmm.daemon.commands import Subparsers
 
 NAME = "idcmmd frame define"
 #: The fewest points of each live feature, and the most (the origin is one point).
@@ -30,7 +33,7 @@ LIVE = {
 }
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "frame",
         help="define a part coordinate system from digitised points",

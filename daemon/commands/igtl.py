@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import TYPE_CHECKING
 
 from idcmm.daemon.argtypes import rate_hz, seconds
 from idcmm.daemon.config import DEFAULT_ENDPOINT, add_zenoh_arguments, open_zenoh, viewer_settings
 from idcmm.daemon.errors import Failure, UsageError
 
+if TYPE_CHECKING:
+    from idcmm.daemon.commands import Subparsers
+
 DEFAULT_LISTEN = "127.0.0.1:18944"
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "igtl",
         help="serve the stylus as an OpenIGTLink tracker (3D Slicer, PLUS)",

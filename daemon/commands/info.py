@@ -20,10 +20,11 @@ from idcmm.daemon.errors import Failure, UsageError
 from idcmm.daemon.outputs import check_output, keep_backup
 
 if TYPE_CHECKING:  # imported when run, so that building the parser stays fast
+    from idcmm.daemon.commands import Subparsers
     from idcmm.driver.arm import ArmInfo
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "info",
         help="print an arm's identity and parameters; write its nominal calibration",

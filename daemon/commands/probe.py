@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
+from typing import TYPE_CHECKING
 
 from idcmm.daemon.argtypes import number, positive_mm
 from idcmm.daemon.bench.options import add_arm_options, add_still_options
 from idcmm.daemon.errors import UsageError
+
+if TYPE_CHECKING:
+    from idcmm.daemon.commands import Subparsers
 
 PIVOT_DESCRIPTION = """\
 Find the tip offset of a new stylus by pivoting: put its tip in a conical seat
@@ -33,7 +36,7 @@ residuals), 2 bad input or no arm, 130 interrupted.
 """
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "probe",
         help="stylus tools: find a new stylus's tip offset by pivoting",

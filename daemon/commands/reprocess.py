@@ -14,15 +14,18 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from idcmm.daemon.argtypes import millimetres
 from idcmm.daemon.errors import Failure, UsageError
 
+if TYPE_CHECKING:
+    from idcmm.daemon.commands import Subparsers
+
 NAME = "idcmmd reprocess"
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "reprocess",
         help="re-make a capture's points and uncertainties from its joint readings",

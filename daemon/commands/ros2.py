@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import argparse
 import os
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from idcmm.daemon.argtypes import rate_hz, seconds
 from idcmm.daemon.config import DEFAULT_ENDPOINT, add_zenoh_arguments, open_zenoh, viewer_settings
 from idcmm.daemon.errors import UsageError
 
 if TYPE_CHECKING:
+    from idcmm.daemon.commands import Subparsers
     from idcmm.daemon.config import ZenohSettings
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "ros2",
         help="publish the stylus as ROS 2 topics (rmw_zenoh, no ROS needed here)",

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
+from typing import TYPE_CHECKING
 
 from idcmm.daemon.config import (
     DEFAULT_ENDPOINT,
@@ -25,8 +25,11 @@ from idcmm.daemon.config import (
 from idcmm.daemon.sdnotify import Notifier
 from idcmm.daemon.signals import StopSignals
 
+if TYPE_CHECKING:
+    from idcmm.daemon.commands import Subparsers
 
-def register(subparsers: Any) -> None:
+
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "router",
         help="run a Zenoh router (for daemons and viewers in client mode)",

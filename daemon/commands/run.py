@@ -32,12 +32,13 @@ from idcmm.daemon.config import (
 )
 
 if TYPE_CHECKING:
-    from idcmm.daemon.service.loop import ServedCalibration
+    from idcmm.daemon.commands import Subparsers
+    from idcmm.daemon.service.served import ServedCalibration
 
 log = logging.getLogger(__name__)
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "run",
         help="stream the arm, apply the calibration, publish tips over Zenoh",
@@ -104,7 +105,7 @@ def resolve_calibration(settings: Settings) -> ServedCalibration | None:
     if is_arm(spec):
         return None
     from idcmm.calibration.fileio import FileFormatError
-    from idcmm.daemon.service.loop import load_calibration
+    from idcmm.daemon.service.served import load_calibration
 
     try:
         return load_calibration(spec)

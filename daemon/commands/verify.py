@@ -18,6 +18,7 @@ from idcmm.daemon.errors import UsageError
 if TYPE_CHECKING:
     from idcmm.daemon.bench.arms import OperatorWrap
     from idcmm.daemon.bench.verification_flow import VerificationFlow
+    from idcmm.daemon.commands import Subparsers
 
 DESCRIPTION = """\
 Verify the arm after ISO 10360-12 / ASME B89.4.22, guided step by step.
@@ -55,7 +56,7 @@ MPE (or was indeterminate, guarded), 2 bad input or no arm, 130 interrupted.
 DEFAULTS = VerifyOptions()
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "verify",
         help="verify the arm: length and articulation tests, nominal vs calibrated",

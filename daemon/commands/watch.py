@@ -22,7 +22,7 @@ import queue
 import re
 import sys
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from idcmm.daemon.calspec import is_arm
 from idcmm.daemon.config import (
@@ -37,10 +37,13 @@ from idcmm.daemon.errors import UsageError
 from idcmm.daemon.messages import Leaf, State, key, state_of
 from idcmm.daemon.signals import StopSignals
 
+if TYPE_CHECKING:
+    from idcmm.daemon.commands import Subparsers
+
 REFRESH_S = 0.5
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "watch",
         help="show live tips, points and status of running daemons",

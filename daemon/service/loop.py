@@ -21,15 +21,12 @@ second, at "housekeeping".
 
 from __future__ import annotations
 
-import contextlib
-import json
 import logging
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
-from pathlib import Path
 from typing import Any, Protocol
 
 from idcmm.calibration.check_history import (
@@ -39,12 +36,12 @@ from idcmm.calibration.check_history import (
     read_history,
 )
 from idcmm.calibration.fileio import FileFormatError
-from idcmm.calibration.files import calibration_document, parse_calibration
 from idcmm.calibration.model import KinematicModel
 from idcmm.daemon import __version__
-from idcmm.daemon.calspec import ARM, SpecKind, is_arm, parse_spec
+from idcmm.daemon.calspec import SpecKind, is_arm, parse_spec
 from idcmm.daemon.config import Settings
 from idcmm.daemon.messages import CalibrationInfo, DeviceInfo, LastCheck, State, StatusMessage
+from idcmm.daemon.service.connecting import open_unless_stopped
 from idcmm.daemon.service.listeners import (
     Listener,
     PointPublisher,
@@ -54,6 +51,12 @@ from idcmm.daemon.service.listeners import (
     WallClock,
 )
 from idcmm.daemon.service.points import tip_uncertainty_note
+from idcmm.daemon.service.served import (
+    ServedCalibration,
+    calibration_from_arm,
+    file_stamp,
+    load_calibration,
+)
 from idcmm.driver.arm import ButtonEvent, JointReading
 from idcmm.driver.errors import ArmError
 
@@ -62,8 +65,6 @@ log = logging.getLogger(__name__)
 HOUSEKEEPING_S = 0.1
 FILE_POLL_S = 1.0
 EVENT_TIMEOUT_S = 0.2
-#: How often a connection attempt in progress looks for a stop request.
-STOP_POLL_S = 0.05
 
 
 class ArmStatsLike(Protocol):
@@ -99,54 +100,6 @@ class Publisher(Protocol):
     def publish_status(self, payload: bytes) -> None: ...
 
     def set_calibration(self, payload: bytes) -> None: ...
-
-
-@dataclass(frozen=True)
-class ServedCalibration:
-    """A model in force with where it came from and the exact bytes that were validated."""
-
-    model: KinematicModel
-    source: str
-    document: bytes
-    loaded_t_ns: int
-    path: Path | None = None
-    stamp: tuple[int, int, int] | None = None  # (mtime_ns, size, inode) when loaded
-
-    @property
-    def digest(self) -> str:
-        return self.model.digest()
-
-
-def _stamp(path: Path) -> tuple[int, int, int] | None:
-    try:
-        st = path.stat()
-    except OSError:
-        return None
-    return (st.st_mtime_ns, st.st_size, st.st_ino)
-
-
-def load_calibration(spec: str) -> ServedCalibration:
-    """Load ``spec``: a file path or ``preset:NAME``. Raises FileFormatError."""
-    path = parse_spec(spec).path()
-    stamp = _stamp(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise FileFormatError(path, [("", f"cannot read: {exc.strerror or exc}")]) from exc
-    model = parse_calibration(data, path)
-    return ServedCalibration(model, spec, data, time.time_ns(), path, stamp)
-
-
-def calibration_from_arm(info: Any) -> ServedCalibration:
-    """The nominal model from the arm's own EEPROM block (``calibration = "arm"``)."""
-    from idcmm.calibration.sdk import model_from_dh05
-
-    dh = info.dh05
-    if dh is None:
-        raise FileFormatError("arm", [("dh05", "the arm sent no DH0.5 parameter block")])
-    model = model_from_dh05(dh.alpha_raw, dh.a_mils, dh.d_mils, dh.beta_raw, arm=info.identity())
-    doc = json.dumps(calibration_document(model), indent=2).encode()
-    return ServedCalibration(model, ARM, doc, time.time_ns())
 
 
 class Service:
@@ -261,7 +214,7 @@ class Service:
             if self._state is State.STARTING:
                 self._set_state(State.SIGNING_ON)
             try:
-                opened = self._open_arm()
+                opened = open_unless_stopped(self._connect, self._stop)
             except (ArmError, OSError) as exc:
                 self._fault(exc)
                 self._wait(backoff.next())
@@ -290,42 +243,6 @@ class Service:
         self._tell_listeners(lambda listener: listener.on_stop())
         if self._notifier is not None:
             self._notifier.stopping()
-
-    def _open_arm(self) -> ArmLike | None:
-        """``connect()`` on a thread of its own, so that a stop is not held up by a sign-on
-        to an arm that does not answer (the driver tries for up to 3 s): None once a stop
-        is asked first. An arm that opens after that is closed by the attempt itself."""
-        lock = threading.Lock()
-        done = threading.Event()
-        abandoned = False
-        outcome: list[ArmLike | BaseException] = []
-
-        def attempt() -> None:
-            result: ArmLike | BaseException
-            try:
-                result = self._connect()
-            except BaseException as exc:
-                result = exc
-            with lock:
-                if not abandoned:
-                    outcome.append(result)
-                    done.set()
-                    return
-            if not isinstance(result, BaseException):
-                with contextlib.suppress(ArmError, OSError):
-                    result.close()
-
-        threading.Thread(target=attempt, name="idcmm-connect", daemon=True).start()
-        while not done.wait(STOP_POLL_S):
-            if self._stop.is_set():
-                with lock:
-                    if not done.is_set():
-                        abandoned = True
-                        return None
-        result = outcome[0]
-        if isinstance(result, BaseException):
-            raise result
-        return result
 
     def _wait(self, seconds: float) -> None:
         """Back off, still pinging the watchdog and serving reloads."""
@@ -423,7 +340,7 @@ class Service:
         cal = self._cal
         if cal is None or cal.path is None:
             return False
-        return _stamp(cal.path) != cal.stamp
+        return file_stamp(cal.path) != cal.stamp
 
     def _reload_calibration(self) -> bool:
         cal = self._cal
@@ -435,7 +352,7 @@ class Service:
         except FileFormatError as exc:
             self._cal_error = str(exc)
             # remember the refused version so a bad file is reported once, not every second
-            self._cal = replace(cal, stamp=_stamp(cal.path))
+            self._cal = replace(cal, stamp=file_stamp(cal.path))
             log.error("calibration refused, keeping %s in force: %s", cal.digest, exc)
             self._publish_status()
             return False
@@ -450,7 +367,7 @@ class Service:
             self._checks, self._checks_stamp = [], None
             return
         path = history_beside(cal.path)
-        stamp = _stamp(path)
+        stamp = file_stamp(path)
         if force or stamp != self._checks_stamp:
             self._checks, self._checks_stamp = read_history(path), stamp
 

@@ -25,7 +25,7 @@ from idcmm.daemon.signals import StopSignals
 if TYPE_CHECKING:
     import zenoh
 
-    from idcmm.daemon.service.loop import ServedCalibration
+    from idcmm.daemon.service.served import ServedCalibration
 
 log = logging.getLogger(__name__)
 
