@@ -86,6 +86,39 @@ def append_history(path: Path, record: Mapping[str, Any]) -> None:
         f.flush()
 
 
+def history_problem(path: Path) -> str | None:
+    """Why ``path`` cannot take a check's line: it holds something other than checks
+    (``None``: it is missing, empty, or a history; a torn last line is a crash's)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError) as exc:
+        return f"cannot be read ({exc})"
+    expected = f"expected a check history ({HISTORY_FORMAT} JSON lines)"
+    try:
+        whole = json.loads(text)
+    except ValueError:
+        whole = None
+    if isinstance(whole, dict) and whole.get("format") not in (None, HISTORY_FORMAT):
+        return f"this is an {whole['format']} file, {expected}"
+    lines = text.splitlines()
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            doc = json.loads(line)
+        except ValueError:
+            if i == len(lines) and not text.endswith("\n"):
+                continue
+            return f"line {i} is not JSON, {expected}"
+        kind = doc.get("format") if isinstance(doc, dict) else None
+        if kind != HISTORY_FORMAT:
+            what = f"an {kind} document" if isinstance(kind, str) else "no check"
+            return f"line {i} is {what}, {expected}"
+    return None
+
+
 def read_history(path: Path) -> list[dict[str, Any]]:
     """Every readable check of the history, oldest first (a torn last line is skipped)."""
     try:

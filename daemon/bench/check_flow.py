@@ -46,12 +46,13 @@ from idcmm.calibration.check_history import (
     append_history,
     find_check,
     history_beside,
+    history_problem,
     history_record,
     read_history,
 )
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.planning.verification import VerificationPlan
-from idcmm.calibration.session import Session
+from idcmm.calibration.session import Session, SessionWriter
 from idcmm.calibration.uncertainty import NO_COVARIANCE
 from idcmm.daemon.bench.arms import ArmSource
 from idcmm.daemon.bench.display import Display
@@ -59,6 +60,7 @@ from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.options import Remembered, VerifyOptions
 from idcmm.daemon.bench.verification_flow import VerificationFlow, installed_calibration
 from idcmm.daemon.bench.workflow import command_line
+from idcmm.daemon.outputs import check_output
 
 
 @dataclass(frozen=True)
@@ -112,7 +114,8 @@ class CheckFlow(VerificationFlow):
         return super().choose_calibration(own=own, emulated=emulated)
 
     def check_decidable(self) -> None:
-        """A check compares within the calibration's uncertainty: it must state one."""
+        """A check compares within the calibration's uncertainty: it must state one. Its
+        history and reference must be writable, and the history a history."""
         assert self.calibrated is not None
         model, source = self.calibrated
         if model.covariance is None:
@@ -120,6 +123,30 @@ class CheckFlow(VerificationFlow):
                 f"{source}: {NO_COVARIANCE}, and a check compares within it; recalibrate "
                 "(idcmmd calibrate --install writes the covariance)"
             )
+        flag = "--history" if self.remembered.history else "the history"
+        for path in (self.history, self.history.with_name(REFERENCE_NAME)):
+            check_output(flag, path, overwrite=True)
+        problem = history_problem(self.history)
+        if problem is not None:
+            raise GuideError(f"{flag} {self.history}: {problem}")
+
+    def open_session(self, path: Path, identity: dict[str, str]) -> SessionWriter:
+        writer = super().open_session(path, identity)
+        assert self.plan is not None
+        try:
+            refuse_other_plan(path, self.plan)
+        except GuideError:
+            writer.close()
+            raise
+        return writer
+
+    def plan_line(self) -> str:
+        plan = self.plan
+        assert plan is not None
+        return (
+            f"plan: {len(plan.length)} hole pairs of the cuboid, one seat place × "
+            f"{len(plan.spat[0].articulations)} articulations, the same places every check"
+        )
 
     @property
     def history(self) -> Path:
@@ -137,6 +164,7 @@ class CheckFlow(VerificationFlow):
             plan = VerificationPlan.from_json(session.header.meta["plan"])
         except (KeyError, TypeError, ValueError) as exc:
             raise GuideError(f"{session.path}: not a complete check session ({exc})") from None
+        refuse_other_plan(Path(session.path), plan)
         reference_path = self.history.with_name(REFERENCE_NAME)
         reference = None if self.remembered.new_reference else read_reference(reference_path)
         now = datetime.now(UTC)
@@ -179,6 +207,18 @@ class CheckFlow(VerificationFlow):
             "--new-reference" if self.remembered.new_reference else None,
             "--json" if self.options.json else None,
         )  # fmt: skip
+
+
+def refuse_other_plan(path: Path, plan: VerificationPlan) -> None:
+    """Refuse a session planned otherwise than a check (``idcmmd verify``'s, say)."""
+    shape = (len(plan.length), [len(p.articulations) for p in plan.spat], plan.seed)
+    if shape != (CHECK_PAIRS, [CHECK_ARTICULATIONS], CHECK_SEED):
+        raise GuideError(
+            f"{path}: not a check session ({len(plan.length)} hole pairs, "
+            f"{len(plan.spat)} seat places, seed {plan.seed}; a check is {CHECK_PAIRS} pairs "
+            f"and one seat place × {CHECK_ARTICULATIONS}, seed {CHECK_SEED}): evaluate a "
+            f"verification with idcmmd verify --resume {path}"
+        )
 
 
 def format_check(result: CheckResult, *, source: str, history: str) -> str:

@@ -49,7 +49,8 @@ def register(subparsers: Subparsers) -> None:
     p.add_argument(
         "--calibration",
         metavar="CAL",
-        help="the calibration to check: a file or preset:NAME (default: the installed one)",
+        help="the calibration file to check, one that states its covariance as idcmmd "
+        "calibrate writes it (default: the installed one)",
     )
     p.add_argument(
         "--config",
@@ -62,8 +63,8 @@ def register(subparsers: Subparsers) -> None:
     p.add_argument(
         "--history",
         metavar="FILE",
-        help="the history to append to (checks.jsonl beside the calibration; the reference "
-        "check-reference.json beside it)",
+        help="the history to append the verdict to (default: checks.jsonl beside the "
+        "calibration); the positions' reference is kept beside it, check-reference.json",
     )
     p.add_argument(
         "--new-reference",
@@ -75,7 +76,8 @@ def register(subparsers: Subparsers) -> None:
     files.add_argument(
         "--resume",
         metavar="FILE",
-        help="continue this check where it stopped (without --port/--emulate: evaluate it)",
+        help="continue this check where it stopped (without --port/--emulate: evaluate a "
+        "complete one again; the history gets no second line)",
     )
     p.add_argument(
         "--hole-distance",
@@ -83,7 +85,9 @@ def register(subparsers: Subparsers) -> None:
         metavar="MM",
         help="the cuboid's certified hole distance D (the paper's 40.05)",
     )
-    p.add_argument("--seed", type=int, help="emulation seed (0)")
+    p.add_argument(
+        "--seed", type=int, help="the emulated operator's seed (0); the places never change"
+    )
     add_still_options(p)
     p.add_argument(
         "--max-distance-error",

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import json
 from datetime import UTC, datetime, timedelta
 
-from idcmm.calibration.check_history import calibration_health
+from idcmm.calibration.check_history import calibration_health, find_check, history_problem
 
 NOW = datetime(2026, 12, 25, 3, 0, tzinfo=UTC)
 
@@ -61,3 +62,27 @@ def test_only_the_calibration_in_force_counts():
     others = [check(0.1, "drifted", digest="cal-b")]
     assert health(others).recalibrate is None and health(others).last_check_time is None
     assert health(others, made_days_ago=45).recalibrate is not None
+
+
+def test_only_a_history_takes_a_check_line(tmp_path):
+    path = tmp_path / "h.jsonl"
+    assert history_problem(path) is None  # a new one
+    lines = [json.dumps(check(2, "consistent")), json.dumps(check(1, "drifted"))]
+    path.write_text("\n".join(lines) + "\n" + '{"format": "idcm')  # torn by a crash
+    assert history_problem(path) is None
+    path.write_text('{"format": "idcmm-session/1", "meta": {}}\n{"kind": "insertion"}\n')
+    assert history_problem(path) == (
+        "line 1 is an idcmm-session/1 document, expected a check history (idcmm-check/1 JSON lines)"
+    )
+    path.write_text(json.dumps({"format": "idcmm-frame/1", "origin_mm": [0, 0, 0]}, indent=2))
+    assert history_problem(path).startswith("this is an idcmm-frame/1 file, expected a check")
+    path.write_text(lines[0] + "\nnot json\n" + lines[1] + "\n")
+    assert history_problem(path).startswith("line 2 is not JSON")
+
+
+def test_a_check_evaluated_again_is_found_by_its_session_and_calibration():
+    first = {**check(1, "consistent"), "session": "/s.jsonl", "session_created": "T1"}
+    again = {**check(0, "consistent"), "session": "/s.jsonl", "session_created": "T1"}
+    assert find_check([first], again) is first
+    for other in ({"session_created": "T2"}, {"session": "/t.jsonl"}, {"calibration": {}}):
+        assert find_check([first], {**again, **other}) is None

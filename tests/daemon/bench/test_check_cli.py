@@ -152,6 +152,7 @@ def test_a_resumed_check_remembers_its_history_and_reference_options(checks, tmp
     """--history and --new-reference shape where the verdict goes: the session keeps them,
     the printed command names them, and a resume with the session alone honours them."""
     session, history = tmp_path / "s.jsonl", tmp_path / "elsewhere" / "h.jsonl"
+    history.parent.mkdir()
     cal = str(checks["cal"])
     code, text = interrupted_check("--calibration", cal, "--session", str(session),
                                    "--history", str(history), "--new-reference")  # fmt: skip
@@ -215,3 +216,35 @@ def test_ctrl_c_mid_check_keeps_the_readings_and_prints_a_command_that_finishes(
     assert done.returncode == 0, done.stdout + done.stderr
     assert "Verdict: CONSISTENT" in done.stdout
     assert len(read_history(history)) == 1 and (tmp_path / "check-reference.json").is_file()
+
+
+def test_a_history_that_is_another_file_is_refused_before_anything_is_written(checks, tmp_path):
+    """A calibration (or any non-check file) given as --history is left as it was."""
+    session, cal = checks["runs"][1][3], checks["cal"]
+    wrong = tmp_path / "calibration.json"
+    wrong.write_bytes(cal.read_bytes())
+    rc, out, err = run("--resume", str(session), "--calibration", str(cal), "--history", str(wrong))
+    assert rc == 2 and out == ""
+    assert err.startswith(f"idcmmd check: --history {wrong}: this is an idcmm-calibration/1 file")
+    assert "expected a check history (idcmm-check/1 JSON lines)" in err
+    assert len(err.strip().splitlines()) == 1 and wrong.read_bytes() == cal.read_bytes()
+    rc, _, err = run(
+        "--resume", str(session), "--calibration", str(cal), "--history", str(tmp_path)
+    )
+    assert rc == 2 and "is a folder" in err
+    rc, _, err = run("--emulate", "--yes", "--calibration", str(cal), "--history", str(wrong))
+    assert rc == 2 and "idcmm-check/1" in err  # before the arm is even connected
+    assert wrong.read_bytes() == cal.read_bytes()
+
+
+def test_a_verification_session_is_not_taken_for_a_check(checks, tmp_path):
+    session = tmp_path / "v.jsonl"
+    argv = ["verify", "--emulate", "--yes", "--calibration", str(checks["cal"]), "--json"]
+    argv += ["--locations", "1", "--places", "1", "--articulations", "3", "--session", str(session)]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert main(argv) == 0
+    history = tmp_path / "h.jsonl"
+    rc, out, err = run("--resume", str(session), "--calibration", str(checks["cal"]),
+                       "--history", str(history))  # fmt: skip
+    assert rc == 2 and out == "" and not history.exists()
+    assert f"{session}: not a check session" in err and "idcmmd verify --resume" in err
