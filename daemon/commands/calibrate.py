@@ -23,11 +23,10 @@ from idcmm.daemon.outputs import check_output, check_output_folder, check_plot, 
 
 if TYPE_CHECKING:
     from idcmm.calibration.session import Session
-    from idcmm.daemon.commands import Subparsers
-
-if TYPE_CHECKING:
+    from idcmm.calibration.solver.fit import Method
     from idcmm.daemon.bench.arms import OperatorWrap
     from idcmm.daemon.bench.calibration_flow import CalibrationFlow
+    from idcmm.daemon.commands import Subparsers
 
 log = logging.getLogger(__name__)
 
@@ -309,7 +308,7 @@ def _wrist_flip(choice: str) -> Literal["alternate"] | bool:
     return "alternate" if choice == "alternate" else False
 
 
-def _register_simulate(verbs: Any) -> None:
+def _register_simulate(verbs: Subparsers) -> None:
     parser = verbs.add_parser(
         "simulate",
         help="simulate a calibration experiment (the guided design or the paper's) into a folder",
@@ -450,7 +449,7 @@ def _print_validation(session: Session, paths: dict[str, Path]) -> None:
 
 
 # ---------------------------------------------------------------------- solve
-def _register_solve(verbs: Any) -> None:
+def _register_solve(verbs: Subparsers) -> None:
     p = verbs.add_parser(
         "solve",
         help="solve a session of fixture insertions into a calibration file",
@@ -520,7 +519,7 @@ def _register_solve(verbs: Any) -> None:
     p.set_defaults(run=run_solve)
 
 
-def solve_method(args: argparse.Namespace) -> Any:
+def solve_method(args: argparse.Namespace) -> Method:
     """The one strategy the flags name (``--paper`` and ``--tuned-spsa`` run SPSA alone)."""
     from idcmm.calibration.solver.fit import Method
 

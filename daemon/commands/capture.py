@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TextIO
 
 from idcmm.daemon.argtypes import integer, millimetres, positive_mm
 from idcmm.daemon.config import add_zenoh_arguments
@@ -225,12 +225,12 @@ class Scanner:
 class Live:
     """One line that shows the count and the last point (rewritten on a terminal)."""
 
-    def __init__(self, stream: Any) -> None:
+    def __init__(self, stream: TextIO) -> None:
         self.stream = stream
         self.tty = bool(getattr(stream, "isatty", lambda: False)())
         self._open = False
 
-    def show(self, p: Any, count: int) -> None:
+    def show(self, p: CapturedPoint, count: int) -> None:
         x, y, z = p.tip_mm
         text = f"{count:5d} points  last #{p.n} {p.kind:5s} ({x:10.3f}, {y:10.3f}, {z:10.3f}) mm"
         if self.tty:

@@ -22,6 +22,7 @@ import queue
 import re
 import sys
 import time
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from idcmm.daemon.calspec import is_arm
@@ -91,7 +92,7 @@ class _Board:
             self.points.put((arm, msg))
 
 
-def _fmt3(v: Any) -> str:
+def _fmt3(v: Sequence[float] | None) -> str:
     return "(" + ", ".join(f"{x:9.3f}" for x in v) + ")" if v else "(no data)"
 
 
