@@ -16,6 +16,7 @@ try from a coarse search over the wrist joints.
 
 from __future__ import annotations
 
+import enum
 import math
 from collections.abc import Sequence
 
@@ -23,6 +24,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from idcmm.calibration.model import N_JOINTS, KinematicModel
+
+
+class IKMiss(enum.StrEnum):
+    """Why a row of :func:`solve_branch` is not ``ok`` (a str, so it prints as its reason)."""
+
+    NONE = ""  # the row is ok
+    NO_CONVERGENCE = "no convergence"
+    ELBOW_DOWN = "elbow down"
+    OTHER_WRIST_BRANCH = "other wrist branch"
+
 
 #: A converged IK answer puts the tip within this of the target (mm) and the
 #: axis within this of the wanted axis (as a vector difference, so radians).
@@ -272,12 +283,12 @@ def solve_branch(
     axes: NDArray[np.float64],
     flipped: NDArray[np.bool_],
     seed_gamma_deg: ArrayLike | None = None,
-) -> tuple[NDArray[np.float64], NDArray[np.bool_], list[str]]:
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], list[IKMiss]]:
     """IK from the geometric seed (or ``seed_gamma_deg``) plus its checks, for N targets.
 
     Returns ``(gamma, ok, reasons)``: γ (N, 5) wrapped to [-180, 180), whether
     each row converged (:data:`IK_TOLERANCE`) with the elbow up and the wanted
-    wrist posture, and a short reason for each row that did not.
+    wrist posture, and why each row that did not missed (:class:`IKMiss`).
     """
     seed = (
         seed_pose(model, points, axes, wrist_flipped=flipped)
@@ -304,13 +315,16 @@ def solve_branch(
         elbow_up[redo[ok2]] = True
         converged[redo[ok2]] = True
         ok[redo[ok2]] = True
-    reasons = [
-        ""
-        if o
-        else ("no convergence" if not c else "elbow down" if not e else "other wrist branch")
-        for o, c, e in zip(ok, converged, elbow_up, strict=True)
-    ]
+    reasons = [_miss(o, c, e) for o, c, e in zip(ok, converged, elbow_up, strict=True)]
     return gamma, ok, reasons
+
+
+def _miss(ok: bool, converged: bool, elbow_up: bool) -> IKMiss:
+    if ok:
+        return IKMiss.NONE
+    if not converged:
+        return IKMiss.NO_CONVERGENCE
+    return IKMiss.OTHER_WRIST_BRANCH if elbow_up else IKMiss.ELBOW_DOWN
 
 
 def wrist_seed(

@@ -10,6 +10,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from idcmm.calibration.fixture import DOWN, Placement
 from idcmm.calibration.ik import (
+    IKMiss,
     readings_from_gamma,
     solve_branch,
     tangent_basis,
@@ -168,7 +169,7 @@ class VirtualArm:
             g, ok, reasons = solve_branch(self.model, points[todo], axes, flips[todo])
             # Tilted sideways, joint 4 sits near ±90° and the two wrist postures
             # are hard to tell apart: a converged pose in the other serves as well.
-            ok |= np.array([r == "other wrist branch" for r in reasons], dtype=bool)
+            ok |= np.array([r is IKMiss.OTHER_WRIST_BRANCH for r in reasons], dtype=bool)
             ok &= wrap_clearance(self.model, g) > WRAP_MARGIN_DEG
             gamma[todo[ok]] = g[ok]
             todo = todo[~ok]

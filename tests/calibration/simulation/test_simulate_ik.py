@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 
 from idcmm.calibration.ik import (
+    IKMiss,
     branch_of,
     gamma_from_readings,
     reading_from_gamma_one,
     readings_from_gamma,
+    solve_branch,
     wrap180,
     wrap_clearance,
 )
@@ -131,3 +133,22 @@ def test_ik_solves_a_large_batch_in_one_call(truth: KinematicModel) -> None:
     tips, axes = truth.tip_and_axis((gamma - e) / f)
     assert np.max(np.abs(tips - pts)) < 1e-9
     assert np.max(np.abs(axes - [0.0, 0.0, -1.0])) < 1e-9
+
+
+def test_solve_branch_says_why_a_row_missed(truth: KinematicModel) -> None:
+    """Each miss has its kind: a row seeded at a known pose converges back to it, so
+    asking for the other wrist posture there is that miss, and a target 2 m away
+    never converges."""
+    gamma = np.array([[10.0, 45.0, -30.0, 5.0, 150.0], [10.0, 45.0, -30.0, 5.0, 150.0]])
+    tip, axis = truth.tip_and_axis(readings_from_gamma(truth, gamma))
+    elbow_up, wrist = branch_of(gamma)
+    assert elbow_up.all()
+    flipped = np.array([wrist[0], not wrist[1]])
+    _, ok, reasons = solve_branch(truth, tip, axis, flipped, seed_gamma_deg=gamma[0])
+    assert ok.tolist() == [True, False]
+    assert reasons == [IKMiss.NONE, IKMiss.OTHER_WRIST_BRANCH]
+    assert all(isinstance(r, IKMiss) for r in reasons)  # kinds, not free text
+    far = np.array([[2000.0, 0.0, 30.0]])
+    _, ok, reasons = solve_branch(truth, far, axis[:1], flipped[:1], seed_gamma_deg=gamma[0])
+    assert not ok[0] and reasons == [IKMiss.NO_CONVERGENCE]
+    assert str(IKMiss.NO_CONVERGENCE) == "no convergence"  # what a report prints
