@@ -197,6 +197,10 @@ class CheckFlow(VerificationFlow):
         self.out.flush()
         return 0 if result.verdict is Verdict.CONSISTENT else 1
 
+    def continue_command(self) -> str:
+        """The workflow's, and ``--json`` when the report was to be JSON."""
+        return super().continue_command() + (" --json" if self.options.json else "")
+
     def finish_command(self) -> str:
         cal = self.calibrated[1] if self.calibrated else "CAL.json"
         spec = self.remembered.calibration or (cal if Path(cal).exists() else None)

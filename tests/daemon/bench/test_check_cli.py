@@ -248,3 +248,11 @@ def test_a_verification_session_is_not_taken_for_a_check(checks, tmp_path):
                        "--history", str(history))  # fmt: skip
     assert rc == 2 and out == "" and not history.exists()
     assert f"{session}: not a check session" in err and "idcmmd verify --resume" in err
+
+
+def test_an_interrupted_json_check_continues_as_json(checks, tmp_path):
+    session = tmp_path / "s.jsonl"
+    argv = ("--calibration", str(checks["cal"]), "--session", str(session), "--json")
+    code, text = interrupted_check(*argv)
+    assert code == 130
+    assert shlex.split(text.strip().splitlines()[-1])[-1] == "--json"
