@@ -15,11 +15,15 @@ The figures: bench time (estimate and actual, minutes), cuboid placements,
 the held-out hole ratio (mean |distance − D| of the pool's pairs, calibrated
 over the true arm's) and the articulation spread ratio (RMS of the pool's tips
 about their place's mean, calibrated over true), and whether every planted
-mistake was caught. Targets (issue 18): ≤ 20 min and ≤ 25 placements, holes
-≤ 1.08×, articulation ≤ 1.3×, every mistake caught.
+mistake was caught. Targets (issue 18): ≤ 20 min (for the default repeats or
+fewer: more repeats are more insertions) and ≤ 25 placements, holes ≤ 1.08×,
+articulation ≤ 1.3×, every mistake caught.
 
-    python bench/guided.py [--seeds 0,1,2,3,4] [--mistakes 0,3] [--repeats default,4,16]
-                           [--jobs 2] [-- extra calibrate flags]
+    python bench/guided.py [--seeds 0,1,2,3,4] [--mistakes 0,3] [--repeats 4,16]
+                           [--jobs 3] [-- extra calibrate flags]
+
+Twenty calibrations and five pools take about 4 minutes on 2 cores (most of
+it the emulated arm's still windows; about 4 minutes of CPU).
 
 Prints the figures as JSON, then as a table.
 """
@@ -42,13 +46,27 @@ from idcmm.calibration.files import read_calibration
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import Session, read_session
+from idcmm.daemon.bench.options import CalibrateOptions
 
 TARGETS = {"minutes": 20.0, "placements": 25, "hole_ratio": 1.08, "articulation_ratio": 1.3}
 
 
-def _run(argv: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
-    proc = subprocess.run(argv, capture_output=True, text=True, check=False, env=env)
-    if proc.returncode != 0:
+#: A run whose emulated arm stopped streaming (a machine loaded by other work) is run again.
+STALLED = "the device stopped answering"
+
+
+def _run(
+    argv: list[str], env: dict[str, str], files: list[Path], ok: tuple[int, ...] = (0,)
+) -> subprocess.CompletedProcess[str]:
+    """Run; a stalled run (:data:`STALLED`) once more from scratch (its ``files`` removed)."""
+    for _ in range(3):
+        for f in files:
+            f.unlink(missing_ok=True)
+        proc = subprocess.run(argv, capture_output=True, text=True, check=False, env=env)
+        if STALLED not in proc.stderr:
+            break
+        print(f"stalled, again: {' '.join(argv[3:6])} …", file=sys.stderr)
+    if proc.returncode not in ok:
         raise SystemExit(f"{' '.join(argv)}: exit {proc.returncode}\n{proc.stderr[-3000:]}")
     return proc
 
@@ -78,6 +96,7 @@ def pool_for(seed: int, folder: Path, a: argparse.Namespace) -> Path:
             "--articulations", str(a.pool_articulations), "--session", str(path),
         ],
         env,
+        [path],
     )  # fmt: skip
     return path
 
@@ -94,11 +113,18 @@ def calibrate(
         "--emulate-mistakes", str(mistakes),
         *(["--repeats", repeats] if repeats != "default" else []), *extra,
     ]  # fmt: skip
-    doc = json.loads(_run(argv, env).stdout)
+    proc = _run(
+        argv, env, [session, out], ok=(0, 1)
+    )  # 1: the solve refused the calibration (say why)
+    doc = json.loads(proc.stdout)
     bench = doc["bench"]
-    true = load_preset("paper-true")
-    cal_holes, cal_spread = judge(read_calibration(out), pool)
-    true_holes, true_spread = judge(true, pool)
+    true_holes, true_spread = judge(load_preset("paper-true"), pool)
+    if proc.returncode == 0:
+        cal_holes, cal_spread = judge(read_calibration(out), pool)
+        written = "written"
+    else:
+        cal_holes = cal_spread = None
+        written = "refused: " + proc.stderr.strip().splitlines()[0].partition(": ")[2]
     return {
         "seed": seed,
         "mistakes": mistakes,
@@ -111,17 +137,56 @@ def calibrate(
         "refusals": bench["refusals"],
         "planted": bench["mistakes"],
         "all_caught": all(m["caught"] for m in bench["mistakes"]),
+        "false_refusals": false_refusals(read_session(session), bench["mistakes"]),
+        "calibration": written,
         "hole_mm": {"calibrated": cal_holes, "true arm": true_holes},
         "articulation_mm": {"calibrated": cal_spread, "true arm": true_spread},
-        "hole_ratio": cal_holes / true_holes,
-        "articulation_ratio": cal_spread / true_spread,
+        "hole_ratio": None if cal_holes is None else cal_holes / true_holes,
+        "articulation_ratio": None if cal_spread is None else cal_spread / true_spread,
     }
+
+
+def false_refusals(session: Session, planted: list[dict[str, Any]]) -> int:
+    """Refusals at steps where no mistake was planted (a careful operator asked again)."""
+    at = set()
+    for m in planted:
+        where = (m["place"], m["articulation"]) if m["record"] == "spat" else (
+            m["location"], m["hole"])  # fmt: skip
+        at.add((m["record"], *where))
+    return sum(
+        (r.refused, r.location, r.articulation if r.refused == "spat" else r.hole) not in at
+        for r in session.refusals
+    )
+
+
+def _max(values: Any) -> float | None:
+    found = [v for v in values if v is not None]
+    return max(found) if found else None
+
+
+def summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (mistakes, repeats): the worst figures over the seeds."""
+    out = []
+    for key in sorted({(r["mistakes"], r["repeats"]) for r in rows}):
+        group = [r for r in rows if (r["mistakes"], r["repeats"]) == key]
+        out.append({
+            "mistakes": key[0], "repeats": key[1], "seeds": len(group),
+            "max_estimate_min": max(r["estimate_min"] for r in group),
+            "max_placements": max(r["planned_placements"] for r in group),
+            "solves_refused": sum(r["calibration"] != "written" for r in group),
+            "max_hole_ratio": _max(r["hole_ratio"] for r in group),
+            "max_articulation_ratio": _max(r["articulation_ratio"] for r in group),
+            "planted": sum(len(r["planted"]) for r in group),
+            "caught": sum(m["caught"] for r in group for m in r["planted"]),
+            "false_refusals": sum(r["false_refusals"] for r in group),
+        })  # fmt: skip
+    return out
 
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = (
         f"{'seed':>4} {'mist':>4} {'rep':>7} {'est min':>7} {'act min':>7} {'place':>5} "
-        f"{'refused':>7} {'caught':>7} {'holes ×':>7} {'artic ×':>7}"
+        f"{'refused':>7} {'false':>5} {'caught':>7} {'holes ×':>7} {'artic ×':>7}"
     )
     lines = [head]
     for r in rows:
@@ -129,18 +194,27 @@ def table(rows: list[dict[str, Any]]) -> str:
         lines.append(
             f"{r['seed']:>4} {r['mistakes']:>4} {r['repeats']:>7} {r['estimate_min']:>7.1f} "
             f"{r['actual_min']:>7.1f} {r['placements']:>5} {r['refusals']['total']:>7} "
-            f"{caught:>3}/{len(r['planted']):<3} {r['hole_ratio']:>7.3f} "
-            f"{r['articulation_ratio']:>7.3f}"
+            f"{r['false_refusals']:>5} {caught:>3}/{len(r['planted']):<3} "
+            + (
+                f"{r['hole_ratio']:>7.3f} {r['articulation_ratio']:>7.3f}"
+                if r["hole_ratio"] is not None
+                else f"  {r['calibration']}"
+            )
         )
     return "\n".join(lines)
+
+
+def _default_or_fewer(repeats: str) -> bool:
+    """Whether a run has the default repeats or fewer (the time target is the default's)."""
+    return repeats == "default" or int(repeats) <= CalibrateOptions().repeats
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0,1,2,3,4")
     ap.add_argument("--mistakes", default="0,3", help="--emulate-mistakes values (0,3)")
-    ap.add_argument("--repeats", default="default", help="--repeats values, 'default' for none")
-    ap.add_argument("--jobs", type=int, default=2, help="runs at once (2)")
+    ap.add_argument("--repeats", default="4,16", help="--repeats values, 'default' for none")
+    ap.add_argument("--jobs", type=int, default=3, help="runs at once (3)")
     ap.add_argument("--pool-locations", type=int, default=30)
     ap.add_argument("--pool-places", type=int, default=8)
     ap.add_argument("--pool-articulations", type=int, default=6)
@@ -163,14 +237,16 @@ def main() -> int:
                 )
             )
     ok = all(
-        r["estimate_min"] <= TARGETS["minutes"]
+        r["calibration"] == "written"
+        and r["all_caught"]
+        and (r["estimate_min"] <= TARGETS["minutes"] or not _default_or_fewer(r["repeats"]))
         and r["planned_placements"] <= TARGETS["placements"]
         and r["hole_ratio"] <= TARGETS["hole_ratio"]
         and r["articulation_ratio"] <= TARGETS["articulation_ratio"]
-        and r["all_caught"]
         for r in rows
     )
-    doc = {"benchmark": "guided", "targets": TARGETS, "all_met": ok, "runs": rows}
+    doc = {"benchmark": "guided", "targets": TARGETS, "all_met": ok, "summary": summary(rows),
+           "runs": rows}  # fmt: skip
     print(json.dumps(doc, indent=2))
     print()
     print(table(rows))

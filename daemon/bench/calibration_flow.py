@@ -190,8 +190,8 @@ class CalibrationFlow(Workflow):
         steps = self.steps
         repeats = [s for s in steps if s.kind is StepKind.REPEAT]
         holes = [s for s in steps if s.kind is StepKind.INSERTION]
-        seats = [s for s in steps if isinstance(s, SpatStep)]
-        parts = [
+        seats: list[Step] = [s for s in steps if isinstance(s, SpatStep)]
+        parts: list[list[Step]] = [
             [s for s in holes if not s.validation],
             [s for s in holes if s.validation],
             [s for s in seats if not s.validation],
