@@ -13,6 +13,7 @@ from idcmm.daemon.errors import UsageError
 if TYPE_CHECKING:
     from idcmm.daemon.bench.arms import OperatorWrap
     from idcmm.daemon.bench.check_flow import CheckFlow
+    from idcmm.daemon.commands import Subparsers
 
 DESCRIPTION = """\
 A two-minute interim check of the arm against its calibration, guided step by step.
@@ -37,7 +38,7 @@ Exit status: 0 consistent, 1 drifted (or a failure after the collection),
 """
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "check",
         help="interim check: a few readings against the installed calibration",
@@ -48,7 +49,8 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--calibration",
         metavar="CAL",
-        help="the calibration to check: a file or preset:NAME (default: the installed one)",
+        help="the calibration file to check, one that states its covariance as idcmmd "
+        "calibrate writes it (default: the installed one)",
     )
     p.add_argument(
         "--config",
@@ -61,8 +63,8 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--history",
         metavar="FILE",
-        help="the history to append to (checks.jsonl beside the calibration; the reference "
-        "check-reference.json beside it)",
+        help="the history to append the verdict to (default: checks.jsonl beside the "
+        "calibration); the positions' reference is kept beside it, check-reference.json",
     )
     p.add_argument(
         "--new-reference",
@@ -74,7 +76,8 @@ def register(subparsers: Any) -> None:
     files.add_argument(
         "--resume",
         metavar="FILE",
-        help="continue this check where it stopped (without --port/--emulate: evaluate it)",
+        help="continue this check where it stopped (without --port/--emulate: evaluate a "
+        "complete one again; the history gets no second line)",
     )
     p.add_argument(
         "--hole-distance",
@@ -82,7 +85,9 @@ def register(subparsers: Any) -> None:
         metavar="MM",
         help="the cuboid's certified hole distance D (the paper's 40.05)",
     )
-    p.add_argument("--seed", type=int, help="emulation seed (0)")
+    p.add_argument(
+        "--seed", type=int, help="the emulated operator's seed (0); the places never change"
+    )
     add_still_options(p)
     p.add_argument(
         "--max-distance-error",

@@ -32,12 +32,13 @@ from idcmm.daemon.config import (
 )
 
 if TYPE_CHECKING:
-    from idcmm.daemon.service.loop import Calibration
+    from idcmm.daemon.commands import Subparsers
+    from idcmm.daemon.service.served import ServedCalibration
 
 log = logging.getLogger(__name__)
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "run",
         help="stream the arm, apply the calibration, publish tips over Zenoh",
@@ -91,7 +92,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
     return settings
 
 
-def resolve_calibration(settings: Settings) -> Calibration | None:
+def resolve_calibration(settings: Settings) -> ServedCalibration | None:
     """The calibration to start with (None: taken from the arm at connection)."""
     spec = settings.calibration
     if spec is None:
@@ -104,7 +105,7 @@ def resolve_calibration(settings: Settings) -> Calibration | None:
     if is_arm(spec):
         return None
     from idcmm.calibration.fileio import FileFormatError
-    from idcmm.daemon.service.loop import load_calibration
+    from idcmm.daemon.service.served import load_calibration
 
     try:
         return load_calibration(spec)
@@ -112,7 +113,7 @@ def resolve_calibration(settings: Settings) -> Calibration | None:
         raise ConfigError(f"calibration refused: {exc}") from None
 
 
-def banner(settings: Settings, calibration: Calibration | None, url: str) -> None:
+def banner(settings: Settings, calibration: ServedCalibration | None, url: str) -> None:
     """One line on stderr once the daemon serves: which arm, which calibration, where."""
     print(
         f"idcmmd run: arm {url}, calibration "

@@ -21,14 +21,12 @@ second, at "housekeeping".
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
-from pathlib import Path
 from typing import Any, Protocol
 
 from idcmm.calibration.check_history import (
@@ -38,12 +36,12 @@ from idcmm.calibration.check_history import (
     read_history,
 )
 from idcmm.calibration.fileio import FileFormatError
-from idcmm.calibration.files import calibration_document, parse_calibration
 from idcmm.calibration.model import KinematicModel
 from idcmm.daemon import __version__
-from idcmm.daemon.calspec import ARM, SpecKind, is_arm, parse_spec
+from idcmm.daemon.calspec import SpecKind, is_arm, parse_spec
 from idcmm.daemon.config import Settings
 from idcmm.daemon.messages import CalibrationInfo, DeviceInfo, LastCheck, State, StatusMessage
+from idcmm.daemon.service.connecting import open_unless_stopped
 from idcmm.daemon.service.listeners import (
     Listener,
     PointPublisher,
@@ -53,6 +51,12 @@ from idcmm.daemon.service.listeners import (
     WallClock,
 )
 from idcmm.daemon.service.points import tip_uncertainty_note
+from idcmm.daemon.service.served import (
+    ServedCalibration,
+    calibration_from_arm,
+    file_stamp,
+    load_calibration,
+)
 from idcmm.driver.arm import ButtonEvent, JointReading
 from idcmm.driver.errors import ArmError
 
@@ -98,54 +102,6 @@ class Publisher(Protocol):
     def set_calibration(self, payload: bytes) -> None: ...
 
 
-@dataclass(frozen=True)
-class Calibration:
-    """A model in force with where it came from and the exact bytes that were validated."""
-
-    model: KinematicModel
-    source: str
-    document: bytes
-    loaded_t_ns: int
-    path: Path | None = None
-    stamp: tuple[int, int, int] | None = None  # (mtime_ns, size, inode) when loaded
-
-    @property
-    def digest(self) -> str:
-        return self.model.digest()
-
-
-def _stamp(path: Path) -> tuple[int, int, int] | None:
-    try:
-        st = path.stat()
-    except OSError:
-        return None
-    return (st.st_mtime_ns, st.st_size, st.st_ino)
-
-
-def load_calibration(spec: str) -> Calibration:
-    """Load ``spec``: a file path or ``preset:NAME``. Raises FileFormatError."""
-    path = parse_spec(spec).path()
-    stamp = _stamp(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise FileFormatError(path, [("", f"cannot read: {exc.strerror or exc}")]) from exc
-    model = parse_calibration(data, path)
-    return Calibration(model, spec, data, time.time_ns(), path, stamp)
-
-
-def calibration_from_arm(info: Any) -> Calibration:
-    """The nominal model from the arm's own EEPROM block (``calibration = "arm"``)."""
-    from idcmm.calibration.sdk import model_from_dh05
-
-    dh = info.dh05
-    if dh is None:
-        raise FileFormatError("arm", [("dh05", "the arm sent no DH0.5 parameter block")])
-    model = model_from_dh05(dh.alpha_raw, dh.a_mils, dh.d_mils, dh.beta_raw, arm=info.identity())
-    doc = json.dumps(calibration_document(model), indent=2).encode()
-    return Calibration(model, ARM, doc, time.time_ns())
-
-
 class Service:
     """The loop behind ``idcmmd run``; :meth:`run` returns after :meth:`request_stop`.
 
@@ -160,9 +116,10 @@ class Service:
         connect: Connector,
         channels: Publisher,
         *,
-        calibration: Calibration | None,
+        calibration: ServedCalibration | None,
         port_label: str,
         notifier: Any = None,
+        listeners: Sequence[Listener] = (),
     ) -> None:
         if calibration is None and not is_arm(settings.calibration):
             raise ValueError("a calibration is required unless settings.calibration is 'arm'")
@@ -187,8 +144,8 @@ class Service:
         )
         self._counters = StreamCounters(self._t0)
         #: fed in this order: the tip goes out before anything else looks at it
-        self.listeners: list[Listener] = [self._tips, self._points, self._counters]
-        self._cal: Calibration | None = None
+        self.listeners: list[Listener] = [self._tips, self._points, self._counters, *listeners]
+        self._cal: ServedCalibration | None = None
         self._cal_error: str | None = None
         self._cal_warning: str | None = None
         self._state = State.STARTING
@@ -225,6 +182,11 @@ class Service:
         )
 
     # --------------------------------------------------------------- control
+    def add_listener(self, listener: Listener) -> None:
+        """Feed ``listener`` too, after the others (from the next connection on, if one
+        is streaming: the stream takes its listeners when it starts)."""
+        self.listeners.append(listener)
+
     def request_stop(self) -> None:
         """Safe from a signal handler or another thread."""
         self._stop.set()
@@ -234,7 +196,7 @@ class Service:
         self._reload = True
 
     @property
-    def calibration(self) -> Calibration | None:
+    def calibration(self) -> ServedCalibration | None:
         return self._cal
 
     # ------------------------------------------------------------------ loop
@@ -252,12 +214,14 @@ class Service:
             if self._state is State.STARTING:
                 self._set_state(State.SIGNING_ON)
             try:
-                arm = self._connect()
+                opened = open_unless_stopped(self._connect, self._stop)
             except (ArmError, OSError) as exc:
                 self._fault(exc)
                 self._wait(backoff.next())
                 continue
-            self._arm = arm
+            if opened is None:  # a stop came during the sign-on
+                break
+            arm = self._arm = opened
             packets = self._counters.packets
             try:
                 self._on_connected(arm)
@@ -276,6 +240,7 @@ class Service:
             if not self._stop.is_set():
                 self._wait(backoff.next())
         self._set_state(State.STOPPING)
+        self._tell_listeners(lambda listener: listener.on_stop())
         if self._notifier is not None:
             self._notifier.stopping()
 
@@ -375,7 +340,7 @@ class Service:
         cal = self._cal
         if cal is None or cal.path is None:
             return False
-        return _stamp(cal.path) != cal.stamp
+        return file_stamp(cal.path) != cal.stamp
 
     def _reload_calibration(self) -> bool:
         cal = self._cal
@@ -387,7 +352,7 @@ class Service:
         except FileFormatError as exc:
             self._cal_error = str(exc)
             # remember the refused version so a bad file is reported once, not every second
-            self._cal = replace(cal, stamp=_stamp(cal.path))
+            self._cal = replace(cal, stamp=file_stamp(cal.path))
             log.error("calibration refused, keeping %s in force: %s", cal.digest, exc)
             self._publish_status()
             return False
@@ -402,11 +367,11 @@ class Service:
             self._checks, self._checks_stamp = [], None
             return
         path = history_beside(cal.path)
-        stamp = _stamp(path)
+        stamp = file_stamp(path)
         if force or stamp != self._checks_stamp:
             self._checks, self._checks_stamp = read_history(path), stamp
 
-    def _health(self, cal: Calibration) -> CalibrationHealth | None:
+    def _health(self, cal: ServedCalibration) -> CalibrationHealth | None:
         if cal.path is None or cal.stamp is None:
             return None
         return calibration_health(
@@ -417,7 +382,7 @@ class Service:
             period_days=self.settings.check_period_days,
         )
 
-    def _install(self, cal: Calibration, *, publish: bool = True) -> None:
+    def _install(self, cal: ServedCalibration, *, publish: bool = True) -> None:
         """Put ``cal`` in force: listeners, the calibration queryable, the status."""
         self._cal = cal
         self._cal_error = None
@@ -454,6 +419,16 @@ class Service:
             log.warning("arm on %s: %s", self._port_label, text)
         self._last_error = text
         self._set_state(State.DISCONNECTED)
+        self._tell_listeners(lambda listener: listener.on_error(exc))
+
+    def _tell_listeners(self, tell: Callable[[Listener], None]) -> None:
+        """A fault or the stop, to every listener; one that raises is logged, not fatal (the
+        loop outlives its consumers, as it outlives the arm)."""
+        for listener in self.listeners:
+            try:
+                tell(listener)
+            except Exception:
+                log.exception("listener %s failed", type(listener).__name__)
 
     # ----------------------------------------------------------------- status
     def _set_state(self, state: State) -> None:
@@ -491,7 +466,7 @@ class Service:
             t_ns=time.time_ns(),
         )
 
-    def _calibration_info(self, cal: Calibration) -> CalibrationInfo:
+    def _calibration_info(self, cal: ServedCalibration) -> CalibrationInfo:
         health = self._health(cal)
         last = None
         if health is not None and health.last_check_time is not None:
