@@ -8,11 +8,14 @@ A reading's error has three parts (DESIGN.md, "Measurement errors"):
   figures); a session that does not record them gets a 3DX's
   (:data:`THREEDX_COUNTS_PER_REV`) and a warning.
 * **repeatability** — how far a joint's reading scatters when the operator
-  takes the same pose again. Measured by the session's repeat records (one
-  fixture placement measured again and again) with a robust estimator
-  (:func:`repeatability_from_repeats`): a repeat far from the others (a ball
-  not seated) is left out first, the rest give a classical pooled variance,
-  from which the rounding's own q²/12 is taken away. Never taken from a
+  takes the same pose again, before the encoder rounds it (σ). Measured by
+  the session's repeat records (one fixture placement measured again and
+  again) with a robust estimator (:func:`repeatability_from_repeats`): a
+  repeat far from the others (a ball not seated) is left out first, the rest
+  give each joint's pooled variance, whose expectation under rounding
+  (:func:`rounded_spread`: about qσ/√π while most repeats stay in one count,
+  σ² + q²/12 once σ passes about q/2) is inverted for σ. A reading's variance
+  is then q²/12 + σ², the rounding counted once. Never taken from a
   solve's residuals while they may still hold gross errors; a session without
   repeats leaves it to the robust solve (:mod:`.robust`), which estimates one
   figure from what remains after its exclusions.
@@ -41,6 +44,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import brentq
+from scipy.special import ndtr
 
 from idcmm.calibration.model import N_JOINTS
 
@@ -95,6 +100,128 @@ def _wrapped(delta: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.mod(delta + 180.0, 360.0) - 180.0
 
 
+# ------------------------------------------------------------------ rounded repeats
+#: Harmonics of the rounding's sawtooth are summed while ``exp(−4π²k²σ²/q²)`` exceeds
+#: ``exp(−SERIES_EXP)``; the rest of ``Σ 1/k²`` is added in closed form.
+SERIES_EXP = 50.0
+#: Points across one count at which the moments of rounded repeats are averaged.
+COUNT_GRID = 128
+
+
+def _harmonics(s: float) -> NDArray[np.float64]:
+    """k = 1…K (at least 50), far enough that ``exp(−4π²k²s²)`` is negligible beyond.
+
+    ``s`` = σ/q > 0; past K the closed-form tail of ``Σ 1/k²`` is good to ~1/(30K⁵).
+    """
+    k_max = max(math.ceil(math.sqrt(SERIES_EXP) / (2.0 * math.pi * s)), 50)
+    return np.arange(1, min(k_max, 10_000_000) + 1, dtype=np.float64)
+
+
+def rounded_spread(sigma_deg: float, q_deg: float) -> float:
+    """Expected variance (deg²) among repeats of one pose read in counts of ``q_deg``.
+
+    Each repeat reads ``q · round((θ + e) / q)``, ``e ~ N(0, σ²)``; averaged over
+    where ``θ`` falls within a count this is ``σ² + q²/12 − B``, ``B`` the mean
+    square of the mean reading's rounding bias (the sawtooth's harmonics, each
+    damped by the Gaussian): ``B = Σ_k q²/(2π²k²) · exp(−4π²k²σ²/q²)``. It
+    rises from 0 at σ = 0 (about ``qσ/√π`` while σ ≪ q: most repeats stay in
+    one count) to Sheppard's ``σ² + q²/12`` once σ passes about q/2 (B → 0).
+    """
+    if sigma_deg <= 0.0:
+        return 0.0
+    s = sigma_deg / q_deg
+    k = _harmonics(s)
+    total = float(np.sum(-np.expm1(-4.0 * math.pi**2 * s * s * k * k) / (k * k)))
+    big = float(k[-1])
+    total += 1.0 / big - 1.0 / (2.0 * big**2) + 1.0 / (6.0 * big**3)  # Σ_{k>K} 1/k²
+    return q_deg**2 * (s * s + total / (2.0 * math.pi**2))
+
+
+def _spread_slopes(sigma_deg: float, q_deg: float) -> tuple[float, float]:
+    """First and second derivatives of :func:`rounded_spread` by σ (deg, deg⁰)."""
+    s = max(sigma_deg / q_deg, 1e-9)
+    k = _harmonics(s)
+    damp = np.exp(-4.0 * math.pi**2 * s * s * k * k)
+    first = 2.0 * s + 4.0 * s * float(np.sum(damp))
+    second = (
+        2.0 + 4.0 * float(np.sum(damp)) - 32.0 * math.pi**2 * s * s * float(np.sum(k * k * damp))
+    )
+    return q_deg * first, second
+
+
+def _group_variance_var(sigma_deg: float, q_deg: float, n: int) -> float:
+    """Variance (deg⁴) of one group's sample variance: ``n`` rounded repeats of a pose.
+
+    Over where the pose falls within a count (uniform): the mean of the
+    variance of the sample variance at that place plus the variance of its
+    expectation (``μ₄/n − v²(n−3)/(n(n−1))`` for ``n`` draws of the rounded reading).
+    """
+    if sigma_deg <= 0.0 or n < 2:
+        return 0.0
+    s = sigma_deg / q_deg
+    t = (np.arange(COUNT_GRID) + 0.5) / COUNT_GRID  # the pose within a count
+    m = np.arange(-math.ceil(8.0 * s) - 1, math.ceil(8.0 * s) + 3, dtype=np.float64)
+    p = ndtr((m[None, :] + 0.5 - t[:, None]) / s) - ndtr((m[None, :] - 0.5 - t[:, None]) / s)
+    mean = p @ m
+    c = m[None, :] - mean[:, None]
+    v = np.sum(p * c**2, axis=1)
+    mu4 = np.sum(p * c**4, axis=1)
+    within = mu4 / n - v * v * (n - 3) / (n * (n - 1))
+    return q_deg**4 * float(np.mean(within) + np.var(v))
+
+
+def _sample_variance_var(sigma_deg: float, q_deg: float, n: int) -> float:
+    """Variance (deg⁴) of the sample variance of ``n`` rounded repeats of one pose."""
+    if sigma_deg / q_deg >= 1.0:  # rounding is Sheppard's q²/12 only: Gaussian moments
+        return 2.0 * (sigma_deg**2 + q_deg**2 / 12.0) ** 2 / (n - 1)
+    return _group_variance_var(sigma_deg, q_deg, n)
+
+
+@dataclass(frozen=True)
+class JointRepeatability:
+    """One σ² (before rounding) from rounded repeats, and that estimate's spread."""
+
+    variance_deg2: float
+    #: Standard deviation of ``variance_deg2`` itself (deg²), under the model at the estimate.
+    variance_sd_deg2: float
+
+
+def joint_repeatability(
+    sums_of_squares_deg2: ArrayLike, sizes: Sequence[int], q_deg: ArrayLike
+) -> JointRepeatability:
+    """σ² (deg², before rounding) shared by joints, from groups' sums of squares about their means.
+
+    ``sums_of_squares_deg2`` is (groups, J), ``q_deg`` (J,) the joints' counts
+    (J = 1: one joint's own figure). The joints' pooled sample variances add up
+    to an estimate of the sum of their :func:`rounded_spread` (σ), so σ is its
+    inverse there; σ² is corrected to second order for the curvature of that
+    inverse (while σ ≪ q the spread grows like σ, so the square of an unbiased
+    σ is biased up by σ's variance). The variance of the pooled spread follows
+    from the model at the estimate (:func:`_sample_variance_var`).
+    """
+    ss = np.atleast_2d(np.asarray(sums_of_squares_deg2, dtype=np.float64))
+    qs = np.atleast_1d(np.asarray(q_deg, dtype=np.float64))
+    dof = sum(int(n) - 1 for n in sizes)
+    spread = float(np.sum(ss)) / dof
+    if spread <= 0.0:
+        return JointRepeatability(0.0, 0.0)
+
+    def excess(sigma: float) -> float:
+        return sum(rounded_spread(sigma, float(q)) for q in qs) - spread
+
+    sigma = float(brentq(excess, 0.0, math.sqrt(spread)))
+    var_spread = (
+        sum((n - 1) ** 2 * _sample_variance_var(sigma, float(q), n) for q in qs for n in sizes)
+        / dof**2
+    )
+    slopes = [_spread_slopes(sigma, float(q)) for q in qs]
+    first, second = sum(f for f, _ in slopes), sum(c for _, c in slopes)
+    curvature = 2.0 * (first - sigma * second) / first**3  # d²σ²/d(spread)²
+    variance = max(sigma * sigma - 0.5 * curvature * var_spread, 0.0)
+    sd = 2.0 * sigma / first * math.sqrt(var_spread)  # dσ²/d(spread) · sd(spread)
+    return JointRepeatability(variance, sd)
+
+
 @dataclass(frozen=True)
 class Repeatability:
     """Per-joint repeatability measured by repeats, and what the estimate rests on."""
@@ -104,6 +231,9 @@ class Repeatability:
     dof: int
     #: Repeats left out as gross errors: (group, index within the group).
     rejected: tuple[tuple[int, int], ...] = ()
+    #: The Gaussian degrees of freedom the estimate is worth (≤ ``dof``: a coarse arm's
+    #: repeats that rarely change a count tell less than their number), for χ² bands.
+    noise_dof: int = 0
 
 
 def repeatability_from_repeats(
@@ -117,13 +247,15 @@ def repeatability_from_repeats(
     that repeats that rarely change a count still allow one count); a repeat
     further than :data:`REPEAT_OUTLIER_SIGMA` of those from its group's median
     on any joint is left out (in groups of at least :data:`REPEAT_OUTLIER_MIN`;
-    see :func:`_gross_repeats`). The rest give the classical pooled variance
-    about each group's mean, whose expectation is repeatability² + q²/12, and
-    the rounding's q²/12 is taken away (floored at 0). A joint whose kept repeats
-    of a group stay within one count has shown nothing beyond its resolution
-    there (whether one reading flips to the next count depends on where the
-    pose falls within a count, not on the joint) and adds 0. ``None`` when no
-    group keeps two readings.
+    see :func:`_gross_repeats`). The rest give each joint's pooled sums of
+    squares about the group means, from which :func:`joint_repeatability`
+    takes the scatter before rounding: a fine-count arm's repeats give their
+    classical variance less Sheppard's q²/12, a coarse one's (most repeats in
+    one count, a few flipping to the next) give the σ whose flips they show.
+    Joints whose own σ comes out below half a count share one σ fitted to all
+    their flips (a few flips a joint cannot tell joints apart). The reading's
+    whole variance is then q²/12 + σ², counting the rounding once. ``None``
+    when no group keeps two readings.
     """
     arrays = [np.atleast_2d(np.asarray(g, dtype=np.float64)) for g in groups]
     arrays = [a for a in arrays if a.shape[0] >= 2 and a.shape[1] == N_JOINTS]
@@ -135,19 +267,30 @@ def repeatability_from_repeats(
     devs = [np.abs(u - np.median(u, axis=0)) for u in unwrapped]
     bad = _gross_repeats(unwrapped, devs, res)
     rejected = [(g, int(k)) for g, b in enumerate(bad) for k in np.flatnonzero(b)]
-    sum_sq = np.zeros(N_JOINTS)
-    dof = 0
-    for u, b in zip(unwrapped, bad, strict=True):
-        kept = u[~b]
-        if kept.shape[0] < 2:
-            continue
-        spread = kept.max(axis=0) - kept.min(axis=0)
-        ss = np.sum((kept - kept.mean(axis=0)) ** 2, axis=0) - (kept.shape[0] - 1) * res**2
-        sum_sq += np.where(spread <= q * (1.0 + 1e-9), 0.0, np.maximum(ss, 0.0))
-        dof += kept.shape[0] - 1
+    kept = [u[~b] for u, b in zip(unwrapped, bad, strict=True) if np.count_nonzero(~b) >= 2]
+    dof = sum(k.shape[0] - 1 for k in kept)
     if dof < 1:
         return None
-    return Repeatability(tuple(float(v) for v in np.sqrt(sum_sq / dof)), dof, tuple(rejected))
+    sizes = [k.shape[0] for k in kept]
+    sums = np.array([np.sum((k - k.mean(axis=0)) ** 2, axis=0) for k in kept])  # (groups, 5)
+    own = [joint_repeatability(sums[:, [j]], sizes, q[[j]]) for j in range(N_JOINTS)]
+    variance = np.array([j.variance_deg2 for j in own])
+    sd2 = np.array([j.variance_sd_deg2 for j in own]) ** 2
+    # joints whose repeats stay mostly within a count show σ only by a few flips, too
+    # few to tell the joints apart: they share one σ, fitted to all their flips
+    shared = np.flatnonzero(variance < (q / 2.0) ** 2)
+    if shared.size > 1:
+        common = joint_repeatability(sums[:, shared], sizes, q[shared])
+        variance[shared] = common.variance_deg2
+        sd2[shared] = 0.0
+        sd2[shared[0]] = (shared.size * common.variance_sd_deg2) ** 2  # of their sum
+    # how many Gaussian degrees of freedom the sum of the joints' variances is worth;
+    # never more than the readings give (the joints' estimates share their poses)
+    worth = 2.0 * float(np.sum(variance)) ** 2 / max(float(np.sum(sd2)), 1e-300)
+    noise_dof = max(1, min(dof, math.floor(worth)))
+    return Repeatability(
+        tuple(float(v) for v in np.sqrt(variance)), dof, tuple(rejected), noise_dof
+    )
 
 
 def _gross_repeats(
@@ -366,8 +509,8 @@ def noise_from_session(session: Session) -> tuple[NoiseModel, list[str]]:
             f"{session.path}: {len(rep.rejected)} of {n} repeat records lie far from the others "
             "(a ball not seated?); left out of the repeatability"
         )
-    text = f"{n} repeat records, robust ({rep.dof} degrees of freedom)"
-    return base.with_repeatability(rep.sd_deg, source=text, dof=rep.dof), warnings
+    text = f"{n} repeat records, robust ({rep.dof} degrees of freedom, worth {rep.noise_dof})"
+    return base.with_repeatability(rep.sd_deg, source=text, dof=rep.noise_dof), warnings
 
 
 # --------------------------------------------------------------------------- budget

@@ -23,6 +23,7 @@ from idcmm.calibration.solver.noise import (
     repeatability_from_repeats,
     resolution_deg,
     robust_scale,
+    rounded_spread,
 )
 
 SIGMA = np.array([0.003, 0.004, 0.005, 0.006, 0.002])
@@ -76,14 +77,61 @@ def test_repeatability_from_planted_repeats() -> None:
     np.testing.assert_allclose(np.mean(est, axis=0), SIGMA**2, rtol=0.12)
 
 
+def test_rounded_spread_against_monte_carlo() -> None:
+    # Independent of the harmonic series: repeats of poses spread uniformly within a
+    # count, each read as q · round((θ + e) / q), their sample variance averaged.
+    rng = np.random.default_rng(3)
+    q = 360 / 16384
+    for sigma in (0.0005, 0.004, 0.012, 0.05):
+        theta = rng.uniform(0, q, 40_000)
+        reads = np.round((theta[:, None] + rng.normal(0, sigma, (40_000, 6))) / q) * q
+        v = reads.var(axis=1, ddof=1)
+        assert rounded_spread(sigma, q) == pytest.approx(v.mean(), abs=4 * v.std() / 200)
+    # the limits: one count's flips (q σ / √π, σ ≪ q) and Sheppard's σ² + q²/12 (σ ≫ q)
+    assert rounded_spread(1e-5, q) == pytest.approx(q * 1e-5 / math.sqrt(math.pi), rel=1e-3)
+    assert rounded_spread(3 * q, q) == pytest.approx(9 * q * q + q * q / 12, rel=1e-9)
+    assert rounded_spread(0.0, q) == 0.0
+
+
+def test_quantised_repeats_give_the_reading_variance() -> None:
+    # The emulated arm's case: 16384 counts a turn (q = 0.022°), σ = 0.004° before
+    # rounding, so most repeats of a pose read the same count. A reading of a pose
+    # the solve sees is off by round(θ + e) − θ; over poses (θ uniform in a count) its
+    # variance is σ² + q²/12, checked first by Monte Carlo, then the estimate against it.
+    rng = np.random.default_rng(7)
+    counts = (16384,) * 5
+    q, sigma = 360 / 16384, 0.004
+    theta = rng.uniform(0, q, 400_000)
+    err = np.round((theta + rng.normal(0, sigma, theta.size)) / q) * q - theta
+    truth = sigma**2 + q * q / 12
+    assert np.mean(err**2) == pytest.approx(truth, rel=0.01)
+    means = {}
+    for n in (4, 16):
+        sig2 = []
+        for _ in range(150):  # sessions: two holes' repeats, each pose anywhere in its counts
+            pose = rng.uniform(0, 300, (2, 1, 5))
+            groups = np.round((pose + rng.normal(0, sigma, (2, n, 5))) / q) * q
+            r = repeatability_from_repeats(list(groups), counts)
+            assert r is not None and r.dof == 2 * (n - 1) and 1 <= r.noise_dof <= r.dof
+            sig2.append(np.mean(np.square(r.sd_deg)))
+        # σ² itself, within 4 standard errors of the mean of 150 sessions (≈ 7 % of σ²)
+        assert np.mean(sig2) == pytest.approx(sigma**2, abs=4 * np.std(sig2) / math.sqrt(150))
+        means[n] = float(np.mean(sig2)) + q * q / 12
+        assert means[n] == pytest.approx(truth, rel=0.08)  # today's 0 would be 28 % short
+        assert (
+            np.mean(np.array(sig2) > 0) > 0.9
+        )  # seen, not rounded away (4 repeats: ~4 % see no flip)
+    assert means[4] == pytest.approx(means[16], rel=0.08)  # the same figures, 4 or 16 repeats
+
+
 def test_rounded_repeats_take_the_resolution_away() -> None:
     counts = (4096,) * 5
     q = 360 / 4096
     rng = np.random.default_rng(3)
-    # jitter far below a count: the reading stays in one count or flips to the next
-    pose = np.array([10.0, 20.0, 30.0, 40.0, 50.0]) + q * np.array([0.0, 0.5, 0.49, 0.2, 0.7])
-    tiny = [np.round((pose + rng.normal(0, 0.002, (16, 5))) / q) * q for _ in range(2)]
-    r = repeatability_from_repeats(tiny, counts)
+    # every repeat in one count: nothing beyond the rounding shown
+    pose = np.array([113, 227, 341, 455, 568]) * q  # mid-count: rounding boundaries at ±q/2
+    same = [np.round((pose + rng.normal(0, 0.002, (16, 5))) / q) * q for _ in range(2)]
+    r = repeatability_from_repeats(same, counts)
     assert r is not None and r.sd_deg == (0.0,) * 5
     # jitter of several counts: the rounding adds q²/12 (Sheppard), which is taken away
     wide = []
