@@ -2,8 +2,9 @@
 
 Each check appends one JSON line (:func:`history_record`, format
 ``idcmm-check/1``): when, the calibration checked (digest and source), the
-verdict, the figure furthest out with its U, what to do. A line torn by a
-crash is skipped on reading.
+session checked, the verdict, the figure furthest out with its U, what to
+do. A check evaluated again is found by :func:`find_check` and not appended
+twice. A line torn by a crash is skipped on reading.
 
 :func:`calibration_health` is what the daemon's status and ``idcmmd watch``
 show: the calibration's age, its latest check, and whether to recalibrate:
@@ -43,17 +44,38 @@ def history_beside(calibration: Path) -> Path:
 
 
 def history_record(
-    result: CheckResult, *, now: datetime, calibration: Mapping[str, Any], session: str
+    result: CheckResult,
+    *,
+    now: datetime,
+    calibration: Mapping[str, Any],
+    session: str,
+    session_created: str | None = None,
 ) -> dict[str, Any]:
-    """One line of the history file."""
+    """One line of the history file; ``session`` and ``session_created`` (its header's time)
+    name the check's readings, so that evaluating them again is known as the same check."""
+    named = {} if session_created is None else {"session_created": session_created}
     return {
         "format": HISTORY_FORMAT,
         "time": now.isoformat(),
         "verdict": str(result.verdict),
         "calibration": dict(calibration),
         "session": session,
+        **named,
         **result.to_json(),
     }
+
+
+def find_check(checks: list[dict[str, Any]], record: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The check of ``checks`` that ``record`` repeats: the same session (file and creation
+    time) checked against the same calibration; ``None`` when it is a new check."""
+
+    def key(doc: Mapping[str, Any]) -> tuple[Any, ...]:
+        cal = doc.get("calibration")
+        digest = cal.get("digest") if isinstance(cal, Mapping) else None
+        return doc.get("session"), doc.get("session_created"), digest
+
+    mine = key(record)
+    return next((c for c in reversed(checks) if key(c) == mine), None)
 
 
 def append_history(path: Path, record: Mapping[str, Any]) -> None:
@@ -62,6 +84,39 @@ def append_history(path: Path, record: Mapping[str, Any]) -> None:
     with path.open("a", encoding="utf-8") as f:
         f.write(json.dumps(record, separators=(",", ":")) + "\n")
         f.flush()
+
+
+def history_problem(path: Path) -> str | None:
+    """Why ``path`` cannot take a check's line: it holds something other than checks
+    (``None``: it is missing, empty, or a history; a torn last line is a crash's)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError) as exc:
+        return f"cannot be read ({exc})"
+    expected = f"expected a check history ({HISTORY_FORMAT} JSON lines)"
+    try:
+        whole = json.loads(text)
+    except ValueError:
+        whole = None
+    if isinstance(whole, dict) and whole.get("format") not in (None, HISTORY_FORMAT):
+        return f"this is an {whole['format']} file, {expected}"
+    lines = text.splitlines()
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            doc = json.loads(line)
+        except ValueError:
+            if i == len(lines) and not text.endswith("\n"):
+                continue
+            return f"line {i} is not JSON, {expected}"
+        kind = doc.get("format") if isinstance(doc, dict) else None
+        if kind != HISTORY_FORMAT:
+            what = f"an {kind} document" if isinstance(kind, str) else "no check"
+            return f"line {i} is {what}, {expected}"
+    return None
 
 
 def read_history(path: Path) -> list[dict[str, Any]]:

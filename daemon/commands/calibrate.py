@@ -17,16 +17,16 @@ from typing import TYPE_CHECKING, Any, Literal
 from idcmm.calibration.fileio import FileFormatError
 from idcmm.calibration.files import read_calibration, write_calibration
 from idcmm.daemon.argtypes import integer, numbers, positive_mm
-from idcmm.daemon.bench.options import add_arm_options, add_still_options
+from idcmm.daemon.bench.options import CalibrateOptions, add_arm_options, add_still_options
 from idcmm.daemon.errors import Failure, UsageError
 from idcmm.daemon.outputs import check_output, check_output_folder, check_plot, keep_backup
 
 if TYPE_CHECKING:
     from idcmm.calibration.session import Session
-
-if TYPE_CHECKING:
+    from idcmm.calibration.solver.fit import Method
     from idcmm.daemon.bench.arms import OperatorWrap
     from idcmm.daemon.bench.calibration_flow import CalibrationFlow
+    from idcmm.daemon.commands import Subparsers
 
 log = logging.getLogger(__name__)
 
@@ -78,17 +78,23 @@ idcmmd calibrate (--port URL | --emulate | --resume SESSION) [options]
        idcmmd calibrate simulate --out DIR [options]
        idcmmd calibrate solve SESSION --nominal CAL --out CAL [options]"""
 
+#: The guided run's defaults, shown and used by the command line (one source).
+GUIDED = CalibrateOptions()
+
 
 class _Steps(argparse._SubParsersAction):
     """The offline steps; an option of the guided calibration given before one is refused
     (it would be ignored: ``calibrate --install solve …`` installs nothing).
 
-    ``guided`` maps the guided options' destinations to their flag and default.
+    ``guided`` maps the guided options' destinations to their flag and default (set by
+    ``register`` once the options are there).
     """
 
-    def __init__(self, *args: Any, guided: dict[str, tuple[str, Any]], **kwargs: Any) -> None:
+    guided: dict[str, tuple[str, Any]]
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self.guided = guided
+        self.guided = {}
 
     def __call__(
         self,
@@ -104,7 +110,7 @@ class _Steps(argparse._SubParsersAction):
         super().__call__(parser, namespace, values, option_string)
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     parser = subparsers.add_parser(
         "calibrate",
         help="calibrate the arm with the two-hole fixture (guided), or simulate / solve",
@@ -124,9 +130,10 @@ def register(subparsers: Any) -> None:
         metavar="STEP",
         prog="idcmmd calibrate",  # not the custom usage: each step's own starts with its name
         action=_Steps,
-        guided=guided,
         title="offline steps",
     )
+    assert isinstance(verbs, _Steps)
+    verbs.guided = guided
     _register_simulate(verbs)
     _register_solve(verbs)
 
@@ -139,15 +146,11 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     )
     src.add_argument("--nominal", metavar="CAL", help="start from this calibration file")
     flow = parser.add_argument_group("collection")
-    flow.add_argument(
-        "--locations", type=int, default=18, metavar="N", help="training locations (18)"
-    )
-    flow.add_argument(
-        "--validation", type=int, default=3, metavar="N", help="held-out locations (3)"
-    )
-    flow.add_argument(
-        "--repeats", type=int, default=8, metavar="N", help="repeated pairs for the noise (8)"
-    )
+    counts = {"locations": "training locations", "validation": "held-out locations",
+              "repeats": "repeated pairs for the noise"}  # fmt: skip
+    for name, what in counts.items():
+        flow.add_argument(f"--{name}", type=int, default=getattr(GUIDED, name), metavar="N",
+                          help=f"{what} (%(default)s)")  # fmt: skip
     files = flow.add_mutually_exclusive_group()
     files.add_argument("--session", metavar="FILE", help="new session file to record into")
     files.add_argument("--resume", metavar="FILE", help="continue this session where it stopped")
@@ -172,48 +175,20 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     flow.add_argument("--fixture", metavar="NAME", help="the fixture's name or serial number")
     flow.add_argument(
         "--heights",
-        default="30,80",  # calibration.plan.DEFAULT_HEIGHTS_MM
+        default=GUIDED.heights,
         metavar="MM,MM",
-        help="plate height and spacer-block top above the base, mm (30,80)",
+        help="plate height and spacer-block top above the base, mm (%(default)s)",
     )
     flow.add_argument(
         "--max-distance-error",
         type=positive_mm,
-        default=3.0,
+        default=GUIDED.bench.max_distance_error,
         metavar="MM",
-        help="reject an insertion whose hole distance is this far off D under the nominal (3)",
+        help="reject an insertion whose hole distance is this far off D under the nominal "
+        "(%(default)s)",
     )
     add_still_options(flow)
-    cone = parser.add_argument_group("cone seat (after the hole pairs)")
-    cone.add_argument(
-        "--cone-places",
-        type=int,
-        default=6,
-        metavar="N",
-        help="places of the conical seat, on both heights (6)",
-    )
-    cone.add_argument(
-        "--cone-held-out",
-        type=int,
-        default=2,
-        metavar="N",
-        help="more places kept out of the solve, to show the articulation spread before and "
-        "after on places it never saw (2)",
-    )
-    cone.add_argument(
-        "--articulations",
-        type=int,
-        default=6,
-        metavar="N",
-        help="articulations at each place: stylus tilted up to 30° in several directions, "
-        "both wrist postures (6)",
-    )
-    cone.add_argument(
-        "--no-articulation",
-        action="store_true",
-        help="skip the cone seat (a bench without one): a holes-only calibration, "
-        "which leaves the tip offset along the stylus unseen",
-    )
+    _add_cone_options(parser)
     _add_stop_options(parser)
     out = parser.add_argument_group("result")
     out.add_argument("--out", metavar="CAL", help="calibration file to write (beside the session)")
@@ -226,6 +201,39 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     )
     out.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument("--yes", action="store_true", help="answer every question with its default")
+
+
+def _add_cone_options(parser: argparse.ArgumentParser) -> None:
+    cone = parser.add_argument_group("cone seat (after the hole pairs)")
+    cone.add_argument(
+        "--cone-places",
+        type=int,
+        default=GUIDED.cone_places,
+        metavar="N",
+        help="places of the conical seat, on both heights (%(default)s)",
+    )
+    cone.add_argument(
+        "--cone-held-out",
+        type=int,
+        default=GUIDED.cone_held_out,
+        metavar="N",
+        help="more places kept out of the solve, to show the articulation spread before and "
+        "after on places it never saw (%(default)s)",
+    )
+    cone.add_argument(
+        "--articulations",
+        type=int,
+        default=GUIDED.articulations,
+        metavar="N",
+        help="articulations at each place: stylus tilted up to 30° in several directions, "
+        "both wrist postures (%(default)s)",
+    )
+    cone.add_argument(
+        "--no-articulation",
+        action="store_true",
+        help="skip the cone seat (a bench without one): a holes-only calibration, "
+        "which leaves the tip offset along the stylus unseen",
+    )
 
 
 def _add_stop_options(parser: argparse.ArgumentParser) -> None:
@@ -300,7 +308,7 @@ def _wrist_flip(choice: str) -> Literal["alternate"] | bool:
     return "alternate" if choice == "alternate" else False
 
 
-def _register_simulate(verbs: Any) -> None:
+def _register_simulate(verbs: Subparsers) -> None:
     parser = verbs.add_parser(
         "simulate",
         help="simulate a calibration experiment (the guided design or the paper's) into a folder",
@@ -441,7 +449,7 @@ def _print_validation(session: Session, paths: dict[str, Path]) -> None:
 
 
 # ---------------------------------------------------------------------- solve
-def _register_solve(verbs: Any) -> None:
+def _register_solve(verbs: Subparsers) -> None:
     p = verbs.add_parser(
         "solve",
         help="solve a session of fixture insertions into a calibration file",
@@ -511,7 +519,7 @@ def _register_solve(verbs: Any) -> None:
     p.set_defaults(run=run_solve)
 
 
-def solve_method(args: argparse.Namespace) -> Any:
+def solve_method(args: argparse.Namespace) -> Method:
     """The one strategy the flags name (``--paper`` and ``--tuned-spsa`` run SPSA alone)."""
     from idcmm.calibration.solver.fit import Method
 

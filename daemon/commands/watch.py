@@ -22,7 +22,8 @@ import queue
 import re
 import sys
 import time
-from typing import Any
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 from idcmm.daemon.calspec import is_arm
 from idcmm.daemon.config import (
@@ -37,10 +38,13 @@ from idcmm.daemon.errors import UsageError
 from idcmm.daemon.messages import Leaf, State, key, state_of
 from idcmm.daemon.signals import StopSignals
 
+if TYPE_CHECKING:
+    from idcmm.daemon.commands import Subparsers
+
 REFRESH_S = 0.5
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Subparsers) -> None:
     p = subparsers.add_parser(
         "watch",
         help="show live tips, points and status of running daemons",
@@ -88,7 +92,7 @@ class _Board:
             self.points.put((arm, msg))
 
 
-def _fmt3(v: Any) -> str:
+def _fmt3(v: Sequence[float] | None) -> str:
     return "(" + ", ".join(f"{x:9.3f}" for x in v) + ")" if v else "(no data)"
 
 
