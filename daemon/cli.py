@@ -110,6 +110,8 @@ def _run(args: argparse.Namespace) -> int:
         if exc.usage:
             sys.stderr.write(exc.usage)
         print(f"{name}: {exc}", file=sys.stderr)
+        if exc.after:
+            print(f"{name}: {exc.after}", file=sys.stderr)
         return exc.exit_status
     except FileFormatError as exc:  # a file refused on load is bad input
         print(f"{name}: {exc}", file=sys.stderr)

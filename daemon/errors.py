@@ -24,14 +24,16 @@ class CommandError(Exception):
     """A command cannot go on; the message is one line for the user.
 
     ``usage``: the command's usage text, printed first (a command named
-    without what it needs).
+    without what it needs). ``after``: a line printed after the message (how
+    to finish work that is safe on disk).
     """
 
     exit_status: ClassVar[int] = 1
 
-    def __init__(self, message: str, *, usage: str | None = None) -> None:
+    def __init__(self, message: str, *, usage: str | None = None, after: str | None = None) -> None:
         super().__init__(message)
         self.usage = usage
+        self.after = after
 
 
 class UsageError(CommandError, ValueError):

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import logging
 import shlex
-import sys
 import time
 from contextlib import ExitStack
 from datetime import UTC, datetime
@@ -42,6 +41,7 @@ from idcmm.daemon.bench.errors import GuideError, OperatorQuit
 from idcmm.daemon.bench.options import BenchOptions, Remembered
 from idcmm.daemon.bench.steps import SpatStep, Step
 from idcmm.daemon.bench.timing import BenchWork, time_model_json, work_done, work_planned
+from idcmm.daemon.errors import Failure, UsageError
 from idcmm.daemon.outputs import check_output
 from idcmm.driver.arm import ArmInfo
 
@@ -181,10 +181,12 @@ class Workflow:
 
     # ------------------------------------------------------------------- the run
     def execute(self) -> int:
-        """:meth:`run` with every expected failure as one line and its exit status.
+        """:meth:`run`, every expected failure raised for ``cli.main`` to say in one line.
 
-        Refusals before the collection exit 2 (bad usage or configuration: an
-        output path that cannot be written is one), failures after it 1.
+        Refusals before the collection are a :class:`UsageError` (exit 2: bad
+        usage or configuration, an output path that cannot be written is one),
+        failures after it a :class:`Failure` (exit 1) that also says how to
+        finish from the session on disk. An interrupt returns 130.
         """
         try:
             return self.run()
@@ -192,17 +194,13 @@ class Workflow:
             self.display.line(self.interrupted(exc))
             return 130
         except (GuideError, FileFormatError, ValueError) as exc:
-            print(f"{self.tool}: {exc}", file=sys.stderr)
             if self.collected:
-                self._finish_hint()
-                return 1
-            return 2
+                raise Failure(str(exc), after=self._finish_hint()) from None
+            raise UsageError(str(exc)) from None
         except OSError as exc:  # a disk that fills, a folder removed meanwhile
             where = f" ({exc.filename})" if exc.filename else ""
-            print(f"{self.tool}: {exc.strerror or exc}{where}", file=sys.stderr)
-            if self.collected:
-                self._finish_hint()
-            return 1
+            hint = self._finish_hint() if self.collected else None
+            raise Failure(f"{exc.strerror or exc}{where}", after=hint) from None
 
     def interrupted(self, exc: BaseException) -> str:
         """What an interrupted run says: why it stopped, and the command that continues it."""
@@ -220,11 +218,10 @@ class Workflow:
         parts = [self.tool, self.arm_flag, "--resume", shlex.quote(str(self.session_path))]
         return " ".join(p for p in (*parts, *self.remembered.flags()) if p)
 
-    def _finish_hint(self) -> None:
-        print(
-            f"{self.tool}: the session {self.session_path} is complete and safe on disk; "
-            f"finish with: {self.finish_command()}",
-            file=sys.stderr,
+    def _finish_hint(self) -> str:
+        return (
+            f"the session {self.session_path} is complete and safe on disk; "
+            f"finish with: {self.finish_command()}"
         )
 
     def run(self) -> int:
