@@ -13,6 +13,7 @@ import pkgutil
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -184,3 +185,20 @@ def test_the_guided_commands_defaults_are_their_options_defaults():
                     assert sub.get_default(f.name) == value, (name, f.name)
                     checked.append(f.name)
         assert {"locations", "max_distance_error"} <= set(checked), (name, checked)
+
+
+def test_every_option_is_in_a_document():
+    """Issue 19 item 11: ``info --tip`` was in no document. Every option of every command
+    is named in the README or docs/, so a user who reads them can find it."""
+    root = Path(__file__).resolve().parents[2]
+    text = "\n".join(
+        p.read_text(encoding="utf-8") for p in [root / "README.md", *(root / "docs").rglob("*.md")]
+    )
+    missing = sorted(
+        f"{name} {a.option_strings[-1]}"
+        for name, p in _parsers(build_parser())
+        for a in p._actions
+        if a.option_strings and a.dest != "help"
+        and not re.search(re.escape(a.option_strings[-1]) + r"(?![\w-])", text)
+    )  # fmt: skip
+    assert missing == [], missing
