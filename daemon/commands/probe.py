@@ -11,11 +11,14 @@ import sys
 from typing import TYPE_CHECKING
 
 from idcmm.daemon.argtypes import number, positive_mm
-from idcmm.daemon.bench.options import add_arm_options, add_still_options
+from idcmm.daemon.bench.options import PivotOptions, add_arm_options, add_still_options
 from idcmm.daemon.errors import UsageError
 
 if TYPE_CHECKING:
     from idcmm.daemon.commands import Subparsers
+
+#: The pivot's defaults, shown and used by the command line (one source).
+PIVOT = PivotOptions()
 
 PIVOT_DESCRIPTION = """\
 Find the tip offset of a new stylus by pivoting: put its tip in a conical seat
@@ -68,20 +71,23 @@ def register(subparsers: Subparsers) -> None:
     v.add_argument("--install-to", metavar="FILE", help="install here instead")
     v.add_argument("--config", metavar="FILE", help="idcmmd.toml naming the daemon's calibration")
     v.add_argument("--reload-pid", type=int, metavar="PID", help="SIGHUP this daemon after install")
-    v.add_argument("--readings", type=int, default=30, help="articulations to take (30, ≥ 20)")
+    v.add_argument(
+        "--readings", type=int, default=PIVOT.readings,
+        help="articulations to take (%(default)s, ≥ 20)",
+    )  # fmt: skip
     v.add_argument(
         "--min-spread",
         type=number("degrees", above=0.0),
-        default=20.0,
+        default=PIVOT.min_spread,
         metavar="DEG",
-        help="refuse a swing narrower than this in either direction, degrees (20)",
+        help="refuse a swing narrower than this in either direction, degrees (%(default)s)",
     )
     v.add_argument(
         "--max-residual",
         type=positive_mm,
-        default=0.5,
+        default=PIVOT.max_residual,
         metavar="MM",
-        help="refuse the result when a reading's tip is this far from the seat, mm (0.5)",
+        help="refuse the result when a reading's tip is this far from the seat, mm (%(default)s)",
     )
     files = v.add_mutually_exclusive_group()
     files.add_argument("--session", metavar="FILE", help="new session file to record into")
