@@ -298,16 +298,20 @@ def test_cli_options_and_refusals(tmp_path: Path, capsys: pytest.CaptureFixture[
     )
     q0, q1, _ = s.pairs()
     assert hole_distance_errors(read_calibration(out / "truth.json"), q0, q1).max() < 1e-9
-    # A folder with files in it is refused unless --force.
+    # A folder with files in it is refused unless --overwrite (or its old name --force),
+    # and what is replaced is kept as NAME.bak.
     rc, _, err = _cli(args, capsys)
-    assert rc == 2 and "--force" in err
+    assert rc == 2 and "--overwrite" in err
+    rc, _, _ = _cli([*args, "--overwrite"], capsys)
+    assert rc == 0 and (out / "train.jsonl.bak").is_file()
     rc, _, _ = _cli([*args, "--force"], capsys)
     assert rc == 0
     (tmp_path / "file").write_text("x")
     rc, _, err = _cli(["calibrate", "simulate", "--out", str(tmp_path / "file")], capsys)
     assert rc == 2 and "not a folder" in err
     for bad, word in (
-        (["--heights", "thirty"], "plate heights"),
+        (["--heights", "thirty"], "--heights: expected comma-separated numbers of mm"),
+        (["--heights", "30,nan"], "--heights: expected comma-separated numbers of mm"),
         (["--locations", "0"], ">= 1"),
         (["--noise-deg", "-1"], "noise"),
         (["--wrist-flip", "sometimes"], "invalid choice"),
