@@ -256,3 +256,39 @@ def test_an_interrupted_json_check_continues_as_json(checks, tmp_path):
     code, text = interrupted_check(*argv)
     assert code == 130
     assert shlex.split(text.strip().splitlines()[-1])[-1] == "--json"
+
+
+@pytest.mark.parametrize(
+    ("content", "said"),
+    [
+        (None, "cannot read: No such file or directory"),
+        (
+            '{"format": "idcmm-frame/1"}',
+            "format: this is an idcmm-frame/1 file, expected a calibration (idcmm-calibration/1)",
+        ),
+        ("NaN", "joints[0].a_mm: Input should be a finite number (got nan)"),
+        ("Infinity", "joints[0].a_mm: Input should be a finite number (got inf)"),
+    ],
+)
+def test_a_calibration_that_cannot_be_checked_is_one_line_exit_2(checks, tmp_path, content, said):
+    cal = tmp_path / "cal.json"
+    if content is not None and content.startswith("{"):
+        cal.write_text(content)
+    elif content is not None:
+        doc = json.loads(checks["cal"].read_text())
+        doc["joints"][0]["a_mm"] = "@"
+        cal.write_text(json.dumps(doc).replace('"@"', content))
+    session = tmp_path / "s.jsonl"
+    rc, _, err = run("--emulate", "--yes", "--calibration", str(cal), "--session", str(session))
+    assert rc == 2 and err == f"idcmmd check: {cal}: {said}\n"
+    assert not session.exists()
+
+
+def test_a_non_finite_hole_distance_is_one_line_and_exit_2(checks, capsys):
+    for value in ("nan", "inf", "-1"):
+        with pytest.raises(SystemExit) as stop:
+            main(["check", "--emulate", "--yes", "--calibration", str(checks["cal"]),
+                  "--hole-distance", value])  # fmt: skip
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and err.count("\n") == 1, err
+        assert "--hole-distance: expected a finite number of mm > 0" in err
