@@ -19,9 +19,10 @@ A *preset* is a factory ``(seed) -> EmulatedArm``: the joint source and what
 the arm's EEPROM holds. The driver ships ``wander`` and ``static``; presets
 with a kinematic model (``paper``, ``3dx``) need the calibration layer, which
 the driver must not import, so they are found through the
-``idcmm.emulator_presets`` entry points (the daemon declares them) or
-:func:`register_preset`. A caller with a joint source of its own (an emulated
-operator that follows prompts) hands it in as ``arm=``.
+``idcmm.emulator_presets`` entry points (the daemon declares them; a
+user's package can declare its own the same way). A caller with a joint
+source of its own (an emulated operator that follows prompts) hands it in
+as ``arm=``.
 """
 
 from __future__ import annotations
@@ -74,11 +75,6 @@ _PRESETS: dict[str, Preset] = {
     "wander": lambda seed: EmulatedArm(WanderingSource(seed)),
     "static": lambda seed: EmulatedArm(StaticSource()),
 }
-
-
-def register_preset(name: str, factory: Preset) -> None:
-    """Make ``preset=name`` build ``factory(seed)`` (a later registration replaces it)."""
-    _PRESETS[name] = factory
 
 
 def _entry_point_presets() -> dict[str, Any]:
@@ -236,5 +232,4 @@ __all__ = [
     "parse_url",
     "preset",
     "preset_names",
-    "register_preset",
 ]
