@@ -75,9 +75,10 @@ SPHERE_AZIMUTH_DEG = (-10.0, 35.0)
 #: together) by this much per axis (mm, sd) and every stylus by a tilt (deg, sd).
 MOVE_MM = 1.0
 TILT_DEG = 0.5
-#: A moved pose further than this from its plan (deg, any joint) is near the wrist's
-#: singularity, where the plan's branch is not kept: its group keeps the planned poses.
-MAX_TURN_DEG = 3.0
+#: A moved pose further than this from its plan (deg, any joint) may have left the plan's
+#: branch (near the wrist's singularity a small move turns joints 4 and 5 by a few degrees,
+#: a flip by 180°): its group keeps the planned poses.
+MAX_TURN_DEG = 10.0
 #: The χ² (3 degrees of freedom) quantile of 95.45 %, the share a k = 2 interval covers in 1-D.
 CHI2_3_K2 = 8.0249
 
@@ -243,7 +244,7 @@ def moved(
     new, err = solve_pose(truth, tip + shift, axis, gamma)
     bad = (
         (err > IK_TOLERANCE)
-        | (np.max(np.abs(new - gamma), axis=1) > MAX_TURN_DEG)
+        | (np.max(np.abs(np.mod(new - gamma + 180.0, 360.0) - 180.0), axis=1) > MAX_TURN_DEG)
         | (wrap_clearance(truth, new) <= WRAP_MARGIN_DEG)
     )
     keep = np.isin(inverse, np.unique(inverse[bad]))

@@ -15,6 +15,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from idcmm.calibration.ik import readings_from_gamma
 from idcmm.calibration.model import PARAMETER_NAMES, KinematicModel
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.simulation.virtual_arm import VirtualArm
@@ -55,3 +56,34 @@ def test_a_calibration_equal_to_the_truth_but_its_frame_has_no_error() -> None:
     assert np.abs(errors).max() < 0.2, errors
     assert np.sqrt(np.mean(errors**2)) < 0.1
     assert cov.shape == (3, 3, 3)
+
+
+def test_moved_poses_keep_each_groups_geometry_and_leave_the_plans_counts() -> None:
+    """A hole pair moved stays a pair (tips as far apart, axes parallel); a cone-seat place's
+    articulations still share one tip; the wrist's readings leave the plan's counts."""
+    truth = load_preset("paper-true")
+    arm = VirtualArm(truth, noise_deg=0.0)
+    holes = np.array([[300.0, 50.0, 60.0], [330.0, 50.0, 60.0], [260.0, -40.0, 80.0]])
+    holes = np.vstack([holes, holes + np.array([0.0, 30.0, 0.0])])  # three pairs, 30 mm apart
+    down = np.broadcast_to([0.0, 0.0, -1.0], (6, 3))
+    gamma = arm.solve_ik(holes, down)
+    pair = np.tile(np.arange(3), 2)
+    rng = np.random.default_rng(1)
+    moved = bench.moved(truth, gamma, pair, rng, tilt_per_group=True)
+    tip, axis = truth.tip_and_axis(readings_from_gamma(truth, moved))
+    np.testing.assert_allclose(np.linalg.norm(tip[3:] - tip[:3], axis=1), 30.0, atol=1e-6)
+    np.testing.assert_allclose(np.einsum("ni,ni->n", axis[3:], axis[:3]), 1.0, atol=1e-12)
+    assert np.all(np.linalg.norm(tip - holes, axis=1) > 0.05)  # each pair went elsewhere
+    count = 360.0 / 4096
+    assert (
+        np.mean(np.abs(np.mod(moved - gamma + 180, 360) - 180)[:, 3:]) > 2 * count
+    )  # the wrist's rounding anew
+    seat = arm.solve_ik(
+        np.broadcast_to(holes[0], (4, 3)),
+        [[0.6, 0.2, -1], [0.2, 0.6, -1], [-0.4, 0.3, -1], [0.3, -0.5, -1]],
+    )
+    moved_seat = bench.moved(truth, seat, np.zeros(4, dtype=np.int64), rng)
+    tips, _ = truth.tip_and_axis(readings_from_gamma(truth, moved_seat))
+    np.testing.assert_allclose(tips, np.broadcast_to(tips[0], tips.shape), atol=1e-6)
+    assert np.linalg.norm(tips[0] - holes[0]) > 0.05
+    assert np.array_equal(bench.moved(truth, gamma, pair, rng, move=False), gamma)
