@@ -124,7 +124,8 @@ def calibrate(
         written = "written"
     else:
         cal_holes = cal_spread = None
-        written = "refused: " + proc.stderr.strip().splitlines()[0].partition(": ")[2]
+        said = [x for x in proc.stderr.splitlines() if x.startswith("idcmmd calibrate: ")]
+        written = "refused: " + (said[0].partition(": ")[2] if said else "(no reason given)")
     return {
         "seed": seed,
         "mistakes": mistakes,
