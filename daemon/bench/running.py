@@ -45,8 +45,10 @@ PRIOR_SCALED = 1.0
 MIN_DOF_FOR_SCALE = 8
 #: Residuals beyond this many standard deviations are down-weighted (Huber).
 HUBER = 2.0
-#: Gauss–Newton steps per refit (the fit starts from the last one).
+#: Most Gauss–Newton steps per refit (the fit starts from the last one) …
 STEPS = 3
+#: … fewer once a step moves no parameter by more than this (scaled units: 1 µm, 0.001°).
+CONVERGED = 1e-3
 
 #: Every parameter but the fixture's D (``calibrate``).
 ARM_PARAMETERS: tuple[int, ...] = tuple(i for i in range(N_PARAMETERS) if i != INDEX_D)
@@ -84,7 +86,6 @@ class RunningFit:
         self.cov = np.eye(n) * PRIOR_SCALED**2
         self.pair_mm = DEFAULT_PAIR_MM
         self.tip_mm = DEFAULT_TIP_MM
-        self._cold = True
 
     @property
     def model(self) -> KinematicModel:
@@ -108,22 +109,22 @@ class RunningFit:
     ) -> None:
         """Fit the free parameters to these pairs (q0, q1) and articulation places.
 
-        The first fit takes :data:`STEPS` Gauss–Newton steps, each later one a
-        single step from the last (one reading more changes little).
+        Gauss–Newton steps from the last fit until one is below :data:`CONVERGED`
+        (at most :data:`STEPS`): a reading of high leverage can move the fit far,
+        and a single step from there leaves the other pairs' residuals off by
+        several σ (a review would refuse a good reading).
         """
         q0, q1 = (np.asarray(a, dtype=np.float64).reshape(-1, 5) for a in pairs)
         blocks = [np.asarray(q, dtype=np.float64) for q in places.values() if len(q) >= 2]
         n = len(self.free)
         prior = np.eye(n) / PRIOR_SCALED**2
-        steps = 0 if n == 0 else STEPS if self._cold else 1
-        for _ in range(steps):
+        for _ in range(STEPS if n else 0):
             r, j = _huber(*self._rows(q0, q1, blocks, d_mm)[:2])
             y = (self.x[self.free] - self.x0[self.free]) / self.scales
             step = np.linalg.solve(j.T @ j + prior, -(j.T @ r) - prior @ y)
             self.x[self.free] += step * self.scales
-            if np.max(np.abs(step)) < 1e-6:
+            if np.max(np.abs(step)) < CONVERGED:
                 break
-        self._cold = False
         r, j, pair_r, tip_r = self._rows(q0, q1, blocks, d_mm)
         self._scales(pair_r, tip_r, len(blocks))
         if n:

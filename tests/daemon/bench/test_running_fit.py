@@ -1,0 +1,59 @@
+"""The running fit of the bench checks, refitted reading by reading."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from idcmm.calibration.files import read_calibration
+from idcmm.calibration.session import read_session
+from idcmm.calibration.simulation.experiment import simulate_preset
+from idcmm.daemon.bench.running import RunningFit
+
+
+def _pairs(tmp_path: Path, locations: int) -> tuple[RunningFit, np.ndarray, np.ndarray, float]:
+    paths = simulate_preset(
+        tmp_path, design="guided", seed=2, locations=locations, validation=0, places=0,
+        held_out_places=0,
+    )  # fmt: skip
+    session = read_session(paths["train"])
+    q0, q1, _ = session.pairs()
+    return RunningFit(read_calibration(paths["nominal"])), q0, q1, session.hole_distance_mm
+
+
+def _fitted(fit: RunningFit, q0: np.ndarray, q1: np.ndarray, d: float) -> RunningFit:
+    for _ in range(5):
+        fit.refit((q0, q1), {}, d)
+    return fit
+
+
+def test_stand_out_pair_deleted_residual_is_the_fit_without_it(tmp_path: Path) -> None:
+    """The review's deleted residual e/(1 − h) of the worst pair, from the leverage h of the
+    fit holding it, is what a fit left without that pair finds there (refitted, not linearised)."""
+    fit, q0, q1, d = _pairs(tmp_path, 14)
+    nominal = fit.start
+    worst = _fitted(fit, q0, q1, d).stand_out_pairs((q0, q1), d)
+    assert worst is not None
+    k, _, deleted_mm = worst
+    keep = np.arange(len(q0)) != k
+    without = _fitted(RunningFit(nominal), q0[keep], q1[keep], d)
+    held_out, _ = without._pair_rows(q0[k : k + 1], q1[k : k + 1], d)
+    assert deleted_mm > 0.05  # the pair the fit holding it explains best would test nothing
+    assert abs(abs(float(held_out[0])) - deleted_mm) < 0.002
+
+
+def test_refit_reading_by_reading_converges_like_a_fresh_fit(tmp_path: Path) -> None:
+    """Each refit starts from the last; after every reading it must sit where a fit started
+    afresh on the same readings does (a new pair of high leverage can move the fit far, and a
+    fit left one Gauss–Newton step short misjudges the other pairs by several σ)."""
+    warm, q0, q1, d = _pairs(tmp_path, 14)
+    nominal = warm.start
+    worst = 0.0
+    for n in range(3, len(q0) + 1):
+        warm.refit((q0[:n], q1[:n]), {}, d)
+        fresh = _fitted(RunningFit(nominal), q0[:n], q1[:n], d)
+        e_warm, _ = warm._pair_rows(q0[:n], q1[:n], d)
+        e_fresh, _ = fresh._pair_rows(q0[:n], q1[:n], d)
+        worst = max(worst, float(np.max(np.abs(e_warm - e_fresh))))
+    assert worst < 0.003  # mm (one step short: 0.016), against pairs' noise of 0.07
