@@ -47,7 +47,7 @@ from idcmm.daemon.bench.calibration_plan import (
     resumed_plan,
 )
 from idcmm.daemon.bench.display import Display
-from idcmm.daemon.bench.engine import Outcome, OutcomeKind, Phase
+from idcmm.daemon.bench.engine import Outcome, OutcomeKind, Phase, retract
 from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.install import check_installable, install, install_target
 from idcmm.daemon.bench.operators import touched
@@ -92,6 +92,8 @@ class CalibrationFlow(Workflow):
         self.out: Path | None = None
         self.nominal_path: Path | None = None
         self.stops: list[EarlyStop | None] = []
+        #: The records the solve left out and this run measured again (:meth:`retake`).
+        self.retaken: list[str] = []
 
     def given(self) -> Remembered:
         i = self.opts.install
@@ -245,6 +247,7 @@ class CalibrationFlow(Workflow):
         doc = super().bench_json()
         if doc is not None:
             doc["stopped_early"] = self.stopped_early()
+            doc["retaken_after_solve"] = list(self.retaken)
         return doc
 
     def stopped_early(self) -> list[dict[str, Any]]:
@@ -377,6 +380,46 @@ class CalibrationFlow(Workflow):
             f"{d.std(ddof=1):.4f} mm over {n} pairs (sets SPSA's C and the noise weights)"
         )
 
+    # --------------------------------------------------------------- re-takes
+    def retake(self, take: Callable[[list[Step]], None]) -> None:
+        """Solve the finished collection once; if the robust solve left records out as gross
+        errors, say which and why, ask, and take their steps again (the same prompts; each
+        old reading refused and undone in the session first, so that it counts as a re-take
+        and a resume keeps it). One round: :meth:`finish` then solves the session again."""
+        if self.opts.no_solve:
+            return
+        from idcmm.calibration.solver.calibrate import DesignRefused, calibrate_session
+
+        assert self.nominal is not None and self.writer is not None
+        try:
+            cal = calibrate_session(self.session, self.nominal, seed=0)
+        except (DesignRefused, ValueError):
+            return  # finish solves again and says why
+        named = [(item, self._steps_of(item)) for item in cal.outliers]
+        named = [(item, steps) for item, steps in named if steps]
+        if not named:
+            return
+        for item, _ in named:
+            self.display.line(f"{item['record']} stands out ({item['score']:.1f} σ{_off(item)}): "
+                              "the solve left it out of the fit as a gross error")  # fmt: skip
+        if not self.display.ask("re-measure now?", True):
+            return
+        for item, steps in named:
+            reason = f"the solve left it out of the fit ({item['score']:.1f} σ): re-measured"
+            retract(self.writer, steps, reason)
+            self.retaken.append(item["record"])
+        take([s for _, steps in named for s in steps])
+        self.display.line(f"re-measured {len(named)}: {', '.join(self.retaken)}; solving again")
+
+    def _steps_of(self, item: dict[str, Any]) -> list[Step]:
+        """The steps that measure an excluded record again: both holes of a location's pair,
+        or one articulation of a cone-seat place."""
+        if item.get("kind") == "articulation":
+            at = (int(item["place"]), int(item["articulation"]))
+            return [s for s in self.steps if isinstance(s, SpatStep) and (s.location, s.hole) == at]
+        loc = int(item["location"])
+        return [s for s in self.steps if s.kind is StepKind.INSERTION and s.location == loc]
+
     # ----------------------------------------------------------------- finish
     def finish(self) -> int:
         assert self.session_path is not None and self.nominal is not None
@@ -410,6 +453,15 @@ class CalibrationFlow(Workflow):
             "--nominal", self.nominal_path or "NOMINAL.json",
             *(("--out", out) if with_out else ("--out", "CAL.json")),
         )  # fmt: skip
+
+
+def _off(item: dict[str, Any]) -> str:
+    """What an excluded record is off by, as the solve saw it (empty if it does not say)."""
+    if "distance_residual_mm" in item:
+        return f", hole distance {item['distance_residual_mm']:+.2f} mm off"
+    if "tip_deviation_mm" in item:
+        return f", tip {item['tip_deviation_mm']:.2f} mm from the place's others"
+    return ""
 
 
 # ----------------------------------------------------------------- solve, report

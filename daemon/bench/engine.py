@@ -267,19 +267,10 @@ class Guide:
         return Outcome(OutcomeKind.RECORDED, step, "", result)
 
     def _refuse(self, step: Step, reason: str, joint_deg: Sequence[float]) -> None:
-        self.writer.refusal(
-            refused="spat" if isinstance(step, SpatStep) else _hole_kind(step),
-            location=step.location,
-            index=step.hole,
-            reason=reason,
-            joint_deg=joint_deg,
-        )
+        _refuse(self.writer, step, reason, joint_deg)
 
     def _cancel(self, step: Step) -> None:
-        if isinstance(step, SpatStep):
-            self.writer.undo_spat(place=step.location, articulation=step.hole)
-        else:
-            self.writer.undo(kind=_hole_kind(step), location=step.location, hole=step.hole)
+        _cancel(self.writer, step)
 
     def review(self, steps: Sequence[Step]) -> Retake | None:
         """Refit the checks to the session; refuse (and undo) what now stands out."""
@@ -289,11 +280,7 @@ class Guide:
         retake = self.checks.review(steps, self.session)
         if retake is None:
             return None
-        for step in retake.steps:
-            reading = recorded_reading(self.session, step)
-            if reading is not None:
-                self._refuse(step, retake.reason, reading)
-                self._cancel(step)
+        retract(self.writer, retake.steps, retake.reason)
         self.counts.rejected += 1
         self.checks.refit(self.session)
         return retake
@@ -345,6 +332,33 @@ class Guide:
                 text = progress(outcome)
                 if text:
                     self.display.status(text)
+
+
+def retract(writer: SessionWriter, steps: Sequence[Step], reason: str) -> None:
+    """Refuse and undo the recorded reading of each of ``steps`` (a refusal, then an undo in
+    the session file), so that they are taken again and the session counts them as re-takes."""
+    for step in steps:
+        reading = recorded_reading(writer.session, step)
+        if reading is not None:
+            _refuse(writer, step, reason, reading)
+            _cancel(writer, step)
+
+
+def _refuse(writer: SessionWriter, step: Step, reason: str, joint_deg: Sequence[float]) -> None:
+    writer.refusal(
+        refused="spat" if isinstance(step, SpatStep) else _hole_kind(step),
+        location=step.location,
+        index=step.hole,
+        reason=reason,
+        joint_deg=joint_deg,
+    )
+
+
+def _cancel(writer: SessionWriter, step: Step) -> None:
+    if isinstance(step, SpatStep):
+        writer.undo_spat(place=step.location, articulation=step.hole)
+    else:
+        writer.undo(kind=_hole_kind(step), location=step.location, hole=step.hole)
 
 
 def _hole_kind(step: Step) -> Literal["insertion", "repeat"]:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import shlex
 import time
+from collections.abc import Callable
 from contextlib import ExitStack
 from datetime import UTC, datetime
 from pathlib import Path
@@ -174,6 +175,10 @@ class Workflow:
     def finish_command(self) -> str:
         """The command that finishes the job from the complete session alone."""
         raise NotImplementedError
+
+    def retake(self, take: Callable[[list[Step]], None]) -> None:
+        """While the operator is still at the bench (the arm connected): take steps again that
+        only the finished collection shows to be wrong, with ``take``. None by default."""
 
     def steps_left(self) -> list[Step]:
         """Steps the collection still has to take (a flow that stops early leaves some)."""
@@ -339,6 +344,23 @@ class Workflow:
             if counts:
                 said = ", ".join(f"{k} {n}" for k, n in counts.items())
                 self.display.line(f"refused: {sum(counts.values())} ({said})")
+
+            writer, settings = self.writer, self.source.settings
+
+            def take_again(steps: list[Step]) -> None:
+                collect(
+                    arm,
+                    writer,
+                    self.display,
+                    operator,
+                    [Phase(steps)],
+                    prompt=self.prompt,
+                    progress=self.progress,
+                    checks=self.checks,
+                    settings=settings,
+                )
+
+            self.retake(take_again)
 
     def nominal_label(self) -> str:
         """How the start-up line names the nominal model."""
