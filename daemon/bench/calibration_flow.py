@@ -13,7 +13,10 @@ The bench workflow (:class:`~idcmm.daemon.bench.workflow.Workflow`) with these s
    directions, both wrist postures), recorded as the session's ``spat``
    records — the only step that tilts the stylus, so the only one that sees
    the tip offset along it (``hz``);
-4. solve with the default method, as ``idcmmd calibrate solve`` does, print
+4. solve once while the arm is connected: records the robust solve leaves out
+   as gross errors are named and, if the operator agrees, taken again
+   (:meth:`CalibrationFlow.retake`, one round);
+5. solve with the default method, as ``idcmmd calibrate solve`` does, print
    the report, write the calibration; ``--install`` puts it where the daemon
    reads it.
 
