@@ -22,8 +22,17 @@ from dataclasses import dataclass, fields
 from typing import Any, TypeVar
 
 from idcmm.daemon.argtypes import number, seconds
+from idcmm.daemon.errors import UsageError
 
 T = TypeVar("T")
+
+
+def require_arm(args: argparse.Namespace, otherwise: str) -> None:
+    """Refuse a guided command given neither ``--port``, ``--emulate`` nor ``--resume``."""
+    if not (args.port or args.emulate or args.resume):
+        raise UsageError(
+            f"no arm: pass --port URL (e.g. /dev/microscribe) or --emulate {otherwise}"
+        )
 
 
 def add_arm_options(parser: Any, *, emulate_help: str) -> None:

@@ -7,8 +7,7 @@ import sys
 from typing import TYPE_CHECKING, Any
 
 from idcmm.daemon.argtypes import positive_mm
-from idcmm.daemon.bench.options import add_arm_options, add_still_options
-from idcmm.daemon.errors import UsageError
+from idcmm.daemon.bench.options import add_arm_options, add_still_options, require_arm
 
 if TYPE_CHECKING:
     from idcmm.daemon.bench.arms import OperatorWrap
@@ -102,11 +101,7 @@ def register(subparsers: Subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not (args.port or args.emulate or args.resume):
-        raise UsageError(
-            "no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
-            "(or --resume FILE to evaluate a complete check)"
-        )
+    require_arm(args, "(or --resume FILE to evaluate a complete check)")
     from idcmm.daemon.bench.display import Display
 
     display = Display(sys.stderr if args.json else sys.stdout, assume_yes=args.yes)

@@ -11,7 +11,12 @@ import sys
 from typing import TYPE_CHECKING
 
 from idcmm.daemon.argtypes import number, positive_mm
-from idcmm.daemon.bench.options import PivotOptions, add_arm_options, add_still_options
+from idcmm.daemon.bench.options import (
+    PivotOptions,
+    add_arm_options,
+    add_still_options,
+    require_arm,
+)
 from idcmm.daemon.errors import UsageError
 
 if TYPE_CHECKING:
@@ -104,11 +109,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_pivot(args: argparse.Namespace) -> int:
-    if not (args.port or args.emulate or args.resume):
-        raise UsageError(
-            "no arm: pass --port URL (e.g. /dev/microscribe) or --emulate "
-            "(or --resume FILE to solve a complete session again)"
-        )
+    require_arm(args, "(or --resume FILE to solve a complete session again)")
     from idcmm.daemon.bench.arms import arm_source
     from idcmm.daemon.bench.display import Display
     from idcmm.daemon.bench.options import (

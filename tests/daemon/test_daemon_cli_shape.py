@@ -208,3 +208,20 @@ def test_every_option_is_in_a_document():
         and not re.search(re.escape(a.option_strings[-1]) + r"(?![\w-])", text)
     )  # fmt: skip
     assert missing == [], missing
+
+
+@pytest.mark.parametrize(
+    ("argv", "otherwise"),
+    [
+        (["verify"], "--resume FILE to evaluate a complete session"),
+        (["check", "--calibration", "cal.json"], "--resume FILE to evaluate a complete check"),
+        (["probe", "pivot"], "--resume FILE to solve a complete session again"),
+    ],
+)
+def test_a_guided_command_without_an_arm_says_how_to_give_one(
+    argv: list[str], otherwise: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "no arm: pass --port URL (e.g. /dev/microscribe) or --emulate" in err
+    assert otherwise in err and len(err.strip().splitlines()) == 1
