@@ -15,15 +15,17 @@ The figures: bench time (estimate and actual, minutes), cuboid placements,
 the held-out hole ratio (mean |distance − D| of the pool's pairs, calibrated
 over the true arm's) and the articulation spread ratio (RMS of the pool's tips
 about their place's mean, calibrated over true), and whether every planted
-mistake was caught. Targets (issue 18): ≤ 20 min (for the default repeats or
-fewer: more repeats are more insertions) and ≤ 25 placements, holes ≤ 1.08×,
-articulation ≤ 1.3×, every mistake caught.
+mistake was caught. Targets (issue 18), for every cell (the default 8 repeat
+pairs, 4 and 16 alike): ≤ 20 min planned by the time model and ≤ 25
+placements, holes ≤ 1.08×, articulation ≤ 1.3×, every mistake caught. A
+design over 20 min is trimmed by ``--bench-minutes`` (its ``bench.budget``
+says what went; the table's ``trimmed`` column).
 
-    python bench/guided.py [--seeds 0,1,2,3,4] [--mistakes 0,3] [--repeats 4,16]
-                           [--jobs 3] [-- extra calibrate flags]
+    python bench/guided.py [--seeds 0,1,2,3,4] [--mistakes 0,3] [--repeats 4,8,16]
+                           [--jobs 2] [-- extra calibrate flags]
 
-Twenty calibrations and five pools take about 4 minutes on 2 cores (most of
-it the emulated arm's still windows; about 4 minutes of CPU).
+Thirty calibrations and five pools take about 6 minutes on 2 cores (most of
+it the emulated arm's still windows).
 
 Prints the figures as JSON, then as a table.
 """
@@ -46,7 +48,6 @@ from idcmm.calibration.files import read_calibration
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.presets import load_preset
 from idcmm.calibration.session import Session, read_session
-from idcmm.daemon.bench.options import CalibrateOptions
 
 TARGETS = {"minutes": 20.0, "placements": 25, "hole_ratio": 1.08, "articulation_ratio": 1.3}
 
@@ -135,6 +136,7 @@ def calibrate(
         "clock_s": bench["actual"]["clock_s"],
         "placements": bench["actual"]["placements"],
         "planned_placements": bench["estimate"]["placements"],
+        "trimmed": (bench.get("budget") or {}).get("trimmed", {}),
         "refusals": bench["refusals"],
         "planted": bench["mistakes"],
         "all_caught": all(m["caught"] for m in bench["mistakes"]),
@@ -160,9 +162,9 @@ def false_refusals(session: Session, planted: list[dict[str, Any]]) -> int:
     )
 
 
-def _max(values: Any) -> float | None:
+def _range(values: Any) -> list[float] | None:
     found = [v for v in values if v is not None]
-    return max(found) if found else None
+    return [min(found), max(found)] if found else None
 
 
 def summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -172,11 +174,13 @@ def summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         group = [r for r in rows if (r["mistakes"], r["repeats"]) == key]
         out.append({
             "mistakes": key[0], "repeats": key[1], "seeds": len(group),
-            "max_estimate_min": max(r["estimate_min"] for r in group),
-            "max_placements": max(r["planned_placements"] for r in group),
+            "estimate_min": _range(r["estimate_min"] for r in group),
+            "actual_min": _range(r["actual_min"] for r in group),
+            "planned_placements": _range(r["planned_placements"] for r in group),
+            "placements": _range(r["placements"] for r in group),
             "solves_refused": sum(r["calibration"] != "written" for r in group),
-            "max_hole_ratio": _max(r["hole_ratio"] for r in group),
-            "max_articulation_ratio": _max(r["articulation_ratio"] for r in group),
+            "hole_ratio": _range(r["hole_ratio"] for r in group),
+            "articulation_ratio": _range(r["articulation_ratio"] for r in group),
             "planted": sum(len(r["planted"]) for r in group),
             "caught": sum(m["caught"] for r in group for m in r["planted"]),
             "false_refusals": sum(r["false_refusals"] for r in group),
@@ -187,7 +191,7 @@ def summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def table(rows: list[dict[str, Any]]) -> str:
     head = (
         f"{'seed':>4} {'mist':>4} {'rep':>7} {'est min':>7} {'act min':>7} {'place':>5} "
-        f"{'refused':>7} {'false':>5} {'caught':>7} {'holes ×':>7} {'artic ×':>7}"
+        f"{'refused':>7} {'false':>5} {'caught':>7} {'holes ×':>7} {'artic ×':>7}  trimmed"
     )
     lines = [head]
     for r in rows:
@@ -197,25 +201,46 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{r['actual_min']:>7.1f} {r['placements']:>5} {r['refusals']['total']:>7} "
             f"{r['false_refusals']:>5} {caught:>3}/{len(r['planted']):<3} "
             + (
-                f"{r['hole_ratio']:>7.3f} {r['articulation_ratio']:>7.3f}"
+                f"{r['hole_ratio']:>7.4f} {r['articulation_ratio']:>7.4f}"
                 if r["hole_ratio"] is not None
                 else f"  {r['calibration']}"
             )
+            + "  "
+            + (", ".join(f"{k} −{n}" for k, n in r["trimmed"].items()) or "—")
         )
     return "\n".join(lines)
 
 
-def _default_or_fewer(repeats: str) -> bool:
-    """Whether a run has the default repeats or fewer (the time target is the default's)."""
-    return repeats == "default" or int(repeats) <= CalibrateOptions().repeats
+def _span(pair: list[float] | None, fmt: str) -> str:
+    if pair is None:
+        return "—"
+    lo, hi = (format(v, fmt) for v in pair)
+    return lo if lo == hi else f"{lo}–{hi}"
+
+
+def cells(summary_rows: list[dict[str, Any]]) -> str:
+    """Per (repeats, mistakes) over the seeds: the ranges of each figure."""
+    lines = ["repeats | mistakes | planned min | taken min | placements | holes × true | "
+             "articulation × true | caught | false refusals | refused solves"]  # fmt: skip
+    for c in sorted(summary_rows, key=lambda c: (str(c["repeats"]), c["mistakes"])):
+        caught = f"{c['caught']}/{c['planted']}" if c["planted"] else "—"
+        lines.append(" | ".join([
+            str(c["repeats"]), str(c["mistakes"]), _span(c["estimate_min"], ".1f"),
+            _span(c["actual_min"], ".1f"), _span(c["placements"], ".0f"),
+            _span(c["hole_ratio"], ".4f"), _span(c["articulation_ratio"], ".4f"), caught,
+            str(c["false_refusals"]), str(c["solves_refused"]),
+        ]))  # fmt: skip
+    return "\n".join(lines)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0,1,2,3,4")
     ap.add_argument("--mistakes", default="0,3", help="--emulate-mistakes values (0,3)")
-    ap.add_argument("--repeats", default="4,16", help="--repeats values, 'default' for none")
-    ap.add_argument("--jobs", type=int, default=3, help="runs at once (3)")
+    ap.add_argument(
+        "--repeats", default="4,8,16", help="--repeats values, 'default' for none (4,8,16)"
+    )
+    ap.add_argument("--jobs", type=int, default=2, help="runs at once (2)")
     ap.add_argument("--pool-locations", type=int, default=30)
     ap.add_argument("--pool-places", type=int, default=8)
     ap.add_argument("--pool-articulations", type=int, default=6)
@@ -240,7 +265,7 @@ def main() -> int:
     ok = all(
         r["calibration"] == "written"
         and r["all_caught"]
-        and (r["estimate_min"] <= TARGETS["minutes"] or not _default_or_fewer(r["repeats"]))
+        and r["estimate_min"] <= TARGETS["minutes"]
         and r["planned_placements"] <= TARGETS["placements"]
         and r["hole_ratio"] <= TARGETS["hole_ratio"]
         and r["articulation_ratio"] <= TARGETS["articulation_ratio"]
@@ -251,6 +276,8 @@ def main() -> int:
     print(json.dumps(doc, indent=2))
     print()
     print(table(rows))
+    print()
+    print(cells(doc["summary"]))
     return 0
 
 

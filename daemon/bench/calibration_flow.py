@@ -40,6 +40,7 @@ from idcmm.calibration.fixture import describe_placement
 from idcmm.calibration.planning.design import condition_number, location_jacobians
 from idcmm.calibration.session import SessionWriter
 from idcmm.daemon.bench.arms import ArmSource
+from idcmm.daemon.bench.budget import Budgeted, fit_budget
 from idcmm.daemon.bench.calibration_plan import (
     TOOL,
     CalibrationPlan,
@@ -97,6 +98,8 @@ class CalibrationFlow(Workflow):
         self.stops: list[EarlyStop | None] = []
         #: The records the solve left out and this run measured again (:meth:`retake`).
         self.retaken: list[str] = []
+        #: The design fitted to ``--bench-minutes`` (a new session's; :meth:`check_args`).
+        self.budget: Budgeted | None = None
 
     def given(self) -> Remembered:
         i = self.opts.install
@@ -139,6 +142,9 @@ class CalibrationFlow(Workflow):
     # ----------------------------------------------------------------- checks
     def check_args(self) -> None:
         check_counts(self.opts)
+        if not self.opts.bench.resume:  # a resumed session's plan is in its header
+            self.budget = fit_budget(self.opts)
+            self.opts = self.budget.apply(self.opts)
         super().check_args()
 
     def prepare(self) -> None:
@@ -172,6 +178,7 @@ class CalibrationFlow(Workflow):
                 remembered=self.remembered,
                 emulated=self.true_model is not None,
                 counts_per_rev=self.counts_per_rev,
+                budget=self.budget,
             )
         self._keep_nominal(path)
         return writer
@@ -251,6 +258,7 @@ class CalibrationFlow(Workflow):
         if doc is not None:
             doc["stopped_early"] = self.stopped_early()
             doc["retaken_after_solve"] = list(self.retaken)
+            doc["budget"] = self.session.header.meta.get("budget")
         return doc
 
     def stopped_early(self) -> list[dict[str, Any]]:
@@ -287,7 +295,15 @@ class CalibrationFlow(Workflow):
             )
         else:
             text += "; no cone seat (--no-articulation)"
-        return text
+        said = self.budget.describe() if self.budget is not None else self._budget_said()
+        return text + (f"\n{said}" if said else "")
+
+    def _budget_said(self) -> str | None:
+        """What a resumed session's header says its budget took (``None``: nothing)."""
+        if self.writer is None:
+            return None
+        said = self.session.header.meta.get("budget", {}).get("said")
+        return f"{said} (the session's plan)" if isinstance(said, str) else None
 
     # ---------------------------------------------------------------- prompts
     def prompt(self, step: Step, attempt: int) -> str:
@@ -315,9 +331,10 @@ class CalibrationFlow(Workflow):
             head = f"Location {k + 1} of {n_train}"
         where = ""
         if step.hole == 0:
-            where = (
-                f" — place the cuboid {describe_placement(step.placement, plate_mm=self.plate_mm)}"
-            )
+            put = describe_placement(step.placement, plate_mm=self.plate_mm)
+            where = f" — place the cuboid {put}"
+            if self.count(StepKind.REPEAT) and step.placement is self.steps[0].placement:
+                where = f" — the cuboid stays where the repeats had it ({put})"
         return (
             f"{head} (#{step.location}){where}\n  insert in hole {step.hole}, press the pedal"
             f"{again}   [other pedal or 'u': undo]"

@@ -13,7 +13,7 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from idcmm.calibration.fixture import SpatPlace
 from idcmm.calibration.model import KinematicModel
@@ -23,6 +23,9 @@ from idcmm.calibration.session import Session, SessionWriter
 from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.options import CalibrateOptions, Remembered
 from idcmm.daemon.bench.steps import Step, StepKind, spat_steps
+
+if TYPE_CHECKING:
+    from idcmm.daemon.bench.budget import Budgeted
 
 log = logging.getLogger(__name__)
 
@@ -173,12 +176,7 @@ def resumed_plan(
     try:
         check_fixture(writer.session, opts.hole_distance, parse_bounds(opts.bounds), opts.fixture)
         meta = writer.session.header.meta
-        cal = CalibrationPlan(
-            Plan.from_json(meta["plan"]),
-            int(meta["repeats"]),
-            tuple(SpatPlace.from_json(p) for p in meta.get("cone_seats", ())),
-            tuple(int(p) for p in meta.get("held_out_places", ())),
-        )
+        cal = plan_of(writer.session)
     except (GuideError, KeyError, TypeError, ValueError) as exc:
         writer.close()
         if isinstance(exc, GuideError):
@@ -208,6 +206,17 @@ def resumed_plan(
     return cal
 
 
+def plan_of(session: Session) -> CalibrationPlan:
+    """The plan a session's header records (``KeyError``/``ValueError`` if it is not one)."""
+    meta = session.header.meta
+    return CalibrationPlan(
+        Plan.from_json(meta["plan"]),
+        int(meta["repeats"]),
+        tuple(SpatPlace.from_json(p) for p in meta.get("cone_seats", ())),
+        tuple(int(p) for p in meta.get("held_out_places", ())),
+    )
+
+
 def new_session(
     opts: CalibrateOptions,
     path: Path,
@@ -219,10 +228,12 @@ def new_session(
     remembered: Remembered,
     emulated: bool,
     counts_per_rev: tuple[int, ...] | None = None,
+    budget: Budgeted | None = None,
 ) -> tuple[SessionWriter, CalibrationPlan]:
     """Plan the session (holes for conditioning, cone-seat places) and create its file.
 
-    ``counts_per_rev`` (the arm's encoders) goes into the header for the solve's noise model.
+    ``counts_per_rev`` (the arm's encoders) goes into the header for the solve's noise model;
+    ``budget`` (what ``--bench-minutes`` took from ``opts``, already applied) as ``meta.budget``.
     """
     d = opts.hole_distance
     bounds = parse_bounds(opts.bounds)
@@ -254,6 +265,8 @@ def new_session(
     held = tuple(range(opts.cone_places, len(seats)))
     cal = CalibrationPlan(plan, opts.repeats, seats, held)
     meta = session_meta(opts, cal, nominal, remembered=remembered, emulated=emulated)
+    if budget is not None:
+        meta["budget"] = budget.to_json()
     try:
         writer = SessionWriter.create(
             path,

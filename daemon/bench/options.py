@@ -261,6 +261,10 @@ class CalibrateOptions:
     target_articulation_mm: float | None = None
     out: str | None = None
     no_solve: bool = False
+    #: The bench time the plan must fit, minutes (:mod:`.budget` trims the defaults to it).
+    bench_minutes: float = 20.0
+    #: The design counts the command line gave (the budget never trims those).
+    explicit: frozenset[str] = frozenset()
 
 
 @dataclass(frozen=True)

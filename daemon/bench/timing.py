@@ -4,8 +4,10 @@ The time model (:class:`TimeModel`, docs/calibration.md "Bench time") counts
 four things a person does at the fixture, each at a fixed cost:
 
 * a **cuboid placement** (20 s): the cuboid moved to a new location and
-  clamped, the wrist posture taken — each location's hole 0, a location taken
-  again after a review, and once for the repeats' one placement;
+  clamped, the wrist posture taken — each time a hole reading is at another
+  placement than the one before it: each location, a location taken again
+  after the flow moved on, the repeats' one placement (the first location is
+  where the repeats were, so the cuboid stays and that is one placement);
 * an **insertion** (6 s): the stylus in a hole, held still, the pedal — every
   hole reading, repeats included (their return to the home rest is in the 6 s),
   and every re-take of a refused one;
@@ -22,7 +24,7 @@ operator is much faster than a person; the model is what a person takes).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -77,29 +79,35 @@ class BenchWork:
 
 def work_planned(steps: Sequence[Step]) -> BenchWork:
     """The work of taking every one of ``steps`` once, without a slip."""
-    repeats = any(s.kind is StepKind.REPEAT for s in steps)
     spat = [s for s in steps if isinstance(s, SpatStep)]
     holes = [s for s in steps if not isinstance(s, SpatStep)]
-    locations = sum(1 for s in holes if s.kind is StepKind.INSERTION and s.hole == 0)
     return BenchWork(
-        placements=locations + int(repeats),
+        placements=_moves(s.placement for s in holes),
         insertions=len(holes),
         seat_places=sum(1 for s in spat if s.hole == 0),
         articulations=len(spat),
     )
 
 
-def work_done(session: Session) -> BenchWork:
+def work_done(session: Session, steps: Sequence[Step]) -> BenchWork:
     """The work the session's log shows: every record (undone ones too) and every reading
-    refused at the prompt (a review refuses a reading already counted)."""
-    placements = insertions = articulations = 0
+    refused at the prompt (a review refuses a reading already counted). A placement is
+    counted each time a hole record is at another of ``steps``' placements than the one
+    before it (a record no step names: at its location's own, the repeats at one)."""
+    where: dict[tuple[bool, int, int], object] = {
+        (s.kind is StepKind.REPEAT, s.location, s.hole): s.placement
+        for s in steps
+        if not isinstance(s, SpatStep)
+    }
+    insertions = articulations = 0
     places: set[int] = set()
+    at: list[object] = []
     for r in session.log:
-        if isinstance(r, InsertionRecord):
+        if isinstance(r, InsertionRecord | RepeatRecord):
             insertions += 1
-            placements += r.hole == 0
-        elif isinstance(r, RepeatRecord):
-            insertions += 1
+            repeat = isinstance(r, RepeatRecord)
+            own = where.setdefault((repeat, -1 if repeat else r.location, -1), object())
+            at.append(where.get((repeat, r.location, r.hole), own))
         elif isinstance(r, SpatRecord):
             articulations += 1
             places.add(r.place)
@@ -110,8 +118,17 @@ def work_done(session: Session) -> BenchWork:
             articulations += 1
         else:
             insertions += 1
-    repeats = any(isinstance(r, RepeatRecord) for r in session.log)
-    return BenchWork(placements + int(repeats), insertions, len(places), articulations)
+    return BenchWork(_moves(at), insertions, len(places), articulations)
+
+
+def _moves(placements: Iterable[object]) -> int:
+    """How often the cuboid is put somewhere: each change of placement (the same object:
+    the steps of one placement share it)."""
+    count, last = 0, None
+    for p in placements:
+        if p is not last:
+            count, last = count + 1, p
+    return count
 
 
 def time_model_json(model: TimeModel = TIME_MODEL) -> dict[str, float]:

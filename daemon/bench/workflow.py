@@ -337,7 +337,7 @@ class Workflow:
             self.collection_s = time.monotonic() - t0
             self.display.line(self.guide.summary(len(self.steps), self.noun, self.collection_s))
             self.display.line(
-                f"bench time taken: {work_done(self.session).describe()} "
+                f"bench time taken: {work_done(self.session, self.steps).describe()} "
                 f"({self.collection_s:.0f} s on the clock)"
             )
             counts = refusal_counts(self.session)
@@ -380,7 +380,7 @@ class Workflow:
             "time_model": time_model_json(),
             "estimate": (self.planned or work_planned(self.steps)).to_json(),
             "actual": {
-                **work_done(session).to_json(),
+                **work_done(session, self.steps).to_json(),
                 "clock_s": None if self.collection_s is None else round(self.collection_s, 1),
             },
             "refusals": {"total": len(session.refusals), **refusal_counts(session)},

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from idcmm.calibration.fileio import FileFormatError
 from idcmm.calibration.files import read_calibration, write_calibration
-from idcmm.daemon.argtypes import integer, numbers, positive_mm
+from idcmm.daemon.argtypes import integer, number, numbers, positive_mm
 from idcmm.daemon.bench.options import CalibrateOptions, add_arm_options, add_still_options
 from idcmm.daemon.errors import Failure, UsageError
 from idcmm.daemon.outputs import check_output, check_output_folder, check_plot, keep_backup
@@ -148,9 +148,19 @@ def _add_guided_options(parser: argparse.ArgumentParser) -> None:
     flow = parser.add_argument_group("collection")
     counts = {"locations": "training locations", "validation": "held-out locations",
               "repeats": "repeated pairs for the noise"}  # fmt: skip
-    for name, what in counts.items():
-        flow.add_argument(f"--{name}", type=int, default=getattr(GUIDED, name), metavar="N",
-                          help=f"{what} (%(default)s)")  # fmt: skip
+    for name, what in counts.items():  # None: not given (the bench-time budget may trim it)
+        flow.add_argument(f"--{name}", type=int, metavar="N",
+                          help=f"{what} ({getattr(GUIDED, name)})")  # fmt: skip
+    flow.add_argument(
+        "--bench-minutes",
+        type=number("minutes", above=0.0),
+        default=GUIDED.bench_minutes,
+        metavar="M",
+        help="the bench time the plan must fit by the time model (%(default)g): a design "
+        "over it loses, in turn, held-out cone-seat places, validation locations, repeat "
+        "pairs, training places and locations not given on the command line, never below "
+        "what the solve needs (docs/calibration.md, Bench time)",
+    )
     files = flow.add_mutually_exclusive_group()
     files.add_argument("--session", metavar="FILE", help="new session file to record into")
     files.add_argument("--resume", metavar="FILE", help="continue this session where it stopped")
@@ -208,25 +218,22 @@ def _add_cone_options(parser: argparse.ArgumentParser) -> None:
     cone.add_argument(
         "--cone-places",
         type=int,
-        default=GUIDED.cone_places,
         metavar="N",
-        help="places of the conical seat, on both heights (%(default)s)",
+        help=f"places of the conical seat, on both heights ({GUIDED.cone_places})",
     )
     cone.add_argument(
         "--cone-held-out",
         type=int,
-        default=GUIDED.cone_held_out,
         metavar="N",
         help="more places kept out of the solve, to show the articulation spread before and "
-        "after on places it never saw (%(default)s)",
+        f"after on places it never saw ({GUIDED.cone_held_out})",
     )
     cone.add_argument(
         "--articulations",
         type=int,
-        default=GUIDED.articulations,
         metavar="N",
         help="articulations at each place: stylus tilted up to 30° in several directions, "
-        "both wrist postures (%(default)s)",
+        f"both wrist postures ({GUIDED.articulations})",
     )
     cone.add_argument(
         "--no-articulation",
@@ -278,6 +285,7 @@ def guided_flow(
 ) -> CalibrationFlow:
     """The guided calibration of these arguments: options typed once, the arm chosen once."""
     from idcmm.daemon.bench.arms import arm_source
+    from idcmm.daemon.bench.budget import DESIGN_FLAGS
     from idcmm.daemon.bench.calibration_flow import CalibrationFlow
     from idcmm.daemon.bench.options import (
         CalibrateOptions,
@@ -286,8 +294,16 @@ def guided_flow(
         install_options,
     )
 
+    # the design counts are None unless given: the budget trims only the others
+    explicit = frozenset(k for k in DESIGN_FLAGS if getattr(args, k, None) is not None)
+    counts = {k: getattr(GUIDED, k) for k in DESIGN_FLAGS if k not in explicit}
     opts = from_namespace(
-        CalibrateOptions, args, bench=bench_options(args), install=install_options(args)
+        CalibrateOptions,
+        args,
+        bench=bench_options(args),
+        install=install_options(args),
+        explicit=explicit,
+        **counts,
     )
     source = arm_source(opts.bench.arm, opts.bench.still, interactive=not args.yes, wrap=wrap)
     return CalibrationFlow(opts, source, display)

@@ -170,14 +170,17 @@ def test_the_guided_commands_defaults_are_their_options_defaults():
     drift; every flag the options know has the options' default."""
     from dataclasses import fields
 
+    from idcmm.daemon.bench.budget import DESIGN_FLAGS
     from idcmm.daemon.bench.options import (
         BenchOptions,
         CalibrateOptions,
         PivotOptions,
         VerifyOptions,
     )
+    from idcmm.daemon.commands.calibrate import guided_flow
 
     parser = build_parser()
+    emulated = parser.parse_args(["calibrate", "--emulate"])
     for name, options in (("idcmmd calibrate", CalibrateOptions()),
                           ("idcmmd verify", VerifyOptions()),
                           ("idcmmd probe pivot", PivotOptions())):  # fmt: skip
@@ -187,7 +190,13 @@ def test_the_guided_commands_defaults_are_their_options_defaults():
         for f in (*fields(options), *fields(BenchOptions)):
             if f.name in dests and f.name not in ("bench", "install") and f.name != "seed":
                 value = getattr(options.bench if f in fields(BenchOptions) else options, f.name)
-                if value not in (None, ""):  # "" and None both say "not given"
+                if name == "idcmmd calibrate" and f.name in DESIGN_FLAGS:
+                    # None: not given, so that the bench-time budget may trim it; the
+                    # command boundary fills the options' default
+                    assert sub.get_default(f.name) is None, f.name
+                    assert getattr(guided_flow(emulated, None).opts, f.name) == value
+                    checked.append(f.name)
+                elif value not in (None, ""):  # "" and None both say "not given"
                     assert sub.get_default(f.name) == value, (name, f.name)
                     checked.append(f.name)
         assert len(checked) >= 3, (name, checked)  # the counts and limits were compared

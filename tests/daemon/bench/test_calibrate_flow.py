@@ -27,6 +27,7 @@ from idcmm.calibration.session import SessionWriter, read_session
 from idcmm.daemon.bench.display import Display
 from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.operators import EmulatedOperator
+from idcmm.daemon.bench.options import CalibrateOptions
 from idcmm.daemon.bench.steps import Step
 from idcmm.daemon.cli import build_parser, main
 from idcmm.daemon.commands.calibrate import guided_flow
@@ -267,7 +268,7 @@ def test_full_emulated_flow_refuses_an_outlier_at_the_prompt_then_remeasures_ins
     old = target.read_text()
     path = tmp_path / "s.jsonl"
     hooks: list[Mistakes] = []
-    first = 2 * parse().repeats  # the repeats come first
+    first = 2 * CalibrateOptions().repeats  # the repeats come first
 
     def hook(op):
         hooks.append(Mistakes(op, off=first + 2 * 5 + 1))  # location 5, hole 1
