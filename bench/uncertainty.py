@@ -1,8 +1,12 @@
 """Honest uncertainty: each stated ``u`` against the true error, where the true arm is known.
 
-For each design (the default guided one, and one the defaults were not chosen
-on: another true arm, other plate heights, fewer locations, more cone-seat
-places) the locations and cone-seat places are planned once; then each
+Two designs: the one ``idcmmd calibrate`` plans by default (read from
+:class:`~idcmm.daemon.bench.options.CalibrateOptions`, so it cannot drift:
+18 training and 3 validation locations, 8 repeat pairs, 6 cone-seat places
+trained on and 2 held out, 6 articulations each, the 3DX's encoders), and one
+the defaults were not chosen on (another true arm, other plate heights, more
+locations, 3 cone-seat places held out at heights of their own). Each is
+planned once as the guided flow plans a session (:func:`plan`); then each
 replicate takes the plan's poses a little elsewhere, as another session would
 (:func:`moved`: without it the encoders' rounding, larger than the reading
 noise, would be mostly the same in every replicate), draws new reading noise
@@ -10,8 +14,9 @@ for a whole session (hole pairs, repeats, articulations, the arm's encoder
 counts), solves it with ``calibrate_session`` (default method) and takes,
 with the calibration it wrote:
 
-* **held-out points**: readings the calibration never saw (the held-out
-  locations' two holes and the held-out cone-seat places' articulations),
+* **held-out points**: readings the calibration never saw (the validation
+  locations' two holes, ``--held-out-locations`` more random locations where
+  a user would measure, and the held-out cone-seat places' articulations),
   each re-processed into a point and its ``u`` (:mod:`idcmm.calibration.uncertainty`);
   the error is the point minus the true tip. Both are in the calibration's
   base frame: ``d1`` and ``e1`` are that frame's convention (a rotation about
@@ -19,17 +24,20 @@ with the calibration it wrote:
   the true arm's with those two set to the calibration's;
 * **spheres**: 20-point captures of a reference sphere (diameter 25.4 mm,
   a 1 mm ball whose true radius is off by a draw of the ball's stated
-  uncertainty) placed at random in front of the arm, fitted with
+  uncertainty) placed at random in the planned working volume, probed as a
+  user does, over a cap :data:`CAP_DEG` from its pole; fitted with
   ``fit_sphere``; the diameter's ``u`` with the calibration's part correlated
-  across the points (:mod:`idcmm.calibration.features`).
+  across the points (:mod:`idcmm.calibration.features`). Spheres whose joint-1
+  readings lie across its 0/360 are counted apart too (:func:`sphere_errors`).
 
 Figures, per design: the RMS of the normalised errors (error ÷ u, per axis
 for points) and the share with |error| ≤ 2u, per axis and for the 3-D error
-(:func:`point_figures`). One calibration's error is
-common to all its points, so the figures need many replicates: the points of
-one replicate are not independent draws.
+(:func:`point_figures`). One calibration's error is common to all its points,
+so a replicate, not a point, is one draw: each figure has its 95 % interval
+over the replicates drawn again (:func:`replicate_interval`).
 
-    python bench/uncertainty.py [--replicates 20] [--spheres 10] [--seed 0] [--same-poses]
+    python bench/uncertainty.py [--replicates 20] [--spheres 10] [--seed 0]
+                                [--held-out-locations 12] [--same-poses]
 """
 
 from __future__ import annotations
@@ -63,14 +71,19 @@ from idcmm.calibration.simulation.virtual_arm import PAPER_NOISE_DEG, VirtualArm
 from idcmm.calibration.solver.calibrate import calibrate_session
 from idcmm.calibration.solver.noise import THREEDX_COUNTS_PER_REV
 from idcmm.calibration.uncertainty import BALL_FORM_MM, point_uncertainty
+from idcmm.daemon.bench.calibration_plan import parse_heights
+from idcmm.daemon.bench.options import CalibrateOptions
 
 Array = NDArray[np.float64]
 SPHERE_DIAMETER_MM = 25.4
 BALL_RADIUS_MM = 1.0
 SPHERE_POINTS = 20
+#: How far from the pole a sphere's capture reaches (deg): a hemisphere-ish cap, as a user
+#: probes a reference sphere (the stylus still clears the sphere's stand below the equator).
+CAP_DEG = 80.0
 #: Where spheres are put: radius from the base axis (mm), azimuth (deg), height above the plate.
 SPHERE_RADIUS_MM = (260.0, 380.0)
-SPHERE_AZIMUTH_DEG = (-10.0, 35.0)
+SPHERE_AZIMUTH_DEG = (-60.0, 60.0)  # the working volume the locations are planned over
 #: How far each replicate moves the planned poses: every tip (a hole pair, a cone-seat place
 #: together) by this much per axis (mm, sd) and every stylus by a tilt (deg, sd).
 MOVE_MM = 1.0
@@ -85,7 +98,12 @@ CHI2_3_K2 = 8.0249
 
 @dataclass(frozen=True)
 class Design:
-    """One experiment: the true arm and what is measured (planned once, noise drawn anew)."""
+    """One experiment: the true arm and what is measured (planned once, noise drawn anew).
+
+    ``places`` cone-seat places are trained on; ``held_places`` more are held
+    out, planned with them as the guided flow does (its last ones) unless
+    ``held_heights_mm`` plans them apart, at those heights.
+    """
 
     name: str
     truth: KinematicModel
@@ -93,11 +111,12 @@ class Design:
     validation: int
     heights_mm: tuple[float, ...]
     places: int
+    held_places: int
     articulations: int
-    held_out_heights_mm: tuple[float, ...]
     repeats: int
     noise_deg: float
     seed: int
+    held_heights_mm: tuple[float, ...] | None = None
 
 
 def perturbed_arm(seed: int) -> KinematicModel:
@@ -109,36 +128,42 @@ def perturbed_arm(seed: int) -> KinematicModel:
     return KinematicModel.from_vector(x + rng.normal(size=x.size) * sizes, beta_deg=base.beta_deg)
 
 
+def guided_default(seed: int) -> Design:
+    """What ``idcmmd calibrate`` plans by default (:class:`CalibrateOptions`), on the paper arm."""
+    o = CalibrateOptions()
+    return Design(
+        "default (guided)",
+        load_preset("paper-true"),
+        o.locations,
+        o.validation,
+        parse_heights(o.heights),
+        o.cone_places,
+        o.cone_held_out,
+        o.articulations,
+        o.repeats,
+        PAPER_NOISE_DEG,
+        seed,
+    )
+
+
 def designs(seed: int) -> list[Design]:
-    truth = load_preset("paper-true")
-    return [
-        Design(
-            "default (guided)",
-            truth,
-            45,
-            15,
-            (30.0, 80.0),
-            4,
-            8,
-            (55.0, 110.0, 30.0),
-            16,
-            PAPER_NOISE_DEG,
-            seed,
-        ),
-        Design(
-            "other arm and design",
-            perturbed_arm(seed + 100),
-            24,
-            12,
-            (45.0, 95.0),
-            6,
-            6,
-            (70.0, 20.0, 120.0),
-            8,
-            0.003,
-            seed + 1,
-        ),
-    ]
+    """The guided default, and one the defaults were not chosen on: another true arm, other
+    plate heights, more locations, cone-seat places held out at heights of their own."""
+    other = Design(
+        "other arm and design",
+        perturbed_arm(seed + 100),
+        24,
+        12,
+        (45.0, 95.0),
+        6,
+        3,
+        6,
+        8,
+        0.003,
+        seed + 1,
+        held_heights_mm=(70.0, 20.0, 120.0),
+    )
+    return [guided_default(seed), other]
 
 
 @dataclass
@@ -160,8 +185,37 @@ def _gamma(arm: VirtualArm, placements: list[Placement]) -> tuple[Array, Array]:
     return tuple(arm.solve_ik(h, axes, wrist_flipped=flips) for h in holes)  # type: ignore[return-value]
 
 
-def plan(d: Design) -> Plan:
+def extra_placements(d: Design, arm: VirtualArm, n: int) -> list[Placement]:
+    """``n`` random placements on the design's heights whose holes' readings are clear of
+    their wrap (a planned session checks its own the same way)."""
+    out: list[Placement] = []
+    rng = np.random.default_rng(d.seed + 11)
+    while len(out) < n:
+        for p in plan_placements(
+            n,
+            rng,
+            heights_mm=d.heights_mm,
+            wrist_flip="alternate",
+            hole_distance_mm=PAPER_HOLE_DISTANCE_MM,
+            true_model=d.truth,
+        ):
+            try:
+                gamma = np.vstack(_gamma(arm, [p]))
+                readings_from_gamma(d.truth, gamma)
+            except ValueError:
+                continue
+            if np.all(wrap_clearance(d.truth, gamma) > WRAP_MARGIN_DEG) and len(out) < n:
+                out.append(p)
+    return out
+
+
+def plan(d: Design, extra_locations: int = 0) -> Plan:
+    """The design's poses, planned as the guided flow plans a session (:mod:`.calibration_plan`):
+    the hole pairs, the repeats at the first training placement, the cone-seat
+    places; held out: the validation locations, the held-out places and ``extra_locations``
+    more random locations (on the design's heights) where a user would measure."""
     arm = VirtualArm(d.truth, noise_deg=0.0)
+    # the flow plans from the nominal; the truth keeps every reading clear of its wrap
     p = make_plan(
         d.truth,
         locations=d.locations,
@@ -171,38 +225,33 @@ def plan(d: Design) -> Plan:
     )
     train = [x.placement for x in p.training]
     held = [x.placement for x in p.validation]
-    rng = np.random.default_rng(d.seed)
-    fixed = plan_placements(
-        1,
-        rng,
-        heights_mm=d.heights_mm,
-        wrist_flip=False,
-        hole_distance_mm=PAPER_HOLE_DISTANCE_MM,
-        true_model=d.truth,
-    )
+    if extra_locations:
+        held += extra_placements(d, arm, extra_locations)
+    together = d.held_heights_mm is None
     seats = plan_cone_seats(
         d.truth,
-        places=d.places,
+        places=d.places + (d.held_places if together else 0),
         articulations=d.articulations,
         seed=d.seed,
         heights_mm=d.heights_mm,
-        hole_placements=train,
     )
-    held_seats = plan_cone_seats(
-        d.truth,
-        places=len(d.held_out_heights_mm),
-        articulations=6,
-        seed=d.seed + 7,
-        heights_mm=d.held_out_heights_mm,
-    )
-    r0, r1 = _gamma(arm, fixed * d.repeats)
+    held_seats = seats[d.places :]
+    if not together:
+        held_seats = plan_cone_seats(
+            d.truth,
+            places=d.held_places,
+            articulations=d.articulations,
+            seed=d.seed + 7,
+            heights_mm=d.held_heights_mm,
+        )
+    r0, r1 = _gamma(arm, train[:1] * d.repeats)
     h0, h1 = _gamma(arm, held)
     held_arts = [np.array([a.gamma_deg for a in s.articulations]) for s in held_seats]
     return Plan(
         train,
         _gamma(arm, train),
         (r0, r1),
-        [np.array([a.gamma_deg for a in s.articulations]) for s in seats],
+        [np.array([a.gamma_deg for a in s.articulations]) for s in seats[: d.places]],
         np.vstack([h0, h1, *held_arts]),
         {"placements": [x.to_json() for x in train]},
     )
@@ -348,7 +397,10 @@ def sphere_gamma(truth: KinematicModel, rng: np.random.Generator) -> Array:
     while True:
         r, az = rng.uniform(*SPHERE_RADIUS_MM), math.radians(rng.uniform(*SPHERE_AZIMUTH_DEG))
         centre = np.array([r * math.cos(az), r * math.sin(az), rng.uniform(30.0, 90.0)])
-        polar = np.radians(np.concatenate(([0.0], rng.uniform(15.0, 65.0, SPHERE_POINTS - 1))))
+        # a user's capture of a reference sphere: the pole and the rest spread evenly over
+        # the cap down to CAP_DEG from it (uniform in solid angle), not a narrow ring
+        cos_polar = rng.uniform(math.cos(math.radians(CAP_DEG)), 1.0, SPHERE_POINTS - 1)
+        polar = np.concatenate(([0.0], np.arccos(cos_polar)))
         turn = np.radians(rng.uniform(0.0, 360.0, SPHERE_POINTS))
         normals = np.column_stack(
             (np.sin(polar) * np.cos(turn), np.sin(polar) * np.sin(turn), np.cos(polar))
@@ -362,10 +414,23 @@ def sphere_gamma(truth: KinematicModel, rng: np.random.Generator) -> Array:
             return gamma
 
 
+def across_wrap(readings_deg: Array) -> bool:
+    """Whether the shortest arc holding these readings (deg, one joint) contains 0/360."""
+    r = np.sort(np.mod(readings_deg, 360.0))
+    gaps = np.append(np.diff(r), 360.0 - (r[-1] - r[0]))
+    return bool(np.argmax(gaps) != gaps.size - 1)
+
+
 def sphere_errors(
     d: Design, cal: KinematicModel, rng: np.random.Generator, n: int
-) -> list[tuple[float, float]]:
-    """(error, u) of the diameter of ``n`` spheres, each from 20 fresh readings."""
+) -> list[tuple[float, float, bool]]:
+    """(error, u, across a wrap) of the diameter of ``n`` spheres, each from 20 fresh readings.
+
+    *Across a wrap*: the sphere's joint-1 readings lie on both sides of its 0/360
+    (:func:`across_wrap`; it lies in front of the paper arm). A calibration's scale
+    error ``δf`` then moves those points by ``δf · 360°`` apart from the rest
+    (millimetres), far beyond where the fit is linear in its points.
+    """
     out = []
     ball = BALL_RADIUS_MM + BALL_FORM_MM * rng.normal()  # one true ball for the replicate
     arm = VirtualArm(d.truth, noise_deg=d.noise_deg, counts_per_rev=THREEDX_COUNTS_PER_REV, rng=rng)
@@ -379,7 +444,8 @@ def sphere_errors(
         fit = fit_sphere(u.points_mm)
         quantity = {x.name: x for x in fit_uncertainty("sphere", fit, u)}["diameter_mm"]
         true_diameter = SPHERE_DIAMETER_MM - 2 * (ball - BALL_RADIUS_MM)
-        out.append((float(fit.params["diameter_mm"]) - true_diameter, quantity.u[0]))
+        wraps = across_wrap(q[:, 0])
+        out.append((float(fit.params["diameter_mm"]) - true_diameter, quantity.u[0], wraps))
     return out
 
 
@@ -392,26 +458,77 @@ def summary(z: Array) -> dict[str, float]:
     }
 
 
+def replicate_interval(
+    parts: list[Array], stat: Any, rng: np.random.Generator, draws: int = 2000
+) -> list[float]:
+    """The 95 % interval of ``stat`` over the replicates drawn again with replacement.
+
+    One calibration's error is common to all its points, so a replicate, not a
+    point, is the independent draw: the interval is as wide as the replicate
+    count allows (with 40, about ±6 % on a 95 % coverage).
+    """
+    values = [
+        stat(np.concatenate([parts[i] for i in rng.integers(len(parts), size=len(parts))]))
+        for _ in range(draws)
+    ]
+    return [float(v) for v in np.percentile(values, [2.5, 97.5])]
+
+
+def rms(z: Array) -> float:
+    return float(np.sqrt(np.mean(np.square(z))))
+
+
+def within_2u(z: Array) -> float:
+    return float(np.mean(np.abs(z) <= 2.0))
+
+
+def intervals(parts: list[Array], rng: np.random.Generator) -> dict[str, list[float]]:
+    """95 % replicate intervals of the RMS and the 2u share of normalised errors (pooled)."""
+    return {
+        "rms_95": replicate_interval(parts, rms, rng),
+        "coverage_k2_95": replicate_interval(parts, within_2u, rng),
+    }
+
+
 def run_design(d: Design, args: argparse.Namespace, folder: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
-    pl = plan(d)
+    pl = plan(d, args.held_out_locations)
     rng = np.random.default_rng(args.seed + d.seed)
     errors: list[Array] = []
     covs: list[Array] = []
-    spheres: list[tuple[float, float]] = []
+    spheres: list[Array] = []
     for r in range(args.replicates):
         cal = solve_replicate(d, pl, rng, folder, move=not args.same_poses)
         e, c = held_out_points(d, pl, cal, rng, move=not args.same_poses)
         errors.append(e)
         covs.append(c)
-        spheres += sphere_errors(d, cal, rng, args.spheres)
+        spheres.append(np.array(sphere_errors(d, cal, rng, args.spheres)).reshape(-1, 3))
         print(f"  {d.name}: replicate {r + 1}/{args.replicates}", file=sys.stderr, flush=True)
-    sz = np.array([e / u for e, u in spheres])
+    z = [e / np.sqrt(np.diagonal(c, axis1=1, axis2=2)) for e, c in zip(errors, covs, strict=True)]
+    sz = [s[:, 0] / s[:, 1] for s in spheres]
+    boot = np.random.default_rng(args.seed)
+    flat = np.concatenate(sz)
+    wraps = np.concatenate([s[:, 2] for s in spheres]) > 0
+    worst = np.argsort(-np.abs(flat))[:5]
+    clear = [s[s[:, 2] == 0, 0] / s[s[:, 2] == 0, 1] for s in spheres]
     return {
         "design": d.name,
         "replicates": args.replicates,
-        "points": point_figures(np.vstack(errors), np.vstack(covs)),
-        "spheres": {**summary(sz), "mean_u_mm": float(np.mean([u for _, u in spheres]))},
+        "held_out_points_per_replicate": len(pl.held_gamma),
+        "points": {
+            **point_figures(np.vstack(errors), np.vstack(covs)),
+            **intervals(z, boot),
+            "per_axis_95": [intervals([v[:, i] for v in z], boot) for i in range(3)],
+        },
+        "spheres": {
+            **summary(flat),
+            **intervals(sz, boot),
+            "mean_u_mm": float(np.mean(np.concatenate([s[:, 1] for s in spheres]))),
+            "worst_e_over_u": [float(flat[i]) for i in worst],
+            "worst_across_a_wrap": [bool(wraps[i]) for i in worst],
+            "across_a_wrap": int(np.count_nonzero(wraps)),
+        },
+        "spheres_clear_of_wraps": {**summary(np.concatenate(clear)), **intervals(clear, boot)},
         "wall_s": time.perf_counter() - t0,
     }
 
@@ -421,6 +538,13 @@ def main() -> int:
     ap.add_argument("--replicates", type=int, default=20, help="sessions per design (20)")
     ap.add_argument("--spheres", type=int, default=10, help="spheres per replicate (10)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--held-out-locations",
+        type=int,
+        default=12,
+        metavar="N",
+        help="random hole-pair locations held out beside the design's own (12)",
+    )
     ap.add_argument(
         "--same-poses",
         action="store_true",
@@ -432,10 +556,20 @@ def main() -> int:
     print(json.dumps({"benchmark": "uncertainty", "designs": results}, indent=2))
     rows = []
     for r in results:
-        p, s = r["points"], r["spheres"]
+        p, s, c = r["points"], r["spheres"], r["spheres_clear_of_wraps"]
         rows += [
             (f"{r['design']}: points RMS(e/u), {p['n']} axes", f"{p['rms']:.3f}", "0.8-1.25"),
+            (
+                f"{r['design']}: points RMS 95 % over replicates",
+                "{:.3f}-{:.3f}".format(*p["rms_95"]),
+                "",
+            ),
             (f"{r['design']}: points |e| <= 2u", f"{100 * p['coverage_k2']:.1f} %", "93-97 %"),
+            (
+                f"{r['design']}: points |e| <= 2u 95 % over replicates",
+                "{:.1f}-{:.1f} %".format(*(100 * v for v in p["coverage_k2_95"])),
+                "",
+            ),
             *(
                 (
                     f"{r['design']}: {ax} RMS(e/u), |e| <= 2u",
@@ -454,8 +588,23 @@ def main() -> int:
                 f"{100 * p['ellipsoid_coverage_95']:.1f} %",
                 "93-97 %",
             ),
-            (f"{r['design']}: spheres RMS(e/u), {s['n']}", f"{s['rms']:.3f}", "0.8-1.25"),
+            (
+                f"{r['design']}: spheres RMS(e/u), {s['n']} ({s['across_a_wrap']} across a wrap)",
+                f"{s['rms']:.3f}",
+                "0.8-1.25",
+            ),
             (f"{r['design']}: spheres |e| <= 2u", f"{100 * s['coverage_k2']:.1f} %", "93-97 %"),
+            (
+                f"{r['design']}: spheres RMS, |e| <= 2u, 95 % over replicates",
+                "{:.3f}-{:.3f}, ".format(*s["rms_95"])
+                + "{:.1f}-{:.1f} %".format(*(100 * v for v in s["coverage_k2_95"])),
+                "",
+            ),
+            (
+                f"{r['design']}: spheres clear of wraps, {c['n']}: RMS, |e| <= 2u",
+                f"{c['rms']:.3f}, {100 * c['coverage_k2']:.1f} %",
+                "0.8-1.25, 93-97 %",
+            ),
         ]
     print()
     print(figure_table(rows))

@@ -14,6 +14,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from idcmm.calibration.ik import readings_from_gamma
 from idcmm.calibration.model import PARAMETER_NAMES, KinematicModel
@@ -87,3 +88,45 @@ def test_moved_poses_keep_each_groups_geometry_and_leave_the_plans_counts() -> N
     np.testing.assert_allclose(tips, np.broadcast_to(tips[0], tips.shape), atol=1e-6)
     assert np.linalg.norm(tips[0] - holes[0]) > 0.05
     assert np.array_equal(bench.moved(truth, gamma, pair, rng, move=False), gamma)
+
+
+def test_the_default_design_is_what_the_guided_calibrate_plans() -> None:
+    from idcmm.daemon.bench.options import CalibrateOptions
+
+    o = CalibrateOptions()
+    d = bench.guided_default(0)
+    assert (d.locations, d.validation, d.repeats) == (o.locations, o.validation, o.repeats)
+    assert (d.places, d.held_places, d.articulations) == (
+        o.cone_places,
+        o.cone_held_out,
+        o.articulations,
+    )
+    assert d.heights_mm == tuple(float(v) for v in o.heights.split(","))
+    pl = bench.plan(d, extra_locations=4)
+    assert len(pl.train) == o.locations
+    assert len(pl.seats_gamma) == o.cone_places
+    assert all(len(g) == o.articulations for g in pl.seats_gamma)
+    assert len(pl.repeat_gamma[0]) == o.repeats
+    # held out: the validation locations' and the extra ones' two holes, the held-out places
+    assert len(pl.held_gamma) == 2 * (o.validation + 4) + o.cone_held_out * o.articulations
+
+
+def test_a_joints_readings_across_its_wrap_are_told_apart() -> None:
+    assert bench.across_wrap(np.array([359.0, 1.0, 358.5]))
+    assert not bench.across_wrap(np.array([10.0, 30.0, 20.0]))
+    assert not bench.across_wrap(np.array([90.0, 300.0, 200.0]))  # wide, but clear of 0/360
+    assert bench.across_wrap(np.array([300.0, 80.0, 10.0]))
+
+
+def test_the_replicate_interval_is_as_wide_as_the_replicates_allow() -> None:
+    rng = np.random.default_rng(3)
+    # 40 replicates, each a calibration whose points all fall in or out together
+    inside = rng.random(40) < 0.95
+    parts = [np.full(30, 0.5 if ok else 3.0) for ok in inside]
+    lo, hi = bench.replicate_interval(parts, bench.within_2u, rng)
+    share = float(np.mean(inside))
+    half = 1.96 * np.sqrt(share * (1 - share) / 40)  # binomial over replicates, not points
+    assert lo <= share <= hi
+    assert hi - lo == pytest.approx(2 * half, rel=0.5)
+    same = [np.full(30, 0.5) for _ in range(10)]
+    assert bench.replicate_interval(same, bench.rms, rng) == [0.5, 0.5]
