@@ -71,6 +71,7 @@ from idcmm.calibration.simulation.virtual_arm import PAPER_NOISE_DEG, VirtualArm
 from idcmm.calibration.solver.calibrate import calibrate_session
 from idcmm.calibration.solver.noise import THREEDX_COUNTS_PER_REV
 from idcmm.calibration.uncertainty import BALL_FORM_MM, point_uncertainty
+from idcmm.daemon.bench.budget import fit_budget
 from idcmm.daemon.bench.calibration_plan import parse_heights
 from idcmm.daemon.bench.options import CalibrateOptions
 
@@ -129,8 +130,9 @@ def perturbed_arm(seed: int) -> KinematicModel:
 
 
 def guided_default(seed: int) -> Design:
-    """What ``idcmmd calibrate`` plans by default (:class:`CalibrateOptions`), on the paper arm."""
-    o = CalibrateOptions()
+    """What ``idcmmd calibrate`` plans by default (:class:`CalibrateOptions` within its default
+    bench-time budget, :func:`fit_budget`), on the paper arm."""
+    o = fit_budget(CalibrateOptions()).apply(CalibrateOptions())
     return Design(
         "default (guided)",
         load_preset("paper-true"),

@@ -91,9 +91,10 @@ def test_moved_poses_keep_each_groups_geometry_and_leave_the_plans_counts() -> N
 
 
 def test_the_default_design_is_what_the_guided_calibrate_plans() -> None:
+    from idcmm.daemon.bench.budget import fit_budget
     from idcmm.daemon.bench.options import CalibrateOptions
 
-    o = CalibrateOptions()
+    o = fit_budget(CalibrateOptions()).apply(CalibrateOptions())  # as the flow trims them
     d = bench.guided_default(0)
     assert (d.locations, d.validation, d.repeats) == (o.locations, o.validation, o.repeats)
     assert (d.places, d.held_places, d.articulations) == (
