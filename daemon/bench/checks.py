@@ -44,8 +44,14 @@ from numpy.typing import NDArray
 from idcmm.calibration.collect import Insertion
 from idcmm.calibration.model import KinematicModel
 from idcmm.calibration.session import RefusalRecord, Session
-from idcmm.calibration.solver.noise import THREEDX_COUNTS_PER_REV, count_deg, robust_scale
-from idcmm.daemon.bench.running import Prediction, RunningFit
+from idcmm.calibration.solver.noise import (
+    THREEDX_COUNTS_PER_REV,
+    NoiseModel,
+    count_deg,
+    noise_from_session,
+    robust_scale,
+)
+from idcmm.daemon.bench.running import Prediction, RunningFit, pair_noise_mm
 from idcmm.daemon.bench.steps import SpatStep, Step, StepKind
 
 #: An articulation whose tip lies this far (mm, starting model) from its place's first is refused.
@@ -158,6 +164,7 @@ class PromptChecks:
         self.fit: RunningFit | None = None
         #: The last accepted pair's distance off D under the starting model (mm).
         self.last_error_mm: float | None = None
+        self._noise_for: tuple[tuple[object, int], NoiseModel] | None = None
 
     def start(self, model: KinematicModel, free: Sequence[int], session: Session) -> None:
         self.fit = RunningFit(model, free)
@@ -348,6 +355,13 @@ class PromptChecks:
         _, retake = max(found, key=lambda f: f[0])
         return retake
 
+    def _noise(self, session: Session) -> NoiseModel:
+        """The session's physical noise model (its repeats so far), kept while they stay."""
+        key = (session.path, len(session.repeats))
+        if self._noise_for is None or self._noise_for[0] != key:
+            self._noise_for = (key, noise_from_session(session)[0])
+        return self._noise_for[1]
+
     def _confirmed(self, retake: Retake, session: Session) -> bool:
         """A recorded reading that repeats a refused one of its step is kept."""
         for step in retake.steps:
@@ -361,7 +375,8 @@ class PromptChecks:
         q0, q1, locs = session.pairs()
         if len(locs) < 3:
             return []
-        worst = self.fit.stand_out_pairs((q0, q1), session.hole_distance_mm)
+        noise = pair_noise_mm(self.fit, q0, q1, self._noise(session))
+        worst = self.fit.stand_out_pairs((q0, q1), session.hole_distance_mm, noise)
         if worst is None:
             return []
         k, sig, size = worst

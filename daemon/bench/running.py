@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from idcmm.calibration.model import INDEX_D, N_PARAMETERS, SLICE_TIP, KinematicModel
 from idcmm.calibration.solver.cost import kinematics
 from idcmm.calibration.solver.identify import PARAMETER_SCALES
-from idcmm.calibration.solver.noise import robust_scale
+from idcmm.calibration.solver.noise import NoiseModel, robust_scale
 
 #: Standard deviation of a pair's distance, mm, until the fit's residuals say (the emulated arm's).
 DEFAULT_PAIR_MM = 0.07
@@ -244,10 +244,18 @@ class RunningFit:
         return p
 
     def stand_out_pairs(
-        self, pairs: tuple[NDArray[np.float64], NDArray[np.float64]], d_mm: float
+        self,
+        pairs: tuple[NDArray[np.float64], NDArray[np.float64]],
+        d_mm: float,
+        noise_mm: NDArray[np.float64] | None = None,
     ) -> tuple[int, float, float] | None:
         """The pair (its index) the fit holding it explains worst: its deleted residual in
-        standard deviations and in mm. ``None`` while the fit is not over-determined."""
+        standard deviations and in mm. ``None`` while the fit is not over-determined.
+
+        ``noise_mm`` (M,), each pair's distance noise by the physical noise model
+        (:func:`pair_noise_mm`), is the least its standard deviation is taken to be: the
+        residuals' robust scale of some twenty pairs can come out at half the noise, and
+        a pair 2 σ off would then stand out at 4."""
         q0, q1 = pairs
         e, j = self._pair_rows(q0, q1, d_mm)
         jw = j / self.pair_mm
@@ -255,10 +263,32 @@ class RunningFit:
         keep = h < 0.95  # a pair the fit hangs on alone cannot be judged by the others
         if not np.any(keep):
             return None
+        sd = self.pair_mm if noise_mm is None else np.maximum(self.pair_mm, noise_mm)
         deleted = np.where(keep, e / np.maximum(1.0 - h, 0.05), 0.0)
-        sig = np.where(keep, np.abs(e) / (self.pair_mm * np.sqrt(np.maximum(1.0 - h, 0.05))), 0.0)
+        sig = np.where(keep, np.abs(e) / (sd * np.sqrt(np.maximum(1.0 - h, 0.05))), 0.0)
         k = int(np.argmax(sig))
         return k, float(sig[k]), float(abs(deleted[k]))
+
+
+def pair_noise_mm(
+    fit: RunningFit, q0: NDArray[np.float64], q1: NDArray[np.float64], noise: NoiseModel
+) -> NDArray[np.float64]:
+    """Each pair's distance standard deviation (mm) by ``noise`` under the fit's model: each
+    joint's reading variance of both holes through the distance, and the two seatings."""
+    q0, q1 = (np.asarray(a, dtype=np.float64).reshape(-1, 5) for a in (q0, q1))
+    m = len(q0)
+    step = 1e-3  # degrees
+    shifted = [q0, q1]
+    for k in range(10):  # joint k % 5 of hole k // 5
+        dq = np.zeros(5)
+        dq[k % 5] = step
+        shifted += [q0 + dq, q1] if k < 5 else [q0, q1 + dq]
+    p = fit.tips(np.vstack(shifted)).reshape(-1, 2, m, 3)
+    dist = np.linalg.norm(p[:, 0] - p[:, 1], axis=2)  # (11, M)
+    slopes = (dist[1:] - dist[0]) / step  # (10, M), mm per degree
+    sd = np.tile(noise.joint_sd_deg(), 2)[:, None]
+    var = np.sum((slopes * sd) ** 2, axis=0) + 2.0 * noise.seating_hole_mm**2
+    return np.asarray(np.sqrt(var), dtype=np.float64)
 
 
 def _huber(

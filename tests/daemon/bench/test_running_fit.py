@@ -5,11 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from idcmm.calibration.files import read_calibration
 from idcmm.calibration.session import read_session
 from idcmm.calibration.simulation.experiment import simulate_preset
-from idcmm.daemon.bench.running import RunningFit
+from idcmm.calibration.solver.noise import NoiseModel
+from idcmm.daemon.bench.running import RunningFit, pair_noise_mm
 
 
 def _pairs(tmp_path: Path, locations: int) -> tuple[RunningFit, np.ndarray, np.ndarray, float]:
@@ -57,3 +59,37 @@ def test_refit_reading_by_reading_converges_like_a_fresh_fit(tmp_path: Path) -> 
         e_fresh, _ = fresh._pair_rows(q0[:n], q1[:n], d)
         worst = max(worst, float(np.max(np.abs(e_warm - e_fresh))))
     assert worst < 0.003  # mm (one step short: 0.016), against pairs' noise of 0.07
+
+
+def test_pair_noise_is_the_spread_of_pairs_read_with_that_noise(tmp_path: Path) -> None:
+    """Each pair's distance noise by the physical model agrees with the spread of the distance
+    over many simulated readings of the same pair (every joint of both holes off by its own
+    normal draw, each ball seated off by an isotropic one), to the Monte Carlo's accuracy."""
+    fit, q0, q1, _ = _pairs(tmp_path, 6)
+    noise = NoiseModel.from_counts((16384,) * 5, repeatability_deg=(0.004,) * 5)
+    got = pair_noise_mm(fit, q0, q1, noise)
+    rng = np.random.default_rng(7)
+    n = 4000
+    sd = noise.joint_sd_deg()
+    for k in range(len(q0)):
+        a = q0[k] + rng.normal(0.0, sd, (n, 5))
+        b = q1[k] + rng.normal(0.0, sd, (n, 5))
+        seat = rng.normal(0.0, noise.seating_hole_mm, (2, n, 3))
+        dist = np.linalg.norm(fit.tips(a) + seat[0] - fit.tips(b) - seat[1], axis=1)
+        assert abs(got[k] / dist.std() - 1.0) < 0.05, (k, got[k], dist.std())
+    assert got.min() > 0.03 and got.max() < 0.12  # the emulated arm's: about 0.06 mm
+
+
+def test_the_noise_floor_keeps_a_pair_at_its_physical_sigmas(tmp_path: Path) -> None:
+    """A review judges a pair against at least its physical noise: when the residuals' scale
+    comes out small, the pair's σ are its deleted residual over that noise, not over less."""
+    fit, q0, q1, d = _pairs(tmp_path, 14)
+    _fitted(fit, q0, q1, d)
+    found = fit.stand_out_pairs((q0, q1), d)
+    assert found is not None
+    k, sig, deleted = found
+    below = fit.stand_out_pairs((q0, q1), d, np.full(len(q0), fit.pair_mm / 2))
+    assert below == (k, sig, deleted)  # a floor below the scale changes nothing
+    above = fit.stand_out_pairs((q0, q1), d, np.full(len(q0), 2 * fit.pair_mm))
+    assert above is not None and above[0] == k and above[2] == deleted
+    assert above[1] == pytest.approx(sig / 2)
