@@ -36,7 +36,11 @@ for points) and the share with |error| ≤ 2u, per axis and for the 3-D error
 so a replicate, not a point, is one draw: each figure has its 95 % interval
 over the replicates drawn again (:func:`replicate_interval`).
 
-    python bench/uncertainty.py [--replicates 20] [--spheres 10] [--seed 0]
+Several seeds (``--seeds 0,1,2,3,4``) run each as ``--seed`` does, then pool
+every figure over them per design (:func:`run_seeds`): a seed is one plan
+(and for the other design one true arm), its sessions the draws.
+
+    python bench/uncertainty.py [--replicates 20] [--spheres 10] [--seed 0 | --seeds 0,1,2]
                                 [--held-out-locations 12] [--same-poses]
 """
 
@@ -53,7 +57,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _common import figure_table
 from numpy.typing import NDArray
 
 from idcmm.calibration.features import fit_uncertainty
@@ -477,11 +480,13 @@ def replicate_interval(
 
 
 def rms(z: Array) -> float:
-    return float(np.sqrt(np.mean(np.square(z))))
+    """RMS of ``z`` (NaN for none: a resample of sessions without a sphere clear of a wrap)."""
+    return float(np.sqrt(np.mean(np.square(z)))) if np.size(z) else math.nan
 
 
 def within_2u(z: Array) -> float:
-    return float(np.mean(np.abs(z) <= 2.0))
+    """Share of ``|z| <= 2`` (NaN for none)."""
+    return float(np.mean(np.abs(z) <= 2.0)) if np.size(z) else math.nan
 
 
 def intervals(parts: list[Array], rng: np.random.Generator) -> dict[str, list[float]]:
@@ -492,31 +497,60 @@ def intervals(parts: list[Array], rng: np.random.Generator) -> dict[str, list[fl
     }
 
 
-def run_design(d: Design, args: argparse.Namespace, folder: Path) -> dict[str, Any]:
-    t0 = time.perf_counter()
-    pl = plan(d, args.held_out_locations)
-    rng = np.random.default_rng(args.seed + d.seed)
-    errors: list[Array] = []
-    covs: list[Array] = []
-    spheres: list[Array] = []
-    for r in range(args.replicates):
-        cal = solve_replicate(d, pl, rng, folder, move=not args.same_poses)
-        e, c = held_out_points(d, pl, cal, rng, move=not args.same_poses)
-        errors.append(e)
-        covs.append(c)
-        spheres.append(np.array(sphere_errors(d, cal, rng, args.spheres)).reshape(-1, 3))
-        print(f"  {d.name}: replicate {r + 1}/{args.replicates}", file=sys.stderr, flush=True)
+@dataclass(frozen=True)
+class RunOptions:
+    """How much each design is run: sessions, spheres a session, held-out locations, poses."""
+
+    replicates: int
+    spheres: int
+    held_out_locations: int
+    same_poses: bool = False
+
+
+@dataclass
+class Draws:
+    """One design's raw draws, a list entry per session (so seeds pool by concatenation)."""
+
+    errors: list[Array] = field(default_factory=list)  # (M, 3) each
+    covs: list[Array] = field(default_factory=list)  # (M, 3, 3) each
+    spheres: list[Array] = field(default_factory=list)  # (n, 3) each: error, u, across a wrap
+
+    def __add__(self, other: Draws) -> Draws:
+        return Draws(
+            self.errors + other.errors, self.covs + other.covs, self.spheres + other.spheres
+        )
+
+
+def draw_design(d: Design, o: RunOptions, seed: int, folder: Path) -> Draws:
+    """``o.replicates`` sessions of the design, each solved and checked (its own draws)."""
+    pl = plan(d, o.held_out_locations)
+    rng = np.random.default_rng(seed + d.seed)
+    out = Draws()
+    for r in range(o.replicates):
+        cal = solve_replicate(d, pl, rng, folder, move=not o.same_poses)
+        e, c = held_out_points(d, pl, cal, rng, move=not o.same_poses)
+        out.errors.append(e)
+        out.covs.append(c)
+        out.spheres.append(np.array(sphere_errors(d, cal, rng, o.spheres)).reshape(-1, 3))
+        print(
+            f"  seed {seed}, {d.name}: replicate {r + 1}/{o.replicates}",
+            file=sys.stderr,
+            flush=True,
+        )
+    return out
+
+
+def figures(draws: Draws, boot: np.random.Generator) -> dict[str, Any]:
+    """Every figure of a set of sessions, each with its 95 % interval over the sessions."""
+    errors, covs, spheres = draws.errors, draws.covs, draws.spheres
     z = [e / np.sqrt(np.diagonal(c, axis1=1, axis2=2)) for e, c in zip(errors, covs, strict=True)]
     sz = [s[:, 0] / s[:, 1] for s in spheres]
-    boot = np.random.default_rng(args.seed)
     flat = np.concatenate(sz)
     wraps = np.concatenate([s[:, 2] for s in spheres]) > 0
     worst = np.argsort(-np.abs(flat))[:5]
     clear = [s[s[:, 2] == 0, 0] / s[s[:, 2] == 0, 1] for s in spheres]
     return {
-        "design": d.name,
-        "replicates": args.replicates,
-        "held_out_points_per_replicate": len(pl.held_gamma),
+        "replicates": len(errors),
         "points": {
             **point_figures(np.vstack(errors), np.vstack(covs)),
             **intervals(z, boot),
@@ -531,15 +565,127 @@ def run_design(d: Design, args: argparse.Namespace, folder: Path) -> dict[str, A
             "across_a_wrap": int(np.count_nonzero(wraps)),
         },
         "spheres_clear_of_wraps": {**summary(np.concatenate(clear)), **intervals(clear, boot)},
-        "wall_s": time.perf_counter() - t0,
     }
+
+
+def run_seeds(
+    seeds: list[int], o: RunOptions, folder: Path
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Per seed and design the figures; then per design pooled over the seeds.
+
+    One calibration is one draw, so a seed's 100 sessions know a coverage to
+    ±2–3 %; pooled, the sessions of every seed are resampled whole together
+    (each seed's "other" design is another true arm and plan: pooled over arms).
+    """
+    per_seed: list[dict[str, Any]] = []
+    pooled: dict[str, Draws] = {}
+    for seed in seeds:
+        for d in designs(seed):
+            t0 = time.perf_counter()
+            draws = draw_design(d, o, seed, folder)
+            pooled[d.name] = pooled.get(d.name, Draws()) + draws
+            per_seed.append(
+                {
+                    "design": d.name,
+                    "seed": seed,
+                    "held_out_points_per_replicate": len(draws.errors[0]),
+                    **figures(draws, np.random.default_rng(seed)),
+                    "wall_s": time.perf_counter() - t0,
+                }
+            )
+    boot = np.random.default_rng(seeds[0])
+    return per_seed, [
+        {"design": name, "seeds": seeds, **figures(draws, boot)} for name, draws in pooled.items()
+    ]
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``0,1,2`` as seeds; a clear error for anything else."""
+    try:
+        seeds = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--seeds: expected comma-separated integers like 0,1,2, got {text!r}"
+        ) from None
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"--seeds: a seed is given twice in {text!r}")
+    return seeds
+
+
+def _cell(f: dict[str, Any], interval: bool) -> str:
+    text = f"{f['rms']:.3f}, {100 * f['coverage_k2']:.1f} %"
+    if interval:
+        text += " [{:.1f}-{:.1f}]".format(*(100 * v for v in f["coverage_k2_95"]))
+    return text
+
+
+def table_rows(
+    per_seed: list[dict[str, Any]], pooled: list[dict[str, Any]]
+) -> list[tuple[str, ...]]:
+    """One row a seed and design, then the pooled ones: RMS(e/u), share within 2u [95 %]."""
+    rows = []
+    for r in [*per_seed, *pooled]:
+        p, s, c = r["points"], r["spheres"], r["spheres_clear_of_wraps"]
+        who = f"seed {r['seed']}" if "seed" in r else "pooled " + ",".join(map(str, r["seeds"]))
+        axes = [
+            _cell(
+                {
+                    "rms": p["per_axis_rms"][i],
+                    "coverage_k2": p["per_axis_coverage_k2"][i],
+                    **p["per_axis_95"][i],
+                },
+                "seeds" in r,
+            )
+            for i in range(3)
+        ]
+        rows.append(
+            (
+                f"{who}, {r['design']} ({r['replicates']} sessions)",
+                _cell(p, True),
+                *axes,
+                f"{100 * p['ellipsoid_coverage_95']:.1f} %",
+                f"{s['n']} ({s['across_a_wrap']} wrap): " + _cell(s, True),
+                f"{c['n']}: " + _cell(c, False),
+            )
+        )
+    return rows
+
+
+def grid(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
+    """Rows as aligned columns under ``header``."""
+    w = [max(len(x[i]) for x in [header, *rows]) for i in range(len(header))]
+    line = "  ".join
+    return "\n".join(
+        [line(h.ljust(n) for h, n in zip(header, w, strict=True)), "-" * (sum(w) + 2 * len(w))]
+        + [line(v.ljust(n) for v, n in zip(x, w, strict=True)) for x in rows]
+    )
+
+
+TABLE_HEADER = (
+    "seed, design",
+    "points RMS(e/u), |e|<=2u [95 %]",
+    "x",
+    "y",
+    "z",
+    "ellipsoid",
+    "spheres",
+    "spheres clear of wraps",
+)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--replicates", type=int, default=20, help="sessions per design (20)")
     ap.add_argument("--spheres", type=int, default=10, help="spheres per replicate (10)")
-    ap.add_argument("--seed", type=int, default=0)
+    which = ap.add_mutually_exclusive_group()
+    which.add_argument("--seed", type=int, default=None, help="one seed (0)")
+    which.add_argument(
+        "--seeds",
+        type=parse_seeds,
+        default=None,
+        metavar="S,S,...",
+        help="several seeds, each run as --seed, then every figure pooled over them",
+    )
     ap.add_argument(
         "--held-out-locations",
         type=int,
@@ -553,63 +699,18 @@ def main() -> int:
         help="every replicate at the plan's exact poses (their rounding mostly the same each time)",
     )
     args = ap.parse_args()
+    seeds = args.seeds or [0 if args.seed is None else args.seed]
+    o = RunOptions(args.replicates, args.spheres, args.held_out_locations, args.same_poses)
     with tempfile.TemporaryDirectory(prefix="idcmm-unc-") as tmp:
-        results = [run_design(d, args, Path(tmp)) for d in designs(args.seed)]
-    print(json.dumps({"benchmark": "uncertainty", "designs": results}, indent=2))
-    rows = []
-    for r in results:
-        p, s, c = r["points"], r["spheres"], r["spheres_clear_of_wraps"]
-        rows += [
-            (f"{r['design']}: points RMS(e/u), {p['n']} axes", f"{p['rms']:.3f}", "0.8-1.25"),
-            (
-                f"{r['design']}: points RMS 95 % over replicates",
-                "{:.3f}-{:.3f}".format(*p["rms_95"]),
-                "",
-            ),
-            (f"{r['design']}: points |e| <= 2u", f"{100 * p['coverage_k2']:.1f} %", "93-97 %"),
-            (
-                f"{r['design']}: points |e| <= 2u 95 % over replicates",
-                "{:.1f}-{:.1f} %".format(*(100 * v for v in p["coverage_k2_95"])),
-                "",
-            ),
-            *(
-                (
-                    f"{r['design']}: {ax} RMS(e/u), |e| <= 2u",
-                    f"{p['per_axis_rms'][i]:.3f}, {100 * p['per_axis_coverage_k2'][i]:.1f} %",
-                    "0.8-1.25, 93-97 %",
-                )
-                for i, ax in enumerate("xyz")
-            ),
-            (
-                f"{r['design']}: |e| <= 2 sqrt(tr cov)",
-                f"{100 * p['norm_coverage_k2']:.1f} %",
-                "~99 % (round)",
-            ),
-            (
-                f"{r['design']}: e in 95.45 % ellipsoid",
-                f"{100 * p['ellipsoid_coverage_95']:.1f} %",
-                "93-97 %",
-            ),
-            (
-                f"{r['design']}: spheres RMS(e/u), {s['n']} ({s['across_a_wrap']} across a wrap)",
-                f"{s['rms']:.3f}",
-                "0.8-1.25",
-            ),
-            (f"{r['design']}: spheres |e| <= 2u", f"{100 * s['coverage_k2']:.1f} %", "93-97 %"),
-            (
-                f"{r['design']}: spheres RMS, |e| <= 2u, 95 % over replicates",
-                "{:.3f}-{:.3f}, ".format(*s["rms_95"])
-                + "{:.1f}-{:.1f} %".format(*(100 * v for v in s["coverage_k2_95"])),
-                "",
-            ),
-            (
-                f"{r['design']}: spheres clear of wraps, {c['n']}: RMS, |e| <= 2u",
-                f"{c['rms']:.3f}, {100 * c['coverage_k2']:.1f} %",
-                "0.8-1.25, 93-97 %",
-            ),
-        ]
+        per_seed, pooled = run_seeds(seeds, o, Path(tmp))
+    out = {"benchmark": "uncertainty", "seeds": seeds, "designs": per_seed}
+    if len(seeds) > 1:
+        out["pooled_over_seeds"] = pooled
+    print(json.dumps(out, indent=2))
     print()
-    print(figure_table(rows))
+    print("RMS(e/u), share with |e| <= 2u [its 95 % interval over the sessions drawn again]")
+    print("target: RMS 0.8-1.25, 93-97 % (ellipsoid: the 3-D error in its 95.45 % ellipsoid)")
+    print(grid(TABLE_HEADER, table_rows(per_seed, pooled if len(seeds) > 1 else [])))
     return 0
 
 

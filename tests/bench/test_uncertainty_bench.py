@@ -8,6 +8,7 @@ the turn ``Δe1`` between the two frames.
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import sys
 from pathlib import Path
@@ -131,3 +132,41 @@ def test_the_replicate_interval_is_as_wide_as_the_replicates_allow() -> None:
     assert hi - lo == pytest.approx(2 * half, rel=0.5)
     same = [np.full(30, 0.5) for _ in range(10)]
     assert bench.replicate_interval(same, bench.rms, rng) == [0.5, 0.5]
+
+
+def test_seeds_pool_into_one_row_a_design_holding_every_seeds_sessions(tmp_path: Path) -> None:
+    """A real (small) run of two seeds: the pooled row is the seeds' sessions together."""
+    o = bench.RunOptions(replicates=2, spheres=1, held_out_locations=1)
+    per_seed, pooled = bench.run_seeds([0, 1], o, tmp_path)
+    assert [(r["seed"], r["design"]) for r in per_seed] == [
+        (s, d.name) for s in (0, 1) for d in bench.designs(s)
+    ]
+    assert [r["design"] for r in pooled] == [d.name for d in bench.designs(0)]
+    for row in pooled:
+        mine = [r for r in per_seed if r["design"] == row["design"]]
+        assert row["seeds"] == [0, 1]
+        assert row["replicates"] == sum(r["replicates"] for r in mine) == 4
+        for part in ("points", "spheres", "spheres_clear_of_wraps"):
+            assert row[part]["n"] == sum(r[part]["n"] for r in mine)
+        for part in ("points", "spheres"):
+            for key in ("coverage_k2", "rms"):
+                seen = [r[part][key] for r in mine]
+                assert min(seen) - 1e-12 <= row[part][key] <= max(seen) + 1e-12
+            lo, hi = row[part]["coverage_k2_95"]
+            assert 0.0 <= lo <= row[part]["coverage_k2"] <= hi <= 1.0
+        for i in range(3):
+            seen = [r["points"]["per_axis_coverage_k2"][i] for r in mine]
+            assert min(seen) <= row["points"]["per_axis_coverage_k2"][i] <= max(seen)
+    rows = bench.table_rows(per_seed, pooled)
+    assert len(rows) == len(per_seed) + len(pooled)
+    assert all(len(r) == len(bench.TABLE_HEADER) for r in rows)
+    assert rows[-1][0].startswith("pooled 0,1, ")
+
+
+def test_seeds_are_read_from_a_comma_list_and_refused_clearly() -> None:
+    assert bench.parse_seeds("0,1,2,3,4") == [0, 1, 2, 3, 4]
+    assert bench.parse_seeds("7") == [7]
+    with pytest.raises(argparse.ArgumentTypeError, match="--seeds: expected comma-separated"):
+        bench.parse_seeds("0,x")
+    with pytest.raises(argparse.ArgumentTypeError, match="given twice"):
+        bench.parse_seeds("1,1")
