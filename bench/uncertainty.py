@@ -458,8 +458,8 @@ def summary(z: Array) -> dict[str, float]:
     z = np.asarray(z, dtype=np.float64).ravel()
     return {
         "n": int(z.size),
-        "rms": float(np.sqrt(np.mean(z**2))),
-        "coverage_k2": float(np.mean(np.abs(z) <= 2.0)),
+        "rms": rms(z),
+        "coverage_k2": within_2u(z),
     }
 
 
