@@ -14,7 +14,9 @@ Two kinds of check, each with its reason and a re-take:
   :data:`MIN_SEAT_OTHERS` are in), each repeat against the ones before it
   (their median). A ball not fully seated in a hole (0.3 mm) is refused when
   its pair lies more than :data:`PAIR_SIGMAS` standard deviations and
-  :data:`FLOOR_MM` from the prediction, a repeat beyond :data:`PREDICT_SIGMAS`;
+  :data:`FLOOR_MM` from the prediction (its noise never less than the pair's
+  distance noise by the session's physical noise model, as in the review), a
+  repeat beyond :data:`PREDICT_SIGMAS`;
   a ball lifted out of the cone seat when its tip sits :data:`UP_SIGMAS`
   *higher* (base z) than the place's mean (a one-sided test: a ball out of its
   seat is never lower), or :data:`SIDEWAYS_MM` and :data:`PREDICT_SIGMAS` to
@@ -293,7 +295,8 @@ class PromptChecks:
         q0, q1 = (
             (partner, insertion.joint_deg) if step.hole == 1 else (insertion.joint_deg, partner)
         )
-        pred = self.fit.pair(q0, q1, session.hole_distance_mm)
+        noise = pair_noise_mm(self.fit, np.array([q0]), np.array([q1]), self._noise(session))
+        pred = self.fit.pair(q0, q1, session.hole_distance_mm, float(noise[0]))
         if pred.sigmas() <= PAIR_SIGMAS or pred.size_mm() <= FLOOR_MM:
             return None
         return (

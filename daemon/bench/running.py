@@ -183,12 +183,23 @@ class RunningFit:
             self.tip_mm = max(DEFAULT_TIP_MM / 2, robust_scale(tip_r, center=0.0) * inflate)
 
     # ---------------------------------------------------------------- predict
-    def pair(self, q0: Sequence[float], q1: Sequence[float], d_mm: float) -> Prediction:
-        """A pair's distance off D, against the fit (noise and the fit's uncertainty)."""
+    def pair(
+        self,
+        q0: Sequence[float],
+        q1: Sequence[float],
+        d_mm: float,
+        noise_mm: float | None = None,
+    ) -> Prediction:
+        """A pair's distance off D, against the fit (noise and the fit's uncertainty).
+
+        ``noise_mm``, the pair's distance noise by the physical noise model
+        (:func:`pair_noise_mm`), is the least its noise is taken to be, as in
+        :meth:`stand_out_pairs`."""
         a = np.array([q0], dtype=np.float64)
         b = np.array([q1], dtype=np.float64)
         e, j = self._pair_rows(a, b, d_mm)
-        var = self.pair_mm**2 + float(j[0] @ self.cov @ j[0])
+        sd = self.pair_mm if noise_mm is None else max(self.pair_mm, float(noise_mm))
+        var = sd**2 + float(j[0] @ self.cov @ j[0])
         return Prediction(e, np.array([np.sqrt(var)]))
 
     def tip_off(self, q: Sequence[float], others: NDArray[np.float64]) -> Prediction:

@@ -93,3 +93,28 @@ def test_the_noise_floor_keeps_a_pair_at_its_physical_sigmas(tmp_path: Path) -> 
     above = fit.stand_out_pairs((q0, q1), d, np.full(len(q0), 2 * fit.pair_mm))
     assert above is not None and above[0] == k and above[2] == deleted
     assert above[1] == pytest.approx(sig / 2)
+
+
+def test_the_prompt_judges_a_pair_against_at_least_its_physical_noise(tmp_path: Path) -> None:
+    """The prompt's pair check takes a pair's noise as at least its physical distance noise
+    (the review's floor): with the residuals' scale artificially low, the prediction's
+    variance is the physical noise's square plus the fit's own, and a careful operator's pair
+    2.4 σ off by that noise (refused at 2.5) is not refused at several σ."""
+    fit, q0, q1, d = _pairs(tmp_path, 8)
+    _fitted(fit, q0, q1, d)
+    noise = NoiseModel.from_counts((16384, 16384, 8192, 4096, 4096))
+    k = len(q0) - 1
+    physical = float(pair_noise_mm(fit, q0[k : k + 1], q1[k : k + 1], noise)[0])
+    fit.pair_mm = physical / 3  # a residual scale of a few pairs come out low
+    e, j = fit._pair_rows(q0[k : k + 1], q1[k : k + 1], d)
+    fit_var = float(j[0] @ fit.cov @ j[0])
+    total = np.sqrt(physical**2 + fit_var)
+    # D moved so that this pair's distance lies 2.4 of its physical σ above the prediction
+    d_off = d + float(e[0]) - 2.4 * total
+    low = fit.pair(q0[k], q1[k], d_off)
+    floored = fit.pair(q0[k], q1[k], d_off, physical)
+    assert float(floored.deviation[0]) == pytest.approx(2.4 * total)
+    assert float(floored.sd[0]) ** 2 == pytest.approx(physical**2 + fit_var)
+    assert floored.sigmas() == pytest.approx(2.4) and floored.sigmas() < 2.5
+    assert low.sigmas() > 3.0  # without the floor: refused
+    assert fit.pair(q0[k], q1[k], d_off, physical / 10).sigmas() == pytest.approx(low.sigmas())
