@@ -172,6 +172,7 @@ class EmulatedBench:
 
     def operator(self, steps: Sequence[Step], session: Session) -> Operator:
         assert self._operator is not None, "connect first"
+        self._operator.session = session  # a re-take after the solve is a new seating
         operator: Operator = self._operator
         if self.options.emulate_mistakes:
             try:

@@ -54,7 +54,7 @@ from idcmm.daemon.bench.display import Display
 from idcmm.daemon.bench.engine import Outcome, OutcomeKind, Phase, retract
 from idcmm.daemon.bench.errors import GuideError
 from idcmm.daemon.bench.install import check_installable, install, install_target
-from idcmm.daemon.bench.operators import touched
+from idcmm.daemon.bench.operators import SOLVE_RETAKE_REASON, touched
 from idcmm.daemon.bench.options import CalibrateOptions, InstallOptions, Remembered
 from idcmm.daemon.bench.running import ARM_PARAMETERS
 from idcmm.daemon.bench.steps import SpatStep, Step, StepKind
@@ -425,7 +425,7 @@ class CalibrationFlow(Workflow):
         if not self.display.ask("re-measure now?", True):
             return
         for item, steps in named:
-            reason = f"the solve left it out of the fit ({item['score']:.1f} σ): re-measured"
+            reason = f"{SOLVE_RETAKE_REASON} ({item['score']:.1f} σ): re-measured"
             retract(self.writer, steps, reason)
             self.retaken.append(item["record"])
         take([s for _, steps in named for s in steps])

@@ -7,7 +7,11 @@ the real pseudo-terminal protocol exactly as from hardware. Each seating is
 drawn from a generator seeded with ``(seed, step)`` — never the clock, never
 the attempt — so an emulated session is reproducible record for record, a
 retake after "hold still" seats the same way, and a session resumed after a
-kill records what the uninterrupted one would have.
+kill records what the uninterrupted one would have. A re-take after the
+solve is a new seating (the stylus was taken out, minutes passed): it is
+drawn from ``(seed, step, round)``, ``round`` counting the step's re-takes
+after the solve as the session records them (:func:`solve_round`), so it too
+is reproducible and a resume draws it again.
 
 A seating misses in two physical ways: the ball sits a few µm from the
 hole's (or cone's) centre (:data:`SEATING_MM`, a scatter in space), and each
@@ -57,6 +61,8 @@ SEATING_MM = 0.003
 MISTAKE_MM = (0.3, 0.5)
 #: A double press is planted only where the posture before differs by this much (degrees).
 DOUBLE_PRESS_DEG = 30.0
+#: How the reason of a refusal the solve asked for (a record it left out, re-measured) starts.
+SOLVE_RETAKE_REASON = "the solve left it out of the fit"
 
 
 class Operator(Protocol):
@@ -84,7 +90,9 @@ class EmulatedOperator:
 
     ``seating_deg`` is the standard deviation of each joint's reading error
     per seating, ``seating_mm`` that of where the ball rests (per axis); both
-    drawn per step from ``(seed, index)``.
+    drawn per step from ``(seed, index)``, and from ``(seed, index, round)``
+    for a re-take after the solve once :attr:`session` is set (see the module
+    docstring).
     """
 
     def __init__(
@@ -104,6 +112,8 @@ class EmulatedOperator:
         self.seating_mm = float(seating_mm)
         self.home_gamma = np.array(home_gamma_deg, dtype=np.float64)
         self.pose = self.home_gamma.copy()  # where the last command leaves the arm
+        #: The session being collected: its records say which re-take after the solve this is.
+        self.session: Session | None = None
 
     def target(
         self, step: Step, attempt: int = 0, *, hole: int | None = None, offset_mm: ArrayLike = 0.0
@@ -113,10 +123,12 @@ class EmulatedOperator:
         ``hole`` names another hole of the cuboid: the stylus then sits as it sat
         in that hole's own step (pairs are consecutive steps). ``offset_mm`` (3,)
         moves the ball off its seat (a mistake). ``attempt`` is ignored: the
-        seating is the step's, whichever press takes it.
+        seating is the step's, whichever press takes it, until the solve asks
+        for the step again (:func:`solve_round`).
         """
         own = step.index if hole is None else step.index + hole - step.hole
-        rng = np.random.default_rng((self.seed, own))
+        again = 0 if self.session is None else solve_round(self.session, step)
+        rng = np.random.default_rng((self.seed, own, again) if again else (self.seed, own))
         scatter = rng.normal(0.0, self.seating_mm, 3) + np.asarray(offset_mm, dtype=np.float64)
         joints = rng.normal(0.0, self.seating_deg, 5)
         p = step.placement
@@ -294,6 +306,18 @@ class MistakeOperator:
 
     def go_home(self) -> None:
         self.inner.go_home()
+
+
+def solve_round(session: Session, step: Step) -> int:
+    """How many times the solve has asked for ``step`` again (its refusals whose reason starts
+    :data:`SOLVE_RETAKE_REASON`): 0 until a re-take after the solve, then 1, …"""
+    kind = str(step.kind)
+    count = 0
+    for r in session.refusals:
+        at = r.articulation if r.refused == "spat" else r.hole
+        if (r.refused, r.location, at) == (kind, step.location, step.hole):
+            count += r.reason.startswith(SOLVE_RETAKE_REASON)
+    return count
 
 
 def touched(session: Session, step: Step) -> bool:
