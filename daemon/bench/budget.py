@@ -70,15 +70,11 @@ class Design:
 
 @dataclass(frozen=True)
 class Trimmable:
-    """One count the budget may lower: its field, how a person names one, its flag."""
+    """One count the budget may lower: its field, how a person names one and several."""
 
     name: str
     noun: str
     plural: str
-
-    @property
-    def flag(self) -> str:
-        return "--" + self.name.replace("_", "-")
 
 
 #: The order in which the budget takes from a design (see the module docstring).

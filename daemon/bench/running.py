@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from idcmm.calibration.model import INDEX_D, N_PARAMETERS, SLICE_TIP, KinematicModel
-from idcmm.calibration.solver.cost import kinematics
+from idcmm.calibration.solver.cost import FixtureCost, kinematics
 from idcmm.calibration.solver.identify import PARAMETER_SCALES
 from idcmm.calibration.solver.noise import NoiseModel, robust_scale
 
@@ -285,20 +285,10 @@ def pair_noise_mm(
     fit: RunningFit, q0: NDArray[np.float64], q1: NDArray[np.float64], noise: NoiseModel
 ) -> NDArray[np.float64]:
     """Each pair's distance standard deviation (mm) by ``noise`` under the fit's model: each
-    joint's reading variance of both holes through the distance, and the two seatings."""
-    q0, q1 = (np.asarray(a, dtype=np.float64).reshape(-1, 5) for a in (q0, q1))
-    m = len(q0)
-    step = 1e-3  # degrees
-    shifted = [q0, q1]
-    for k in range(10):  # joint k % 5 of hole k // 5
-        dq = np.zeros(5)
-        dq[k % 5] = step
-        shifted += [q0 + dq, q1] if k < 5 else [q0, q1 + dq]
-    p = fit.tips(np.vstack(shifted)).reshape(-1, 2, m, 3)
-    dist = np.linalg.norm(p[:, 0] - p[:, 1], axis=2)  # (11, M)
-    slopes = (dist[1:] - dist[0]) / step  # (10, M), mm per degree
-    sd = np.tile(noise.joint_sd_deg(), 2)[:, None]
-    var = np.sum((slopes * sd) ** 2, axis=0) + 2.0 * noise.seating_hole_mm**2
+    joint's reading variance of both holes through the distance, and the two seatings (the
+    solve's own weighting, :meth:`~idcmm.calibration.solver.noise.NoiseModel.hole_covariance`)."""
+    holes = FixtureCost.build(q0, q1, beta_deg=fit.beta)
+    var = noise.hole_covariance(holes.reading_jacobian(fit.x))[:, 0, 0]
     return np.asarray(np.sqrt(var), dtype=np.float64)
 
 
